@@ -1,0 +1,1 @@
+"""System identification and model-discrepancy tools for the rotational pendulum twin."""

@@ -1,0 +1,71 @@
+"""The ``rotpend`` command line: one console entry point, one subcommand per job.
+
+Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``;
+this file only wires them up and turns domain errors into one-line messages with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# name -> (module, one-line help). Modules are imported lazily so `rotpend --help` stays fast.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("twin.cmd_simulate", "run the twin headless and write t,u,theta1,theta2 (CSV or MCAP)"),
+    "crosscheck": ("twin.crosscheck", "check MuJoCo against the analytic Lagrangian model"),
+    "control": ("twin.cmd_control", "run LQR / PID / cascaded PID in a 5 ms loop against the twin"),
+    "replay": ("twin.replay", "re-simulate an MCAP log open or closed loop and compare"),
+    "lab": ("identification.lab", "write a virtual-lab dataset from a plant with hidden effects"),
+    "identify": ("identification.staged", "staged white-box identification of the MJCF from a dataset"),
+    "arx": ("identification.arx", "black-box ARX model of the closed-loop record"),
+    "compare": ("identification.compare", "simulate a dataset on a model: NRMSE / fit%% tables and plots"),
+    "diagnose": ("identification.diagnose", "find where the model fails and which effect is missing"),
+    "add-effect": ("identification.add_effect", "add a physical effect to the MJCF, refit, show the error fall"),
+    "demo": ("identification.demo", "the whole workflow end to end on the built-in defaults"),
+}
+
+EXIT_BAD_INPUT = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rotpend",
+        description="MuJoCo twin of the rotational double pendulum: simulate, identify, diagnose, control.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (module_name, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module_name)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as err:
+            if err.name != module_name:
+                raise
+            p.set_defaults(_missing=True)
+            continue
+        module.add_arguments(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_missing", False):
+        print(f"rotpend {args.command}: not available in this build", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    module = importlib.import_module(args._module)
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        print(f"rotpend {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, RuntimeError) as err:
+        message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        print(f"rotpend {args.command}: error: {message}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,106 @@
+"""``rotpend simulate``: a headless run from a keyframe or state with a chosen input."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from twin.errors import ModelError
+from twin.model import EQUILIBRIA, Twin
+from twin.signals import SIGNALS, read_input_csv, time_grid
+from twin.simulate import Trajectory, simulate
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", type=Path, default=None, help="MJCF file (default: model/rotpend.xml)")
+    start = p.add_mutually_exclusive_group()
+    start.add_argument("--keyframe", default="down_down", choices=sorted(EQUILIBRIA), help="start at this keyframe")
+    start.add_argument(
+        "--initial", type=float, nargs=2, metavar=("THETA1", "THETA2"), help="start at these angles (rad), at rest"
+    )
+    p.add_argument("--offset", type=float, nargs=2, default=(0.0, 0.0), metavar=("D1", "D2"),
+                   help="add to the start angles (rad)")
+    p.add_argument("--input", default="step", help=f"one of {', '.join(SIGNALS)}, or a CSV file with t,u")
+    p.add_argument("--amplitude", type=float, default=0.3, help="input amplitude (normalized command)")
+    p.add_argument("--frequency", type=float, default=1.0, help="sine / waveform frequency, chirp end (Hz)")
+    p.add_argument("--duration", type=float, default=5.0, help="seconds (ignored with a CSV input)")
+    p.add_argument("--out", type=Path, required=True, help="output file: .csv, or .mcap")
+    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+
+
+def _initial_angles(model: mujoco.MjModel, args: argparse.Namespace) -> np.ndarray:
+    if args.initial is not None:
+        return np.asarray(args.initial, dtype=float) + np.asarray(args.offset)
+    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, args.keyframe)
+    if key < 0:
+        raise ModelError(f"model has no keyframe {args.keyframe!r}")
+    twin = Twin(model=model)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, key)
+    mujoco.mj_forward(model, data)
+    return twin.outputs(data) + np.asarray(args.offset)
+
+
+def _command(args: argparse.Namespace) -> np.ndarray:
+    candidate = Path(args.input)
+    if args.input not in SIGNALS:
+        if candidate.suffix.lower() != ".csv":
+            raise ValueError(f"--input {args.input!r}: expected one of {', '.join(SIGNALS)} or a .csv file")
+        t, u = read_input_csv(candidate)
+        return u
+    t = time_grid(args.duration)
+    kwargs: dict[str, float] = {"amplitude": args.amplitude}
+    if args.input in ("sine", "waveform", "sine_ramp"):
+        kwargs["frequency"] = args.frequency
+    elif args.input == "chirp":
+        kwargs["f1"] = args.frequency if args.frequency > 0.2 else 5.0
+    return SIGNALS[args.input](t, **kwargs)
+
+
+def write_csv(path: Path, trajectory: Trajectory) -> None:
+    """Write t,u,theta1,theta2 (the dataset convention), atomically."""
+    tmp = path.with_suffix(path.suffix + ".part")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["t", "u", "theta1", "theta2"])
+        for t, u, (q1, q2) in zip(trajectory.t, trajectory.u, trajectory.y, strict=True):
+            writer.writerow([f"{t:.6f}", f"{u:.9g}", f"{q1:.12g}", f"{q2:.12g}"])
+    tmp.replace(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    twin = Twin.from_file(args.model)
+    suffix = args.out.suffix.lower()
+    if suffix not in (".csv", ".mcap"):
+        raise ValueError(f"--out {args.out}: expected a .csv or .mcap file")
+    if not args.out.parent.exists():
+        raise ValueError(f"--out {args.out}: folder {args.out.parent} does not exist")
+    theta = _initial_angles(twin.model, args)
+    u = _command(args)
+    trajectory = simulate(twin, np.array([0.0, 0.0, theta[0], theta[1], 0.0]), u)
+    if suffix == ".csv":
+        write_csv(args.out, trajectory)
+    else:
+        from twin.logging import write_trajectory_mcap
+
+        write_trajectory_mcap(args.out, trajectory, model_path=args.model)
+    summary = {
+        "out": str(args.out),
+        "samples": len(trajectory.t),
+        "duration_s": float(trajectory.t[-1]),
+        "final_theta": trajectory.y[-1].tolist(),
+        "peak_abs_u": float(np.max(np.abs(u))),
+    }
+    if args.json:
+        json.dump(summary, sys.stdout, indent=2)
+        print()
+    else:
+        print(f"wrote {summary['samples']} samples ({summary['duration_s']:.3f} s) to {args.out}; "
+              f"final theta = ({summary['final_theta'][0]:.4f}, {summary['final_theta'][1]:.4f}) rad")
+    return 0

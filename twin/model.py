@@ -1,0 +1,232 @@
+"""Loading the twin's MJCF and reading its state by name.
+
+Everything that touches ``qpos``/``qvel``/``act`` goes through :class:`Twin`, which resolves joint and
+actuator addresses by name once, so no caller slices raw arrays. Joints removed by
+:func:`fix_joints` (a joint held during an experiment) read back as their held value.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from twin.errors import ModelError
+
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "model" / "rotpend.xml"
+
+JOINTS = ("theta1", "theta2")
+ACTUATOR = "motor"
+STATE_NAMES = ("dtheta1", "dtheta2", "theta1", "theta2", "T")
+EQUILIBRIA: dict[str, tuple[float, float]] = {
+    "up_up": (0.0, 0.0),
+    "up_down": (0.0, -math.pi),
+    "down_up": (-math.pi, -math.pi),
+    "down_down": (-math.pi, 0.0),
+}
+BACKLASH_SUFFIX = "_backlash"
+
+
+def load_spec(path: str | Path | None = None) -> mujoco.MjSpec:
+    """Parse an MJCF into an editable MjSpec; a missing or invalid file raises ModelError."""
+    path = Path(path) if path is not None else DEFAULT_MODEL
+    if not path.is_file():
+        raise ModelError(f"{path}: model file not found")
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+        spec.compile()
+    except (ValueError, RuntimeError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ModelError(f"{path}: invalid MJCF: {first}") from None
+    return spec
+
+
+def compile_spec(spec: mujoco.MjSpec, *, source: object = "<spec>") -> mujoco.MjModel:
+    """Compile a spec, turning MuJoCo's compile errors into ModelError."""
+    try:
+        return spec.compile()
+    except (ValueError, RuntimeError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ModelError(f"{source}: does not compile: {first}") from None
+
+
+def fix_joints(spec: mujoco.MjSpec, fixed: Mapping[str, float]) -> mujoco.MjSpec:
+    """Return a copy of ``spec`` with each named hinge removed and its body turned to the held angle.
+
+    This is exact (no soft constraint): a held joint is gone from the model, and its body is
+    rotated by the held angle about the hinge axis. Actuators and sensors on it go too (a held
+    link 1 leaves the motor disconnected, as in the seed's free swings). Keyframes are dropped from the copy because
+    their qpos no longer fit. Unknown joint names raise ModelError.
+    """
+    out = spec.copy()
+    for name, angle in fixed.items():
+        joint = out.joint(name)
+        if joint is None:
+            raise ModelError(f"fixed joint {name!r}: the model has no joint of that name")
+        body = joint.parent
+        axis = np.asarray(joint.axis, dtype=float)
+        axis = axis / np.linalg.norm(axis)
+        quat = np.zeros(4)
+        mujoco.mju_axisAngle2Quat(quat, axis, float(angle))
+        turned = np.zeros(4)
+        mujoco.mju_mulQuat(turned, np.asarray(body.quat, dtype=float), quat)
+        body.quat = turned
+        removed = {name}
+        for actuator in list(out.actuators):
+            if actuator.target == name:
+                removed.add(actuator.name)
+                out.delete(actuator)
+        for sensor in list(out.sensors):
+            if sensor.objname in removed:
+                out.delete(sensor)
+        out.delete(joint)
+    for key in list(out.keys):
+        out.delete(key)
+    return out
+
+
+@dataclass(frozen=True)
+class Twin:
+    """A compiled twin with its named addresses.
+
+    ``fixed`` holds the angles of joints that were removed by :func:`fix_joints`; reading such a
+    joint returns its held angle and zero velocity.
+    """
+
+    model: mujoco.MjModel
+    fixed: Mapping[str, float] = field(default_factory=dict)
+    source: str = "<spec>"
+
+    @classmethod
+    def from_spec(
+        cls, spec: mujoco.MjSpec, *, fixed: Mapping[str, float] | None = None, source: object = "<spec>"
+    ) -> Twin:
+        fixed = dict(fixed or {})
+        if fixed:
+            spec = fix_joints(spec, fixed)
+        return cls(model=compile_spec(spec, source=source), fixed=fixed, source=str(source))
+
+    @classmethod
+    def from_file(cls, path: str | Path | None = None, *, fixed: Mapping[str, float] | None = None) -> Twin:
+        path = Path(path) if path is not None else DEFAULT_MODEL
+        return cls.from_spec(load_spec(path), fixed=fixed, source=path)
+
+    # -- names -------------------------------------------------------------------------------
+    def _joint(self, name: str) -> mujoco._structs._MjModelJointViews | None:
+        jid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        return None if jid < 0 else self.model.joint(jid)
+
+    def has_joint(self, name: str) -> bool:
+        return self._joint(name) is not None
+
+    def qpos_adr(self, name: str) -> int:
+        joint = self._joint(name)
+        if joint is None:
+            raise ModelError(f"{self.source}: no joint named {name!r}")
+        return int(joint.qposadr[0])
+
+    def dof_adr(self, name: str) -> int:
+        joint = self._joint(name)
+        if joint is None:
+            raise ModelError(f"{self.source}: no joint named {name!r}")
+        return int(joint.dofadr[0])
+
+    @property
+    def has_motor(self) -> bool:
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, ACTUATOR) >= 0
+
+    @property
+    def actuator_id(self) -> int:
+        aid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, ACTUATOR)
+        if aid < 0:
+            raise ModelError(f"{self.source}: no actuator named {ACTUATOR!r}")
+        return aid
+
+    @property
+    def gain(self) -> float:
+        """Torque per unit of the actuator's filter state (km for the first-order motor)."""
+        return float(self.model.actuator(self.actuator_id).gainprm[0])
+
+    # -- state -------------------------------------------------------------------------------
+    def angle(self, data: mujoco.MjData, name: str) -> float:
+        """Angle of a link as a sensor on it reads it: the hinge plus its backlash hinge, if any."""
+        if name in self.fixed:
+            return float(self.fixed[name])
+        value = float(data.qpos[self.qpos_adr(name)])
+        if self.has_joint(name + BACKLASH_SUFFIX):
+            value += float(data.qpos[self.qpos_adr(name + BACKLASH_SUFFIX)])
+        return value
+
+    def velocity(self, data: mujoco.MjData, name: str) -> float:
+        if name in self.fixed:
+            return 0.0
+        value = float(data.qvel[self.dof_adr(name)])
+        if self.has_joint(name + BACKLASH_SUFFIX):
+            value += float(data.qvel[self.dof_adr(name + BACKLASH_SUFFIX)])
+        return value
+
+    def torque(self, data: mujoco.MjData) -> float:
+        """Motor torque T in N m (the actuator force)."""
+        return float(data.actuator_force[self.actuator_id])
+
+    def state(self, data: mujoco.MjData) -> np.ndarray:
+        """x = (dtheta1, dtheta2, theta1, theta2, T), shape (5,), rad/s, rad, N m."""
+        return np.array(
+            [
+                self.velocity(data, "theta1"),
+                self.velocity(data, "theta2"),
+                self.angle(data, "theta1"),
+                self.angle(data, "theta2"),
+                self.torque(data) if self.has_motor else 0.0,
+            ]
+        )
+
+    def outputs(self, data: mujoco.MjData) -> np.ndarray:
+        """y = (theta1, theta2) in rad, shape (2,)."""
+        return np.array([self.angle(data, "theta1"), self.angle(data, "theta2")])
+
+    def set_state(self, data: mujoco.MjData, x: np.ndarray, *, u: float = 0.0) -> None:
+        """Reset ``data`` to state x = (dtheta1, dtheta2, theta1, theta2, T) and command u.
+
+        Backlash hinges start centred. Held joints ignore the given values. The motor torque is
+        set through the actuator's filter state (T / km).
+        """
+        x = np.asarray(x, dtype=float)
+        if x.shape != (5,):
+            raise ValueError(f"state must have shape (5,), got {x.shape}")
+        mujoco.mj_resetData(self.model, data)
+        for i, name in enumerate(JOINTS):
+            if name in self.fixed:
+                continue
+            data.qvel[self.dof_adr(name)] = x[i]
+            data.qpos[self.qpos_adr(name)] = x[2 + i]
+        if self.has_motor and self.model.actuator_actnum[self.actuator_id]:
+            act_adr = int(self.model.actuator_actadr[self.actuator_id])
+            data.act[act_adr] = x[4] / self.gain
+        if self.has_motor:
+            data.ctrl[self.actuator_id] = u
+        mujoco.mj_forward(self.model, data)
+
+    def initial_state_vector(self, data: mujoco.MjData) -> np.ndarray:
+        """Full physics state of ``data`` as ``mujoco.rollout`` wants it."""
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        out = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, data, out, spec)
+        return out
+
+    def states_from_rollout(self, states: np.ndarray) -> np.ndarray:
+        """Map ``mujoco.rollout`` full-physics states (K, nstate) to x (K, 5) by joint name."""
+        states = np.atleast_2d(states)
+        data = mujoco.MjData(self.model)
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        out = np.empty((len(states), 5))
+        for k, row in enumerate(states):
+            mujoco.mj_setState(self.model, data, row, spec)
+            mujoco.mj_forward(self.model, data)
+            out[k] = self.state(data)
+        return out
+

@@ -1,0 +1,70 @@
+"""Headless simulation of the twin at the lab's sample period with a zero-order-held input."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from mujoco import rollout
+
+from twin.model import Twin
+from twin.signals import SAMPLE_PERIOD
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A sampled run: t (N,) s, u (N,) command held on [t_k, t_k+1), x (N, 5) state.
+
+    x columns are (dtheta1, dtheta2, theta1, theta2, T) in rad/s, rad, N m.
+    """
+
+    t: np.ndarray
+    u: np.ndarray
+    x: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.t)
+        if self.u.shape != (n,) or self.x.shape != (n, 5):
+            raise ValueError(f"trajectory shapes disagree: t {self.t.shape}, u {self.u.shape}, x {self.x.shape}")
+
+    @property
+    def y(self) -> np.ndarray:
+        """Angles (theta1, theta2), shape (N, 2), rad."""
+        return self.x[:, 2:4]
+
+
+def substeps(twin: Twin, h: float = SAMPLE_PERIOD) -> int:
+    """Physics steps per sample period; the timestep must divide h."""
+    n = h / twin.model.opt.timestep
+    if abs(n - round(n)) > 1e-9 or round(n) < 1:
+        raise ValueError(f"timestep {twin.model.opt.timestep} s does not divide the sample period {h} s")
+    return round(n)
+
+
+def simulate(
+    twin: Twin,
+    x0: np.ndarray,
+    u: np.ndarray,
+    *,
+    h: float = SAMPLE_PERIOD,
+    data: mujoco.MjData | None = None,
+) -> Trajectory:
+    """Open-loop run from state x0 (5,) with command u (N,) held for h each; returns N samples.
+
+    Runs in ``mujoco.rollout`` (native code, GIL released). Commands are clipped to the
+    actuator's ctrlrange by MuJoCo itself.
+    """
+    u = np.asarray(u, dtype=float)
+    n = substeps(twin, h)
+    data = data if data is not None else mujoco.MjData(twin.model)
+    twin.set_state(data, np.asarray(x0, dtype=float), u=float(u[0]) if len(u) else 0.0)
+    x_start = twin.state(data)
+    initial = twin.initial_state_vector(data)
+    control = np.repeat(u[:-1], n).reshape(1, -1, 1) if twin.model.nu else np.zeros((1, (len(u) - 1) * n, 0))
+    states = [x_start]
+    if len(u) > 1:
+        state, _ = rollout.rollout(twin.model, data, initial[None], control)
+        states.extend(twin.states_from_rollout(state[0, n - 1 :: n]))
+    t = np.arange(len(u)) * h
+    return Trajectory(t=t, u=u, x=np.array(states))
