@@ -22,7 +22,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "arx": ("identification.arx", "black-box ARX model of the closed-loop record"),
     "compare": ("identification.compare", "simulate a dataset on a model: NRMSE / fit%% tables and plots"),
     "diagnose": ("identification.diagnose", "find where the model fails and which effect is missing"),
-    "add-effect": ("identification.add_effect", "add a physical effect to the MJCF, refit, show the error fall"),
+    "add-effect": (
+        "identification.add_effect",
+        "add a physical effect to the MJCF, refit, show the error fall",
+    ),
     "demo": ("identification.demo", "the whole workflow end to end on the built-in defaults"),
 }
 

@@ -20,12 +20,24 @@ from twin.simulate import Trajectory, simulate
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, default=None, help="MJCF file (default: model/rotpend.xml)")
     start = p.add_mutually_exclusive_group()
-    start.add_argument("--keyframe", default="down_down", choices=sorted(EQUILIBRIA), help="start at this keyframe")
     start.add_argument(
-        "--initial", type=float, nargs=2, metavar=("THETA1", "THETA2"), help="start at these angles (rad), at rest"
+        "--keyframe", default="down_down", choices=sorted(EQUILIBRIA), help="start at this keyframe"
     )
-    p.add_argument("--offset", type=float, nargs=2, default=(0.0, 0.0), metavar=("D1", "D2"),
-                   help="add to the start angles (rad)")
+    start.add_argument(
+        "--initial",
+        type=float,
+        nargs=2,
+        metavar=("THETA1", "THETA2"),
+        help="start at these angles (rad), at rest",
+    )
+    p.add_argument(
+        "--offset",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=("D1", "D2"),
+        help="add to the start angles (rad)",
+    )
     p.add_argument("--input", default="step", help=f"one of {', '.join(SIGNALS)}, or a CSV file with t,u")
     p.add_argument("--amplitude", type=float, default=0.3, help="input amplitude (normalized command)")
     p.add_argument("--frequency", type=float, default=1.0, help="sine / waveform frequency, chirp end (Hz)")
@@ -101,6 +113,8 @@ def run(args: argparse.Namespace) -> int:
         json.dump(summary, sys.stdout, indent=2)
         print()
     else:
-        print(f"wrote {summary['samples']} samples ({summary['duration_s']:.3f} s) to {args.out}; "
-              f"final theta = ({summary['final_theta'][0]:.4f}, {summary['final_theta'][1]:.4f}) rad")
+        print(
+            f"wrote {summary['samples']} samples ({summary['duration_s']:.3f} s) to {args.out}; "
+            f"final theta = ({summary['final_theta'][0]:.4f}, {summary['final_theta'][1]:.4f}) rad"
+        )
     return 0

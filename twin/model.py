@@ -229,4 +229,3 @@ class Twin:
             mujoco.mj_forward(self.model, data)
             out[k] = self.state(data)
         return out
-

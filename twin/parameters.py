@@ -124,8 +124,19 @@ class IdentifiableParameters:
                     f"(m1={m1}, m2={m2} from the prior)"
                 )
         return PhysicalParameters(
-            l1=l1, m1=m1, c1=c1, I1=I1, b1=self.b1, m2=m2, c2=c2, I2=I2, b2=self.b2,
-            km=self.km, tau_e=self.tau_e, l2=prior.l2, g=g,
+            l1=l1,
+            m1=m1,
+            c1=c1,
+            I1=I1,
+            b1=self.b1,
+            m2=m2,
+            c2=c2,
+            I2=I2,
+            b2=self.b2,
+            km=self.km,
+            tau_e=self.tau_e,
+            l2=prior.l2,
+            g=g,
         )
 
 
@@ -186,7 +197,10 @@ def write_parameters(spec: mujoco.MjSpec, params: PhysicalParameters) -> mujoco.
     j1 = _need(spec.joint("theta1"), "joint 'theta1'")
     j2 = _need(spec.joint("theta2"), "joint 'theta2'")
     motor = _need(spec.actuator(ACTUATOR), f"actuator {ACTUATOR!r}")
-    for body, m, c, inertia in ((link1, params.m1, params.c1, params.I1), (link2, params.m2, params.c2, params.I2)):
+    for body, m, c, inertia in (
+        (link1, params.m1, params.c1, params.I1),
+        (link2, params.m2, params.c2, params.I2),
+    ):
         body.mass = m
         body.ipos = [0.0, 0.0, c]
         body.inertia = [inertia, inertia, inertia]

@@ -26,7 +26,9 @@ class Trajectory:
     def __post_init__(self) -> None:
         n = len(self.t)
         if self.u.shape != (n,) or self.x.shape != (n, 5):
-            raise ValueError(f"trajectory shapes disagree: t {self.t.shape}, u {self.u.shape}, x {self.x.shape}")
+            raise ValueError(
+                f"trajectory shapes disagree: t {self.t.shape}, u {self.u.shape}, x {self.x.shape}"
+            )
 
     @property
     def y(self) -> np.ndarray:
