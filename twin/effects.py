@@ -1,0 +1,645 @@
+"""The library of physical effects a model of the rig may lack: add them to an MjSpec, read them back.
+
+Each :class:`Effect` is a card (physics, signature in data, how it enters the MJCF) plus its unit,
+where it may go and its typical size. :func:`add_effect` writes one into a spec in place,
+:func:`effect_value` reads its current size (0 when absent), :func:`effects_present` lists them.
+Setting an effect that is already present updates its size; value 0 removes it.
+
+How each effect is stored (native MJCF where MuJoCo has it):
+
+- ``dry_friction``: joint ``frictionloss`` (N m), MuJoCo's dry-friction constraint (it sticks).
+- ``quadratic_drag``: the second joint damping coefficient b of ``damping="a b c"``,
+  f = -(a v + b v|v| + c v^3) (N m s^2/rad^2).
+- ``armature``: joint ``armature`` (kg m^2): rotor inertia reflected to the joint.
+- ``delay``: actuator ``delay`` (s) with a ``nsample`` ring buffer of the command and linear
+  interpolation, so the delay is a continuous parameter (the shortest delay MuJoCo can apply is one
+  timestep, see the MuJoCo "Delays" docs; smaller values act as one timestep).
+- ``backlash``: a second hinge ``<joint>_backlash`` on the same body and axis, limited to
+  +/- gap (rad). The original hinge becomes the motor's rotor, the new one the play between rotor
+  and link; a sensor on the link reads the sum (twin.model.BACKLASH_SUFFIX). The rotor needs an
+  inertia of its own: a share ``r`` of the body's inertia about the axis is moved into ``armature``
+  on the driven hinge (and taken off the body, so with the gap closed the dynamics are the
+  original ones). ``r`` is chosen so that the joint's damping b acting on the rotor alone is
+  stable under RK4: b h / r <= 2 (the real-axis RK4 limit is 2.785), and at least a quarter of the
+  body inertia; at most 90% of it. For the shipped model r = 0.0067 kg m^2 (58% of I1 + m2 l1^2 ...,
+  fast rotor pole -800 rad/s). ``r`` is recorded in the custom numeric
+  ``effect_backlash_rotor_<joint>`` so that removing the backlash restores the body exactly. The limit
+  uses solref (4 h, 1): MuJoCo wants the time constant at least 2 timesteps. NOTE: a reader of the
+  body inertia (twin.parameters.read_parameters) sees the link's share only; the link-1 inertia
+  of the full drive is that plus ``r``.
+- ``static_friction``: LuGre friction (stiction with a Stribeck drop to the Coulomb level) as a
+  passive ``<dcmotor>`` actuator ``static_friction_<joint>`` on the joint (MuJoCo's native LuGre,
+  one bristle state). The value is the breakaway torque Fs (N m); the Coulomb level is Fs / 2,
+  the Stribeck velocity 0.1 rad/s and the bristle stiffness Fs / 0.02 rad (pre-sliding deflection
+  0.02 rad; stiffer bristles are not stable under RK4 at the twin's 2.5 ms). The motor constant is
+  a negligible 1e-9 N m/A so the passive motor adds no back-EMF braking.
+- non-MJCF effects, as custom numerics read by identification.experiments:
+  ``deadband`` = ``effect_deadband_<actuator>`` (command units),
+  ``sensor_offset`` = ``effect_offset_<joint>`` (rad),
+  ``sensor_deadzone`` = ``effect_deadzone_<joint>`` "lo hi w": the value is the band width w
+  (rad), starting at the seed's 0.47 pi of the wrapped [0, 2 pi) angle, so hi = lo + w (the seed's
+  band is 0.11 pi = 0.346 rad wide). w is stored as the third number so that it reads back exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from twin.errors import ModelError
+from twin.model import BACKLASH_SUFFIX
+
+_JOINT, _ACTUATOR, _SENSOR = "joint", "actuator", "sensor"
+
+DEADZONE_START = 0.47 * math.pi  # rad, lower edge of the seed's sensor dead zone (2.2)
+BACKLASH_ROTOR_PREFIX = "effect_backlash_rotor_"
+STATIC_FRICTION_PREFIX = "static_friction_"
+_LUGRE_COULOMB_RATIO = 0.5
+_LUGRE_STRIBECK = 0.1  # rad/s
+_LUGRE_DEFLECTION = 0.02  # rad of bristle deflection at breakaway
+_DCMOTOR_K = 1e-9  # N m/A: passive motor with (practically) no back-EMF
+_RK4_MARGIN = 2.0  # b h / r bound for the backlash rotor (RK4 real-axis limit 2.785)
+
+
+@dataclass(frozen=True)
+class Effect:
+    """One candidate physical effect: its card, unit, where it may go and its typical size.
+
+    ``target`` is what it attaches to: "joint" (a hinge), "actuator" or "sensor" (the reading of a
+    joint). ``joints`` are the names it may go on in the rotpend model (another rig's model may use
+    any hinge / actuator of its own), ``default_joint`` the one used when none is given.
+    ``typical`` is (low, high) of a plausible size per name in ``joints``. ``interacts`` lists the
+    identifiable parameters a refit with this effect should free as well.
+    """
+
+    name: str
+    title: str
+    unit: str
+    meaning: str
+    target: str
+    joints: tuple[str, ...]
+    default_joint: str
+    typical: Mapping[str, tuple[float, float]]
+    physics: str
+    signature: str
+    mjcf: str
+    interacts: tuple[str, ...] = ()
+    native: bool = True
+    signed: bool = False
+    extra: Mapping[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.target not in (_JOINT, _ACTUATOR, _SENSOR):
+            raise ValueError(f"effect {self.name}: target {self.target!r} is not joint/actuator/sensor")
+        if self.default_joint not in self.joints:
+            raise ValueError(f"effect {self.name}: default joint {self.default_joint!r} not in {self.joints}")
+        for joint, (lo, hi) in self.typical.items():
+            if joint not in self.joints or not lo <= hi:
+                raise ValueError(f"effect {self.name}: bad typical range {joint}: ({lo}, {hi})")
+
+    def typical_range(self, joint: str | None = None) -> tuple[float, float]:
+        """(low, high) plausible size on ``joint`` (default joint if None or not listed)."""
+        return self.typical.get(joint or self.default_joint, self.typical[self.default_joint])
+
+
+EFFECTS: dict[str, Effect] = {
+    e.name: e
+    for e in (
+        Effect(
+            name="dry_friction",
+            title="Dry (Coulomb) friction",
+            unit="N m",
+            meaning="friction torque opposing motion, independent of speed; holds the joint below it",
+            target=_JOINT,
+            joints=("theta1", "theta2"),
+            default_joint="theta2",
+            typical={"theta1": (0.01, 0.5), "theta2": (1e-4, 3e-3)},
+            physics="Bearing and brush friction: a torque of fixed size against the direction of motion, "
+            "and enough torque to hold the joint still while the applied torque stays below it.",
+            signature="Free-swing amplitude decays linearly (not exponentially) and the link stops at a "
+            "finite angle off the equilibrium; residual jumps at velocity reversals; in closed loop a "
+            "steady offset (theta1 ~ -theta2 for friction between the links).",
+            mjcf='joint frictionloss="F" (MuJoCo\'s dry-friction constraint)',
+            interacts=("b1", "b2"),
+        ),
+        Effect(
+            name="static_friction",
+            title="Static (Stribeck) friction, LuGre",
+            unit="N m",
+            meaning="breakaway torque Fs; sliding friction drops to Fs/2 above ~0.1 rad/s",
+            target=_JOINT,
+            joints=("theta1", "theta2"),
+            default_joint="theta2",
+            typical={"theta1": (0.01, 0.5), "theta2": (1e-4, 3e-3)},
+            physics="Stiction: more torque is needed to start the joint moving than to keep it moving; "
+            "the friction falls from the breakaway level to the Coulomb level as speed grows "
+            "(Stribeck effect), with elastic pre-sliding below breakaway.",
+            signature="Stick-slip: the link sticks near turning points longer than Coulomb friction "
+            "predicts, then jumps; free swings stop earlier and more abruptly; residual peaks at "
+            "low speed.",
+            mjcf='passive <dcmotor joint="J" input="" lugre="s0 0 Fs/2 Fs 0.1"/> (MuJoCo\'s LuGre model)',
+            interacts=("b1", "b2"),
+        ),
+        Effect(
+            name="quadratic_drag",
+            title="Quadratic (air) drag",
+            unit="N m s^2/rad^2",
+            meaning="coefficient b of the drag torque -b v|v|",
+            target=_JOINT,
+            joints=("theta1", "theta2"),
+            default_joint="theta2",
+            typical={"theta1": (1e-5, 1e-3), "theta2": (1e-6, 1e-4)},
+            physics="Aerodynamic drag on a moving link grows with the square of its speed.",
+            signature="Free-swing decay rate grows with amplitude: large swings lose energy fast, small "
+            "ones barely decay (viscous damping decays at one rate, dry friction linearly).",
+            mjcf='joint damping="a b 0": the second (quadratic) coefficient b',
+            interacts=("b1", "b2"),
+        ),
+        Effect(
+            name="armature",
+            title="Rotor inertia (armature)",
+            unit="kg m^2",
+            meaning="extra inertia reflected to the joint, not felt by gravity",
+            target=_JOINT,
+            joints=("theta1", "theta2"),
+            default_joint="theta1",
+            typical={"theta1": (1e-4, 5e-3), "theta2": (1e-6, 1e-4)},
+            physics="The motor's rotor (times the gear ratio squared) adds inertia to the joint that "
+            "does not carry the link's mass, so it changes the inertia without changing gravity.",
+            signature="Motor responses are slower than the fitted P1 predicts while the swing "
+            "frequencies of the links (gravity over inertia) look right; residual correlated with "
+            "angular acceleration.",
+            mjcf='joint armature="r"',
+            interacts=("P1", "b1", "km"),
+        ),
+        Effect(
+            name="backlash",
+            title="Backlash between motor and link",
+            unit="rad",
+            meaning="half-width of the play: the link moves +/- gap relative to the rotor",
+            target=_JOINT,
+            joints=("theta1",),
+            default_joint="theta1",
+            typical={"theta1": (0.005, 0.1)},
+            physics="Play in the coupling (gears, a loose hub): when the motor reverses, it turns "
+            "through the gap before it pushes the link again; meanwhile the link swings freely.",
+            signature="Dead time and hysteresis at motor reversals: theta1 lags the command for a "
+            "moment each time u changes sign; residual peaks right after reversals; the link wobbles "
+            "within the gap at rest.",
+            mjcf='a second hinge "theta1_backlash" on link 1, limited to range="-gap gap"; the rotor '
+            "inertia as armature on theta1",
+            interacts=("P1", "b1", "km"),
+        ),
+        Effect(
+            name="delay",
+            title="Transport delay on the motor",
+            unit="s",
+            meaning="time between a command and the motor acting on it",
+            target=_ACTUATOR,
+            joints=("motor",),
+            default_joint="motor",
+            typical={"motor": (0.0025, 0.05)},
+            physics="Communication, driver and sampling latency: the motor acts on the command of a "
+            "few milliseconds ago.",
+            signature="Input-residual cross-correlation peaks at a positive lag; responses to steps "
+            "start late by a constant time; a phase lag growing with frequency in chirps.",
+            mjcf='actuator nsample="n" delay="d" interp="linear"',
+            interacts=("tau_e", "km"),
+        ),
+        Effect(
+            name="deadband",
+            title="Motor dead band",
+            unit="command units",
+            meaning="commands with |u| below d do nothing; above, the motor gets sign(u)(|u| - d)",
+            target=_ACTUATOR,
+            joints=("motor",),
+            default_joint="motor",
+            typical={"motor": (0.005, 0.1)},
+            physics="The driver (or the motor's own stiction) ignores small commands.",
+            signature="Small commands produce no motion; the response to large commands is as if the "
+            "gain were slightly lower; residual correlated with sign(u) when |u| is small.",
+            mjcf="custom numeric effect_deadband_<actuator> (applied to the command in "
+            "identification.experiments; MuJoCo has no dead-band element)",
+            interacts=("km",),
+            native=False,
+        ),
+        Effect(
+            name="sensor_deadzone",
+            title="Sensor dead zone",
+            unit="rad",
+            meaning="width of the band of the wrapped angle, from 0.47 pi up, where the reading is clamped",
+            target=_SENSOR,
+            joints=("theta1", "theta2"),
+            default_joint="theta2",
+            typical={"theta1": (0.1, 0.5), "theta2": (0.1, 0.5)},
+            physics="The potentiometer's track has a gap (seed 2.2): over a band of angles the output "
+            "does not change.",
+            signature="Flat readings in a fixed band of the wrapped angle, in every run that crosses "
+            "it; residual concentrated there.",
+            mjcf='custom numeric effect_deadzone_<joint> = "lo hi w" (rad; applied to the reading in '
+            "identification.experiments)",
+            native=False,
+        ),
+        Effect(
+            name="sensor_offset",
+            title="Sensor offset",
+            unit="rad",
+            meaning="constant added to the reading (a calibration error)",
+            target=_SENSOR,
+            joints=("theta1", "theta2"),
+            default_joint="theta1",
+            typical={"theta1": (0.005, 0.1), "theta2": (0.005, 0.1)},
+            physics="A calibration off by a constant: the sensor's zero is not the true upright.",
+            signature="A constant residual in the affected angle in every run, also at rest; free swings "
+            "settle off the expected equilibrium by the same amount.",
+            mjcf='custom numeric effect_offset_<joint> (rad; added to the reading in '
+            "identification.experiments)",
+            native=False,
+            signed=True,
+        ),
+    )
+}
+
+
+# -- helpers --------------------------------------------------------------------------------------
+def _effect(name: str) -> Effect:
+    try:
+        return EFFECTS[name]
+    except KeyError:
+        raise ModelError(f"unknown effect {name!r}: known are {', '.join(EFFECTS)}") from None
+
+
+def _numeric_spec(spec: mujoco.MjSpec, name: str) -> mujoco.MjsNumeric | None:
+    for numeric in spec.numerics:
+        if numeric.name == name:
+            return numeric
+    return None
+
+
+def _set_numeric(spec: mujoco.MjSpec, name: str, data: list[float] | None) -> None:
+    numeric = _numeric_spec(spec, name)
+    if data is None:
+        if numeric is not None:
+            spec.delete(numeric)
+        return
+    if numeric is None:
+        spec.add_numeric(name=name, data=data, size=len(data))
+    else:
+        numeric.data = data
+        numeric.size = len(data)
+
+
+def _hinge(spec: mujoco.MjSpec, name: str, effect: str) -> mujoco.MjsJoint:
+    joint = spec.joint(name)
+    if joint is None:
+        raise ModelError(f"effect {effect}: the model has no joint {name!r}")
+    if joint.type != mujoco.mjtJoint.mjJNT_HINGE:
+        raise ModelError(f"effect {effect}: joint {name!r} is not a hinge")
+    return joint
+
+
+def _actuator(spec: mujoco.MjSpec, name: str, effect: str) -> mujoco.MjsActuator:
+    actuator = spec.actuator(name)
+    if actuator is None:
+        raise ModelError(f"effect {effect}: the model has no actuator {name!r}")
+    return actuator
+
+
+def _joint_names(spec: mujoco.MjSpec) -> list[str]:
+    return [j.name for j in spec.joints]
+
+
+def _qpos_layout(spec: mujoco.MjSpec) -> dict[str, tuple[int, int]]:
+    """joint name -> (qpos address, qpos size), from a key-free compiled copy."""
+    probe = spec.copy()
+    for key in list(probe.keys):
+        probe.delete(key)
+    model = probe.compile()
+    out = {}
+    for jid in range(model.njnt):
+        jtype = int(model.jnt_type[jid])
+        size = {0: 7, 1: 4, 2: 1, 3: 1}[jtype]
+        out[mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, jid)] = (int(model.jnt_qposadr[jid]), size)
+    return out
+
+
+def _relayout_keys(spec: mujoco.MjSpec, before: dict[str, tuple[int, int]]) -> None:
+    """Map every keyframe's qpos from the layout ``before`` to the spec's current one, by joint name.
+
+    New joints get 0 (their reference position); velocities of new joints are 0 as well; act is
+    cleared if its size no longer fits (MuJoCo then starts activations at 0).
+    """
+    if not len(spec.keys):
+        return
+    after = _qpos_layout(spec)
+    nq = sum(size for _, size in after.values())
+    for key in spec.keys:
+        old_q = np.asarray(key.qpos, dtype=float)
+        old_v = np.asarray(key.qvel, dtype=float)
+        new_q = np.zeros(nq)
+        new_v = np.zeros(nq) if len(old_v) else None
+        for name, (adr, size) in after.items():
+            if name in before and len(old_q):
+                oadr, osize = before[name]
+                if osize == size and oadr + size <= len(old_q):
+                    new_q[adr : adr + size] = old_q[oadr : oadr + size]
+                    if new_v is not None and size == 1 and oadr < len(old_v):
+                        new_v[adr] = old_v[oadr]
+        if len(old_q):
+            key.qpos = new_q.tolist()
+        if new_v is not None:
+            key.qvel = new_v.tolist()
+        key.act = []
+
+
+def _axis_inertia(body: mujoco.MjsBody, axis: np.ndarray, effect: str) -> int:
+    """Index (0, 1, 2) of the body's principal inertia along the hinge axis."""
+    full = np.asarray(body.fullinertia, dtype=float)
+    if np.isfinite(full[0]):
+        raise ModelError(f"effect {effect}: body {body.name!r} has a full inertia; need diaginertia")
+    quat = np.asarray(body.iquat, dtype=float)
+    if not np.allclose(quat, [1, 0, 0, 0]):
+        raise ModelError(f"effect {effect}: body {body.name!r} has a rotated inertial frame")
+    unit = np.abs(axis) / np.linalg.norm(axis)
+    index = int(np.argmax(unit))
+    if unit[index] < 1 - 1e-9:
+        raise ModelError(f"effect {effect}: hinge axis {axis.tolist()} is not along a principal axis")
+    return index
+
+
+def _backlash_rotor(spec: mujoco.MjSpec, joint: mujoco.MjsJoint) -> float:
+    body = joint.parent
+    index = _axis_inertia(body, np.asarray(joint.axis, dtype=float), "backlash")
+    inertia = float(body.inertia[index])
+    damping = float(joint.damping[0])
+    h = float(spec.option.timestep)
+    rotor = max(0.25 * inertia, damping * h / _RK4_MARGIN)
+    if rotor > 0.9 * inertia:
+        raise ModelError(
+            f"effect backlash: joint {joint.name!r} damping {damping} needs a rotor inertia of {rotor:.3g} "
+            f"kg m^2 for RK4 at {h} s, more than 90% of the body's {inertia:.3g}"
+        )
+    return rotor
+
+
+def _set_backlash(spec: mujoco.MjSpec, name: str, gap: float) -> None:
+    joint = _hinge(spec, name, "backlash")
+    if name.endswith(BACKLASH_SUFFIX):
+        raise ModelError(f"effect backlash: {name!r} is itself a backlash hinge")
+    play_name = name + BACKLASH_SUFFIX
+    play = spec.joint(play_name)
+    rotor_key = BACKLASH_ROTOR_PREFIX + name
+    body = joint.parent
+    if gap == 0:
+        if play is None:
+            return
+        before = _qpos_layout(spec)
+        rotor_numeric = _numeric_spec(spec, rotor_key)
+        rotor = float(rotor_numeric.data[0]) if rotor_numeric is not None else 0.0
+        index = _axis_inertia(body, np.asarray(joint.axis, dtype=float), "backlash")
+        inertia = list(body.inertia)
+        inertia[index] += rotor
+        body.inertia = inertia
+        joint.armature = max(0.0, float(joint.armature) - rotor)
+        spec.delete(play)
+        _set_numeric(spec, rotor_key, None)
+        _relayout_keys(spec, before)
+        return
+    if play is None:
+        before = _qpos_layout(spec)
+        rotor = _backlash_rotor(spec, joint)
+        index = _axis_inertia(body, np.asarray(joint.axis, dtype=float), "backlash")
+        inertia = list(body.inertia)
+        inertia[index] -= rotor
+        body.inertia = inertia
+        joint.armature = float(joint.armature) + rotor
+        play = body.add_joint(
+            name=play_name, type=mujoco.mjtJoint.mjJNT_HINGE, axis=list(joint.axis), pos=list(joint.pos)
+        )
+        play.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+        play.solref_limit = [4 * float(spec.option.timestep), 1.0]
+        _set_numeric(spec, rotor_key, [rotor])
+        play.range = [-gap, gap]
+        _relayout_keys(spec, before)
+        return
+    play.range = [-gap, gap]
+
+
+def _set_static_friction(spec: mujoco.MjSpec, name: str, fs: float) -> None:
+    _hinge(spec, name, "static_friction")
+    actuator_name = STATIC_FRICTION_PREFIX + name
+    actuator = spec.actuator(actuator_name)
+    if fs == 0:
+        if actuator is not None:
+            before = _qpos_layout(spec)
+            spec.delete(actuator)
+            _relayout_keys(spec, before)
+        return
+    lugre = [fs / _LUGRE_DEFLECTION, 0.0, _LUGRE_COULOMB_RATIO * fs, fs, _LUGRE_STRIBECK]
+    if actuator is None:
+        before = _qpos_layout(spec)
+        actuator = spec.add_actuator(name=actuator_name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        actuator.set_to_dcmotor(motorconst=[_DCMOTOR_K, 0.0], resistance=1.0, lugre=lugre, ctrlspec=0)
+        actuator.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
+        _relayout_keys(spec, before)
+    else:
+        actuator.set_to_dcmotor(motorconst=[_DCMOTOR_K, 0.0], resistance=1.0, lugre=lugre, ctrlspec=0)
+    _set_numeric(spec, "effect_static_friction_" + name, [fs])
+
+
+def _set_delay(spec: mujoco.MjSpec, name: str, delay: float) -> None:
+    actuator = _actuator(spec, name, "delay")
+    if delay == 0:
+        actuator.delay = 0.0
+        actuator.nsample = 0
+        return
+    h = float(spec.option.timestep)
+    actuator.nsample = math.ceil(delay / h - 1e-9) + 2
+    actuator.delay = float(delay)
+    actuator.interp = 1  # linear: the delay acts continuously, not in whole timesteps
+
+
+# -- public API -----------------------------------------------------------------------------------
+def add_effect(spec: mujoco.MjSpec, name: str, value: float, *, joint: str | None = None) -> None:
+    """Add effect ``name`` of size ``value`` (its unit, see EFFECTS) on ``joint`` to ``spec`` in place.
+
+    ``joint`` is a hinge name for joint and sensor effects, an actuator name for actuator effects
+    (default: the effect's default). An effect already present gets the new size; 0 removes it.
+    Negative sizes are refused except for the sensor offset. Raises ModelError for unknown names.
+    """
+    effect = _effect(name)
+    where = joint or effect.default_joint
+    value = float(value)
+    if not math.isfinite(value):
+        raise ModelError(f"effect {name}: value {value!r} must be finite")
+    if value < 0 and not effect.signed:
+        raise ModelError(f"effect {name}: value {value!r} must be >= 0 ({effect.unit})")
+    if effect.target == _SENSOR and where not in _joint_names(spec):
+        raise ModelError(f"effect {name}: the model has no joint {where!r}")
+    if name == "dry_friction":
+        _hinge(spec, where, name).frictionloss = value
+    elif name == "quadratic_drag":
+        hinge = _hinge(spec, where, name)
+        damping = list(hinge.damping)
+        damping[1] = value
+        hinge.damping = damping
+    elif name == "armature":
+        hinge = _hinge(spec, where, name)
+        rotor = _numeric_spec(spec, BACKLASH_ROTOR_PREFIX + where)
+        hinge.armature = value + (float(rotor.data[0]) if rotor is not None else 0.0)
+    elif name == "backlash":
+        _set_backlash(spec, where, value)
+    elif name == "static_friction":
+        _set_static_friction(spec, where, value)
+        if value == 0:
+            _set_numeric(spec, "effect_static_friction_" + where, None)
+    elif name == "delay":
+        _set_delay(spec, where, value)
+    elif name == "deadband":
+        _actuator(spec, where, name)
+        _set_numeric(spec, f"effect_deadband_{where}", [value] if value else None)
+    elif name == "sensor_offset":
+        _set_numeric(spec, f"effect_offset_{where}", [value] if value else None)
+    elif name == "sensor_deadzone":
+        if value >= 2 * math.pi - DEADZONE_START:
+            raise ModelError(f"effect {name}: width {value} rad runs past 2 pi from {DEADZONE_START:.4f}")
+        data = [DEADZONE_START, DEADZONE_START + value, value] if value else None
+        _set_numeric(spec, f"effect_deadzone_{where}", data)
+    else:  # pragma: no cover - the registry and this switch are kept in step
+        raise ModelError(f"effect {name}: no writer")
+
+
+def _model_numeric(model: mujoco.MjModel, name: str) -> np.ndarray | None:
+    nid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, name)
+    if nid < 0:
+        return None
+    adr, size = int(model.numeric_adr[nid]), int(model.numeric_size[nid])
+    return np.array(model.numeric_data[adr : adr + size])
+
+
+class _View:
+    """Uniform read access to an MjSpec or an MjModel for :func:`effect_value`."""
+
+    def __init__(self, source: mujoco.MjSpec | mujoco.MjModel) -> None:
+        self.spec = source if isinstance(source, mujoco.MjSpec) else None
+        self.model = source if isinstance(source, mujoco.MjModel) else None
+
+    def numeric(self, name: str) -> np.ndarray | None:
+        if self.spec is not None:
+            numeric = _numeric_spec(self.spec, name)
+            return None if numeric is None else np.asarray(numeric.data, dtype=float)
+        return _model_numeric(self.model, name)
+
+    def has_joint(self, name: str) -> bool:
+        if self.spec is not None:
+            return self.spec.joint(name) is not None
+        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name) >= 0
+
+    def joint(self, name: str, field_name: str) -> np.ndarray:
+        if self.spec is not None:
+            joint = self.spec.joint(name)
+            if joint is None:
+                raise ModelError(f"the model has no joint {name!r}")
+            if field_name == "range":
+                return np.asarray(joint.range, dtype=float)
+            return np.atleast_1d(np.asarray(getattr(joint, field_name), dtype=float))
+        jid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if jid < 0:
+            raise ModelError(f"the model has no joint {name!r}")
+        dof = int(self.model.jnt_dofadr[jid])
+        if field_name == "range":
+            return np.array(self.model.jnt_range[jid])
+        if field_name == "damping":
+            return np.concatenate([[self.model.dof_damping[dof]], self.model.dof_dampingpoly[dof]])
+        return np.atleast_1d(np.array(getattr(self.model, "dof_" + field_name)[dof]))
+
+    def actuator(self, name: str) -> tuple[bool, float]:
+        """(exists, delay s)."""
+        if self.spec is not None:
+            act = self.spec.actuator(name)
+            return (act is not None, float(act.delay) if act is not None else 0.0)
+        aid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+        if aid < 0:
+            return False, 0.0
+        return True, float(self.model.actuator_delay[aid])
+
+
+def effect_value(spec_or_model: mujoco.MjSpec | mujoco.MjModel, name: str, *, joint: str | None = None) -> float:
+    """Current size of effect ``name`` on ``joint`` (unit as in EFFECTS), 0 when absent.
+
+    Works on an MjSpec or a compiled MjModel. A joint or actuator the model lacks reads 0.
+    """
+    effect = _effect(name)
+    where = joint or effect.default_joint
+    view = _View(spec_or_model)
+
+    def numeric0(key: str, index: int = 0) -> float:
+        data = view.numeric(key)
+        return float(data[index]) if data is not None and len(data) > index else 0.0
+
+    if name in ("dry_friction", "quadratic_drag", "armature", "backlash") and not view.has_joint(where):
+        return 0.0
+    if name == "dry_friction":
+        return float(view.joint(where, "frictionloss")[0])
+    if name == "quadratic_drag":
+        damping = view.joint(where, "damping")
+        return float(damping[1]) if len(damping) > 1 else 0.0
+    if name == "armature":
+        return float(view.joint(where, "armature")[0]) - numeric0(BACKLASH_ROTOR_PREFIX + where)
+    if name == "backlash":
+        if not view.has_joint(where + BACKLASH_SUFFIX):
+            return 0.0
+        return float(view.joint(where + BACKLASH_SUFFIX, "range")[1])
+    if name == "static_friction":
+        return numeric0("effect_static_friction_" + where)
+    if name == "delay":
+        return view.actuator(where)[1]
+    if name == "deadband":
+        return numeric0(f"effect_deadband_{where}")
+    if name == "sensor_offset":
+        return numeric0(f"effect_offset_{where}")
+    if name == "sensor_deadzone":
+        data = view.numeric(f"effect_deadzone_{where}")
+        if data is None or len(data) < 2:
+            return 0.0
+        return float(data[2]) if len(data) > 2 else float(data[1] - data[0])
+    raise ModelError(f"effect {name}: no reader")  # pragma: no cover
+
+
+def _candidates(spec: mujoco.MjSpec, effect: Effect) -> list[str]:
+    if effect.target == _ACTUATOR:
+        return [a.name for a in spec.actuators if not a.name.startswith(STATIC_FRICTION_PREFIX)]
+    return [
+        j.name
+        for j in spec.joints
+        if j.type == mujoco.mjtJoint.mjJNT_HINGE and not j.name.endswith(BACKLASH_SUFFIX)
+    ]
+
+
+def effects_present(spec: mujoco.MjSpec | mujoco.MjModel) -> list[tuple[str, str, float]]:
+    """Every effect with a non-zero size: (name, joint or actuator, value), in EFFECTS order.
+
+    Viscous damping, the nominal model's own friction model, is not an effect; the quadratic and
+    other coefficients are. Accepts an MjSpec (or a compiled MjModel, for joint names it has).
+    """
+    if isinstance(spec, mujoco.MjModel):
+        model = spec
+        joints = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt)]
+        joints = [j for j in joints if j and not j.endswith(BACKLASH_SUFFIX)]
+        actuators = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) for a in range(model.nu)]
+        actuators = [a for a in actuators if a and not a.startswith(STATIC_FRICTION_PREFIX)]
+        names = {_JOINT: joints, _SENSOR: joints, _ACTUATOR: actuators}
+    else:
+        names = None
+    out = []
+    for effect in EFFECTS.values():
+        targets = names[effect.target] if names is not None else _candidates(spec, effect)
+        for where in targets:
+            value = effect_value(spec, effect.name, joint=where)
+            if value != 0:
+                out.append((effect.name, where, value))
+    return out
