@@ -1,0 +1,619 @@
+"""Generic least-squares fitting of MJCF parameters to measured angles, over MuJoCo rollouts.
+
+A :class:`FitParameter` names one scalar, its start, bounds, typical magnitude and how to write it
+into an ``MjSpec``. :func:`fit` minimizes the stacked angle residuals y - y_hat of a set of
+experiments with ``scipy.optimize.least_squares`` (trust-region reflective, bounds, ``x_scale``
+from each parameter's ``scale``), optionally estimating each experiment's unknown initial state
+(velocities of the free joints, and optionally their angles). The finite-difference Jacobian is
+computed in one ``mujoco.rollout`` call per model structure: the batch holds one model per
+perturbed parameter (all with the same size signature) plus the base model for the perturbed
+initial states, so the 2 threads run every perturbation in native code.
+
+Why not ``mujoco.sysid.optimize``: it builds one model per ``ModelSequences`` and rolls out all
+sequences of a group on that model, with a fixed initial state per sequence. Here (1) a held
+joint changes the model structure per experiment (``compile_for`` removes it exactly), so each
+experiment compiles its own model from the same candidate spec; (2) the unknown initial velocities
+(and angles) of every experiment are decision variables whose Jacobian columns touch only that
+experiment's residuals - in ``optimize`` they would have to become spec parameters and every one
+of them would re-run every sequence; (3) the fit is in identifiable combinations written through
+a stated mass prior, which needs one modifier seeing all combinations at once; (4) we want the
+best point kept on Ctrl-C and progress per iteration. What does fit is reused:
+``mujoco.sysid.calculate_intervals`` gives the covariance and the 95 % half-widths from the
+Jacobian at the optimum (eigen-decomposition of J^T J, s^2 = r^T r / (n - p), Student t).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import mujoco
+import numpy as np
+import scipy.optimize
+from mujoco import rollout
+from mujoco.sysid import calculate_intervals
+
+from identification.experiments import (
+    Experiment,
+    apply_input_effects,
+    apply_measurement_effects,
+    compile_for,
+)
+from twin.errors import ModelError, ParameterError
+from twin.model import BACKLASH_SUFFIX
+from twin.parameters import (
+    IdentifiableParameters,
+    PhysicalParameters,
+    read_identifiable,
+    read_parameters,
+    write_parameters,
+)
+
+ApplyFn = Callable[[mujoco.MjSpec, float], None]
+ProgressFn = Callable[[int, float], None]
+
+_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
+_FD_STEP = 1e-6  # forward-difference step, relative to each variable's scale
+_VELOCITY_SCALE = 1.0  # rad/s, typical initial velocity
+_VELOCITY_BOUND = 50.0  # rad/s
+_ANGLE_SCALE = 0.01  # rad, typical error of a first reading (noise, quantization, release)
+_ANGLE_BOUND = 0.5  # rad around the first reading
+
+
+@dataclass(frozen=True)
+class FitParameter:
+    """One scalar to fit: start ``value`` within [lower, upper], typical magnitude ``scale``.
+
+    ``apply(spec, value)`` writes the value into ``spec`` in place. ``unit`` is for tables only.
+    """
+
+    name: str
+    value: float
+    lower: float
+    upper: float
+    scale: float
+    apply: ApplyFn = field(repr=False, compare=False)
+    unit: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            raise ParameterError("fit parameter: empty name")
+        for what in ("value", "lower", "upper", "scale"):
+            v = getattr(self, what)
+            if not isinstance(v, (int, float)) or math.isnan(v):
+                raise ParameterError(f"fit parameter {self.name}: {what} = {v!r} is not a number")
+        if not math.isfinite(self.value) or not math.isfinite(self.scale) or self.scale <= 0:
+            raise ParameterError(f"fit parameter {self.name}: value and scale must be finite, scale > 0")
+        if not self.lower < self.upper:
+            raise ParameterError(f"fit parameter {self.name}: lower {self.lower} must be < upper {self.upper}")
+        if not self.lower <= self.value <= self.upper:
+            raise ParameterError(
+                f"fit parameter {self.name} = {self.value}: outside its bounds [{self.lower}, {self.upper}]"
+            )
+        if not callable(self.apply):
+            raise ParameterError(f"fit parameter {self.name}: apply is not callable")
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Outcome of :func:`fit`.
+
+    ``values``, ``stderr`` and ``intervals`` (95 % (lo, hi)) are keyed by parameter name, in the
+    units of each parameter; ``correlation`` is (p, p) in the order of ``names``. Uncertainties are
+    marginal over the estimated initial states and NaN when the fit was interrupted. ``cost`` is
+    0.5 sum r^2 of the weighted residuals, ``sigma`` the residual standard deviation. ``predictions``
+    holds y_hat (N_i, ny) per experiment, ``initial`` the initial state used per experiment
+    ({joint: (angle rad, velocity rad/s)}).
+    """
+
+    spec: mujoco.MjSpec = field(repr=False)
+    names: tuple[str, ...]
+    values: Mapping[str, float]
+    start: Mapping[str, float]
+    stderr: Mapping[str, float]
+    intervals: Mapping[str, tuple[float, float]]
+    correlation: np.ndarray = field(repr=False)
+    cost: float
+    sigma: float
+    nfev: int
+    njev: int
+    steps: int
+    predictions: tuple[np.ndarray, ...] = field(repr=False)
+    initial: tuple[Mapping[str, tuple[float, float]], ...] = field(repr=False)
+    interrupted: bool = False
+    message: str = ""
+
+    def strong_correlations(self, threshold: float = 0.9) -> list[tuple[str, str, float]]:
+        """Pairs of fitted parameters with |rho| > threshold."""
+        out = []
+        for i in range(len(self.names)):
+            for j in range(i + 1, len(self.names)):
+                rho = float(self.correlation[i, j])
+                if math.isfinite(rho) and abs(rho) > threshold:
+                    out.append((self.names[i], self.names[j], rho))
+        return out
+
+
+# -- identifiable combinations -------------------------------------------------------------------
+
+IDENTIFIABLE = ("P1", "P2", "P3", "g1", "g2", "b1", "b2", "km", "tau_e")
+UNITS = {
+    "P1": "kg m^2",
+    "P2": "kg m^2",
+    "P3": "kg m^2",
+    "g1": "N m",
+    "g2": "N m",
+    "b1": "N m s/rad",
+    "b2": "N m s/rad",
+    "km": "N m",
+    "tau_e": "s",
+}
+_MASS_MARGIN = 1.25  # a link's mass is raised to 1.25x the least one giving I >= 0 when the prior is too light
+
+
+def split_identifiable(ident: IdentifiableParameters, prior: PhysicalParameters) -> PhysicalParameters:
+    """(l1, m, c, I) for the combinations, with the masses of ``prior`` where they can be kept.
+
+    The data fix only the combinations; a link's mass is a stated prior. When the prior mass would
+    need a negative inertia about the COM (I = P - (m c)^2 / m < 0), the mass is raised to 1.25x the
+    least mass with I = 0, which leaves the combinations and so the dynamics unchanged.
+    """
+    g = ident.g
+    if ident.g2 <= 0 or ident.P3 <= 0:
+        raise ParameterError(f"parameters g2 = {ident.g2:.4g}, P3 = {ident.P3:.4g}: must be > 0 to give l1")
+    m2c2 = ident.g2 / g
+    l1 = ident.P3 / m2c2
+    m2 = max(prior.m2, _MASS_MARGIN * m2c2**2 / ident.P2)
+    rest = ident.P1 - m2 * l1**2  # m1 c1^2 + I1
+    if rest <= 0:
+        raise ParameterError(
+            f"parameter P1 = {ident.P1:.4g}: smaller than m2 l1^2 = {m2 * l1**2:.4g}, no positive inertia"
+        )
+    m1c1 = ident.g1 / g - m2 * l1
+    m1 = max(prior.m1, _MASS_MARGIN * m1c1**2 / rest)
+    return ident.to_physical(replace(prior, m1=m1, m2=m2))
+
+
+def write_identifiable(spec: mujoco.MjSpec, ident: IdentifiableParameters, prior: PhysicalParameters) -> None:
+    """Write the nine combinations into ``spec`` through :func:`split_identifiable`."""
+    write_parameters(spec, split_identifiable(ident, prior))
+
+
+def _identifiable_apply(name: str, prior: PhysicalParameters) -> ApplyFn:
+    def apply(spec: mujoco.MjSpec, value: float) -> None:
+        ident = replace(read_identifiable(spec), **{name: float(value)})
+        write_identifiable(spec, ident, prior)
+
+    apply.__name__ = f"apply_{name}"
+    return apply
+
+
+def identifiable_parameter(
+    name: str,
+    value: float,
+    *,
+    prior: PhysicalParameters,
+    lower: float | None = None,
+    upper: float | None = None,
+    scale: float | None = None,
+    span: float = 100.0,
+) -> FitParameter:
+    """A FitParameter for one combination (P1 ... tau_e), written through ``prior``'s mass split.
+
+    Default bounds: [value / span, value * span] (damping b1, b2 down to 0); default scale: value.
+    """
+    if name not in IDENTIFIABLE:
+        raise ParameterError(f"fit parameter {name!r}: not one of {', '.join(IDENTIFIABLE)}")
+    value = float(value)
+    if not math.isfinite(value) or value <= 0:
+        raise ParameterError(f"fit parameter {name} = {value!r}: start must be > 0")
+    lo = lower if lower is not None else (0.0 if name in ("b1", "b2") else value / span)
+    hi = upper if upper is not None else value * span
+    return FitParameter(
+        name=name,
+        value=value,
+        lower=lo,
+        upper=hi,
+        scale=scale if scale is not None else value,
+        apply=_identifiable_apply(name, prior),
+        unit=UNITS[name],
+    )
+
+
+def identifiable_parameters(
+    names: Sequence[str],
+    start: IdentifiableParameters,
+    *,
+    prior: PhysicalParameters,
+    span: float = 100.0,
+) -> tuple[FitParameter, ...]:
+    """FitParameters for the named combinations, starting at ``start``."""
+    values = start.as_dict()
+    return tuple(identifiable_parameter(n, values[n], prior=prior, span=span) for n in names)
+
+
+# -- batched simulation --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where one experiment's free joints live in its compiled model."""
+
+    qpos: tuple[tuple[int, ...], ...]  # per free output: the hinge's qpos address (+ its backlash's)
+    dof: tuple[int, ...]
+    act: tuple[int, ...]
+    nsub: int
+
+
+def _layout(model: mujoco.MjModel, exp: Experiment) -> _Layout:
+    where = exp.source or exp.name
+    qpos, dof = [], []
+    for name in exp.free_outputs:
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if jid < 0:
+            raise ModelError(f"{where}: model has no joint {name!r}")
+        adrs = [int(model.jnt_qposadr[jid])]
+        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name + BACKLASH_SUFFIX)
+        if bid >= 0:
+            adrs.append(int(model.jnt_qposadr[bid]))
+        qpos.append(tuple(adrs))
+        dof.append(int(model.jnt_dofadr[jid]))
+    act = tuple(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in exp.inputs)
+    nsub_f = exp.h / model.opt.timestep
+    nsub = round(nsub_f)
+    if abs(nsub_f - nsub) > 1e-6 or nsub < 1:
+        raise ModelError(f"{where}: timestep {model.opt.timestep} s does not divide the sample period {exp.h} s")
+    return _Layout(tuple(qpos), tuple(dof), act, nsub)
+
+
+@dataclass(frozen=True)
+class _Row:
+    """One rollout: experiment index, model, initial (angle, velocity) per free output."""
+
+    exp: int
+    model: mujoco.MjModel
+    init: tuple[tuple[float, float], ...]
+
+
+class _Simulator:
+    """Runs batches of (experiment, model, initial state) rows, one rollout call per signature."""
+
+    def __init__(self, experiments: Sequence[Experiment], nthread: int) -> None:
+        self.experiments = tuple(experiments)
+        self.nthread = max(1, int(nthread))
+        self.steps = 0
+        self._datas: dict[tuple, list[mujoco.MjData]] = {}
+
+    def _group_key(self, row: _Row) -> tuple:
+        exp = self.experiments[row.exp]
+        m = row.model
+        return (tuple(sorted(exp.fixed)), len(exp.t), m.nq, m.nv, m.nu, m.na, m.nbody, m.njnt)
+
+    def run(self, rows: Sequence[_Row]) -> list[np.ndarray]:
+        """Predicted y (N, ny) per row."""
+        out: list[np.ndarray | None] = [None] * len(rows)
+        groups: dict[tuple, list[int]] = {}
+        for k, row in enumerate(rows):
+            groups.setdefault(self._group_key(row), []).append(k)
+        for key, members in groups.items():
+            for k, y in zip(members, self._run_group([rows[k] for k in members], key), strict=True):
+                out[k] = y
+        return out  # type: ignore[return-value]
+
+    def _run_group(self, rows: Sequence[_Row], key: tuple) -> list[np.ndarray]:
+        first = rows[0].model
+        layouts = [_layout(r.model, self.experiments[r.exp]) for r in rows]
+        nsub = layouts[0].nsub
+        n = len(self.experiments[rows[0].exp].t)
+        if key not in self._datas:
+            self._datas[key] = [mujoco.MjData(first) for _ in range(self.nthread)]
+        datas = self._datas[key]
+        data = datas[0]
+        states0 = np.empty((len(rows), mujoco.mj_stateSize(first, _STATE)))
+        controls = np.zeros((len(rows), (n - 1) * nsub, first.nu))
+        control_cache: dict[tuple[int, int], np.ndarray] = {}
+        for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
+            exp = self.experiments[row.exp]
+            mujoco.mj_resetData(row.model, data)
+            for k, (angle, velocity) in enumerate(row.init):
+                data.qpos[lay.qpos[k][0]] = angle
+                data.qvel[lay.dof[k]] = velocity
+            mujoco.mj_getState(row.model, data, states0[i], _STATE)
+            ck = (id(row.model), row.exp)
+            if ck not in control_cache:
+                ctrl = np.zeros((n - 1, first.nu))
+                for j, (name, aid) in enumerate(zip(exp.inputs, lay.act, strict=True)):
+                    if aid >= 0:
+                        ctrl[:, aid] = apply_input_effects(row.model, name, exp.u[:-1, j])
+                control_cache[ck] = np.repeat(ctrl, nsub, axis=0)
+            controls[i] = control_cache[ck]
+        if n > 1:
+            models = [r.model for r in rows]
+            if first.nu:
+                states, _ = rollout.rollout(models, datas, states0, controls)
+            else:
+                states, _ = rollout.rollout(models, datas, states0, nstep=(n - 1) * nsub)
+            self.steps += len(rows) * (n - 1) * nsub
+        out = []
+        for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
+            exp = self.experiments[row.exp]
+            traj = np.vstack([states0[i][None], states[i, nsub - 1 :: nsub]]) if n > 1 else states0[i][None]
+            y = np.empty((n, len(exp.outputs)))
+            free = exp.free_outputs
+            for col, name in enumerate(exp.outputs):
+                if name in exp.fixed:
+                    y[:, col] = exp.fixed[name]
+                    continue
+                angle = traj[:, 1 + np.array(lay.qpos[free.index(name)])].sum(axis=1)
+                y[:, col] = apply_measurement_effects(row.model, name, angle)
+            out.append(y)
+        return out
+
+
+# -- the fit -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _InitVar:
+    """An initial-state decision variable: experiment, free output index, angle or velocity."""
+
+    exp: int
+    joint: int
+    kind: str  # "angle" | "velocity"
+    value: float
+    lower: float
+    upper: float
+    scale: float
+
+
+def _initial_guess(exp: Experiment, col: int) -> tuple[float, float]:
+    """First angle and velocity of a measured signal from a quadratic fit over its first 10 samples."""
+    k = min(10, len(exp.t))
+    t = exp.t[:k] - exp.t[0]
+    y = exp.y[:k, col]
+    if k >= 3:
+        c = np.polyfit(t, y, 2)
+        return float(c[2]), float(c[1])
+    return float(y[0]), float((y[-1] - y[0]) / max(t[-1], 1e-12))
+
+
+def _init_vars(experiments: Sequence[Experiment], velocity: bool, angle: bool) -> list[_InitVar]:
+    out = []
+    for i, exp in enumerate(experiments):
+        for k, name in enumerate(exp.free_outputs):
+            a0, v0 = _initial_guess(exp, exp.outputs.index(name))
+            if angle:
+                out.append(_InitVar(i, k, "angle", a0, a0 - _ANGLE_BOUND, a0 + _ANGLE_BOUND, _ANGLE_SCALE))
+            if velocity:
+                v0 = float(np.clip(v0, -0.9 * _VELOCITY_BOUND, 0.9 * _VELOCITY_BOUND))
+                out.append(_InitVar(i, k, "velocity", v0, -_VELOCITY_BOUND, _VELOCITY_BOUND, _VELOCITY_SCALE))
+    return out
+
+
+def _stderr_printer(iteration: int, cost: float) -> None:
+    print(f"  iteration {iteration:3d}  cost {cost:.6e}", file=sys.stderr, flush=True)
+
+
+def fit(
+    spec: mujoco.MjSpec,
+    experiments: Sequence[Experiment],
+    parameters: Sequence[FitParameter],
+    *,
+    estimate_initial: bool = True,
+    estimate_initial_angles: bool = False,
+    weights: Mapping[str, float] | None = None,
+    max_nfev: int = 30,
+    ftol: float = 1e-8,
+    xtol: float = 1e-8,
+    progress: ProgressFn | bool | None = None,
+    nthread: int = 2,
+) -> FitResult:
+    """Least-squares fit of ``parameters`` (and initial states) to the experiments' measured angles.
+
+    Residuals: w_j (y_ij - y_hat_ij) for every sample i and free output j of every experiment
+    (held outputs carry no information), stacked; ``weights`` maps output (joint) names to w_j
+    (1/rad, default 1). Each experiment compiles its own model (held joints removed) from the
+    candidate spec. With ``estimate_initial`` the initial velocity of each free joint of each
+    experiment is fitted too (start: slope of the first samples), with ``estimate_initial_angles``
+    its initial angle as well (otherwise the first reading is used). The motor's filter state
+    starts at 0. ``max_nfev`` bounds the number of Jacobian-iterations (trust-region reflective).
+    ``progress``: True prints (iteration, cost) on stderr, a callable receives them.
+
+    Ctrl-C during the fit stops it and returns the best point evaluated so far with
+    ``interrupted=True`` (uncertainties NaN). ``spec`` itself is not modified.
+    """
+    experiments = tuple(experiments)
+    parameters = tuple(parameters)
+    if not experiments:
+        raise ValueError("fit: no experiments")
+    names = [p.name for p in parameters]
+    if len(set(names)) != len(names):
+        raise ParameterError(f"fit: duplicate parameter names in {names}")
+    weights = dict(weights or {})
+    for name, w in weights.items():
+        if not math.isfinite(w) or w < 0:
+            raise ParameterError(f"fit: weight of {name} = {w!r} must be finite and >= 0")
+    if progress is True:
+        progress = _stderr_printer
+    elif progress is False:
+        progress = None
+
+    ivars = _init_vars(experiments, estimate_initial, estimate_initial_angles)
+    npar, nvar = len(parameters), len(parameters) + len(ivars)
+    x0 = np.array([p.value for p in parameters] + [v.value for v in ivars], dtype=float)
+    lower = np.array([p.lower for p in parameters] + [v.lower for v in ivars])
+    upper = np.array([p.upper for p in parameters] + [v.upper for v in ivars])
+    scale = np.array([p.scale for p in parameters] + [v.scale for v in ivars])
+    sim = _Simulator(experiments, nthread)
+    wcols = [
+        np.array([weights.get(n, 1.0) for n in e.outputs if n not in e.fixed], dtype=float) for e in experiments
+    ]
+    free_cols = [[e.outputs.index(n) for n in e.free_outputs] for e in experiments]
+    sizes = [len(e.t) * len(fc) for e, fc in zip(experiments, free_cols, strict=True)]
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    if offsets[-1] <= nvar:
+        raise ValueError(f"fit: {offsets[-1]} residuals cannot determine {nvar} unknowns")
+
+    def spec_at(theta: np.ndarray) -> mujoco.MjSpec:
+        s = spec.copy()
+        for p, v in zip(parameters, theta, strict=True):
+            p.apply(s, float(v))
+        return s
+
+    def models_at(theta: np.ndarray) -> list[mujoco.MjModel]:
+        s = spec_at(theta)
+        cache: dict[tuple, mujoco.MjModel] = {}
+        out = []
+        for e in experiments:
+            key = tuple(sorted(e.fixed.items()))
+            if key not in cache:
+                cache[key] = compile_for(s, e)
+            out.append(cache[key])
+        return out
+
+    def initial_at(x: np.ndarray) -> list[list[tuple[float, float]]]:
+        init = [[(float(e.y[0, c]), 0.0) for c in free_cols[i]] for i, e in enumerate(experiments)]
+        for v, val in zip(ivars, x[npar:], strict=True):
+            a, w = init[v.exp][v.joint]
+            init[v.exp][v.joint] = (val, w) if v.kind == "angle" else (a, val)
+        return init
+
+    def residual_of(i: int, y_hat: np.ndarray) -> np.ndarray:
+        e = experiments[i]
+        c = free_cols[i]
+        return ((e.y[:, c] - y_hat[:, c]) * wcols[i]).ravel()
+
+    best = {"cost": math.inf, "x": x0.copy()}
+    last: dict[str, object] = {"x": None}
+    counters = {"nfev": 0, "njev": 0}
+
+    def evaluate(x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], list[mujoco.MjModel]]:
+        models = models_at(x[:npar])
+        init = initial_at(x)
+        rows = [_Row(i, models[i], tuple(init[i])) for i in range(len(experiments))]
+        preds = sim.run(rows)
+        r = np.concatenate([residual_of(i, p) for i, p in enumerate(preds)])
+        counters["nfev"] += 1
+        cost = 0.5 * float(r @ r)
+        if not math.isfinite(cost):
+            r = np.where(np.isfinite(r), r, 1e3)
+            cost = 0.5 * float(r @ r)
+        if cost < best["cost"]:
+            best["cost"], best["x"] = cost, x.copy()
+        last.update(x=x.copy(), r=r, preds=preds, models=models, init=init)
+        return r, preds, models
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        if last["x"] is not None and np.array_equal(last["x"], x):
+            return last["r"]  # type: ignore[return-value]
+        return evaluate(x)[0]
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        if last["x"] is None or not np.array_equal(last["x"], x):
+            evaluate(x)
+        r0 = last["r"]
+        base_models = last["models"]
+        init = last["init"]
+        steps = _FD_STEP * scale
+        steps = np.where(x + steps > upper, -steps, steps)
+        rows: list[_Row] = []
+        tags: list[tuple[int, int]] = []  # (variable, experiment)
+        for j in range(npar):
+            theta = x[:npar].copy()
+            theta[j] += steps[j]
+            models = models_at(theta)
+            for i in range(len(experiments)):
+                rows.append(_Row(i, models[i], tuple(init[i])))  # type: ignore[index]
+                tags.append((j, i))
+        for k, v in enumerate(ivars):
+            pert = list(init[v.exp])  # type: ignore[index]
+            a, w = pert[v.joint]
+            pert[v.joint] = (a + steps[npar + k], w) if v.kind == "angle" else (a, w + steps[npar + k])
+            rows.append(_Row(v.exp, base_models[v.exp], tuple(pert)))  # type: ignore[index]
+            tags.append((npar + k, v.exp))
+        preds = sim.run(rows)
+        J = np.zeros((len(r0), nvar))  # type: ignore[arg-type]
+        for (j, i), p in zip(tags, preds, strict=True):
+            sl = slice(offsets[i], offsets[i + 1])
+            J[sl, j] = (residual_of(i, p) - r0[sl]) / steps[j]  # type: ignore[index]
+        counters["njev"] += 1
+        if progress is not None:
+            progress(counters["njev"], 0.5 * float(r0 @ r0))  # type: ignore[operator]
+        return J
+
+    interrupted = False
+    message = ""
+    try:
+        res = scipy.optimize.least_squares(
+            fun,
+            np.clip(x0, lower, upper),
+            jac=jac,
+            bounds=(lower, upper),
+            method="trf",
+            x_scale=scale,
+            max_nfev=max_nfev,
+            ftol=ftol,
+            xtol=xtol,
+            gtol=1e-10,
+        )
+        x_best = res.x
+        message = str(res.message)
+        if best["cost"] < 0.5 * float(res.fun @ res.fun):
+            x_best = best["x"]
+    except KeyboardInterrupt:
+        interrupted = True
+        x_best = best["x"]
+        message = "interrupted: best point so far"
+
+    r, preds, _ = evaluate(x_best) if not np.array_equal(last["x"], x_best) else (
+        last["r"],
+        last["preds"],
+        last["models"],
+    )
+    r = np.asarray(r)
+    dof = max(1, len(r) - nvar)
+    sigma = math.sqrt(float(r @ r) / dof)
+    nan = float("nan")
+    stderr = dict.fromkeys(names, nan)
+    intervals = {n: (nan, nan) for n in names}
+    correlation = np.full((npar, npar), nan)
+    if not interrupted and npar:
+        J = jac(x_best)
+        _, half = calculate_intervals([r], J)
+        Sigma = np.linalg.pinv(J.T @ J) * sigma**2
+        sd = np.sqrt(np.clip(np.diag(Sigma)[:npar], 0, None))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            correlation = Sigma[:npar, :npar] / np.outer(sd, sd)
+        for k, n in enumerate(names):
+            stderr[n] = float(sd[k])
+            intervals[n] = (float(x_best[k] - half[k]), float(x_best[k] + half[k]))
+    init = initial_at(x_best)
+    initial = tuple(
+        {n: init[i][k] for k, n in enumerate(e.free_outputs)} for i, e in enumerate(experiments)
+    )
+    return FitResult(
+        spec=spec_at(x_best[:npar]),
+        names=tuple(names),
+        values={n: float(v) for n, v in zip(names, x_best[:npar], strict=True)},
+        start={p.name: p.value for p in parameters},
+        stderr=stderr,
+        intervals=intervals,
+        correlation=correlation,
+        cost=0.5 * float(r @ r),
+        sigma=sigma,
+        nfev=counters["nfev"],
+        njev=counters["njev"],
+        steps=sim.steps,
+        predictions=tuple(preds),
+        initial=initial,
+        interrupted=interrupted,
+        message=message,
+    )
+
+
+def read_start(spec: mujoco.MjSpec) -> tuple[IdentifiableParameters, PhysicalParameters]:
+    """The combinations in ``spec`` and its physical parameters (the natural mass prior)."""
+    phys = read_parameters(spec)
+    return phys.identifiable(), phys
