@@ -151,7 +151,35 @@ def unmodelled_effects(model: mujoco.MjModel) -> tuple[str, ...]:
             found.append("actuator damping/armature")
     if np.any((model.geom_contype != 0) | (model.geom_conaffinity != 0)) or model.npair:
         found.append("contacts")
+    found.extend(_geometry_the_reader_ignores(model))
     return tuple(dict.fromkeys(found))
+
+
+def _geometry_the_reader_ignores(model: mujoco.MjModel) -> list[str]:
+    """Off-plane geometry that twin.parameters does not read (it reads z offsets and y moments)."""
+    found = []
+    for j in range(model.njnt):
+        axis = model.jnt_axis[j] / np.linalg.norm(model.jnt_axis[j])
+        if not np.allclose(np.abs(axis), [0.0, 1.0, 0.0], atol=1e-12) or np.any(model.jnt_pos[j] != 0):
+            found.append("a joint axis off y or a joint offset from its body origin")
+            break
+    identity = np.array([1.0, 0.0, 0.0, 0.0])
+    for name in ("link1", "link2"):
+        b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if b < 0:
+            continue
+        if np.any(model.body_ipos[b, :2] != 0):
+            found.append(f"{name}: centre of mass off the link axis")
+        if not np.allclose(model.body_quat[b], identity) and model.body_jntnum[b]:
+            found.append(f"{name}: body frame rotated")
+        if not np.allclose(model.body_iquat[b], identity) and np.ptp(model.body_inertia[b]) > 0:
+            found.append(f"{name}: rotated anisotropic inertia")
+        if name == "link2" and np.any(model.body_pos[b, :2] != 0):
+            found.append("link2 hinge off the link-1 axis")
+    g = model.opt.gravity
+    if g[0] != 0 or g[1] != 0:
+        found.append("gravity not along z")
+    return found
 
 
 # -- 1. instantaneous dynamics -------------------------------------------------------------------
@@ -411,12 +439,12 @@ def trajectory_errors(
 # -- everything ---------------------------------------------------------------------------------
 def crosscheck(
     path: str | Path | None = None, *, params: IdentifiableParameters | None = None, n_random: int = 2000,
-    duration: float = 2.0, progress: bool = False,
+    duration: float = 2.0, trajectories: bool = True, progress: bool = False,
 ) -> Report:
     """Run all checks on the MJCF at ``path``.
 
     ``params`` overrides the analytic side's parameters (default: read from the same MJCF); a test
-    uses it to show that a wrong parameter fails.
+    uses it to show that a wrong parameter fails. ``trajectories=False`` leaves out part 3.
     """
     spec = load_spec(path)
     source = str(path) if path is not None else "model/rotpend.xml"
@@ -462,7 +490,7 @@ def crosscheck(
     traj_tol = TRAJ_FRACTION_OF_COUNT * count
     if effects:
         checks.append(Check("trajectories vs analytic", None, traj_tol, None, skip))
-    else:
+    elif trajectories:
         traj, conv = trajectory_errors(spec, twin, p, duration=duration, progress=progress)
         for r in traj:
             checks.append(Check(f"trajectory {r['run']} max angle error (rad)", r["max_angle_error_rad"], traj_tol,

@@ -219,8 +219,55 @@ class Twin:
         return out
 
     def states_from_rollout(self, states: np.ndarray) -> np.ndarray:
-        """Map ``mujoco.rollout`` full-physics states (K, nstate) to x (K, 5) by joint name."""
+        """Map ``mujoco.rollout`` full-physics states (K, nstate) to x (K, 5) by joint name.
+
+        Angles and velocities are read at the joints' addresses within the state layout; the torque
+        is km * act when the motor is a plain first-order filter (no bias, no force limit), else
+        each row goes through ``mj_forward`` and :meth:`state`.
+        """
         states = np.atleast_2d(states)
+        if self.has_motor and not self._torque_is_gain_times_act():
+            return self._states_by_forward(states)
+        qpos = self._state_offset(mujoco.mjtState.mjSTATE_QPOS)
+        qvel = self._state_offset(mujoco.mjtState.mjSTATE_QVEL)
+        out = np.zeros((len(states), 5))
+        for i, name in enumerate(JOINTS):
+            if name in self.fixed:
+                out[:, 2 + i] = float(self.fixed[name])
+                continue
+            for joint in (name, name + BACKLASH_SUFFIX):
+                if self.has_joint(joint):
+                    out[:, i] += states[:, qvel + self.dof_adr(joint)]
+                    out[:, 2 + i] += states[:, qpos + self.qpos_adr(joint)]
+        if self.has_motor:
+            act = self._state_offset(mujoco.mjtState.mjSTATE_ACT) + int(self.model.actuator_actadr[self.actuator_id])
+            out[:, 4] = self.gain * states[:, act]
+        return out
+
+    def _state_offset(self, component: mujoco.mjtState) -> int:
+        """Index where ``component`` starts in a full-physics state vector (components in bit order)."""
+        full = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        offset = 0
+        bit = 1
+        while bit < int(component):
+            if full & bit:
+                offset += mujoco.mj_stateSize(self.model, bit)
+            bit <<= 1
+        return offset
+
+    def _torque_is_gain_times_act(self) -> bool:
+        a = self.actuator_id
+        m = self.model
+        return (
+            int(m.actuator_actnum[a]) == 1
+            and int(m.actuator_dyntype[a]) in (int(mujoco.mjtDyn.mjDYN_FILTER), int(mujoco.mjtDyn.mjDYN_FILTEREXACT))
+            and int(m.actuator_gaintype[a]) == int(mujoco.mjtGain.mjGAIN_FIXED)
+            and int(m.actuator_biastype[a]) == int(mujoco.mjtBias.mjBIAS_NONE)
+            and not m.actuator_forcelimited[a]
+            and not m.actuator_actearly[a]
+        )
+
+    def _states_by_forward(self, states: np.ndarray) -> np.ndarray:
         data = mujoco.MjData(self.model)
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         out = np.empty((len(states), 5))
