@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -226,3 +227,28 @@ def write_parameters(spec: mujoco.MjSpec, params: PhysicalParameters) -> mujoco.
 
 def read_identifiable(spec: mujoco.MjSpec) -> IdentifiableParameters:
     return read_parameters(spec).identifiable()
+
+
+def to_xml(spec: mujoco.MjSpec) -> str:
+    """MJCF text of ``spec`` with every number exactly as held (round-trips bit for bit).
+
+    ``MjSpec.to_xml`` saves the compiled values by default, rounded to 6 significant digits, which
+    would lose identified parameters; saving the spec as written (``savecompiled = False``) keeps
+    them. The setting is restored afterwards and is not itself saved.
+    """
+    previous = spec.compiler.savecompiled
+    spec.compiler.savecompiled = False
+    try:
+        return spec.to_xml()
+    finally:
+        spec.compiler.savecompiled = previous
+
+
+def save_model(spec: mujoco.MjSpec, path: str | Path) -> Path:
+    """Write ``spec`` as exact MJCF to ``path`` atomically (temp file, then rename); returns the path."""
+    path = Path(path)
+    text = to_xml(spec)
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path
