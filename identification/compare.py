@@ -1,0 +1,355 @@
+"""``rotpend compare DATA --model M``: simulate every experiment on a model and score it.
+
+Open-loop runs replay their recorded command (:func:`identification.experiments.predict`, batched
+per held-joint structure). Closed-loop records re-run their controller in the loop against the
+model (:func:`twin.loop.run_loop`), since replaying the recorded command of a stabilized unstable
+equilibrium diverges. Scores per experiment and signal: NRMSE = ||y - y_hat|| / ||y - mean(y)||
+(0 is perfect) and fit% = 100 (1 - NRMSE), named as such (NOTES erratum 5), with averages per split.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from identification.experiments import Experiment, apply_measurement_effects, compile_for, predict
+from identification.metrics import nrmse
+from twin.errors import ModelError
+
+
+@dataclass(frozen=True)
+class SignalScore:
+    """One experiment's one free signal: NRMSE (0 perfect), fit% = 100 (1 - NRMSE), RMS error (rad)."""
+
+    experiment: str
+    kind: str
+    split: str
+    signal: str
+    nrmse: float
+    fit_percent: float
+    rms: float
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "experiment": self.experiment,
+            "kind": self.kind,
+            "split": self.split,
+            "signal": self.signal,
+            "nrmse": _num(self.nrmse),
+            "fit_percent": _num(self.fit_percent),
+            "rms_rad": _num(self.rms),
+        }
+
+
+def _num(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Scores of a model on a set of experiments, with the simulated outputs (N_i, ny) per run."""
+
+    model: str
+    experiments: tuple[Experiment, ...] = field(repr=False)
+    predictions: tuple[np.ndarray, ...] = field(repr=False)
+    scores: tuple[SignalScore, ...]
+    notes: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if len(self.experiments) != len(self.predictions):
+            raise ValueError("Comparison: one prediction per experiment expected")
+        for e, p in zip(self.experiments, self.predictions, strict=True):
+            if p.shape != e.y.shape:
+                raise ValueError(
+                    f"Comparison: prediction of {e.name} has shape {p.shape}, expected {e.y.shape}"
+                )
+
+    def mean_nrmse(self, split: str | None = None, *, signal: str | None = None) -> float:
+        """Mean NRMSE over the scores of ``split`` (train/test/None for all), ignoring NaN."""
+        vals = [
+            s.nrmse
+            for s in self.scores
+            if (split is None or s.split == split) and (signal is None or s.signal == signal)
+        ]
+        vals = [v for v in vals if math.isfinite(v)]
+        return float(np.mean(vals)) if vals else float("nan")
+
+    def score(self, experiment: str, signal: str) -> SignalScore:
+        for s in self.scores:
+            if s.experiment == experiment and s.signal == signal:
+                return s
+        raise KeyError(f"no score for {experiment}/{signal}")
+
+    def averages(self) -> dict[str, dict[str, float | None]]:
+        out = {}
+        for split in ("train", "test"):
+            m = self.mean_nrmse(split)
+            out[split] = {"nrmse": _num(m), "fit_percent": _num(100.0 * (1.0 - m))}
+        return out
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "model": self.model,
+            "scores": [s.as_dict() for s in self.scores],
+            "averages": self.averages(),
+            "notes": list(self.notes),
+        }
+
+
+def _closed_loop(spec: mujoco.MjSpec, exp: Experiment) -> np.ndarray:
+    """Re-run a closed-loop record's controller against ``spec``; returns y_hat (N, ny)."""
+    from twin.controllers import make_controller
+    from twin.loop import run_loop
+    from twin.model import JOINTS, Twin
+
+    settings = dict(exp.controller or {})
+    name = str(settings.pop("name", settings.pop("controller", "")))
+    if not name:
+        raise ModelError(f"{exp.source or exp.name}: closed-loop record names no controller")
+    settings = {k: v for k, v in settings.items() if k not in ("sensor", "seed", "duration")}
+    controller = make_controller(name, spec, **settings)
+    twin = Twin.from_spec(spec, fixed=exp.fixed, source=exp.source or exp.name)
+    x0 = np.zeros(5)
+    for k, joint in enumerate(JOINTS):
+        if joint in exp.outputs:
+            x0[2 + k] = float(exp.y[0, exp.outputs.index(joint)])
+    duration = float(exp.t[-1] - exp.t[0])
+    result = run_loop(twin, controller, x0=x0, duration=duration, h=exp.h)
+    n = len(exp.t)
+    y = np.empty((n, len(exp.outputs)))
+    for col, joint in enumerate(exp.outputs):
+        theta = result.theta[:n, JOINTS.index(joint)]
+        y[:, col] = apply_measurement_effects(twin.model, joint, theta)
+    return y
+
+
+def simulate_experiments(
+    spec: mujoco.MjSpec,
+    experiments: Sequence[Experiment],
+    *,
+    initial: Sequence[Mapping[str, tuple[float, float]] | None] | None = None,
+    nthread: int = 2,
+) -> list[np.ndarray]:
+    """y_hat (N_i, ny) per experiment on ``spec``: open loop batched per held-joint set, closed loop
+    with the recorded controller in the loop. ``initial`` as in :func:`predict` (open loop only).
+    """
+    experiments = list(experiments)
+    initial = list(initial) if initial is not None else [None] * len(experiments)
+    out: list[np.ndarray | None] = [None] * len(experiments)
+    groups: dict[tuple, list[int]] = {}
+    for i, exp in enumerate(experiments):
+        if exp.kind == "closed_loop" and exp.controller:
+            out[i] = _closed_loop(spec, exp)
+            continue
+        key = (tuple(sorted(exp.fixed.items())), exp.h)
+        groups.setdefault(key, []).append(i)
+    for idx in groups.values():
+        model = compile_for(spec, experiments[idx[0]])
+        preds = predict(
+            model, [experiments[i] for i in idx], initial=[initial[i] for i in idx], nthread=nthread
+        )
+        for i, p in zip(idx, preds, strict=True):
+            out[i] = p
+    return [p for p in out if p is not None]
+
+
+def score_predictions(
+    experiments: Sequence[Experiment], predictions: Sequence[np.ndarray]
+) -> list[SignalScore]:
+    """NRMSE, fit% and RMS error per experiment and free signal (held signals carry no information)."""
+    scores = []
+    for exp, pred in zip(experiments, predictions, strict=True):
+        for name in exp.free_outputs:
+            col = exp.outputs.index(name)
+            y, y_hat = exp.y[:, col], pred[:, col]
+            e = nrmse(y, y_hat)
+            scores.append(
+                SignalScore(
+                    experiment=exp.name,
+                    kind=exp.kind,
+                    split=exp.split,
+                    signal=name,
+                    nrmse=e,
+                    fit_percent=100.0 * (1.0 - e),
+                    rms=float(np.sqrt(np.mean((y - y_hat) ** 2))),
+                )
+            )
+    return scores
+
+
+def estimate_initial_states(
+    spec: mujoco.MjSpec, experiments: Sequence[Experiment], *, nthread: int = 2, max_nfev: int = 10
+) -> list[Mapping[str, tuple[float, float]] | None]:
+    """Initial (angle rad, velocity rad/s) of each free joint of each open-loop run, fitted on ``spec``.
+
+    As MATLAB ``compare`` does by default: the first reading carries sensor noise and the release
+    velocity is unknown, and either error persists through a lightly damped swing. Only the
+    initial states are fitted (the model's parameters stay as they are). Closed-loop runs get None.
+    """
+    from identification.fitting import fit
+
+    open_idx = [i for i, e in enumerate(experiments) if not (e.kind == "closed_loop" and e.controller)]
+    out: list[Mapping[str, tuple[float, float]] | None] = [None] * len(experiments)
+    if not open_idx:
+        return out
+    result = fit(
+        spec,
+        [experiments[i] for i in open_idx],
+        (),
+        estimate_initial=True,
+        estimate_initial_angles=True,
+        max_nfev=max_nfev,
+        nthread=nthread,
+    )
+    for i, init in zip(open_idx, result.initial, strict=True):
+        out[i] = init
+    return out
+
+
+def compare(
+    spec: mujoco.MjSpec,
+    experiments: Sequence[Experiment],
+    *,
+    model_name: str = "<spec>",
+    initial: Sequence[Mapping[str, tuple[float, float]] | None] | str = "estimate",
+    nthread: int = 2,
+) -> Comparison:
+    """Simulate ``experiments`` on ``spec`` and score them (see :class:`Comparison`).
+
+    ``initial``: "estimate" fits each open-loop run's initial state on the model
+    (:func:`estimate_initial_states`), "rest" starts each run at rest from its first reading, or a
+    sequence as in :func:`predict`.
+    """
+    experiments = tuple(experiments)
+    if not experiments:
+        raise ValueError("compare: no experiments")
+    if initial == "estimate":
+        initial = estimate_initial_states(spec, experiments, nthread=nthread)
+    elif initial == "rest":
+        initial = None
+    elif isinstance(initial, str):
+        raise ValueError(f"compare: initial {initial!r} must be 'estimate', 'rest' or a sequence")
+    preds = simulate_experiments(spec, experiments, initial=initial, nthread=nthread)
+    notes = []
+    for exp, p in zip(experiments, preds, strict=True):
+        if not np.all(np.isfinite(p)):
+            notes.append(f"{exp.name}: simulation diverged (non-finite angles)")
+    return Comparison(
+        model=model_name,
+        experiments=experiments,
+        predictions=tuple(preds),
+        scores=tuple(score_predictions(experiments, preds)),
+        notes=tuple(notes),
+    )
+
+
+def format_table(comparison: Comparison, *, other: Comparison | None = None) -> str:
+    """Plain-text table per experiment and signal; with ``other`` a before/after table."""
+    lines = []
+    if other is None:
+        lines.append(f"{'experiment':<22} {'kind':<11} {'split':<5} {'signal':<7} {'NRMSE':>8} {'fit%':>7}")
+        for s in comparison.scores:
+            lines.append(
+                f"{s.experiment:<22} {s.kind:<11} {s.split:<5} {s.signal:<7} {s.nrmse:8.4f} {s.fit_percent:7.1f}"
+            )
+    else:
+        lines.append(
+            f"{'experiment':<22} {'split':<5} {'signal':<7} {'NRMSE before':>12} {'NRMSE after':>12} {'x better':>9}"
+        )
+        for s in comparison.scores:
+            a = other.score(s.experiment, s.signal)
+            ratio = s.nrmse / a.nrmse if a.nrmse > 0 else math.inf
+            lines.append(
+                f"{s.experiment:<22} {s.split:<5} {s.signal:<7} {s.nrmse:12.4f} {a.nrmse:12.4f} {ratio:9.1f}"
+            )
+    for split in ("train", "test"):
+        m = comparison.mean_nrmse(split)
+        if other is None:
+            lines.append(f"mean {split:<5} NRMSE {m:.4f}   fit% {100 * (1 - m):.1f}")
+        else:
+            a = other.mean_nrmse(split)
+            lines.append(
+                f"mean {split:<5} NRMSE {m:.4f} -> {a:.4f}   fit% {100 * (1 - m):.1f} -> {100 * (1 - a):.1f}"
+            )
+    lines.extend(comparison.notes)
+    return "\n".join(lines)
+
+
+# -- CLI ------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("data", help="dataset folder (dataset.toml) or its dataset.toml")
+    parser.add_argument("--model", required=True, help="MJCF model to compare")
+    parser.add_argument("--json", action="store_true", help="print the scores as JSON")
+    parser.add_argument("--report", metavar="DIR", help="write plots and an HTML report to DIR")
+    parser.add_argument(
+        "--initial",
+        choices=("estimate", "rest"),
+        default="estimate",
+        help="initial state of each run: fitted on the model (default, as MATLAB compare) or at rest",
+    )
+
+
+def load_inputs(data: str, model: str) -> tuple[mujoco.MjSpec, list[Experiment]]:
+    """The model's spec and the dataset's experiments (errors name the file)."""
+    from identification.dataset import load_dataset
+    from twin.model import load_spec
+
+    spec = load_spec(model)
+    dataset = load_dataset(data)
+    return spec, list(dataset.experiments)
+
+
+def run(args: argparse.Namespace) -> int:
+    spec, experiments = load_inputs(args.data, args.model)
+    comparison = compare(spec, experiments, model_name=str(args.model), initial=args.initial)
+    if args.report:
+        from identification.plots import plot_comparison
+        from identification.report import write_report
+
+        out = Path(args.report)
+        out.mkdir(parents=True, exist_ok=True)
+        images = plot_comparison(comparison, out)
+        page = write_report(
+            out / "compare.html",
+            title=f"rotpend compare: {Path(args.model).name} on {args.data}",
+            sections=[comparison_section(comparison, images=images)],
+        )
+        print(f"report: {page}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(comparison.as_dict(), indent=2))
+    else:
+        print(format_table(comparison))
+    return 0
+
+
+def comparison_section(
+    comparison: Comparison, *, images: Sequence[Path] = (), heading: str = "Model against data"
+):
+    """A report section: the NRMSE / fit% table and the measured-vs-simulated plots."""
+    from identification.report import Section, Table
+
+    rows = [
+        [s.experiment, s.kind, s.split, s.signal, f"{s.nrmse:.4f}", f"{s.fit_percent:.1f}"]
+        for s in comparison.scores
+    ]
+    for split in ("train", "test"):
+        m = comparison.mean_nrmse(split)
+        rows.append([f"mean {split}", "", split, "all", f"{m:.4f}", f"{100 * (1 - m):.1f}"])
+    return Section(
+        heading=heading,
+        text=[
+            f"Model {comparison.model}. NRMSE = ||y - ŷ|| / ||y - mean(y)|| (0 is perfect); "
+            "fit% = 100 (1 - NRMSE), as MATLAB compare prints it.",
+            *list(comparison.notes),
+        ],
+        tables=[Table(header=["experiment", "kind", "split", "signal", "NRMSE", "fit%"], rows=rows)],
+        images=list(images),
+    )

@@ -1,0 +1,190 @@
+"""Plots of the workbench (matplotlib, Agg backend, headless): PNG files for the report.
+
+- :func:`plot_comparison`: per experiment, measured against simulated angles with the residual
+  beneath;
+- :func:`plot_before_after`: the same for two models at once (before in grey, after in colour);
+- :func:`plot_residual_tests`: autocorrelation and input cross-correlation with the 99% band, and
+  the model error model's frequency response with its bound;
+- :func:`plot_binned`: residual RMS against angle / velocity / command;
+- :func:`plot_decay`: free-swing decay envelopes;
+- :func:`plot_ranking`: test NRMSE per candidate effect.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+def plot_comparison(
+    comparison, out_dir: str | Path, *, prefix: str = "compare", max_plots: int = 12
+) -> list[Path]:
+    """One PNG per experiment (worst NRMSE first, at most ``max_plots``): y and y_hat, residual beneath."""
+    out_dir = Path(out_dir)
+    worst = {}
+    for s in comparison.scores:
+        worst[s.experiment] = max(worst.get(s.experiment, 0.0), s.nrmse if np.isfinite(s.nrmse) else 0.0)
+    order = sorted(
+        range(len(comparison.experiments)), key=lambda i: -worst.get(comparison.experiments[i].name, 0)
+    )
+    paths = []
+    for i in order[:max_plots]:
+        exp, pred = comparison.experiments[i], comparison.predictions[i]
+        free = exp.free_outputs
+        fig, axes = plt.subplots(
+            2,
+            len(free),
+            figsize=(5.5 * len(free), 4.2),
+            sharex=True,
+            squeeze=False,
+            gridspec_kw={"height_ratios": [2, 1]},
+        )
+        for k, name in enumerate(free):
+            col = exp.outputs.index(name)
+            axes[0, k].plot(exp.t, exp.y[:, col], "k", lw=1, label="measured")
+            axes[0, k].plot(exp.t, pred[:, col], "C0", lw=1, label="simulated")
+            s = comparison.score(exp.name, name)
+            axes[0, k].set_title(
+                f"{exp.name} {name}: NRMSE {s.nrmse:.3f}, fit {s.fit_percent:.1f}%", fontsize=9
+            )
+            axes[0, k].set_ylabel("rad")
+            axes[0, k].legend(fontsize=7, loc="best")
+            axes[1, k].plot(exp.t, exp.y[:, col] - pred[:, col], "C3", lw=0.8)
+            axes[1, k].axhline(0, color="0.6", lw=0.5)
+            axes[1, k].set_ylabel("residual (rad)")
+            axes[1, k].set_xlabel("t (s)")
+        fig.tight_layout()
+        paths.append(_save(fig, out_dir / f"{prefix}_{_safe(exp.name)}.png"))
+    return paths
+
+
+def plot_before_after(
+    before, after, out_dir: str | Path, *, prefix: str = "before_after", max_plots: int = 4
+) -> list[Path]:
+    """Experiments with the largest NRMSE drop: measured, before (grey) and after (colour), residuals."""
+    out_dir = Path(out_dir)
+    gains = []
+    for i, exp in enumerate(before.experiments):
+        drop = 0.0
+        for name in exp.free_outputs:
+            b, a = before.score(exp.name, name).nrmse, after.score(exp.name, name).nrmse
+            if np.isfinite(b) and np.isfinite(a):
+                drop = max(drop, b - a)
+        gains.append((drop, i))
+    gains.sort(reverse=True)
+    paths = []
+    for _, i in gains[:max_plots]:
+        exp = before.experiments[i]
+        pb, pa = before.predictions[i], after.predictions[i]
+        free = exp.free_outputs
+        fig, axes = plt.subplots(
+            2,
+            len(free),
+            figsize=(5.5 * len(free), 4.2),
+            sharex=True,
+            squeeze=False,
+            gridspec_kw={"height_ratios": [2, 1]},
+        )
+        for k, name in enumerate(free):
+            col = exp.outputs.index(name)
+            b, a = before.score(exp.name, name), after.score(exp.name, name)
+            axes[0, k].plot(exp.t, exp.y[:, col], "k", lw=1, label="measured")
+            axes[0, k].plot(exp.t, pb[:, col], color="0.6", lw=1, label=f"before (NRMSE {b.nrmse:.3f})")
+            axes[0, k].plot(exp.t, pa[:, col], "C2", lw=1, label=f"after (NRMSE {a.nrmse:.3f})")
+            axes[0, k].set_title(f"{exp.name} ({exp.split}) {name}", fontsize=9)
+            axes[0, k].set_ylabel("rad")
+            axes[0, k].legend(fontsize=7, loc="best")
+            axes[1, k].plot(exp.t, exp.y[:, col] - pb[:, col], color="0.6", lw=0.8)
+            axes[1, k].plot(exp.t, exp.y[:, col] - pa[:, col], "C2", lw=0.8)
+            axes[1, k].set_ylabel("residual (rad)")
+            axes[1, k].set_xlabel("t (s)")
+        fig.tight_layout()
+        paths.append(_save(fig, out_dir / f"{prefix}_{_safe(exp.name)}.png"))
+    return paths
+
+
+def plot_residual_tests(tests: Sequence[tuple[str, object, object | None]], path: str | Path) -> Path:
+    """Rows of (label, CorrelationTest, ModelErrorModel or None): auto, cross, |G| with bound."""
+    rows = max(1, len(tests))
+    fig, axes = plt.subplots(rows, 3, figsize=(13, 2.6 * rows), squeeze=False)
+    for r, (label, test, mem) in enumerate(tests):
+        ax = axes[r, 0]
+        ax.bar(test.lags, test.auto, width=0.6, color="C0")
+        ax.axhspan(-test.band, test.band, color="C1", alpha=0.25)
+        ax.set_title(f"{label}: residual autocorrelation", fontsize=9)
+        ax = axes[r, 1]
+        if test.cross is not None:
+            ax.bar(test.lags, test.cross, width=0.6, color="C0")
+            ax.axhspan(-test.band, test.band, color="C1", alpha=0.25)
+        ax.set_title(f"{label}: cross-correlation e(t), u(t-k)", fontsize=9)
+        ax.set_xlabel("lag k (samples)")
+        ax = axes[r, 2]
+        if mem is not None:
+            ax.semilogy(mem.freqs, mem.magnitude, "C0", label="|G| model error model")
+            ax.semilogy(mem.freqs, np.maximum(mem.bound, 1e-12), "C1--", label="2.58 std")
+            ax.legend(fontsize=7)
+        ax.set_title(f"{label}: model error model", fontsize=9)
+        ax.set_xlabel("Hz")
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def plot_binned(binned: Sequence[object], path: str | Path) -> Path:
+    """Residual RMS per bin, one panel per BinnedResidual."""
+    n = max(1, len(binned))
+    fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 2.8), squeeze=False)
+    for k, b in enumerate(binned):
+        ax = axes[0, k]
+        centres = 0.5 * (b.edges[1:] + b.edges[:-1])
+        ax.bar(centres, np.nan_to_num(b.rms), width=np.diff(b.edges) * 0.9, color="C3")
+        ax.set_title(f"residual RMS vs {b.variable}", fontsize=9)
+        ax.set_ylabel("rad")
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def plot_decay(envelopes: Sequence[tuple[str, object]], path: str | Path) -> Path:
+    """Free-swing peak amplitudes against time, one line per (label, DecayEnvelope)."""
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    for label, env in envelopes:
+        if len(env.amplitude):
+            ax.plot(env.t, env.amplitude, "o-", ms=3, lw=1, label=f"{label} ({env.law})")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("peak amplitude (rad)")
+    ax.set_title("free-swing decay envelope: linear = dry, exponential = viscous", fontsize=9)
+    if envelopes:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def plot_ranking(labels: Sequence[str], values: Sequence[float], baseline: float, path: str | Path) -> Path:
+    """Horizontal bars of test NRMSE per candidate, the current model as a dashed line."""
+    fig, ax = plt.subplots(figsize=(6.5, 0.35 * len(labels) + 1.2))
+    y = np.arange(len(labels))
+    ax.barh(y, values, color=["C2" if i == 0 else "C0" for i in range(len(labels))])
+    ax.axvline(baseline, color="k", ls="--", lw=1, label="current model")
+    ax.set_yticks(y, labels, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("mean test NRMSE")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, Path(path))
