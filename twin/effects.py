@@ -256,7 +256,7 @@ EFFECTS: dict[str, Effect] = {
             physics="A calibration off by a constant: the sensor's zero is not the true upright.",
             signature="A constant residual in the affected angle in every run, also at rest; free swings "
             "settle off the expected equilibrium by the same amount.",
-            mjcf='custom numeric effect_offset_<joint> (rad; added to the reading in '
+            mjcf="custom numeric effect_offset_<joint> (rad; added to the reading in "
             "identification.experiments)",
             native=False,
             signed=True,
@@ -568,7 +568,9 @@ class _View:
         return True, float(self.model.actuator_delay[aid])
 
 
-def effect_value(spec_or_model: mujoco.MjSpec | mujoco.MjModel, name: str, *, joint: str | None = None) -> float:
+def effect_value(
+    spec_or_model: mujoco.MjSpec | mujoco.MjModel, name: str, *, joint: str | None = None
+) -> float:
     """Current size of effect ``name`` on ``joint`` (unit as in EFFECTS), 0 when absent.
 
     Works on an MjSpec or a compiled MjModel. A joint or actuator the model lacks reads 0.

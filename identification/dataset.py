@@ -1,0 +1,671 @@
+"""The dataset format: a folder with ``dataset.toml`` and one file per experiment.
+
+``dataset.toml``::
+
+    [dataset]                       # optional: metadata, kept in Dataset.metadata
+    name = "rig-2024-05"
+    h = 0.005                       # optional sample period (s); every file must match it
+
+    [dataset.columns]               # optional default column map (file column -> MJCF name)
+    time = "t"
+    inputs = { u = "motor" }        # command columns -> actuator names
+    outputs = { theta1 = "theta1", theta2 = "theta2" }   # angle columns (rad) -> joint names
+    voltages = { v1 = "theta1", v2 = "theta2" }          # or raw sensor voltages -> joint names
+
+    [dataset.calibration.theta1]    # needed for voltage columns: v = gamma0 + gamma1 theta
+    gamma = [3.479, 0.779859]       # V, V/rad (twin.sensors.calibrate gives them)
+    vmax = 4.9                      # V, the wrap of the raw voltage
+
+    [[experiment]]
+    name = "swing_01"
+    file = "swing_01.csv"           # .csv, .mat (scipy.io) or .mcap (a twin log)
+    kind = "free_swing"             # identification.experiments.KINDS
+    split = "train"                 # optional: train / test, assigned if missing (see below)
+    fixed = { theta1 = -3.141593 }  # optional: joints held during the run (rad)
+    initial = { theta1 = -3.14 }    # optional: start angle for unwrapping voltages (rad)
+    controller = { name = "lqr" }   # optional: settings of the controller of a closed-loop record
+    columns = { ... }               # optional: this experiment's column map (same keys as above)
+
+Without a column map the rotpend defaults apply: ``t,u,theta1,theta2`` (u drives actuator
+``motor``). Voltage columns are calibrated on import with the given gammas and unwrapped
+(twin.sensors.angles_from_voltage), the first sample on the branch nearest ``initial`` (default:
+the held angle if the joint is fixed, else the principal branch). A held joint's column may be
+absent from the file.
+
+Missing splits are assigned per kind in file order: every third run (the 3rd, 6th, ...) is a test
+run, the rest train (about 2/3 train, 1/3 test; a kind with fewer than three runs is all train).
+
+Validation refuses, with a DatasetError naming the file and line (or the dataset.toml field):
+unknown or missing fields, unknown kinds or splits, duplicate names, missing files or columns,
+non-numeric or non-finite values, non-increasing or irregular time, a period other than ``h``,
+commands outside the actuator's ctrlrange, joints or actuators the model lacks, and angles that
+look like degrees (a held angle beyond 2 pi, or a column spanning more than 4 pi). Nothing is
+dropped, resampled or clipped.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import re
+import tempfile
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from identification.experiments import KINDS, SPLITS, Experiment
+from twin.errors import DatasetError
+from twin.model import load_spec
+
+MANIFEST = "dataset.toml"
+DEFAULT_COLUMNS: Mapping[str, object] = {
+    "time": "t",
+    "inputs": {"u": "motor"},
+    "outputs": {"theta1": "theta1", "theta2": "theta2"},
+}
+_EXPERIMENT_FIELDS = {"name", "file", "kind", "split", "fixed", "initial", "controller", "columns"}
+_COLUMN_FIELDS = {"time", "inputs", "outputs", "voltages"}
+_TIME_RTOL = 1e-6  # relative jitter of the sample period allowed (text rounding of t)
+_DEGREE_SPAN = 4 * math.pi  # rad: an angle column spanning more looks like degrees
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A loaded dataset: ``experiments`` in manifest order, the folder ``path``, ``metadata`` ([dataset])."""
+
+    experiments: tuple[Experiment, ...]
+    path: Path
+    metadata: Mapping[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        names = [e.name for e in self.experiments]
+        if len(set(names)) != len(names):
+            raise DatasetError("duplicate experiment names", path=self.path)
+
+    def split(self, which: str) -> tuple[Experiment, ...]:
+        """The experiments of split ``which`` ("train" or "test")."""
+        if which not in SPLITS:
+            raise ValueError(f"split {which!r} is not one of {', '.join(SPLITS)}")
+        return tuple(e for e in self.experiments if e.split == which)
+
+    @property
+    def train(self) -> tuple[Experiment, ...]:
+        return self.split("train")
+
+    @property
+    def test(self) -> tuple[Experiment, ...]:
+        return self.split("test")
+
+    def of_kind(self, *kinds: str) -> tuple[Experiment, ...]:
+        return tuple(e for e in self.experiments if e.kind in kinds)
+
+    def __getitem__(self, name: str) -> Experiment:
+        for exp in self.experiments:
+            if exp.name == name:
+                return exp
+        raise KeyError(name)
+
+
+# -- manifest ---------------------------------------------------------------------------------------
+def _experiment_lines(text: str) -> list[int]:
+    """1-based line of each ``[[experiment]]`` header, in order."""
+    return [
+        i
+        for i, line in enumerate(text.splitlines(), start=1)
+        if re.match(r"\s*\[\[\s*experiment\s*\]\]", line)
+    ]
+
+
+def _field_line(text: str, start: int | None, key: str) -> int | None:
+    """Line of ``key = ...`` in the experiment table starting at line ``start`` (or the header)."""
+    if start is None:
+        return None
+    lines = text.splitlines()
+    for i in range(start, len(lines)):
+        if re.match(r"\s*\[", lines[i]):
+            break
+        if re.match(rf"\s*{re.escape(key)}\s*=", lines[i]):
+            return i + 1
+    return start
+
+
+@dataclass(frozen=True)
+class _ColumnMap:
+    time: str
+    inputs: tuple[tuple[str, str], ...]  # (file column, actuator)
+    outputs: tuple[tuple[str, str], ...]  # (file column, joint)
+    voltages: bool
+
+
+def _column_map(raw: object, *, where: str, path: Path, line: int | None) -> _ColumnMap:
+    if not isinstance(raw, Mapping):
+        raise DatasetError(f"{where}: columns must be a table", path=path, line=line)
+    unknown = set(raw) - _COLUMN_FIELDS
+    if unknown:
+        raise DatasetError(f"{where}: unknown column-map field(s) {sorted(unknown)}", path=path, line=line)
+    time = raw.get("time", "t")
+    if not isinstance(time, str) or not time:
+        raise DatasetError(f"{where}: columns.time must be a column name", path=path, line=line)
+    pairs = {}
+    for key in ("inputs", "outputs", "voltages"):
+        table = raw.get(key, {})
+        if not isinstance(table, Mapping) or not all(
+            isinstance(k, str) and isinstance(v, str) and k and v for k, v in table.items()
+        ):
+            raise DatasetError(f"{where}: columns.{key} must map file columns to names", path=path, line=line)
+        pairs[key] = tuple(table.items())
+    if pairs["outputs"] and pairs["voltages"]:
+        raise DatasetError(
+            f"{where}: give columns.outputs or columns.voltages, not both", path=path, line=line
+        )
+    if "inputs" not in raw and "outputs" not in raw and "voltages" not in raw:
+        pairs["inputs"] = tuple(DEFAULT_COLUMNS["inputs"].items())  # type: ignore[union-attr]
+        pairs["outputs"] = tuple(DEFAULT_COLUMNS["outputs"].items())  # type: ignore[union-attr]
+    outputs = pairs["voltages"] or pairs["outputs"]
+    if not outputs:
+        raise DatasetError(
+            f"{where}: the column map names no angle (outputs/voltages) columns", path=path, line=line
+        )
+    targets = [name for _, name in outputs]
+    if len(set(targets)) != len(targets):
+        raise DatasetError(f"{where}: two columns map to the same joint", path=path, line=line)
+    return _ColumnMap(time=time, inputs=pairs["inputs"], outputs=outputs, voltages=bool(pairs["voltages"]))
+
+
+def _angle_table(raw: object, *, name: str, where: str, path: Path, line: int | None) -> dict[str, float]:
+    if raw is None:
+        return {}
+    if not isinstance(raw, Mapping):
+        raise DatasetError(f"{where}: {name} must be a table of joint = angle (rad)", path=path, line=line)
+    out = {}
+    for joint, value in raw.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise DatasetError(
+                f"{where}: {name}.{joint} = {value!r} must be a finite number (rad)", path=path, line=line
+            )
+        if abs(value) > 2 * math.pi:
+            raise DatasetError(
+                f"{where}: {name}.{joint} = {value} looks like degrees; angles are in rad",
+                path=path,
+                line=line,
+            )
+        out[str(joint)] = float(value)
+    return out
+
+
+# -- readers ----------------------------------------------------------------------------------------
+def _read_csv(path: Path) -> tuple[dict[str, np.ndarray], int]:
+    """Columns by header name; the second value is the line number of the first data row."""
+    with path.open(newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None:
+            raise DatasetError("empty file, expected a header row", path=path, line=1)
+        header = [h.strip() for h in header]
+        if len(set(header)) != len(header):
+            raise DatasetError(f"duplicate column in header {header}", path=path, line=1)
+        rows = []
+        for lineno, row in enumerate(reader, start=2):
+            if not row or all(not c.strip() for c in row):
+                raise DatasetError("empty line", path=path, line=lineno)
+            if len(row) != len(header):
+                raise DatasetError(f"{len(row)} values, header has {len(header)}", path=path, line=lineno)
+            try:
+                values = [float(c) for c in row]
+            except ValueError:
+                raise DatasetError(f"non-numeric value in {row}", path=path, line=lineno) from None
+            bad = [h for h, v in zip(header, values, strict=True) if not math.isfinite(v)]
+            if bad:
+                raise DatasetError(f"non-finite value in column {bad[0]!r}", path=path, line=lineno)
+            rows.append(values)
+    data = np.array(rows, dtype=float).reshape(len(rows), len(header))
+    return {h: data[:, i] for i, h in enumerate(header)}, 2
+
+
+def _read_mat(path: Path) -> tuple[dict[str, np.ndarray], int | None]:
+    from scipy.io import loadmat
+
+    try:
+        raw = loadmat(str(path), squeeze_me=True)
+    except (ValueError, OSError, NotImplementedError) as err:
+        raise DatasetError(f"cannot read MATLAB file: {err}", path=path) from None
+    out = {}
+    for key, value in raw.items():
+        if key.startswith("__"):
+            continue
+        array = np.asarray(value)
+        if array.dtype.kind in "fiu" and array.ndim == 1:
+            out[key] = array.astype(float)
+    for key, array in out.items():
+        bad = ~np.isfinite(array)
+        if bad.any():
+            raise DatasetError(
+                f"variable {key!r}: non-finite value at index {int(np.argmax(bad)) + 1}", path=path
+            )
+    return out, None
+
+
+def _read_mcap(path: Path) -> tuple[dict[str, np.ndarray], int | None]:
+    try:
+        from twin import logging as twin_logging
+    except ImportError:
+        raise DatasetError("MCAP files need twin.logging, which this build lacks", path=path) from None
+    reader = getattr(twin_logging, "read_log", None)
+    if reader is None:
+        raise DatasetError("twin.logging has no read_log(); cannot read MCAP", path=path)
+    try:
+        log = reader(path)
+    except (ValueError, OSError) as err:
+        raise DatasetError(f"cannot read MCAP log: {err}", path=path) from None
+    columns = _columns_of_log(log)
+    if columns is None:
+        raise DatasetError("MCAP log has no t,u,theta1,theta2 samples", path=path)
+    return columns, None
+
+
+def _columns_of_log(log: object) -> dict[str, np.ndarray] | None:
+    """t, u and the measured angles of a twin log (mapping, or object with attributes)."""
+    get = log.get if isinstance(log, Mapping) else (lambda k, d=None: getattr(log, k, d))
+    t, u = get("t"), get("u")
+    y = get("y", None)
+    if y is None:
+        y = get("theta", None)
+    if t is None or u is None:
+        return None
+    out = {"t": np.asarray(t, dtype=float), "u": np.asarray(u, dtype=float).reshape(-1)}
+    if y is not None:
+        y = np.asarray(y, dtype=float)
+        out["theta1"], out["theta2"] = y[:, 0], y[:, 1]
+    else:
+        for name in ("theta1", "theta2"):
+            if get(name) is None:
+                return None
+            out[name] = np.asarray(get(name), dtype=float)
+    return out
+
+
+_READERS = {".csv": _read_csv, ".mat": _read_mat, ".mcap": _read_mcap}
+
+
+def _row_line(first: int | None, index: int) -> int | None:
+    return None if first is None else first + index
+
+
+def _check_time(t: np.ndarray, *, path: Path, first: int | None, h: float | None) -> None:
+    if len(t) < 2:
+        raise DatasetError("needs at least two samples", path=path)
+    dt = np.diff(t)
+    back = np.flatnonzero(dt <= 0)
+    if back.size:
+        raise DatasetError(
+            f"time is not increasing (t = {t[back[0] + 1]!r} after {t[back[0]]!r})",
+            path=path,
+            line=_row_line(first, int(back[0]) + 1),
+        )
+    period = h if h is not None else float(dt[0])
+    off = np.flatnonzero(np.abs(dt - period) > _TIME_RTOL * period + 1e-12)
+    if off.size:
+        i = int(off[0])
+        raise DatasetError(
+            f"irregular time: step {dt[i]:.9g} s, expected {period:.9g} s (no resampling is done)",
+            path=path,
+            line=_row_line(first, i + 1),
+        )
+
+
+def _model_names(spec: mujoco.MjSpec) -> tuple[set[str], set[str], dict[str, tuple[float, float]]]:
+    joints = {j.name for j in spec.joints}
+    actuators = {a.name for a in spec.actuators}
+    ranges = {}
+    for a in spec.actuators:
+        limited = a.ctrllimited == mujoco.mjtLimited.mjLIMITED_TRUE or (
+            a.ctrllimited == mujoco.mjtLimited.mjLIMITED_AUTO and a.ctrlrange[0] < a.ctrlrange[1]
+        )
+        if limited and a.ctrlrange[0] < a.ctrlrange[1]:
+            ranges[a.name] = (float(a.ctrlrange[0]), float(a.ctrlrange[1]))
+    return joints, actuators, ranges
+
+
+def _calibration(meta: Mapping[str, object], joint: str, *, path: Path) -> tuple[float, float, float]:
+    table = meta.get("calibration", {}) if isinstance(meta, Mapping) else {}
+    entry = table.get(joint) if isinstance(table, Mapping) else None
+    if not isinstance(entry, Mapping):
+        raise DatasetError(f"field dataset.calibration.{joint}: needed for voltage columns", path=path)
+    gamma, vmax = entry.get("gamma"), entry.get("vmax", 4.9)
+    if (
+        not isinstance(gamma, list)
+        or len(gamma) != 2
+        or not all(isinstance(g, (int, float)) and math.isfinite(g) for g in gamma)
+        or gamma[1] == 0
+    ):
+        raise DatasetError(
+            f"field dataset.calibration.{joint}.gamma = {gamma!r}: need [gamma0, gamma1 != 0]", path=path
+        )
+    if not isinstance(vmax, (int, float)) or not vmax > 0:
+        raise DatasetError(f"field dataset.calibration.{joint}.vmax = {vmax!r}: must be > 0 V", path=path)
+    return float(gamma[0]), float(gamma[1]), float(vmax)
+
+
+def _assign_splits(entries: list[dict[str, object]]) -> None:
+    counts: dict[str, int] = {}
+    for entry in entries:
+        if "split" in entry:
+            continue
+        kind = str(entry["kind"])
+        counts[kind] = counts.get(kind, 0) + 1
+        entry["split"] = "test" if counts[kind] % 3 == 0 else "train"
+
+
+def load_dataset(path: str | Path, *, model_spec: mujoco.MjSpec | None = None) -> Dataset:
+    """Load and validate the dataset in folder ``path`` (or its ``dataset.toml``).
+
+    Names of joints and actuators are checked against ``model_spec`` (default: the shipped
+    rotpend MJCF). Returns a frozen :class:`Dataset` of identification.experiments.Experiment with
+    t (N,) s, u (N, n_inputs), y (N, n_outputs) rad. Raises DatasetError naming file and line.
+    """
+    path = Path(path)
+    folder = path.parent if path.name == MANIFEST else path
+    manifest = folder / MANIFEST
+    if not manifest.is_file():
+        raise DatasetError(f"no {MANIFEST} in the dataset folder", path=folder)
+    text = manifest.read_text()
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        found = re.search(r"line (\d+)", str(err))
+        raise DatasetError(
+            f"invalid TOML: {err}", path=manifest, line=int(found.group(1)) if found else None
+        ) from None
+    unknown_top = set(doc) - {"dataset", "experiment"}
+    if unknown_top:
+        raise DatasetError(f"unknown top-level table(s) {sorted(unknown_top)}", path=manifest)
+    meta = doc.get("dataset", {})
+    if not isinstance(meta, Mapping):
+        raise DatasetError("[dataset] must be a table", path=manifest)
+    h = meta.get("h")
+    if h is not None and (isinstance(h, bool) or not isinstance(h, (int, float)) or not h > 0):
+        raise DatasetError(f"field dataset.h = {h!r}: must be a positive number (s)", path=manifest)
+    entries = doc.get("experiment")
+    if not isinstance(entries, list) or not entries:
+        raise DatasetError("no [[experiment]] tables", path=manifest)
+    headers = _experiment_lines(text)
+    spec = model_spec if model_spec is not None else load_spec()
+    joints, actuators, ranges = _model_names(spec)
+    default_map = meta.get("columns", DEFAULT_COLUMNS)
+    seen: dict[str, int | None] = {}
+    checked: list[dict[str, object]] = []
+    for i, entry in enumerate(entries):
+        start = headers[i] if i < len(headers) else None
+        line = lambda key, _s=start: _field_line(text, _s, key)  # noqa: E731
+        where = f"experiment {i + 1}"
+        unknown = set(entry) - _EXPERIMENT_FIELDS
+        if unknown:
+            raise DatasetError(f"{where}: unknown field(s) {sorted(unknown)}", path=manifest, line=start)
+        for key in ("name", "file", "kind"):
+            if not isinstance(entry.get(key), str) or not entry[key]:
+                raise DatasetError(
+                    f"{where}: field {key!r} is missing or not a string", path=manifest, line=start
+                )
+        name = entry["name"]
+        where = f"experiment {name!r}"
+        if name in seen:
+            raise DatasetError(
+                f"{where}: duplicate name (first at line {seen[name]})", path=manifest, line=line("name")
+            )
+        seen[name] = line("name")
+        if entry["kind"] not in KINDS:
+            raise DatasetError(
+                f"{where}: kind {entry['kind']!r} is not one of {', '.join(KINDS)}",
+                path=manifest,
+                line=line("kind"),
+            )
+        if "split" in entry and entry["split"] not in SPLITS:
+            raise DatasetError(
+                f"{where}: split {entry['split']!r} is not one of {', '.join(SPLITS)}",
+                path=manifest,
+                line=line("split"),
+            )
+        fixed = _angle_table(entry.get("fixed"), name="fixed", where=where, path=manifest, line=line("fixed"))
+        for joint in fixed:
+            if joint not in joints:
+                raise DatasetError(
+                    f"{where}: fixed joint {joint!r} is not a joint of the model",
+                    path=manifest,
+                    line=line("fixed"),
+                )
+        initial = _angle_table(
+            entry.get("initial"), name="initial", where=where, path=manifest, line=line("initial")
+        )
+        controller = entry.get("controller")
+        if controller is not None and not isinstance(controller, Mapping):
+            raise DatasetError(f"{where}: controller must be a table", path=manifest, line=line("controller"))
+        columns = _column_map(
+            entry.get("columns", default_map), where=where, path=manifest, line=line("columns")
+        )
+        for _, joint in columns.outputs:
+            if joint not in joints:
+                raise DatasetError(
+                    f"{where}: output joint {joint!r} is not in the model", path=manifest, line=start
+                )
+        for _, actuator in columns.inputs:
+            if actuator not in actuators:
+                raise DatasetError(
+                    f"{where}: input actuator {actuator!r} is not in the model", path=manifest, line=start
+                )
+        checked.append({**entry, "_fixed": fixed, "_initial": initial, "_columns": columns, "_line": start})
+    _assign_splits(checked)
+    experiments = tuple(_load_experiment(folder, entry, meta, h=h, ranges=ranges) for entry in checked)
+    return Dataset(experiments=experiments, path=folder, metadata=dict(meta))
+
+
+def _load_experiment(
+    folder: Path,
+    entry: Mapping[str, object],
+    meta: Mapping[str, object],
+    *,
+    h: float | None,
+    ranges: Mapping[str, tuple[float, float]],
+) -> Experiment:
+    file = folder / str(entry["file"])
+    manifest = folder / MANIFEST
+    if not file.is_file():
+        raise DatasetError(
+            f"experiment {entry['name']!r}: file {entry['file']!r} not found",
+            path=manifest,
+            line=entry["_line"],
+        )
+    reader = _READERS.get(file.suffix.lower())
+    if reader is None:
+        raise DatasetError(
+            f"experiment {entry['name']!r}: unsupported file type {file.suffix!r} (use .csv, .mat, .mcap)",
+            path=manifest,
+            line=entry["_line"],
+        )
+    data, first = reader(file)
+    cmap: _ColumnMap = entry["_columns"]  # type: ignore[assignment]
+    fixed: dict[str, float] = entry["_fixed"]  # type: ignore[assignment]
+    initial: dict[str, float] = entry["_initial"]  # type: ignore[assignment]
+    needed = (
+        [cmap.time] + [c for c, _ in cmap.inputs] + [c for c, joint in cmap.outputs if joint not in fixed]
+    )
+    missing = [c for c in needed if c not in data]
+    if missing:
+        raise DatasetError(
+            f"missing column(s) {missing}; found {sorted(data)}",
+            path=file,
+            line=1 if first is not None else None,
+        )
+    t = data[cmap.time]
+    lengths = {c: len(data[c]) for c in needed}
+    if len(set(lengths.values())) != 1:
+        raise DatasetError(f"columns differ in length: {lengths}", path=file)
+    _check_time(t, path=file, first=first, h=h)
+    u = np.column_stack([data[c] for c, _ in cmap.inputs]) if cmap.inputs else np.zeros((len(t), 0))
+    for j, (column, actuator) in enumerate(cmap.inputs):
+        if actuator in ranges:
+            lo, hi = ranges[actuator]
+            bad = np.flatnonzero((u[:, j] < lo - 1e-12) | (u[:, j] > hi + 1e-12))
+            if bad.size:
+                raise DatasetError(
+                    f"column {column!r} = {u[bad[0], j]!r} is outside the ctrlrange [{lo}, {hi}] of {actuator!r}",
+                    path=file,
+                    line=_row_line(first, int(bad[0])),
+                )
+    y = np.empty((len(t), len(cmap.outputs)))
+    for k, (column, joint) in enumerate(cmap.outputs):
+        if joint in fixed and column not in data:
+            y[:, k] = fixed[joint]
+            continue
+        values = data[column]
+        if cmap.voltages:
+            from twin.sensors import angles_from_voltage
+
+            gamma0, gamma1, vmax = _calibration(meta, joint, path=manifest)
+            bad = np.flatnonzero((values < 0) | (values > vmax))
+            if bad.size:
+                raise DatasetError(
+                    f"column {column!r} = {values[bad[0]]!r} V is outside [0, {vmax}] V",
+                    path=file,
+                    line=_row_line(first, int(bad[0])),
+                )
+            start = initial.get(joint, fixed.get(joint, (values[0] - gamma0) / gamma1))
+            values = angles_from_voltage(values, gamma0, gamma1, vmax=vmax, initial=start)
+        else:
+            span = float(values.max() - values.min())
+            if span > _DEGREE_SPAN:
+                raise DatasetError(
+                    f"column {column!r} spans {span:.4g} (more than 4 pi): looks like degrees; angles are in rad",
+                    path=file,
+                )
+        y[:, k] = values
+    return Experiment(
+        name=str(entry["name"]),
+        kind=str(entry["kind"]),
+        t=t,
+        u=u,
+        y=y,
+        split=str(entry["split"]),
+        inputs=tuple(a for _, a in cmap.inputs),
+        outputs=tuple(j for _, j in cmap.outputs),
+        fixed=fixed,
+        source=str(file),
+        controller=dict(entry["controller"]) if entry.get("controller") is not None else None,  # type: ignore[arg-type]
+    )
+
+
+# -- writing ----------------------------------------------------------------------------------------
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"cannot write non-finite {value!r} to TOML")
+        return repr(value)
+    if isinstance(value, str):
+        escaped = value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
+        return f'"{escaped}"'
+    if isinstance(value, Mapping):
+        inner = ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items())
+        return "{ " + inner + " }" if inner else "{}"
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise ValueError(f"cannot write {type(value).__name__} to TOML")
+
+
+def _toml_key(key: object) -> str:
+    key = str(key)
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else _toml_value(key)
+
+
+def toml_text(
+    tables: Mapping[str, Mapping[str, object]],
+    arrays: Mapping[str, Sequence[Mapping[str, object]]] | None = None,
+) -> str:
+    """Write plain tables ([name]) and arrays of tables ([[name]]) as TOML text (values: scalars,
+    lists, inline tables). Nested mappings in a plain table become inline tables."""
+    out = []
+    for name, table in tables.items():
+        out.append(f"[{name}]")
+        out.extend(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in table.items())
+        out.append("")
+    for name, rows in (arrays or {}).items():
+        for row in rows:
+            out.append(f"[[{name}]]")
+            out.extend(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in row.items())
+            out.append("")
+    return "\n".join(out)
+
+
+def atomic_write(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _csv_text(exp: Experiment, columns: Sequence[str]) -> str:
+    lines = [",".join(columns)]
+    block = np.column_stack([exp.t, exp.u, exp.y])
+    lines.extend(",".join(repr(float(v)) for v in row) for row in block)
+    return "\n".join(lines) + "\n"
+
+
+def write_dataset(
+    folder: str | Path,
+    experiments: Sequence[Experiment],
+    *,
+    metadata: Mapping[str, object] | None = None,
+) -> Path:
+    """Write ``experiments`` as a dataset folder (CSV per experiment + dataset.toml); returns the folder.
+
+    Rotpend experiments (inputs ("motor",), outputs (theta1, theta2)) get the default columns
+    t,u,theta1,theta2; others get columns named after their actuators and joints and a column
+    map. Values are written with full precision, so :func:`load_dataset` reads back the same
+    arrays. Each file is written to a temporary name and renamed. Held joints keep their column.
+    """
+    folder = Path(folder)
+    names = [e.name for e in experiments]
+    if len(set(names)) != len(names):
+        raise DatasetError("duplicate experiment names", path=folder)
+    rows = []
+    for exp in experiments:
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", exp.name):
+            raise DatasetError(f"experiment name {exp.name!r}: use letters, digits, _ . -", path=folder)
+        default = exp.inputs == ("motor",) and exp.outputs == ("theta1", "theta2")
+        inputs = ["u"] if default else list(exp.inputs)
+        columns = ["t", *inputs, *exp.outputs]
+        if len(set(columns)) != len(columns):
+            raise DatasetError(f"experiment {exp.name!r}: actuator and joint names collide", path=folder)
+        file = f"{exp.name}.csv"
+        atomic_write(folder / file, _csv_text(exp, columns))
+        row: dict[str, object] = {"name": exp.name, "file": file, "kind": exp.kind, "split": exp.split}
+        if exp.fixed:
+            row["fixed"] = dict(exp.fixed)
+        if exp.controller is not None:
+            row["controller"] = dict(exp.controller)
+        if not default:
+            row["columns"] = {
+                "time": "t",
+                "inputs": {a: a for a in exp.inputs},
+                "outputs": {j: j for j in exp.outputs},
+            }
+        rows.append(row)
+    meta = dict(metadata or {})
+    if experiments and "h" not in meta:
+        meta["h"] = experiments[0].h
+    atomic_write(folder / MANIFEST, toml_text({"dataset": meta}, {"experiment": rows}))
+    return folder
