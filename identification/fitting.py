@@ -60,6 +60,7 @@ _VELOCITY_SCALE = 1.0  # rad/s, typical initial velocity
 _VELOCITY_BOUND = 50.0  # rad/s
 _ANGLE_SCALE = 0.01  # rad, typical error of a first reading (noise, quantization, release)
 _ANGLE_BOUND = 0.5  # rad around the first reading
+_PENALTY = 10.0  # rad: residual of an infeasible or diverged sample, far beyond any simulated error
 
 
 @dataclass(frozen=True)
@@ -462,8 +463,11 @@ def fit(
             p.apply(s, float(v))
         return s
 
-    def models_at(theta: np.ndarray) -> list[mujoco.MjModel]:
-        s = spec_at(theta)
+    def models_at(theta: np.ndarray) -> list[mujoco.MjModel] | None:
+        try:
+            s = spec_at(theta)
+        except ParameterError:
+            return None  # combination with no physical split (e.g. negative inertia): infeasible
         cache: dict[tuple, mujoco.MjModel] = {}
         out = []
         for e in experiments:
@@ -492,13 +496,15 @@ def fit(
     def evaluate(x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], list[mujoco.MjModel]]:
         models = models_at(x[:npar])
         init = initial_at(x)
-        rows = [_Row(i, models[i], tuple(init[i])) for i in range(len(experiments))]
-        preds = sim.run(rows)
+        if models is None:
+            preds = [np.full_like(e.y, np.nan) for e in experiments]
+        else:
+            preds = sim.run([_Row(i, models[i], tuple(init[i])) for i in range(len(experiments))])
         r = np.concatenate([residual_of(i, p) for i, p in enumerate(preds)])
         counters["nfev"] += 1
         cost = 0.5 * float(r @ r)
         if not math.isfinite(cost):
-            r = np.where(np.isfinite(r), r, 1e3)
+            r = np.where(np.isfinite(r), r, _PENALTY)
             cost = 0.5 * float(r @ r)
         if cost < best["cost"]:
             best["cost"], best["x"] = cost, x.copy()
@@ -524,6 +530,12 @@ def fit(
             theta = x[:npar].copy()
             theta[j] += steps[j]
             models = models_at(theta)
+            if models is None:
+                steps[j] = -steps[j]
+                theta[j] = x[j] + steps[j]
+                models = models_at(theta)
+            if models is None:
+                continue  # infeasible on both sides: the column stays 0
             for i in range(len(experiments)):
                 rows.append(_Row(i, models[i], tuple(init[i])))  # type: ignore[index]
                 tags.append((j, i))
@@ -533,7 +545,7 @@ def fit(
             pert[v.joint] = (a + steps[npar + k], w) if v.kind == "angle" else (a, w + steps[npar + k])
             rows.append(_Row(v.exp, base_models[v.exp], tuple(pert)))  # type: ignore[index]
             tags.append((npar + k, v.exp))
-        preds = sim.run(rows)
+        preds = sim.run(rows) if rows else []
         J = np.zeros((len(r0), nvar))  # type: ignore[arg-type]
         for (j, i), p in zip(tags, preds, strict=True):
             sl = slice(offsets[i], offsets[i + 1])

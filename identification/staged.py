@@ -1,0 +1,562 @@
+"""``rotpend identify``: staged white-box identification of the MJCF, as in the seed (3.1).
+
+Stages (each fits only what its experiments excite, on the train runs, estimating every run's
+initial angles and velocities):
+
+1. free swings (theta1 held): link 2 alone, P2 th2'' + b2 th2' - g2 sin(th1 + th2) = 0. Only the
+   ratios w2 = g2/P2 (1/s^2) and d2 = b2/P2 (1/s) enter: they are fitted, P2 stays.
+2. motor steps (theta2 held at 0): one rigid body, J th1'' + b1 th1' - G sin th1 = km z,
+   tau_e z' = u - z, with J = P1 + P2 + 2 P3 and G = g1 + g2. Fitted: J, G, b1, tau_e.
+3. unconstrained runs: the split of J and G between the links, P2 and P3, keeping J, G, w2, d2.
+4. polish (optional): all free combinations together on all train runs.
+
+Identifiability. The equations are invariant under scaling P1, P2, P3, g1, g2, b1, b2 and km by
+one common factor (the motor torque is never measured, only angles): the data fix 8 of the 9
+combinations, not 9 (NOTES erratum 3 says 9). One combination, the *reference* (km by default),
+is therefore held at the model's value: that is a stated prior, like the mass split. l2 does not
+enter at all; within each link (m, c, I) is split with the prior's masses
+(:func:`identification.fitting.split_identifiable`).
+
+Start values. Every stage starts from a data initializer that does not depend on the start table
+beyond the reference and the P3/P2 ratio: a linear regression of th2'' on (sin, th2') of the free
+swings gives w2, d2 (swing frequency and decay); a regression of the motor steps' filtered command
+on (th1'', th1', sin th1) over a grid of tau_e gives J/km, b1/km, G/km and tau_e (steady speed
+and rise). So the seed's Table 9 and Table 4 starts reach the same optimum.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from scipy.signal import savgol_filter
+
+from identification.experiments import Experiment
+from identification.fitting import (
+    IDENTIFIABLE,
+    UNITS,
+    FitParameter,
+    FitResult,
+    fit,
+    identifiable_parameter,
+    split_identifiable,
+    write_identifiable,
+)
+from identification.tables import FitTable, fit_table
+from twin.errors import ParameterError
+from twin.model import load_spec
+from twin.parameters import IdentifiableParameters, PhysicalParameters, read_identifiable, read_parameters
+
+# The seed's parameter tables (SC42045 report): Table 4 "Estimated" and Table 9 "Theoretical".
+# Table 9's I1 = 0.074 kg m^2 is implausible for a 0.125 kg, 0.1 m link (NOTES erratum 4).
+START_TABLES: dict[str, dict[str, float]] = {
+    "table4": dict(l1=0.0897, l2=0.1, m1=0.2, m2=0.087972, c1=0.01, c2=0.07, I1=0.01076, I2=0.0001,
+                   b1=5.33518, b2=0.00004, km=39.2954, tau_e=0.01),
+    "table9": dict(l1=0.1, l2=0.1, m1=0.125, m2=0.05, c1=-0.04, c2=0.06, I1=0.074, I2=0.00012,
+                   b1=4.8, b2=0.0002, km=50.0, tau_e=0.03),
+}  # fmt: skip
+STARTS = ("model", *START_TABLES)
+_TAU_GRID = np.geomspace(1e-3, 0.2, 40)  # s, candidate motor time constants for the initializer
+_SG_WINDOW = 11  # samples (55 ms) of the Savitzky-Golay differentiator of the initializer
+_MAX_NFEV = 20  # Jacobian iterations per stage
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """One stage: its title, the train experiments it used and the fit (in stage coordinates)."""
+
+    title: str
+    experiments: tuple[str, ...]
+    fit: FitResult
+    identifiable: IdentifiableParameters
+    seconds: float
+
+
+@dataclass(frozen=True)
+class IdentifyResult:
+    """The fitted spec, its combinations and split, the stages, the fit tables and the budget."""
+
+    spec: mujoco.MjSpec
+    identifiable: IdentifiableParameters
+    physical: PhysicalParameters
+    reference: str
+    stages: tuple[StageResult, ...]
+    tables: tuple[FitTable, ...]
+    interrupted: bool
+    seconds: float
+    steps: int
+
+
+def start_parameters(name: str, spec: mujoco.MjSpec) -> PhysicalParameters:
+    """Start values: ``"model"`` (the spec's own) or a seed table (``"table4"``, ``"table9"``)."""
+    if name == "model":
+        return read_parameters(spec)
+    if name not in START_TABLES:
+        raise ValueError(f"--start {name!r}: not one of {', '.join(STARTS)}")
+    return PhysicalParameters(**START_TABLES[name], g=read_parameters(spec).g)
+
+
+# -- stage coordinates (each apply changes its own coordinate and keeps the others) ---------------
+
+
+def _coordinate(name: str, value: float, unit: str, setter: Callable[[IdentifiableParameters, float], dict],
+                prior: PhysicalParameters, *, lower: float | None = None) -> FitParameter:  # fmt: skip
+    def apply(spec: mujoco.MjSpec, v: float) -> None:
+        ident = read_identifiable(spec)
+        write_identifiable(spec, replace(ident, **setter(ident, float(v))), prior)
+
+    value = float(value)
+    return FitParameter(
+        name=name,
+        value=value,
+        lower=value / 100 if lower is None else lower,
+        upper=value * 100,
+        scale=value,
+        apply=apply,
+        unit=unit,
+    )
+
+
+def _J(p: IdentifiableParameters) -> float:
+    return p.P1 + p.P2 + 2 * p.P3
+
+
+def _G(p: IdentifiableParameters) -> float:
+    return p.g1 + p.g2
+
+
+def _swing_coordinates(p: IdentifiableParameters, prior: PhysicalParameters) -> list[FitParameter]:
+    return [
+        _coordinate("g2/P2", p.g2 / p.P2, "1/s^2", lambda q, v: {"g2": v * q.P2}, prior),
+        _coordinate("b2/P2", max(p.b2 / p.P2, 1e-3), "1/s", lambda q, v: {"b2": v * q.P2}, prior, lower=0.0),
+    ]
+
+
+def _step_coordinates(p: IdentifiableParameters, prior: PhysicalParameters, reference: str) -> list[FitParameter]:
+    out = [
+        _coordinate("J", _J(p), "kg m^2", lambda q, v: {"P1": v - q.P2 - 2 * q.P3}, prior),
+        _coordinate("G", _G(p), "N m", lambda q, v: {"g1": v - q.g2}, prior),
+    ]
+    out += [identifiable_parameter(n, getattr(p, n), prior=prior) for n in ("b1", "km", "tau_e") if n != reference]
+    return out
+
+
+def _split_P2(q: IdentifiableParameters, v: float) -> dict:
+    k = v / q.P2
+    return {"P2": v, "g2": q.g2 * k, "b2": q.b2 * k, "P1": _J(q) - v - 2 * q.P3, "g1": _G(q) - q.g2 * k}
+
+
+def _split_coordinates(p: IdentifiableParameters, prior: PhysicalParameters) -> list[FitParameter]:
+    return [
+        _coordinate("P2", p.P2, "kg m^2", _split_P2, prior),
+        _coordinate("P3", p.P3, "kg m^2", lambda q, v: {"P3": v, "P1": _J(q) - q.P2 - 2 * v}, prior),
+    ]
+
+
+# -- data initializer -----------------------------------------------------------------------------
+
+
+def _derivatives(exp: Experiment, col: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    w = min(_SG_WINDOW, len(exp.t) - (1 - len(exp.t) % 2))
+    y = exp.y[:, col]
+    if w < 5:
+        raise ValueError(f"{exp.source or exp.name}: too short to differentiate")
+    d1 = savgol_filter(y, w, 3, deriv=1, delta=exp.h)
+    d2 = savgol_filter(y, w, 3, deriv=2, delta=exp.h)
+    sl = slice(w, len(y) - w)  # edges of the filter are one-sided
+    return y[sl], d1[sl], d2[sl]
+
+
+def init_swing(experiments: Sequence[Experiment]) -> tuple[float, float] | None:
+    """(g2/P2 1/s^2, b2/P2 1/s) from th2'' = w2 sin(th1 + th2) - d2 th2' over the free swings."""
+    rows, rhs = [], []
+    for e in experiments:
+        th2, d1, d2 = _derivatives(e, e.outputs.index("theta2"))
+        phi = e.fixed.get("theta1", 0.0) + th2
+        rows.append(np.column_stack([np.sin(phi), -d1]))
+        rhs.append(d2)
+    if not rows:
+        return None
+    (w2, d), *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    if not (w2 > 0 and math.isfinite(w2)):
+        return None
+    return float(w2), float(max(d, 0.0))
+
+
+def _filtered(u: np.ndarray, tau: float, h: float) -> np.ndarray:
+    a = math.exp(-h / tau)
+    z = np.zeros_like(u)
+    for k in range(1, len(u)):
+        z[k] = a * z[k - 1] + (1 - a) * u[k - 1]
+    return z
+
+
+def init_steps(experiments: Sequence[Experiment]) -> tuple[float, float, float, float] | None:
+    """(J/km s^2, b1/km s, G/km, tau_e s) from z = (J th1'' + b1 th1' - G sin th1)/km over a tau_e grid."""
+    if not experiments:
+        return None
+    data = []
+    for e in experiments:
+        th1, d1, d2 = _derivatives(e, e.outputs.index("theta1"))
+        w = (len(e.t) - len(th1)) // 2
+        data.append((e, np.column_stack([d2, d1, -np.sin(th1)]), w))
+    best = None
+    for tau in _TAU_GRID:
+        A = np.vstack([a for _, a, _ in data])
+        z = np.concatenate([_filtered(e.u[:, 0], tau, e.h)[w : w + len(a)] for e, a, w in data])
+        coef, *_ = np.linalg.lstsq(A, z, rcond=None)
+        sse = float(np.sum((A @ coef - z) ** 2))
+        if best is None or sse < best[0]:
+            best = (sse, coef, tau)
+    _, (a, b, c), tau = best  # type: ignore[misc]
+    if not (a > 0 and b > 0):
+        return None
+    return float(a), float(b), float(c), float(tau)
+
+
+def initial_guess(
+    experiments: Sequence[Experiment], start: IdentifiableParameters, *, reference: str = "km"
+) -> IdentifiableParameters:
+    """Start combinations from the data where the data tell them (see module docstring).
+
+    The scale comes from ``start``'s reference combination; the P3/P2 ratio and the link split of
+    J and G come from ``start``; everything a free swing or a motor step shows comes from the runs.
+    """
+    swings = [e for e in experiments if _group(e) == "swing"]
+    steps = [e for e in experiments if _group(e) == "step"]
+    p = start
+    sw = init_swing(swings)
+    if sw is not None:
+        p = replace(p, g2=sw[0] * p.P2, b2=max(sw[1] * p.P2, 1e-6 * p.P2))
+    st = init_steps(steps)
+    if st is not None:
+        a, b, c, tau = st
+        km = p.km if reference == "km" else None
+        if km is None:  # the scale is fixed elsewhere: keep km/b1 ratio from start
+            km = p.b1 / b
+        J, G = a * km, c * km
+        P1 = J - p.P2 - 2 * p.P3
+        g1 = G - p.g2
+        cand = replace(p, b1=b * km, km=km, tau_e=tau)
+        if P1 > 0.05 * J:
+            cand = replace(cand, P1=P1)
+        if g1 > 0:
+            cand = replace(cand, g1=g1)
+        try:
+            split_identifiable(cand, _prior_for(cand))
+            p = cand
+        except ParameterError:
+            pass
+    return p
+
+
+def _prior_for(p: IdentifiableParameters) -> PhysicalParameters:
+    return PhysicalParameters(l1=0.1, m1=0.2, c1=0.01, I1=0.01, b1=p.b1, m2=0.088, c2=0.07, I2=1e-4,
+                              b2=p.b2, km=p.km, tau_e=p.tau_e, g=p.g)  # fmt: skip
+
+
+# -- the staged identification ---------------------------------------------------------------------
+
+
+def _group(e: Experiment) -> str:
+    if "theta1" in e.fixed:
+        return "swing"
+    if "theta2" in e.fixed:
+        return "step"
+    if e.kind == "closed_loop":
+        return "closed_loop"
+    return "free"
+
+
+_TITLES = {
+    "swing": "link 2: free swings, theta1 held (seed Tables 1, 6)",
+    "step": "motor: steps, theta2 held (seed Tables 2, 7)",
+    "free": "link 1: unconstrained runs (seed Tables 3, 8)",
+}
+
+
+def _say(message: str, quiet: bool) -> None:
+    if not quiet:
+        print(message, file=sys.stderr, flush=True)
+
+
+def identify(
+    spec: mujoco.MjSpec,
+    experiments: Sequence[Experiment],
+    *,
+    start: PhysicalParameters | None = None,
+    reference: str = "km",
+    polish: bool = True,
+    max_nfev: int = _MAX_NFEV,
+    nthread: int = 2,
+    quiet: bool = False,
+) -> IdentifyResult:
+    """Staged identification of ``spec``'s nine combinations from the dataset's train runs.
+
+    ``start`` gives the start values and the mass prior (default: the spec's own); the
+    ``reference`` combination is held at the *spec's* value (the common scale the data cannot fix).
+    Closed-loop records are not used (they are for ``rotpend arx``). Progress goes to stderr
+    unless ``quiet``. Ctrl-C ends the current stage at its best point, skips the rest and returns
+    what was reached (``interrupted=True``).
+    """
+    if reference not in IDENTIFIABLE:
+        raise ValueError(f"--reference {reference!r}: not one of {', '.join(IDENTIFIABLE)}")
+    t_start = time.perf_counter()
+    model_ident = read_identifiable(spec)
+    prior = start if start is not None else read_parameters(spec)
+    p0 = replace(prior.identifiable(), **{reference: getattr(model_ident, reference)})
+    train = [e for e in experiments if e.split == "train"]
+    by_group = {g: [e for e in train if _group(e) == g] for g in ("swing", "step", "free")}
+    if not any(by_group.values()):
+        raise ValueError("dataset: no train experiments to identify from (closed-loop records are not used)")
+    p = initial_guess(train, p0, reference=reference)
+    _say("identify: data initializer " + ", ".join(f"{k}={v:.4g}" for k, v in p.as_dict().items()), quiet)
+    current = spec.copy()
+    write_identifiable(current, p, prior)
+    stages: list[StageResult] = []
+    interrupted = False
+    steps = 0
+
+    plan: list[tuple[str, list[Experiment], Callable[[IdentifiableParameters], list[FitParameter]]]] = [
+        ("stage 1 " + _TITLES["swing"], by_group["swing"], lambda q: _swing_coordinates(q, prior)),
+        ("stage 2 " + _TITLES["step"], by_group["step"], lambda q: _step_coordinates(q, prior, reference)),
+        ("stage 3 " + _TITLES["free"], by_group["free"], lambda q: _split_coordinates(q, prior)),
+    ]
+    if polish:
+        everything = by_group["swing"] + by_group["step"] + by_group["free"]
+        plan.append(
+            (
+                "stage 4 polish: all combinations, all train runs",
+                everything,
+                lambda q: [identifiable_parameter(n, getattr(q, n), prior=prior) for n in IDENTIFIABLE if n != reference],
+            )
+        )
+    for title, exps, coords in plan:
+        if not exps:
+            _say(f"identify: {title}: no experiments, skipped", quiet)
+            continue
+        _say(f"identify: {title} ({len(exps)} runs)", quiet)
+        t0 = time.perf_counter()
+        q = read_identifiable(current)
+        result = fit(current, exps, coords(q), estimate_initial=True, estimate_initial_angles=True,
+                     max_nfev=max_nfev, progress=not quiet, nthread=nthread)  # fmt: skip
+        steps += result.steps
+        current = result.spec
+        stages.append(StageResult(title, tuple(e.name for e in exps), result, read_identifiable(current),
+                                  time.perf_counter() - t0))  # fmt: skip
+        if result.interrupted:
+            interrupted = True
+            _say("identify: interrupted, keeping the best model so far", quiet)
+            break
+    ident = read_identifiable(current)
+    tables: list[FitTable] = []
+    if not interrupted:
+        for g in ("swing", "step", "free"):
+            exps = [e for e in experiments if _group(e) == g]
+            if not exps:
+                continue
+            try:
+                ev = fit(current, exps, [], estimate_initial=True, estimate_initial_angles=True, max_nfev=10,
+                         nthread=nthread)  # fmt: skip
+            except KeyboardInterrupt:
+                interrupted = True
+                break
+            steps += ev.steps
+            tables.append(fit_table(_TITLES[g], exps, ev.predictions))
+            if ev.interrupted:
+                interrupted = True
+                break
+    return IdentifyResult(
+        spec=current,
+        identifiable=ident,
+        physical=split_identifiable(ident, prior),
+        reference=reference,
+        stages=tuple(stages),
+        tables=tuple(tables),
+        interrupted=interrupted,
+        seconds=time.perf_counter() - t_start,
+        steps=steps,
+    )
+
+
+# -- output -----------------------------------------------------------------------------------------
+
+_PHYS_UNITS = {"l1": "m", "l2": "m", "m1": "kg", "m2": "kg", "c1": "m", "c2": "m", "I1": "kg m^2",
+               "I2": "kg m^2", "b1": "N m s/rad", "b2": "N m s/rad", "km": "N m", "tau_e": "s", "g": "m/s^2"}  # fmt: skip
+
+
+def _interval_of(result: IdentifyResult, name: str) -> tuple[float, float] | None:
+    for stage in reversed(result.stages):
+        if name in stage.fit.intervals:
+            lo, hi = stage.fit.intervals[name]
+            if math.isfinite(lo):
+                return lo, hi
+    return None
+
+
+def annotated_xml(result: IdentifyResult, source: str) -> str:
+    """The fitted MJCF with comments (MjSpec.to_xml drops them): values, units, intervals, origin."""
+    xml = result.spec.to_xml()
+    ph, idp = result.physical, result.identifiable
+    head = [f"Identified by rotpend identify from {source}.",
+            f"Combinations (95% interval; {result.reference} held at the model's value: the data fix all "
+            "nine only up to one common scale):"]  # fmt: skip
+    for n, v in idp.as_dict().items():
+        ci = _interval_of(result, n)
+        extra = f"  [{ci[0]:.5g}, {ci[1]:.5g}]" if ci else ("  (reference)" if n == result.reference else "")
+        head.append(f"  {n} = {v:.6g} {UNITS[n]}{extra}")
+    head.append(f"Split with prior masses m1 = {ph.m1:.4g} kg, m2 = {ph.m2:.4g} kg (not identifiable); "
+                f"l2 = {ph.l2:.4g} m does not enter the dynamics.")  # fmt: skip
+    block = "<!--\n" + "\n".join("  " + line.replace("--", "- -") for line in head) + "\n-->\n"
+    notes = {
+        r'<body name="link1"': f"link 1: m1 = {ph.m1:.6g} kg (prior), c1 = {ph.c1:.6g} m, I1 = {ph.I1:.6g} kg m^2, "
+        f"identified by rotpend identify from {source}",
+        r'<body name="link2"': f"link 2: l1 = {ph.l1:.6g} m, m2 = {ph.m2:.6g} kg (prior), c2 = {ph.c2:.6g} m, "
+        f"I2 = {ph.I2:.6g} kg m^2, identified by rotpend identify from {source}",
+        r'<joint name="theta1"': f"b1 = {ph.b1:.6g} N m s/rad, identified by rotpend identify from {source}",
+        r'<joint name="theta2"': f"b2 = {ph.b2:.6g} N m s/rad, identified by rotpend identify from {source}",
+        r'<general name="motor"': f"km = {ph.km:.6g} N m per unit command, tau_e = {ph.tau_e:.6g} s, "
+        f"identified by rotpend identify from {source}",
+    }
+    lines = xml.splitlines(keepends=True)
+    out = []
+    for line in lines:
+        for pattern, text in notes.items():
+            if pattern in line:
+                indent = re.match(r"\s*", line).group(0)  # type: ignore[union-attr]
+                out.append(f"{indent}<!-- {text.replace('--', '- -')} -->\n")
+        out.append(line)
+        if line.lstrip().startswith("<mujoco"):
+            out.append(block)
+    return "".join(out)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def result_dict(result: IdentifyResult) -> dict[str, object]:
+    """Everything printed, as JSON-able data."""
+    stages = []
+    for s in result.stages:
+        f = s.fit
+        stages.append(
+            {
+                "title": s.title,
+                "experiments": list(s.experiments),
+                "values": dict(f.values),
+                "start": dict(f.start),
+                "stderr": {k: _finite(v) for k, v in f.stderr.items()},
+                "interval95": {k: [_finite(a), _finite(b)] for k, (a, b) in f.intervals.items()},
+                "strong_correlations": [[a, b, r] for a, b, r in f.strong_correlations()],
+                "cost": f.cost,
+                "sigma_rad": f.sigma,
+                "nfev": f.nfev,
+                "iterations": f.njev,
+                "steps": f.steps,
+                "seconds": s.seconds,
+                "interrupted": f.interrupted,
+            }
+        )
+    return {
+        "identifiable": result.identifiable.as_dict(),
+        "units": UNITS,
+        "reference": result.reference,
+        "physical": result.physical.as_dict(),
+        "not_identifiable": [
+            "l2 does not enter the dynamics",
+            "(m, c, I) within each link: split with the prior's masses",
+            f"one common scale of P1, P2, P3, g1, g2, b1, b2, km: {result.reference} held at the model's value",
+        ],
+        "stages": stages,
+        "tables": [t.as_dict() for t in result.tables],
+        "interrupted": result.interrupted,
+        "seconds": result.seconds,
+        "simulated_steps": result.steps,
+    }
+
+
+def format_result(result: IdentifyResult) -> str:
+    lines = []
+    for s in result.stages:
+        f = s.fit
+        lines.append(f"{s.title}: {len(s.experiments)} runs, {f.njev} iterations, {s.seconds:.1f} s, "
+                     f"residual sigma {f.sigma:.3g} rad")  # fmt: skip
+        for n in f.names:
+            lo, hi = f.intervals[n]
+            lines.append(f"  {n:8s} {f.values[n]:12.6g}   95% [{lo:.6g}, {hi:.6g}]   start {f.start[n]:.6g}")
+        for a, b, r in f.strong_correlations():
+            lines.append(f"  strongly correlated: {a} ~ {b}  rho = {r:+.4f}")
+    lines.append("Identified combinations:")
+    for n, v in result.identifiable.as_dict().items():
+        tag = "  (reference, held: one common scale is not identifiable)" if n == result.reference else ""
+        lines.append(f"  {n:6s} = {v:.6g} {UNITS[n]}{tag}")
+    ph = result.physical
+    lines.append("Physical split (prior masses; l2 does not enter): " + ", ".join(
+        f"{k}={v:.5g} {_PHYS_UNITS[k]}" for k, v in ph.as_dict().items() if k != "g"))  # fmt: skip
+    for t in result.tables:
+        lines.append(t.format())
+    lines.append(f"identify: {result.seconds:.1f} s, {result.steps} simulated steps"
+                 + (" (interrupted)" if result.interrupted else ""))  # fmt: skip
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("data", type=Path, help="dataset folder (dataset.toml + runs)")
+    parser.add_argument("--model", type=Path, default=None, help="MJCF to tune (default: the shipped twin)")
+    parser.add_argument("--out", type=Path, required=True, help="fitted MJCF to write")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    parser.add_argument("--start", default="model", help=f"start values: {', '.join(STARTS)} (default model)")
+    parser.add_argument("--reference", default="km", help="combination held at the model's value (default km)")
+    parser.add_argument("--no-polish", action="store_true", help="skip the joint polish of all combinations")
+    parser.add_argument("--max-iterations", type=int, default=_MAX_NFEV, help="per stage (default %(default)s)")
+
+
+def _load(path: Path) -> list[Experiment]:
+    from identification.dataset import load_dataset
+
+    return list(load_dataset(path).experiments)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.max_iterations < 1:
+        raise ValueError(f"--max-iterations {args.max_iterations}: must be >= 1")
+    if args.start not in STARTS:
+        raise ValueError(f"--start {args.start!r}: not one of {', '.join(STARTS)}")
+    if args.out.suffix.lower() != ".xml":
+        raise ValueError(f"--out {args.out}: the fitted model must be an .xml file")
+    spec = load_spec(args.model)
+    experiments = _load(args.data)
+    result = identify(spec, experiments, start=start_parameters(args.start, spec), reference=args.reference,
+                      polish=not args.no_polish, max_nfev=args.max_iterations)  # fmt: skip
+    _write_atomic(args.out, annotated_xml(result, str(args.data)))
+    if args.json:
+        print(json.dumps(result_dict(result), indent=2))
+    else:
+        print(format_result(result))
+    print(f"identify: wrote {args.out}" + (" (best model so far: interrupted)" if result.interrupted else ""),
+          file=sys.stderr)  # fmt: skip
+    return 130 if result.interrupted else 0
