@@ -170,7 +170,13 @@ class Twin:
         return value
 
     def torque(self, data: mujoco.MjData) -> float:
-        """Motor torque T in N m (the actuator force)."""
+        """Motor torque T in N m at ``data``'s current state.
+
+        For a plain first-order motor this is km * act, which is current right after ``mj_step``;
+        otherwise the actuator force, which is only current after ``mj_forward``.
+        """
+        if self._torque_is_gain_times_act():
+            return self.gain * float(data.act[int(self.model.actuator_actadr[self.actuator_id])])
         return float(data.actuator_force[self.actuator_id])
 
     def state(self, data: mujoco.MjData) -> np.ndarray:
