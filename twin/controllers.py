@@ -191,7 +191,11 @@ class PIDController:
     name = "pid"
 
     def __init__(
-        self, *, P: float = 1.0, I: float = 0.0,  # noqa: E741 - the seed names the integral gain I D: float = -0.4, omega: float = 2.0,
+        self, *,
+        P: float = 1.0,
+        I: float = 0.0,  # noqa: E741 - the seed's name for the integral gain
+        D: float = -0.4,
+        omega: float = 2.0,
         N: float = DERIVATIVE_FILTER, h: float = SAMPLE_PERIOD,
     ) -> None:
         for key, value in (("P", P), ("I", I), ("D", D), ("omega", omega), ("N", N), ("h", h)):
