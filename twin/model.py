@@ -63,6 +63,8 @@ def fix_joints(spec: mujoco.MjSpec, fixed: Mapping[str, float]) -> mujoco.MjSpec
     their qpos no longer fit. Unknown joint names raise ModelError.
     """
     out = spec.copy()
+    for key in list(out.keys):
+        out.delete(key)
     for name, angle in fixed.items():
         joint = out.joint(name)
         if joint is None:
@@ -84,8 +86,6 @@ def fix_joints(spec: mujoco.MjSpec, fixed: Mapping[str, float]) -> mujoco.MjSpec
             if sensor.objname in removed:
                 out.delete(sensor)
         out.delete(joint)
-    for key in list(out.keys):
-        out.delete(key)
     return out
 
 
