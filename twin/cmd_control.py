@@ -1,0 +1,166 @@
+"""``rotpend control {lqr,pid,cascade}``: a closed-loop run against the twin, with an optional MCAP log.
+
+Also home of :func:`disturbance_figures`, the seed Table 5 measures: normalized overshoot (peak
+excursion past the final value on the far side of the first peak, over the first peak) and 2%
+settling time normalized by the uncontrolled settling time for the same disturbance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from twin.controllers import CONTROLLERS, controller_equilibrium, make_controller
+from twin.errors import ControllerError
+from twin.loop import SENSOR_MODES, Disturbance, LoopResult, parse_disturbance, run_loop
+from twin.model import DEFAULT_MODEL, EQUILIBRIA, Twin, load_spec
+
+REFERENCE_DURATION = 150.0  # s: the uncontrolled link-2 swing decays at 0.044 1/s, 2% after ~90 s
+
+
+@dataclass(frozen=True)
+class Response:
+    """Overshoot (fraction of the first peak) and 2% settling time (s, from t0) of one signal."""
+
+    peak: float
+    overshoot: float
+    settling: float
+
+
+def response(t: np.ndarray, s: np.ndarray, *, t0: float, band: float = 0.02) -> Response:
+    """Table 5 measures of signal s (N,) after a disturbance at t0; the final value is the last 1 s mean."""
+    after = t >= t0 - 1e-12
+    tt, ss = t[after], s[after]
+    final = float(np.mean(ss[tt >= tt[-1] - 1.0]))
+    dev = ss - final
+    i_peak = int(np.argmax(np.abs(dev)))
+    peak = float(abs(dev[i_peak]))
+    if peak == 0:
+        return Response(0.0, 0.0, 0.0)
+    sign = math.copysign(1.0, dev[i_peak])
+    overshoot = max(0.0, float(np.max(-sign * dev[i_peak:]))) / peak
+    outside = np.nonzero(np.abs(dev) > band * peak)[0]
+    settling = float(tt[outside[-1]] - t0) if len(outside) else 0.0
+    return Response(peak, overshoot, settling)
+
+
+def disturbance_figures(
+    twin: Twin, name: str, *, disturbances: tuple[Disturbance, ...], duration: float, x0: np.ndarray,
+    settings: dict[str, object] | None = None, spec: object = None,
+) -> dict[str, dict[str, float]]:
+    """Table 5 for controller ``name``: per angle, overshoot % and settling % of the uncontrolled one."""
+    t0 = min(d.t0 for d in disturbances)
+    controlled = run_loop(twin, make_controller(name, spec, **(settings or {})), x0=x0, duration=duration,
+                          disturbances=disturbances)
+    free = run_loop(twin, make_controller("none"), x0=x0, duration=max(duration, REFERENCE_DURATION),
+                    disturbances=disturbances)
+    out: dict[str, dict[str, float]] = {}
+    for i, joint in enumerate(("theta1", "theta2")):
+        c = response(controlled.t, controlled.theta[:, i], t0=t0)
+        f = response(free.t, free.theta[:, i], t0=t0)
+        out[joint] = {
+            "peak_rad": c.peak,
+            "overshoot_pct": 100 * c.overshoot,
+            "settling_s": c.settling,
+            "uncontrolled_settling_s": f.settling,
+            "settling_pct": 100 * c.settling / f.settling if f.settling > 0 else math.nan,
+        }
+    return out
+
+
+def _settings(pairs: list[str]) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise ValueError(f"--set {pair!r}: expected KEY=VALUE")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            raise ValueError(f"--set {pair!r}: VALUE must be a number or a JSON list") from None
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("controller", help=f"one of {', '.join(CONTROLLERS)}")
+    p.add_argument("--model", type=Path, default=None, help="MJCF file (default: model/rotpend.xml)")
+    p.add_argument("--duration", type=float, default=5.0, help="seconds (default 5)")
+    p.add_argument("--initial", type=float, nargs=2, metavar=("THETA1", "THETA2"),
+                   help="start angles, rad, at rest (default: equilibrium, +0.1 rad on theta1 for lqr)")
+    p.add_argument("--disturbance", action="append", default=[], metavar="SPEC",
+                   help="impulse:T0:J[:JOINT] (N m s, theta2 default) or step:T0:A (added to u); repeatable")
+    p.add_argument("--sensor", choices=SENSOR_MODES, default="ideal", help="ideal (identity) or realistic chain")
+    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="controller setting, e.g. observer_speed=0.125, D=-0.4, Q=[10,20,200,110,10]")
+    p.add_argument("--log", type=Path, default=None, help="write an MCAP log here")
+    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+
+
+def summarize(result: LoopResult, equilibrium: str) -> dict[str, object]:
+    target = np.asarray(EQUILIBRIA[equilibrium])
+    err = np.abs(result.theta - target).max(axis=1)
+    outside = np.nonzero(err >= 0.01)[0]
+    settled = float(result.t[outside[-1] + 1]) if len(outside) and outside[-1] + 1 < len(result.t) else (
+        0.0 if not len(outside) else math.nan)
+    return {
+        "ticks": len(result.t),
+        "duration_s": float(result.t[-1]),
+        "final_error_rad": float(err[-1]),
+        "max_error_rad": float(err.max()),
+        "settled_within_0.01_rad_at_s": settled,
+        "peak_abs_u": float(np.max(np.abs(result.u))),
+        "saturated_fraction": float(np.mean(np.abs(result.u) >= 1.0)),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from twin.logging import LoopLogger
+
+    equilibrium = controller_equilibrium(args.controller)
+    spec = load_spec(args.model)
+    twin = Twin.from_spec(spec, source=args.model if args.model is not None else DEFAULT_MODEL)
+    settings = _settings(args.set)
+    controller = make_controller(args.controller, spec, **settings)
+    disturbances = tuple(parse_disturbance(d) for d in args.disturbance)
+    if args.initial is not None:
+        theta = np.asarray(args.initial, dtype=float)
+    else:
+        theta = np.asarray(EQUILIBRIA[equilibrium]) + (np.array([0.1, 0.0]) if args.controller == "lqr" else 0.0)
+    x0 = np.array([0.0, 0.0, theta[0], theta[1], 0.0])
+    if args.log is not None and args.log.suffix.lower() != ".mcap":
+        raise ValueError(f"--log {args.log}: expected a .mcap file")
+    logger = LoopLogger(args.log) if args.log is not None else None
+    try:
+        result = run_loop(twin, controller, x0=x0, duration=args.duration, sensor=args.sensor,
+                          disturbances=disturbances, logger=logger, seed=args.seed)
+    except ControllerError as err:
+        partial = getattr(err, "result", None)
+        kept = f"; {len(partial.t)} ticks kept in {args.log}" if partial is not None and args.log else ""
+        raise ControllerError(f"{err}{kept}") from None
+    summary = summarize(result, equilibrium)
+    summary.update({"controller": args.controller, "equilibrium": equilibrium, "sensor": args.sensor,
+                    "log": str(args.log) if args.log else None})
+    if disturbances and args.controller != "none":
+        summary["table5"] = disturbance_figures(twin, args.controller, disturbances=disturbances,
+                                                duration=args.duration, x0=x0, settings=settings, spec=spec)
+    if args.json:
+        json.dump(summary, sys.stdout, indent=2)
+        print()
+        return 0
+    print(f"{args.controller} at {equilibrium}, {summary['duration_s']:.2f} s, sensor {args.sensor}: "
+          f"final error {summary['final_error_rad']:.2e} rad, peak |u| {summary['peak_abs_u']:.3f}, "
+          f"saturated {100 * summary['saturated_fraction']:.1f}% of ticks")
+    if "table5" in summary:
+        for joint, row in summary["table5"].items():  # type: ignore[union-attr]
+            print(f"  {joint}: overshoot {row['overshoot_pct']:.2f}%, 2% settling {row['settling_s']:.2f} s "
+                  f"= {row['settling_pct']:.1f}% of uncontrolled ({row['uncontrolled_settling_s']:.1f} s)")
+    if args.log:
+        print(f"  log: {args.log}")
+    return 0
