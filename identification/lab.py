@@ -326,7 +326,7 @@ def _write_truth(
             "dataset": str(Path(out).resolve()),
             "model": xml_path.name,
             "perturbation": PERTURBATION,
-        },  # fmt: skip
+        },
         "parameters": {k: float(v) for k, v in params.as_dict().items()},
         "nominal": {k: float(v) for k, v in base.as_dict().items()},
         "identifiable": {k: float(v) for k, v in params.identifiable().as_dict().items()},
