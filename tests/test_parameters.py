@@ -71,9 +71,9 @@ def test_keyframes_survive_the_round_trip_exactly(spec):
 def test_identifiable_combinations(spec):
     p = read_parameters(spec)
     q = p.identifiable()
-    assert q.P1 == pytest.approx(p.m1 * p.c1**2 + p.m2 * p.l1**2 + p.I1, rel=1e-15)
-    assert q.P2 == pytest.approx(p.m2 * p.c2**2 + p.I2, rel=1e-15)  # c2 squared (NOTES erratum 1)
-    assert q.P3 == pytest.approx(p.m2 * p.l1 * p.c2, rel=1e-15)
+    assert pytest.approx(p.m1 * p.c1**2 + p.m2 * p.l1**2 + p.I1, rel=1e-15) == q.P1
+    assert pytest.approx(p.m2 * p.c2**2 + p.I2, rel=1e-15) == q.P2  # c2 squared (NOTES erratum 1)
+    assert pytest.approx(p.m2 * p.l1 * p.c2, rel=1e-15) == q.P3
     assert q.g1 == pytest.approx((p.m1 * p.c1 + p.m2 * p.l1) * p.g, rel=1e-15)
     assert q.g2 == pytest.approx(p.m2 * p.c2 * p.g, rel=1e-15)
     assert read_identifiable(spec) == q

@@ -7,6 +7,8 @@ same MJCF as the MuJoCo twin, so the cross-check compares like with like.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.integrate import solve_ivp
 
@@ -23,14 +25,22 @@ def mass_matrix(p: IdentifiableParameters, theta2: float) -> np.ndarray:
 
 
 def f(x: np.ndarray, u: float, p: IdentifiableParameters) -> np.ndarray:
-    """dx/dt for state x (5,) and command u; returns shape (5,)."""
-    w1, w2, q1, q2, torque = x
-    s2 = np.sin(q2)
-    M = mass_matrix(p, q2)
-    C = np.array([[p.b1 - p.P3 * w2 * s2, -p.P3 * (w1 + w2) * s2], [p.P3 * w1 * s2, p.b2]])
-    G = np.array([-p.g1 * np.sin(q1) - p.g2 * np.sin(q1 + q2), -p.g2 * np.sin(q1 + q2)])
-    qdd = np.linalg.solve(M, np.array([torque, 0.0]) - C @ np.array([w1, w2]) - G)
-    return np.array([qdd[0], qdd[1], w1, w2, (p.km * u - torque) / p.tau_e])
+    """dx/dt for state x (5,) and command u; returns shape (5,).
+
+    M(theta) q'' = (T, 0) - C(theta, q') q' - G(theta), solved in closed form (Cramer's rule on the
+    symmetric positive definite 2x2 M; its condition number is ~50, so this is as accurate as an LU
+    solve and several times faster, which matters inside the DOP853 reference solutions).
+    """
+    w1, w2, q1, q2, torque = (float(v) for v in x)
+    s2, c2 = math.sin(q2), math.cos(q2)
+    m11 = p.P1 + p.P2 + 2 * p.P3 * c2
+    m12 = p.P2 + p.P3 * c2
+    m22 = p.P2
+    g12 = p.g2 * math.sin(q1 + q2)
+    r1 = torque - (p.b1 - p.P3 * w2 * s2) * w1 + p.P3 * (w1 + w2) * s2 * w2 + p.g1 * math.sin(q1) + g12
+    r2 = -p.P3 * w1 * s2 * w1 - p.b2 * w2 + g12
+    det = m11 * m22 - m12 * m12
+    return np.array([(m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det, w1, w2, (p.km * u - torque) / p.tau_e])
 
 
 def equilibrium_state(name: str) -> np.ndarray:
@@ -80,18 +90,30 @@ def simulate(
 ) -> np.ndarray:
     """Integrate f with a zero-order-held input and return x at times t, shape (len(t), 5).
 
-    ``u[k]`` holds on [t[k], t[k+1]); each hold interval is integrated separately (DOP853) so the
-    input discontinuities do not spoil the tolerance.
+    ``u[k]`` holds on [t[k], t[k+1]); each stretch of constant input is integrated separately
+    (DOP853) so the input discontinuities do not spoil the tolerance, and samples inside a stretch
+    come from the same integration (``t_eval``), which makes free motion one solve.
     """
     t = np.asarray(t, dtype=float)
     u = np.asarray(u, dtype=float)
     out = np.empty((len(t), 5))
     x = np.asarray(x0, dtype=float)
     out[0] = x
-    for k in range(len(t) - 1):
+    k = 0
+    while k < len(t) - 1:
+        end = k + 1
+        while end < len(t) - 1 and u[end] == u[k]:
+            end += 1
         sol = solve_ivp(
-            lambda _t, s, uk=u[k]: f(s, uk, p), (t[k], t[k + 1]), x, method="DOP853", rtol=rtol, atol=atol
+            lambda _t, s, uk=u[k]: f(s, uk, p),
+            (t[k], t[end]),
+            x,
+            method="DOP853",
+            rtol=rtol,
+            atol=atol,
+            t_eval=t[k + 1 : end + 1],
         )
+        out[k + 1 : end + 1] = sol.y.T
         x = sol.y[:, -1]
-        out[k + 1] = x
+        k = end
     return out

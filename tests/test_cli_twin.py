@@ -1,0 +1,115 @@
+"""`rotpend simulate` and `rotpend crosscheck`: outputs and exit codes (0 ok, 1 check failed, 2 bad input)."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import json
+import subprocess
+import sys
+
+import pytest
+
+from twin import cli
+from twin import crosscheck as cc
+
+
+def _csv_rows(path):
+    with path.open(newline="") as fh:
+        return list(csv.reader(fh))
+
+
+def test_help_lists_the_commands():
+    out = subprocess.run([sys.executable, "-m", "twin.cli", "--help"], capture_output=True, text=True, check=False)
+    assert out.returncode == 0
+    assert "simulate" in out.stdout and "crosscheck" in out.stdout
+
+
+@pytest.mark.parametrize("signal", ["step", "chirp", "sine"])
+def test_simulate_writes_the_dataset_columns(tmp_path, capsys, signal):
+    out = tmp_path / "run.csv"
+    code = cli.main(["simulate", "--input", signal, "--duration", "1", "--out", str(out)])
+    assert code == 0
+    rows = _csv_rows(out)
+    assert rows[0] == ["t", "u", "theta1", "theta2"]
+    assert len(rows) == 1 + 201
+    assert float(rows[1][0]) == 0.0 and float(rows[2][0]) == pytest.approx(0.005)
+    assert "wrote 201 samples" in capsys.readouterr().out
+
+
+def test_simulate_from_a_csv_input(tmp_path):
+    source = tmp_path / "u.csv"
+    source.write_text("t,u\n" + "".join(f"{k * 0.005:.3f},{0.1 if k > 10 else 0.0}\n" for k in range(50)))
+    out = tmp_path / "run.csv"
+    assert cli.main(["simulate", "--input", str(source), "--initial", "-3.0", "0.2", "--out", str(out)]) == 0
+    rows = _csv_rows(out)
+    assert len(rows) == 51
+    assert float(rows[1][2]) == pytest.approx(-3.0) and float(rows[1][3]) == pytest.approx(0.2)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--model", "{tmp}/missing.xml"], "missing.xml: model file not found"),
+        (["--input", "sawtooth"], "--input 'sawtooth'"),
+        (["--input", "{tmp}/nofile.csv"], "nofile.csv: input file not found"),
+        (["--input", "{tmp}/bad.csv"], "bad.csv:1: header must contain columns t,u"),
+        (["--duration", "-1"], "duration = -1.0"),
+        (["--out", "{tmp}/no/such/dir/run.csv"], "does not exist"),
+        (["--out", "{tmp}/run.txt"], "expected a .csv or .mcap file"),
+    ],
+)
+def test_simulate_bad_input_exits_2_with_one_line(tmp_path, capsys, args, message):
+    (tmp_path / "bad.csv").write_text("time,command\n0,0\n")
+    argv = ["simulate", "--out", str(tmp_path / "run.csv"), *[a.format(tmp=tmp_path) for a in args]]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_simulate_failure_keeps_an_existing_output(tmp_path):
+    out = tmp_path / "run.csv"
+    out.write_text("precious\n")
+    assert cli.main(["simulate", "--input", "sawtooth", "--out", str(out)]) == 2
+    assert out.read_text() == "precious\n"
+
+
+def test_unknown_option_is_an_argparse_error(capsys):
+    with pytest.raises(SystemExit) as err:
+        cli.main(["crosscheck", "--bogus"])
+    assert err.value.code == 2
+
+
+def test_crosscheck_console_script_passes_with_json():
+    out = subprocess.run(["rotpend", "crosscheck", "--json"], capture_output=True, text=True, check=False)
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    assert data["passed"] is True
+    assert {row["name"] for row in data["equilibria"]} == {"up_up", "up_down", "down_up", "down_down"}
+
+
+@pytest.mark.parametrize(("content", "message"), [(None, "model file not found"), ("<mujoco>", "invalid MJCF")])
+def test_crosscheck_bad_model_exits_2(tmp_path, capsys, content, message):
+    path = tmp_path / "model.xml"
+    if content is not None:
+        path.write_text(content)
+    assert cli.main(["crosscheck", "--model", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and str(path) in err and "Traceback" not in err
+
+
+def test_crosscheck_exits_1_when_a_check_fails(monkeypatch, capsys):
+    """The analytic side built with a b1 2 % off: the CLI prints FAIL and exits 1 (trajectories left out for speed)."""
+    real_read, real_crosscheck = cc.read_identifiable, cc.crosscheck
+
+    def wrong_b1(spec):
+        p = real_read(spec)
+        return dataclasses.replace(p, b1=p.b1 * 1.02)
+
+    monkeypatch.setattr(cc, "read_identifiable", wrong_b1)
+    monkeypatch.setattr(cc, "crosscheck", functools.partial(real_crosscheck, n_random=200, trajectories=False))
+    assert cli.main(["crosscheck"]) == 1
+    out = capsys.readouterr().out
+    assert "FAIL" in out and "crosscheck: FAILED" in out
