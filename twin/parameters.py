@@ -211,6 +211,8 @@ def write_parameters(spec: mujoco.MjSpec, params: PhysicalParameters) -> mujoco.
     geom1 = spec.geom("link1")
     if geom1 is not None:
         geom1.fromto = [0.0, 0.0, 0.0, 0.0, 0.0, params.l1]
+        geom1.pos = [0.0, 0.0, 0.0]  # a file saved compiled has pos/quat instead: fromto replaces them
+        geom1.quat = [1.0, 0.0, 0.0, 0.0]
     for joint, b in ((j1, params.b1), (j2, params.b2)):
         damping = list(joint.damping)
         damping[0] = b
