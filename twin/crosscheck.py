@@ -379,6 +379,10 @@ def equilibrium_row(twin: Twin | None, p: IdentifiableParameters, name: str) -> 
     )
 
 
+def _integrator(model: mujoco.MjModel) -> str:
+    return mujoco.mjtIntegrator(model.opt.integrator).name.removeprefix("mjINT_")
+
+
 def _fast_mode_note(row: EquilibriumRow, h: float) -> str:
     lam = min(row.eig_analytic, key=lambda v: v.real)
     amp = abs(rk4_factor(lam * h) - np.exp(lam * h))
@@ -472,17 +476,23 @@ def crosscheck(
     else:
         fd = validate_step_jacobians(twin)
         checks.append(Check("step differencing vs mjd_transitionFD (implicitfast copy)", fd, FD_TOL, fd <= FD_TOL))
+        rk4 = twin.model.opt.integrator == int(mujoco.mjtIntegrator.mjINT_RK4)
+        not_rk4 = f"skipped: the tolerance is RK4's, the model integrates with {_integrator(twin.model)}"
         for row in rows:
-            checks.append(Check(f"{row.name}: modal multipliers vs e^(lh), per mode <= |R(lh)-e^(lh)| + FD",
-                                row.modal_deviation, row.modal_tolerance, row.modal_passed,
-                                _fast_mode_note(row, twin.model.opt.timestep)))
-            checks.append(Check(f"{row.name}: MuJoCo map vs analytic RK4 map R(hA)", row.rk4_map_error,
-                                FD_TOL, row.rk4_map_error <= FD_TOL))
-            agree = row.stable_mujoco == row.stable_analytic
-            checks.append(Check(f"{row.name}: stability and ranks agree", 0.0 if agree and
-                                row.ctrb_rank == row.ctrb_rank_mujoco and row.obsv_rank == row.obsv_rank_mujoco
-                                else 1.0, 0.0, agree and row.ctrb_rank == row.ctrb_rank_mujoco
-                                and row.obsv_rank == row.obsv_rank_mujoco))
+            if rk4:
+                checks.append(Check(f"{row.name}: modal multipliers vs e^(lh), per mode <= |R(lh)-e^(lh)| + FD",
+                                    row.modal_deviation, row.modal_tolerance, row.modal_passed,
+                                    _fast_mode_note(row, twin.model.opt.timestep)))
+                checks.append(Check(f"{row.name}: MuJoCo map vs analytic RK4 map R(hA)", row.rk4_map_error,
+                                    FD_TOL, row.rk4_map_error <= FD_TOL))
+            else:
+                checks.append(Check(f"{row.name}: linearization vs analytic", None, FD_TOL, None, not_rk4))
+            agree = (
+                row.stable_mujoco == row.stable_analytic
+                and row.ctrb_rank == row.ctrb_rank_mujoco
+                and row.obsv_rank == row.obsv_rank_mujoco
+            )
+            checks.append(Check(f"{row.name}: stability and ranks agree", 0.0 if agree else 1.0, 0.0, agree))
 
     traj: list[dict] = []
     conv: list[dict] = []
@@ -499,20 +509,23 @@ def crosscheck(
         if twin.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
             worst = min(orders)
             checks.append(Check("chirp convergence: min observed order (RK4)", worst, ORDER_MIN, worst >= ORDER_MIN))
-    integrator = mujoco.mjtIntegrator(twin.model.opt.integrator).name.removeprefix("mjINT_")
-    return Report(model=source, timestep=float(twin.model.opt.timestep), integrator=integrator,
+    return Report(model=source, timestep=float(twin.model.opt.timestep), integrator=_integrator(twin.model),
                   unmodelled=effects, checks=tuple(checks), equilibria=tuple(rows),
                   trajectories=tuple(traj), convergence=tuple(conv))
 
 
 # -- output -------------------------------------------------------------------------------------
+def _fmt_number(v: float) -> str:
+    return f"{v:+.2f}" if abs(v) >= 0.1 else f"{v:+.3f}"
+
+
 def _fmt_eig(values: tuple[complex, ...]) -> str:
     parts = []
     for v in values:
         if abs(v.imag) < 1e-9:
-            parts.append(f"{v.real:+.4g}")
+            parts.append(_fmt_number(v.real))
         elif v.imag > 0:
-            parts.append(f"{v.real:+.4g}±{v.imag:.4g}j")
+            parts.append(f"{_fmt_number(v.real)}±{abs(v.imag):.2f}j")
     return "{" + ", ".join(parts) + "}"
 
 
@@ -532,7 +545,12 @@ def format_report(report: Report) -> str:
         if r.eig_mujoco:
             lines.append(f"{'':<10} {'MuJoCo':<8} {_fmt_eig(r.eig_mujoco):<56} "
                          f"{'yes' if r.stable_mujoco else 'no':<6} {r.ctrb_rank_mujoco:>4} {r.obsv_rank_mujoco:>4}")
-    lines.append("(MuJoCo's fast pole sits at log(R(lambda h))/h: RK4 at this timestep maps -489 to about -464 rad/s)")
+    rows_mj = [r for r in report.equilibria if r.eig_mujoco]
+    if rows_mj:
+        fast = min(rows_mj[0].eig_analytic, key=lambda v: v.real).real
+        fast_mj = min(rows_mj[0].eig_mujoco, key=lambda v: v.real).real
+        lines.append(f"(the discrete map moves the fast pole: {fast:.1f} -> {fast_mj:.1f} rad/s at "
+                     f"h = {report.timestep * 1e3:g} ms, {report.integrator}; the 5 ms sampling cannot resolve it)")
     if report.trajectories:
         lines.append("")
         lines.append("Trajectories, 5 ms samples, vs DOP853 (rtol 1e-11) of the analytic model")
@@ -553,7 +571,7 @@ def format_report(report: Report) -> str:
     lines.append("")
     skipped = sum(c.passed is None for c in report.checks)
     verdict = "passed" if report.passed else "FAILED"
-    lines.append(f"crosscheck: {verdict}" + (f" ({skipped} checks skipped, see NOTE)" if skipped else ""))
+    lines.append(f"crosscheck: {verdict}" + (f" ({skipped} checks skipped)" if skipped else ""))
     return "\n".join(lines)
 
 
