@@ -592,9 +592,10 @@ def fit(
     intervals = {n: (nan, nan) for n in names}
     correlation = np.full((npar, npar), nan)
     if not interrupted and npar:
-        J = jac(x_best)
-        _, half = calculate_intervals([r], J)
-        Sigma = np.linalg.pinv(J.T @ J) * sigma**2
+        Js = jac(x_best) * scale  # in units of each variable's scale: J^T J is then well conditioned
+        _, half = calculate_intervals([r], Js)
+        half = half * scale
+        Sigma = np.linalg.pinv(Js.T @ Js) * sigma**2 * np.outer(scale, scale)
         sd = np.sqrt(np.clip(np.diag(Sigma)[:npar], 0, None))
         with np.errstate(divide="ignore", invalid="ignore"):
             correlation = Sigma[:npar, :npar] / np.outer(sd, sd)
