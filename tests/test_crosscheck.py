@@ -111,3 +111,24 @@ def test_step_differencing_agrees_with_mjd_transition_fd():
     from twin.model import Twin
 
     assert cc.validate_step_jacobians(Twin.from_file()) < 1e-9
+
+
+def test_actuator_delay_is_flagged():
+    spec = load_spec()
+    motor = spec.actuator("motor")
+    motor.nsample = 4
+    motor.delay = 0.01
+    assert cc.unmodelled_effects(spec.compile()) == ("actuator delay",)
+
+
+@pytest.mark.slow
+def test_a_first_order_integrator_fails_the_trajectory_checks(tmp_path):
+    """implicitfast at 1 ms (NOTES: the fast pole lands near -398 rad/s) is not accurate enough."""
+    spec = load_spec()
+    spec.option.integrator = cc.mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.timestep = 0.001
+    result = cc.crosscheck(save_model(spec, tmp_path / "implicit.xml"))
+    assert not result.passed
+    assert all(c.passed is False for c in result.checks if c.name.startswith("trajectory"))
+    fast = min(result.equilibria[0].eig_mujoco, key=lambda v: v.real).real
+    assert fast == pytest.approx(-398, abs=1)
