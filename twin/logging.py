@@ -123,6 +123,7 @@ class _Frames:
     """Transforms world -> link1 -> link2 from MuJoCo's body poses, as Foxglove JSON."""
 
     def __init__(self, model: mujoco.MjModel) -> None:
+        self.model = model
         self.ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) for name in _LINKS]
         self.parents = ["world", *_LINKS[:-1]]
         self.ok = all(i >= 0 for i in self.ids)
@@ -131,6 +132,7 @@ class _Frames:
         self._p = np.zeros(3)
 
     def json(self, data: mujoco.MjData, t_ns: int) -> str:
+        mujoco.mj_kinematics(self.model, data)  # after mj_step the poses are those of the step's start
         sec, nsec = divmod(t_ns, 1_000_000_000)
         parts = []
         prev = None

@@ -166,16 +166,34 @@ class _Sensors:
 
 
 def _state_reader(twin: Twin) -> object:
-    """twin.state with the addresses resolved once (same values; falls back for held/backlash joints)."""
-    if twin.fixed or not twin.has_motor or any(twin.has_joint(j + BACKLASH_SUFFIX) for j in JOINTS):
-        return twin.state
+    """x of the state *after* mj_step, with addresses resolved once.
+
+    After mj_step, ``actuator_force`` still holds the force at the start of the step, so T is taken
+    from the motor's filter state (T = km * act) for the plain first-order motor; any other model
+    (held joints, backlash, other actuators) pays one mj_forward and uses ``twin.state``.
+    """
+    model = twin.model
+    plain = (
+        not twin.fixed and twin.has_motor
+        and not any(twin.has_joint(j + BACKLASH_SUFFIX) for j in JOINTS)
+        and model.actuator_actnum[twin.actuator_id] == 1
+        and model.actuator_biastype[twin.actuator_id] == mujoco.mjtBias.mjBIAS_NONE
+        and model.actuator_gaintype[twin.actuator_id] == mujoco.mjtGain.mjGAIN_FIXED
+    )
+    if not plain:
+        def slow(data: mujoco.MjData) -> np.ndarray:
+            mujoco.mj_forward(model, data)
+            return twin.state(data)
+
+        return slow
     qpos = [twin.qpos_adr(j) for j in JOINTS]
     dof = [twin.dof_adr(j) for j in JOINTS]
-    aid = twin.actuator_id
+    act = int(model.actuator_actadr[twin.actuator_id])
+    gain = twin.gain
 
     def read(data: mujoco.MjData) -> np.ndarray:
         return np.array([data.qvel[dof[0]], data.qvel[dof[1]], data.qpos[qpos[0]], data.qpos[qpos[1]],
-                         data.actuator_force[aid]])
+                         gain * data.act[act]])
 
     return read
 

@@ -1,0 +1,159 @@
+"""MCAP logs: content, Foxglove transforms, self-description, SIGKILL recovery, bad files."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from twin.controllers import make_controller
+from twin.errors import LogError
+from twin.logging import LogRecoveryWarning, LoopLogger, read_dataset_arrays, read_log
+from twin.loop import TorqueImpulse, run_loop
+from twin.model import Twin
+
+
+@pytest.fixture(scope="module")
+def logged(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
+    path = tmp_path_factory.mktemp("log") / "run.mcap"
+    twin = Twin.from_file()
+    result = run_loop(twin, make_controller("lqr"), x0=np.array([0, 0, 0.1, 0, 0.0]), duration=2.0,
+                      sensor="realistic", logger=LoopLogger(path), disturbances=(TorqueImpulse(1.0, 1e-4),))
+    return path, result
+
+
+def test_log_holds_every_tick_exactly(logged: tuple[Path, object]) -> None:
+    path, result = logged
+    log = read_log(path)
+    assert not log.recovered
+    np.testing.assert_array_equal(log.state(), result.x)
+    np.testing.assert_array_equal(log.field("control", "u"), result.u)
+    np.testing.assert_array_equal(log.field("sensors", "v_theta1"), result.v[:, 0])
+    np.testing.assert_array_equal(log.field("estimate", "theta1"), result.estimate[:, 2])
+    assert "x_hat_T" in log.topics["controller"]
+    t, u, q1, q2 = read_dataset_arrays(path)
+    np.testing.assert_array_equal(q1, result.y[:, 0])
+    assert len(t) == len(u) == len(q2) == len(result.t)
+
+
+def test_log_is_self_describing_and_foxglove_ready(logged: tuple[Path, object]) -> None:
+    path, result = logged
+    log = read_log(path)
+    assert "<mujoco" in log.model_xml
+    name, settings = log.controller
+    assert name == "lqr" and settings["R"] == 350.0
+    assert log.run["sensor"]["mode"] == "realistic"
+    with path.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        schemas = {s.name: s.encoding for s in summary.schemas.values()}
+        assert schemas["foxglove.FrameTransforms"] == "jsonschema"
+        tf = [json.loads(m.data) for _s, c, m in reader.iter_messages(topics=["/tf"])]
+    assert len(tf) == len(result.t)
+    frames = [(x["parent_frame_id"], x["child_frame_id"]) for x in tf[0]["transforms"]]
+    assert frames == [("world", "link1"), ("link1", "link2")]
+    # link2 sits l1 = 0.0897 m along link 1 whatever the angles
+    last = tf[-1]["transforms"][1]["translation"]
+    assert np.hypot(last["x"], last["z"]) == pytest.approx(0.0897, abs=1e-9)
+
+
+_KILLED_RUN = """
+import sys, numpy as np
+from twin.controllers import make_controller
+from twin.logging import LoopLogger
+from twin.loop import run_loop
+from twin.model import Twin
+
+class Slow:
+    name = "slow"
+    def __init__(self): self.inner = make_controller("lqr")
+    def reset(self): self.inner.reset()
+    def step(self, t, y):
+        if abs(t - 2.0) < 1e-9:
+            print("READY", flush=True)
+        if t >= 2.0:
+            import time; time.sleep(0.002)
+        return self.inner.step(t, y)
+    def internals(self): return self.inner.internals()
+    def settings(self): return {}
+
+run_loop(Twin.from_file(), Slow(), x0=np.array([0, 0, 0.1, 0, 0.0]), duration=600.0, logger=LoopLogger(sys.argv[1]))
+"""
+
+
+def test_sigkilled_run_is_recovered(tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_RUN, str(path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "READY"
+        time.sleep(1.0)  # ~1 s of wall time at <= 2 ms per tick: a few hundred more ticks
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+        if proc.stdout is not None:
+            proc.stdout.close()
+    with pytest.warns(LogRecoveryWarning, match="truncated"):
+        log = read_log(path)
+    t = log.field("state", "t")
+    assert log.recovered
+    assert t[-1] >= 2.0  # everything logged before the controller slowed down is there
+    np.testing.assert_allclose(np.diff(t), 0.005, atol=1e-12)  # no holes
+    # the open chunk (<= 32 KiB, ~60 ticks = 0.3 s of log) is all that may be lost
+    with path.open("rb") as fh:
+        assert os.path.getsize(path) > 0 and fh.read(8) == b"\x89MCAP0\r\n"
+
+
+def test_truncated_and_bad_files(tmp_path: Path, logged: tuple[Path, object]) -> None:
+    path, result = logged
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.warns(LogRecoveryWarning):
+        log = read_log(cut)
+    n = len(log.field("state", "t"))
+    assert 0 < n < len(result.t)
+    np.testing.assert_array_equal(log.state(), result.x[:n])
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    with pytest.raises(LogError, match="not an MCAP file"):
+        read_log(bad)
+    with pytest.raises(LogError, match="not found"):
+        read_log(tmp_path / "missing.mcap")
+    head = tmp_path / "head.mcap"
+    head.write_bytes(data[:200])
+    with pytest.warns(LogRecoveryWarning), pytest.raises(LogError, match="missing required"):
+        read_log(head)
+
+
+def test_unknown_schema_is_rejected(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    path = tmp_path / "other.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema(name="someone.Else", encoding="jsonschema", data=b"{}")
+        cid = w.register_channel(topic="/rotpend/tick", message_encoding="json", schema_id=sid)
+        w.add_message(cid, log_time=0, publish_time=0, data=b'{"t":0}')
+        w.finish()
+    with pytest.raises(LogError, match=r"unknown schema 'someone\.Else'"):
+        read_log(path)
+
+
+def test_simulate_writes_mcap(tmp_path: Path) -> None:
+    out = tmp_path / "sim.mcap"
+    subprocess.run([sys.executable, "-m", "twin.cli", "simulate", "--duration", "1", "--out", str(out)], check=True,
+                   capture_output=True)
+    t, u, q1, q2 = read_dataset_arrays(out)
+    assert len(t) == len(u) == len(q2) == 201 and np.isfinite(q1).all()
