@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import platform
 import subprocess
 import sys
@@ -108,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
 
     integrator = mujoco.mjtIntegrator(model.opt.integrator).name.removeprefix("mjINT_")
     print(f"machine: {_cpu_name()}, {platform.python_implementation()} {platform.python_version()}, "
-          f"mujoco {mujoco.__version__}, one thread")
+          f"mujoco {mujoco.__version__}, one thread; {os.cpu_count()} cores, load average "
+          f"{os.getloadavg()[0]:.2f} (other work on the machine slows every figure alike)")
     print(f"model: timestep {h_phys * 1e3:g} ms, {integrator}; chirp run of {sim_time:g} s "
           f"({nsteps} physics steps, {n_sub} per 5 ms sample); best of {args.repeat}")
     print(line("twin.simulate (rollout + named read-back)", t_twin, sim_time, nsteps))
