@@ -58,7 +58,8 @@ def fix_joints(spec: mujoco.MjSpec, fixed: Mapping[str, float]) -> mujoco.MjSpec
     """Return a copy of ``spec`` with each named hinge removed and its body turned to the held angle.
 
     This is exact (no soft constraint): a held joint is gone from the model, and its body is
-    rotated by the held angle about the hinge axis. Actuators and sensors on it go too (a held
+    rotated by the held angle about the hinge axis; its backlash hinge, if any, goes too (holding the
+    link holds its play). Actuators and sensors on it go too (a held
     link 1 leaves the motor disconnected, as in the seed's free swings). Keyframes are dropped from the copy because
     their qpos no longer fit. Unknown joint names raise ModelError.
     """
@@ -86,6 +87,9 @@ def fix_joints(spec: mujoco.MjSpec, fixed: Mapping[str, float]) -> mujoco.MjSpec
             if sensor.objname in removed:
                 out.delete(sensor)
         out.delete(joint)
+        play = out.joint(name + BACKLASH_SUFFIX)
+        if play is not None:  # holding the link holds its play too
+            out.delete(play)
     return out
 
 
