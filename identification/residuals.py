@@ -473,10 +473,12 @@ def flat_bands(
     ``min_crossings`` times (consecutive readings on both sides of it), with readings piled up
     just below it (the clamp value). Fast motion alone leaves gaps too, but no pile-up.
     """
-    wrapped_runs = []
+    wrapped_runs, steps = [], []
     for exp in experiments:
         if joint in exp.free_outputs:
-            wrapped_runs.append(np.mod(exp.y[:, exp.outputs.index(joint)], TWO_PI))
+            y = exp.y[:, exp.outputs.index(joint)]
+            wrapped_runs.append(np.mod(y, TWO_PI))
+            steps.append(np.diff(y))
     if not wrapped_runs:
         return ()
     nb = round(TWO_PI / resolution)
@@ -496,8 +498,9 @@ def flat_bands(
         if k > 0 and j < nb and (j - k) * resolution >= min_width:
             lo, hi = k * resolution, j * resolution
             crossings = 0
-            for w in wrapped_runs:
-                a, b = w[:-1], w[1:]
+            for w, d in zip(wrapped_runs, steps, strict=True):
+                a = w[:-1]
+                b = a + d  # the next reading without re-wrapping: a wrap of the angle is no crossing
                 crossings += int(np.count_nonzero(((a < lo) & (b >= hi)) | ((b < lo) & (a >= hi))))
             below = counts[k - 1]
             around = np.concatenate([counts[max(0, k - 8) : k - 1], counts[j : j + 8]])

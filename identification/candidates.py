@@ -1,0 +1,664 @@
+"""Which physical effect is missing: refit each candidate effect on the train runs, score it on test.
+
+For every effect of the library (:data:`twin.effects.EFFECTS`) on every joint or actuator it may go
+on, :func:`evaluate_candidates` adds the effect to a copy of the model, refits its size together
+with the identifiable parameters it interacts with (friction on joint 2 with b2, backlash with
+P1/b1/km, delay with tau_e/km, ...) on the TRAIN runs, and scores the refitted model on the TEST
+runs. A "parameters only" candidate refits the union of those parameters with no effect: if that
+does as well, the parameters were off, not the physics.
+
+Scores, per candidate:
+
+- test NRMSE (mean over test signals) and the test residual cost in units of the noise floor,
+  chi2 = sum_j RSS_j / sigma_j^2, where sigma_j is the sensor noise of signal j estimated from the
+  data (:func:`noise_floor`);
+- an information criterion that charges for the extra parameters: BIC on the train residuals,
+  BIC = n_eff ln(RSS / n) + k ln(n_eff), with n_eff = n / tau the number of independent samples
+  (tau the residual correlation time in samples, since the residuals of a wrong model are not white).
+
+The ranking is by test chi2 plus the BIC's charge k ln(n_eff) for the effect's own parameter; the
+verdict (:func:`verdict`) says "no missing effect" unless the best effect removes a clear share of
+the test error above the noise floor (see :data:`MIN_EXCESS_DROP`) and beats the parameters-only
+refit by more than its parameter charge.
+
+Refits run in a process pool (2 workers, each simulating on one thread), progress on stderr.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from identification.compare import simulate_experiments
+from identification.experiments import Experiment
+from identification.fitting import FitParameter, fit, identifiable_parameter
+from twin.effects import EFFECTS, add_effect, effect_value
+from twin.errors import ModelError
+from twin.parameters import read_identifiable, read_parameters, to_xml
+
+PARAMETERS_ONLY = "parameters_only"
+MIN_EXCESS_DROP = 0.3
+"""An effect is reported missing only if it removes at least 30% of the test error above the
+noise floor (excess chi2 = chi2 - n): a refit of a correct model's parameters moves the test cost
+by O(k) noise units, so a 30% drop of an excess that is itself many noise units is not chance."""
+MIN_EXCESS = 0.25
+"""Below an excess of 25% of the noise floor (chi2 / n < 1.25) the residual is at the noise floor:
+nothing left to explain."""
+GRID = 5  # start values tried over each effect's typical range before the refit
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """An effect on a joint/actuator (``effect`` = PARAMETERS_ONLY for the no-effect refit), with the
+    identifiable parameters refitted with it."""
+
+    effect: str
+    joint: str
+    interacts: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        if self.effect != PARAMETERS_ONLY and self.effect not in EFFECTS:
+            raise ModelError(f"candidate: unknown effect {self.effect!r}")
+
+    @property
+    def label(self) -> str:
+        return self.effect if self.effect == PARAMETERS_ONLY else f"{self.effect}@{self.joint}"
+
+    @property
+    def n_extra(self) -> int:
+        """Parameters this candidate adds to the model (the effect's size; 0 for parameters only)."""
+        return 0 if self.effect == PARAMETERS_ONLY else 1
+
+
+def _interacts(effect: str, joint: str, available: set[str]) -> tuple[str, ...]:
+    """The effect's interacting parameters that belong to ``joint`` (digit-matched names: b2 for
+    theta2), the motor's for actuator effects; all of them for names without a digit."""
+    out = []
+    digit = joint[-1] if joint and joint[-1].isdigit() else None
+    for p in EFFECTS[effect].interacts:
+        if p not in available:
+            continue
+        if digit is None or not p[-1].isdigit() or p[-1] == digit:
+            out.append(p)
+    return tuple(out)
+
+
+def candidates_for(spec: mujoco.MjSpec, *, effects: Sequence[str] | None = None) -> list[Candidate]:
+    """Every (effect, joint) the library allows on ``spec`` not already present, plus parameters-only.
+
+    ``effects`` restricts the effect names. Joints/actuators come from each effect's list,
+    intersected with the model's own names.
+    """
+    names = list(EFFECTS) if effects is None else list(effects)
+    joints = {j.name for j in spec.joints}
+    actuators = {a.name for a in spec.actuators}
+    try:
+        available = set(read_identifiable(spec).as_dict())
+    except (ModelError, ValueError):
+        available = set()
+    out = []
+    union: list[str] = []
+    for name in names:
+        if name not in EFFECTS:
+            raise ModelError(f"unknown effect {name!r}: known are {', '.join(EFFECTS)}")
+        effect = EFFECTS[name]
+        pool = actuators if effect.target == "actuator" else joints
+        for where in effect.joints:
+            if where not in pool or effect_value(spec, name, joint=where) != 0:
+                continue
+            inter = _interacts(name, where, available)
+            out.append(Candidate(name, where, inter))
+            union.extend(p for p in inter if p not in union)
+    out.insert(0, Candidate(PARAMETERS_ONLY, "", tuple(union)))
+    return out
+
+
+# -- noise floor and costs ------------------------------------------------------------------------
+def noise_floor(experiments: Sequence[Experiment]) -> dict[str, float]:
+    """Sensor noise standard deviation (rad) per output joint, from the data alone.
+
+    Third differences of a smooth motion sampled at 5 ms are far below the noise (jerk h^3 ~ 1e-4
+    rad), while white noise gives var(diff3) = 20 sigma^2; a median absolute deviation makes the
+    estimate robust to the few samples at impacts. Quantization adds its lsb^2/12, as it should.
+    """
+    pooled: dict[str, list[np.ndarray]] = {}
+    for exp in experiments:
+        for name in exp.free_outputs:
+            d3 = np.diff(exp.y[:, exp.outputs.index(name)], n=3)
+            pooled.setdefault(name, []).append(d3)
+    out = {}
+    for name, parts in pooled.items():
+        d3 = np.concatenate(parts)
+        mad = float(np.median(np.abs(d3 - np.median(d3))))
+        sigma = 1.4826 * mad / math.sqrt(20.0)
+        if sigma == 0:
+            sigma = float(np.std(d3)) / math.sqrt(20.0)
+        out[name] = max(sigma, 1e-9)
+    return out
+
+
+def _signal_rss(
+    experiments: Sequence[Experiment], predictions: Sequence[np.ndarray]
+) -> list[tuple[str, float, int, float]]:
+    """(joint, RSS, n, NRMSE) per experiment and free signal."""
+    out = []
+    for exp, pred in zip(experiments, predictions, strict=True):
+        for name in exp.free_outputs:
+            col = exp.outputs.index(name)
+            r = exp.y[:, col] - pred[:, col]
+            if not np.all(np.isfinite(r)):
+                r = np.where(np.isfinite(r), r, 10.0)
+            scale = float(np.linalg.norm(exp.y[:, col] - exp.y[:, col].mean()))
+            nr = float(np.linalg.norm(r)) / scale if scale > 0 else float("nan")
+            out.append((name, float(r @ r), len(r), nr))
+    return out
+
+
+def _correlation_time(experiments: Sequence[Experiment], predictions: Sequence[np.ndarray]) -> float:
+    """Integrated autocorrelation time (samples) of the pooled residuals, at least 1."""
+    taus = []
+    for exp, pred in zip(experiments, predictions, strict=True):
+        for name in exp.free_outputs:
+            col = exp.outputs.index(name)
+            r = exp.y[:, col] - pred[:, col]
+            r = r - r.mean()
+            v = float(r @ r)
+            if v == 0 or len(r) < 60 or not math.isfinite(v):
+                continue
+            lags = min(200, len(r) // 4)
+            acf = np.array([float(r[k:] @ r[: len(r) - k]) / v for k in range(1, lags)])
+            cut = np.flatnonzero(acf < 0.05)
+            acf = acf[: cut[0]] if len(cut) else acf
+            taus.append(1.0 + 2.0 * float(acf.sum()))
+    return max(1.0, float(np.median(taus))) if taus else 1.0
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Cost of a model on a set of runs: chi2 (RSS over the noise floor, summed), n samples,
+    mean NRMSE over signals, and the per-signal NRMSE keyed by (experiment, joint)."""
+
+    chi2: float
+    n: int
+    mean_nrmse: float
+    nrmse: dict[tuple[str, str], float] = field(repr=False)
+    rss: float = 0.0
+
+    @property
+    def excess(self) -> float:
+        """chi2 / n - 1: the mean squared error above the noise floor, in noise variances."""
+        return self.chi2 / self.n - 1.0 if self.n else 0.0
+
+
+def score(
+    experiments: Sequence[Experiment], predictions: Sequence[np.ndarray], floor: dict[str, float]
+) -> Scores:
+    """Scores of predictions against experiments with the per-joint noise floor ``floor``."""
+    chi2, n, rss, nrmses = 0.0, 0, 0.0, {}
+    k = 0
+    per = _signal_rss(experiments, predictions)
+    for exp in experiments:
+        for _ in exp.free_outputs:
+            joint, r2, m, nr = per[k]
+            k += 1
+            chi2 += r2 / floor.get(joint, 1.0) ** 2
+            rss += r2
+            n += m
+            nrmses[(exp.name, joint)] = nr
+    vals = [v for v in nrmses.values() if math.isfinite(v)]
+    return Scores(
+        chi2=chi2, n=n, mean_nrmse=float(np.mean(vals)) if vals else float("nan"), nrmse=nrmses, rss=rss
+    )
+
+
+# -- one candidate --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CandidateResult:
+    """A refitted candidate: fitted effect size (its unit) with standard error, the interacting
+    parameters' values, train/test scores, train BIC, the refitted model as MJCF text."""
+
+    candidate: Candidate
+    value: float
+    stderr: float
+    parameters: dict[str, float]
+    train: Scores
+    test: Scores
+    bic: float
+    xml: str = field(repr=False)
+    seconds: float = 0.0
+    message: str = ""
+
+    @property
+    def label(self) -> str:
+        return self.candidate.label
+
+
+def _effect_parameter(effect: str, joint: str, start: float) -> FitParameter:
+    card = EFFECTS[effect]
+    lo, hi = card.typical_range(joint)
+    if card.signed:
+        bound = 10.0 * hi
+        return FitParameter(
+            name=effect,
+            value=start,
+            lower=-bound,
+            upper=bound,
+            scale=hi,
+            unit=card.unit,
+            apply=lambda s, v, e=effect, j=joint: add_effect(s, e, v, joint=j),
+        )
+    lower = lo / 20.0  # strictly positive: value 0 removes the effect and changes the model's structure
+    return FitParameter(
+        name=effect,
+        value=max(start, lower),
+        lower=lower,
+        upper=10.0 * hi,
+        scale=math.sqrt(lo * hi),
+        unit=card.unit,
+        apply=lambda s, v, e=effect, j=joint: add_effect(s, e, v, joint=j),
+    )
+
+
+def _simulate(spec: mujoco.MjSpec, experiments: Sequence[Experiment], nthread: int) -> list[np.ndarray]:
+    return simulate_experiments(spec, experiments, initial=None, nthread=nthread)
+
+
+def _open_loop(experiments: Sequence[Experiment]) -> list[Experiment]:
+    return [e for e in experiments if not (e.kind == "closed_loop" and e.controller)]
+
+
+def _grid_start(
+    spec: mujoco.MjSpec,
+    candidate: Candidate,
+    train: Sequence[Experiment],
+    floor: dict[str, float],
+    nthread: int,
+) -> float:
+    """Best of GRID log-spaced sizes over the effect's typical range (signed effects: both signs)."""
+    card = EFFECTS[candidate.effect]
+    lo, hi = card.typical_range(candidate.joint)
+    values = list(np.geomspace(lo, hi, GRID))
+    if card.signed:
+        values = values + [-v for v in values]
+    best, best_cost = values[0], math.inf
+    for v in values:
+        s = spec.copy()
+        add_effect(s, candidate.effect, float(v), joint=candidate.joint)
+        try:
+            cost = score(train, _simulate(s, train, nthread), floor).chi2
+        except (ModelError, ValueError):
+            continue
+        if cost < best_cost:
+            best, best_cost = float(v), cost
+    return best
+
+
+def refit_candidate(
+    spec: mujoco.MjSpec,
+    candidate: Candidate,
+    train: Sequence[Experiment],
+    test: Sequence[Experiment],
+    *,
+    floor: dict[str, float],
+    max_nfev: int = 8,
+    nthread: int = 1,
+    start_value: float | None = None,
+) -> CandidateResult:
+    """Add ``candidate`` to a copy of ``spec``, refit it with its interacting parameters on ``train``
+    (open-loop runs, each started at rest from its first reading), score on ``train`` and ``test``."""
+    import time
+
+    t0 = time.perf_counter()
+    base = spec.copy()
+    prior = read_parameters(base)
+    ident = read_identifiable(base).as_dict()
+    params: list[FitParameter] = []
+    if candidate.effect != PARAMETERS_ONLY:
+        start = (
+            start_value
+            if start_value is not None
+            else _grid_start(base, candidate, _open_loop(train), floor, nthread)
+        )
+        add_effect(base, candidate.effect, start, joint=candidate.joint)
+        params.append(_effect_parameter(candidate.effect, candidate.joint, start))
+    for p in candidate.interacts:
+        v = ident[p]
+        if v <= 0:
+            continue
+        params.append(
+            identifiable_parameter(p, v, prior=prior, span=3.0, lower=0.0 if p in ("b1", "b2") else None)
+        )
+    fit_runs = _open_loop(train)
+    message = ""
+    if params:
+        weights = {j: 1.0 / s for j, s in floor.items()}
+        result = fit(
+            base,
+            fit_runs,
+            params,
+            estimate_initial=False,
+            weights=weights,
+            max_nfev=max_nfev,
+            nthread=nthread,
+        )
+        fitted = result.spec
+        values, stderr = dict(result.values), dict(result.stderr)
+        message = result.message
+    else:
+        fitted, values, stderr = base, {}, {}
+    train_pred = _simulate(fitted, train, nthread)
+    train_scores = score(train, train_pred, floor)
+    test_scores = score(test, _simulate(fitted, test, nthread), floor)
+    k = len(params)
+    tau = _correlation_time(train, train_pred)
+    n_eff = max(train_scores.n / tau, 1.0)
+    bic = n_eff * math.log(max(train_scores.rss, 1e-300) / train_scores.n) + k * math.log(n_eff)
+    value = values.get(candidate.effect, 0.0)
+    return CandidateResult(
+        candidate=candidate,
+        value=float(value),
+        stderr=float(stderr.get(candidate.effect, float("nan"))),
+        parameters={p: float(values[p]) for p in candidate.interacts if p in values},
+        train=train_scores,
+        test=test_scores,
+        bic=bic,
+        xml=to_xml(fitted),
+        seconds=time.perf_counter() - t0,
+        message=message,
+    )
+
+
+def _worker(args: tuple) -> CandidateResult:
+    xml, candidate, train, test, floor, max_nfev, start = args
+    spec = mujoco.MjSpec.from_string(xml)
+    return refit_candidate(
+        spec, candidate, train, test, floor=floor, max_nfev=max_nfev, nthread=1, start_value=start
+    )
+
+
+# -- all candidates -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Screen:
+    """One-step Gauss-Newton screen of a candidate from the current model (train runs, open loop):
+    the effect's size and its interacting parameters' steps that minimize the linearized train
+    chi2, and that chi2 (predicted, not simulated)."""
+
+    candidate: Candidate
+    value: float
+    predicted_chi2: float
+    probe: float
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """Refitted candidates best first, every candidate's screen, the current model's scores, the
+    noise floor, and the verdict."""
+
+    results: tuple[CandidateResult, ...]
+    screens: tuple[Screen, ...]
+    current_train: Scores
+    current_test: Scores
+    floor: dict[str, float]
+    verdict: str
+    missing: CandidateResult | None
+    seconds: float = 0.0
+
+    @property
+    def best(self) -> CandidateResult:
+        return self.results[0]
+
+    def result(self, label: str) -> CandidateResult:
+        for r in self.results:
+            if r.label == label:
+                return r
+        raise KeyError(label)
+
+
+def rank_key(result: CandidateResult) -> float:
+    """Test chi2 plus the charge ln(n_eff)-free BIC penalty for the effect's own parameter."""
+    return result.test.chi2 + result.candidate.n_extra * math.log(max(result.test.n, 2))
+
+
+def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[str, CandidateResult | None]:
+    """The plain-language answer and the missing effect (None when there is none), see module doc."""
+    ranked = sorted(results, key=rank_key)
+    params_only = next((r for r in ranked if r.candidate.effect == PARAMETERS_ONLY), None)
+    effects = [r for r in ranked if r.candidate.effect != PARAMETERS_ONLY]
+    reference = min([current_test] + ([params_only.test] if params_only else []), key=lambda s: s.chi2)
+    if current_test.excess < MIN_EXCESS:
+        return (
+            f"No missing effect: the residual is at the noise floor (test MSE {1 + current_test.excess:.2f}x "
+            "the sensor noise variance).",
+            None,
+        )
+    if not effects:
+        return "No candidate effects to try.", None
+    best = effects[0]
+    ref_excess = max(reference.chi2 - reference.n, 0.0)
+    best_excess = max(best.test.chi2 - best.test.n, 0.0)
+    if ref_excess > 0 and best_excess <= (1.0 - MIN_EXCESS_DROP) * ref_excess:
+        drop = 1.0 - best_excess / ref_excess
+        return (
+            f"Missing effect: {EFFECTS[best.candidate.effect].title} on {best.candidate.joint}, "
+            f"size {best.value:.4g} {EFFECTS[best.candidate.effect].unit}; it removes {100 * drop:.0f}% of the "
+            f"test error above the noise floor (test NRMSE {current_test.mean_nrmse:.4f} -> {best.test.mean_nrmse:.4f}).",
+            best,
+        )
+    if params_only is not None and params_only.test.chi2 < current_test.chi2 * (1.0 - MIN_EXCESS_DROP):
+        return (
+            "No missing effect: the parameters were off (refitting them without any effect does as well as "
+            f"any effect: test NRMSE {current_test.mean_nrmse:.4f} -> {params_only.test.mean_nrmse:.4f}).",
+            None,
+        )
+    return (
+        "No missing effect found in the library: no candidate removes a clear share of the error "
+        f"(best: {best.label}, test NRMSE {current_test.mean_nrmse:.4f} -> {best.test.mean_nrmse:.4f}); "
+        "look at the residual tests for a term outside the library.",
+        None,
+    )
+
+
+def _residual_vector(
+    experiments: Sequence[Experiment], predictions: Sequence[np.ndarray], floor: dict[str, float]
+) -> np.ndarray:
+    parts = []
+    for exp, pred in zip(experiments, predictions, strict=True):
+        for name in exp.free_outputs:
+            col = exp.outputs.index(name)
+            r = (exp.y[:, col] - pred[:, col]) / floor.get(name, 1.0)
+            parts.append(np.where(np.isfinite(r), r, 1e6))
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def screen_candidates(
+    spec: mujoco.MjSpec,
+    candidates: Sequence[Candidate],
+    train: Sequence[Experiment],
+    *,
+    floor: dict[str, float],
+    workers: int = 2,
+) -> list[Screen]:
+    """Screen candidates cheaply: r(theta) is linearized at the current model in each interacting
+    parameter (forward difference, 1e-3 relative) and, for the effect, by the secant to two probe
+    sizes (geometric 25% and 75% points of its typical range, simulated in full since effects
+    such as dry friction or backlash are not smooth at 0). For each probe the bounded linear least
+    squares problem min ||r0 - J d|| (effect size >= 0 unless signed) gives a predicted chi2; the
+    better probe is kept. Costs one rollout per interacting parameter plus two per candidate.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from scipy.optimize import lsq_linear
+
+    runs = _open_loop(train)
+    ident = read_identifiable(spec).as_dict()
+    prior = read_parameters(spec)
+    params = sorted({p for c in candidates for p in c.interacts})
+    jobs: list[tuple[str, mujoco.MjSpec]] = [("base", spec)]
+    steps = {}
+    for p in params:
+        s = spec.copy()
+        step = 1e-3 * ident[p] if ident[p] != 0 else 1e-6
+        identifiable_parameter(p, ident[p], prior=prior).apply(s, ident[p] + step)
+        steps[p] = step
+        jobs.append((p, s))
+    probes: dict[str, tuple[float, float]] = {}
+    for c in candidates:
+        if c.effect == PARAMETERS_ONLY:
+            continue
+        lo, hi = EFFECTS[c.effect].typical_range(c.joint)
+        pr = (
+            float(np.exp(np.log(lo) + 0.25 * np.log(hi / lo))),
+            float(np.exp(np.log(lo) + 0.75 * np.log(hi / lo))),
+        )
+        probes[c.label] = pr
+        for v in pr:
+            s = spec.copy()
+            add_effect(s, c.effect, v, joint=c.joint)
+            jobs.append((f"{c.label}:{v!r}", s))
+
+    def one(job: tuple[str, mujoco.MjSpec]) -> tuple[str, np.ndarray]:
+        key, s = job
+        try:
+            return key, _residual_vector(runs, simulate_experiments(s, runs, nthread=1), floor)
+        except (ModelError, ValueError):
+            return key, np.array([])
+
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        res = dict(pool.map(one, jobs))
+    r0 = res["base"]
+    cols = {p: (r0 - res[p]) / steps[p] for p in params if len(res[p]) == len(r0)}  # d(y_hat)/dp in r units
+    out = []
+    for c in candidates:
+        inter = [p for p in c.interacts if p in cols]
+        if c.effect == PARAMETERS_ONLY:
+            if inter:
+                J = np.column_stack([cols[p] for p in inter])
+                sol = lsq_linear(J, r0)
+                chi2 = float(np.sum((r0 - J @ sol.x) ** 2))
+            else:
+                chi2 = float(r0 @ r0)
+            out.append(Screen(c, 0.0, chi2, 0.0))
+            continue
+        best = Screen(c, 0.0, float(r0 @ r0), 0.0)
+        signed = EFFECTS[c.effect].signed
+        for v in probes[c.label]:
+            rv = res.get(f"{c.label}:{v!r}")
+            if rv is None or len(rv) != len(r0):
+                continue
+            col = (r0 - rv) / v
+            J = np.column_stack([col] + [cols[p] for p in inter])
+            lb = np.full(J.shape[1], -np.inf)
+            if not signed:
+                lb[0] = 0.0
+            sol = lsq_linear(J, r0, bounds=(lb, np.full(J.shape[1], np.inf)))
+            chi2 = float(np.sum((r0 - J @ sol.x) ** 2))
+            if chi2 < best.predicted_chi2:
+                best = Screen(c, float(sol.x[0]), chi2, v)
+        out.append(best)
+    out.sort(key=lambda sc: sc.predicted_chi2)
+    return out
+
+
+def evaluate_candidates(
+    spec: mujoco.MjSpec,
+    experiments: Sequence[Experiment],
+    *,
+    candidates: Sequence[Candidate] | None = None,
+    effects: Sequence[str] | None = None,
+    refit_top: int = 3,
+    max_nfev: int = 8,
+    workers: int = 2,
+    progress: Callable[[str], None] | bool | None = True,
+) -> Ranking:
+    """Screen every candidate (:func:`screen_candidates`), refit the ``refit_top`` best effects and
+    the parameters-only candidate on the train runs, score them on the test runs; best first.
+
+    ``workers`` > 1 runs the refits in a process pool (each on one simulation thread); 1 runs them
+    here on two threads. Progress lines go to stderr (or to a callable).
+    """
+    import time
+
+    t0 = time.perf_counter()
+    train = [e for e in experiments if e.split == "train"]
+    test = [e for e in experiments if e.split == "test"]
+    if not train or not test:
+        raise ValueError("diagnose needs train and test runs (dataset split)")
+    if progress is True:
+
+        def progress(msg: str) -> None:
+            print(msg, file=sys.stderr, flush=True)
+
+    elif progress is False:
+        progress = None
+    cands = list(candidates) if candidates is not None else candidates_for(spec, effects=effects)
+    floor = noise_floor(experiments)
+    current_train = score(train, _simulate(spec, train, 2), floor)
+    current_test = score(test, _simulate(spec, test, 2), floor)
+    if progress:
+        progress(f"screening {len(cands)} candidates (one Gauss-Newton step each) ...")
+    screens = screen_candidates(spec, cands, train, floor=floor, workers=workers)
+    if progress:
+        for sc in screens:
+            progress(
+                f"  screen {sc.candidate.label:<28} predicted train chi2/n {sc.predicted_chi2 / max(current_train.n, 1):10.2f}"
+            )
+    chosen = [sc for sc in screens if sc.candidate.effect != PARAMETERS_ONLY][: max(0, refit_top)]
+    chosen += [sc for sc in screens if sc.candidate.effect == PARAMETERS_ONLY]
+    xml = to_xml(spec)
+    results: list[CandidateResult] = []
+
+    def start_of(sc: Screen) -> float | None:
+        if sc.candidate.effect == PARAMETERS_ONLY:
+            return None
+        return sc.value if sc.value > 0 or EFFECTS[sc.candidate.effect].signed else sc.probe
+
+    if progress:
+        progress(f"refitting {len(chosen)} candidates on {len(train)} train runs ...")
+    if workers > 1 and len(chosen) > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [
+                pool.submit(_worker, (xml, sc.candidate, train, test, floor, max_nfev, start_of(sc)))
+                for sc in chosen
+            ]
+            for k, fut in enumerate(as_completed(futures), 1):
+                r = fut.result()
+                results.append(r)
+                if progress:
+                    progress(
+                        f"  [{k}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
+                    )
+    else:
+        for k, sc in enumerate(chosen, 1):
+            r = refit_candidate(
+                spec,
+                sc.candidate,
+                train,
+                test,
+                floor=floor,
+                max_nfev=max_nfev,
+                nthread=2,
+                start_value=start_of(sc),
+            )
+            results.append(r)
+            if progress:
+                progress(
+                    f"  [{k}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
+                )
+    results.sort(key=rank_key)
+    text, missing = verdict(results, current_test)
+    return Ranking(
+        results=tuple(results),
+        screens=tuple(screens),
+        current_train=current_train,
+        current_test=current_test,
+        floor=floor,
+        verdict=text,
+        missing=missing,
+        seconds=time.perf_counter() - t0,
+    )
