@@ -1,0 +1,176 @@
+"""Unit tests of identification/fitting.py on a small problem: link 2's damping from free swings.
+
+The data are free swings of link 2 with link 1 held at -pi, simulated on the shipped twin with
+theta2's damping b2 moved 30 % off nominal (identification.experiments.predict), plus white
+Gaussian noise of SIGMA rad. Gaussian noise (no quantization) keeps the least-squares statistics
+exact to first order, so the reported standard errors and 95 % intervals can be checked against
+the truth.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from identification.experiments import Experiment, compile_for, predict
+from identification.fitting import FitParameter, fit
+from twin.errors import ParameterError
+from twin.signals import time_grid
+
+SIGMA = 0.002  # rad, noise of the synthetic readings (the lab's sensors: ~1.5 mrad)
+DURATION = 3.0  # s per swing
+HELD = {"theta1": -math.pi}
+TRUTH_FACTOR = 1.3  # b2_true = 1.3 x nominal; the fit starts at nominal
+
+
+def _b2(spec) -> float:
+    return float(spec.joint("theta2").damping[0])
+
+
+def _set_b2(spec, value: float) -> None:
+    damping = list(spec.joint("theta2").damping)  # MuJoCo 4: (a, b, c) of a v + b v|v| + c v^3
+    damping[0] = value
+    spec.joint("theta2").damping = damping
+
+
+def _swings(spec, starts: list[tuple[float, float]], *, seed: int) -> list[Experiment]:
+    """Noisy free swings from (theta2, dtheta2) starts, simulated on ``spec``."""
+    t = time_grid(DURATION)
+    n = len(t)
+    blank = [
+        Experiment(name=f"swing_{i}", kind="free_swing", t=t, u=np.zeros((n, 1)),
+                   y=np.tile([-math.pi, a], (n, 1)), fixed=HELD)
+        for i, (a, _) in enumerate(starts)
+    ]  # fmt: skip
+    model = compile_for(spec, blank[0])
+    ys = predict(model, blank, initial=[{"theta2": s} for s in starts])
+    rng = np.random.default_rng(seed)
+    out = []
+    for exp, y in zip(blank, ys, strict=True):
+        noisy = y.copy()
+        noisy[:, 1] += SIGMA * rng.standard_normal(n)
+        out.append(Experiment(name=exp.name, kind=exp.kind, t=exp.t, u=exp.u, y=noisy, fixed=HELD))
+    return out
+
+
+def _b2_parameter(start: float) -> FitParameter:
+    return FitParameter(name="b2", value=start, lower=0.0, upper=100 * start, scale=start, apply=_set_b2,
+                        unit="N m s/rad")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def damping_fit():
+    from twin.model import load_spec
+
+    spec = load_spec()
+    nominal = _b2(spec)
+    truth = spec.copy()
+    b2_true = TRUTH_FACTOR * nominal
+    _set_b2(truth, b2_true)
+    starts = [(math.pi / 4, 0.0), (-3 * math.pi / 4, 0.5), (3 * math.pi / 4, -0.3)]
+    experiments = _swings(truth, starts, seed=11)
+    result = fit(spec, experiments, [_b2_parameter(nominal)], estimate_initial=True,
+                 estimate_initial_angles=True, nthread=2)  # fmt: skip
+    return result, b2_true, nominal, experiments, starts
+
+
+def test_fit_recovers_the_damping_within_three_standard_errors(damping_fit):
+    result, b2_true, nominal, experiments, _ = damping_fit
+    assert not result.interrupted
+    b2, sd = result.values["b2"], result.stderr["b2"]
+    n = sum(len(e.t) for e in experiments)
+    # residual sd is the injected noise: relative sd of the estimate ~ 1/sqrt(2 n) (~1 %)
+    assert result.sigma == pytest.approx(SIGMA, rel=5 / math.sqrt(2 * n))
+    # the data do determine b2 (sd a few % of it) and the fit left its start (30 % away) ...
+    assert sd < 0.05 * b2_true
+    assert abs(b2 - nominal) > 10 * sd
+    # ... and lands on the truth within the statistical error (marginal over 6 initial states)
+    assert abs(b2 - b2_true) < 3 * sd
+    assert result.spec.joint("theta2").damping[0] == pytest.approx(b2)
+
+
+def test_reported_95_percent_interval_covers_the_truth(damping_fit):
+    result, b2_true, *_ = damping_fit
+    lo, hi = result.intervals["b2"]
+    assert lo < b2_true < hi
+    # with thousands of residuals Student's t(0.975) is 1.96: the interval is +-1.96 stderr
+    half = 0.5 * (hi - lo)
+    assert half / result.stderr["b2"] == pytest.approx(1.96, rel=0.01)
+    assert result.values["b2"] == pytest.approx(0.5 * (lo + hi))
+
+
+def test_fit_estimates_each_swing_initial_state(damping_fit):
+    result, *_, starts = damping_fit
+    for init, (angle, velocity) in zip(result.initial, starts, strict=True):
+        a, v = init["theta2"]
+        # sd of these estimates ~1e-4 rad and ~2e-3 rad/s (derived in the velocity test below)
+        assert a == pytest.approx(angle, abs=1e-3)
+        assert v == pytest.approx(velocity, abs=0.01)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        (dict(value=1e-4, lower=2e-4, upper=1e-3), "outside its bounds"),
+        (dict(value=2e-3, lower=0.0, upper=1e-3), "outside its bounds"),
+        (dict(value=1e-4, lower=1e-3, upper=1e-3), "must be <"),
+        (dict(value=1e-4, lower=1e-3, upper=0.0), "must be <"),
+        (dict(value=math.nan, lower=0.0, upper=1e-3), "not a number"),
+        (dict(value=1e-4, lower=0.0, upper=1e-3, scale=0.0), "scale > 0"),
+        (dict(value=1e-4, lower=0.0, upper=1e-3, name=""), "empty name"),
+    ],
+)
+def test_fit_parameter_refuses_bad_bounds_and_starts(kwargs, needle):
+    args = dict(name="b2", value=1e-4, lower=0.0, upper=1e-3, scale=1e-4, apply=_set_b2)
+    args.update(kwargs)
+    with pytest.raises(ParameterError, match=needle):
+        FitParameter(**args)
+
+
+def test_fit_parameter_refuses_a_non_callable_apply():
+    with pytest.raises(ParameterError, match="not callable"):
+        FitParameter(name="b2", value=1e-4, lower=0.0, upper=1e-3, scale=1e-4, apply=None)  # type: ignore[arg-type]
+
+
+def test_estimate_initial_recovers_an_initial_velocity():
+    from twin.model import load_spec
+
+    spec = load_spec()
+    start = (math.pi / 3, 0.8)
+    experiments = _swings(spec, [start], seed=12)
+    result = fit(spec, experiments, [], estimate_initial=True, estimate_initial_angles=True)
+    a, v = result.initial[0]["theta2"]
+    # Linearized statistics of the two unknowns: Cov = SIGMA^2 (S^T S)^-1 with S the sensitivity of
+    # theta2(t) to (angle, velocity), by central differences on the same simulator.
+    exp = experiments[0]
+    model = compile_for(spec, exp)
+    d = 1e-5
+    cols = []
+    for da, dv in ((d, 0.0), (0.0, d)):
+        plus, minus = predict(model, [exp, exp], initial=[{"theta2": (start[0] + da, start[1] + dv)},
+                                                         {"theta2": (start[0] - da, start[1] - dv)}])  # fmt: skip
+        cols.append((plus[:, 1] - minus[:, 1]) / (2 * d))
+    S = np.column_stack(cols)
+    sd = SIGMA * np.sqrt(np.diag(np.linalg.inv(S.T @ S)))
+    assert abs(a - start[0]) < 4 * sd[0]
+    assert abs(v - start[1]) < 4 * sd[1]
+    assert sd[1] < 0.05  # the swing does pin the velocity down
+    # without estimating it the run starts at the first reading at rest, and fits much worse
+    at_rest = fit(spec, experiments, [], estimate_initial=False)
+    assert at_rest.initial[0]["theta2"][1] == 0.0
+    assert at_rest.sigma > 10 * result.sigma
+
+
+def test_fit_refuses_duplicate_parameters_and_no_data():
+    from twin.model import load_spec
+
+    spec = load_spec()
+    p = _b2_parameter(4e-5)
+    exps = _swings(spec, [(0.5, 0.0)], seed=13)
+    with pytest.raises(ParameterError, match="duplicate"):
+        fit(spec, exps, [p, p])
+    with pytest.raises(ValueError, match="no experiments"):
+        fit(spec, [], [p])
+
