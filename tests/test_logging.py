@@ -38,7 +38,7 @@ def test_log_holds_every_tick_exactly(logged: tuple[Path, object]) -> None:
     np.testing.assert_array_equal(log.field("control", "u"), result.u)
     np.testing.assert_array_equal(log.field("sensors", "v_theta1"), result.v[:, 0])
     np.testing.assert_array_equal(log.field("estimate", "theta1"), result.estimate[:, 2])
-    assert "x_hat_T" in log.topics["controller"]
+    np.testing.assert_array_equal(log.field("controller", "u_unsaturated"), result.internals["u_unsaturated"])
     t, u, q1, q2 = read_dataset_arrays(path)
     np.testing.assert_array_equal(q1, result.y[:, 0])
     assert len(t) == len(u) == len(q2) == len(result.t)
@@ -57,7 +57,7 @@ def test_log_is_self_describing_and_foxglove_ready(logged: tuple[Path, object]) 
         schemas = {s.name: s.encoding for s in summary.schemas.values()}
         assert schemas["foxglove.FrameTransforms"] == "jsonschema"
         tf = [json.loads(m.data) for _s, c, m in reader.iter_messages(topics=["/tf"])]
-    assert len(tf) == len(result.t)
+    assert len(tf) == (len(result.t) + 3) // 4  # 50 Hz: every 4th 5 ms tick
     frames = [(x["parent_frame_id"], x["child_frame_id"]) for x in tf[0]["transforms"]]
     assert frames == [("world", "link1"), ("link1", "link2")]
     # link2 sits l1 = 0.0897 m along link 1 whatever the angles

@@ -122,43 +122,57 @@ def design_lqr(
 
 
 class LQRController:
-    """u = -K x_hat with a Luenberger observer; the estimate starts at the first reading, at rest."""
+    """u = -K x_hat with a Luenberger observer; the estimate starts at the first reading, at rest.
+
+    One tick is x_hat <- M x_hat + N u + L (y - y_eq) with M = (I - L C) Ad and N = (I - L C) Bd
+    (prediction and correction folded into one 5 x 8 product, done on floats: for these sizes
+    plain arithmetic is cheaper than numpy's call overhead).
+    """
 
     name = "lqr"
 
     def __init__(self, design: LQRDesign, *, settings: dict[str, object] | None = None) -> None:
         self.design = design
         self._settings = dict(settings or {})
+        correction = np.eye(5) - design.L @ design.C
+        G = np.hstack([correction @ design.Ad, correction @ design.Bd, design.L])
+        self._rows = tuple(tuple(row) for row in G.tolist())
+        self._K = tuple(float(k) for k in design.K[0])
+        self._x_eq = tuple(float(v) for v in design.x_eq)
         self.reset()
 
     def reset(self) -> None:
-        self._dx: np.ndarray | None = None
+        self._dx: tuple[float, ...] | None = None
         self._u = 0.0
+        self._raw = math.nan
 
     @property
     def estimate(self) -> np.ndarray | None:
         """Current state estimate x_hat (5,) in absolute coordinates, or None before the first step."""
-        return None if self._dx is None else self._dx + self.design.x_eq
+        if self._dx is None:
+            return None
+        return np.array([d + e for d, e in zip(self._dx, self._x_eq, strict=True)])
 
     def step(self, t: float, y: np.ndarray) -> float:
-        d = self.design
-        dy = np.asarray(y, dtype=float) - d.x_eq[2:4]
+        x_eq = self._x_eq
+        dy1, dy2 = float(y[0]) - x_eq[2], float(y[1]) - x_eq[3]
         if self._dx is None:
-            dx = np.zeros(5)
-            dx[2:4] = dy
+            dx: tuple[float, ...] = (0.0, 0.0, dy1, dy2, 0.0)
         else:
-            pred = d.Ad @ self._dx + d.Bd[:, 0] * self._u
-            dx = pred + d.L @ (dy - d.C @ pred)
+            a, b, c, d, e = self._dx
+            u = self._u
+            dx = tuple(r0 * a + r1 * b + r2 * c + r3 * d + r4 * e + r5 * u + r6 * dy1 + r7 * dy2
+                       for r0, r1, r2, r3, r4, r5, r6, r7 in self._rows)
         self._dx = dx
-        self._u = min(1.0, max(-1.0, float(-(d.K @ dx)[0])))
+        k0, k1, k2, k3, k4 = self._K
+        command = -(k0 * dx[0] + k1 * dx[1] + k2 * dx[2] + k3 * dx[3] + k4 * dx[4])
+        self._raw = command
+        self._u = 1.0 if command > 1.0 else (-1.0 if command < -1.0 else command)
         return self._u
 
     def internals(self) -> dict[str, float]:
-        x_hat = self.estimate
-        if x_hat is None:
-            return {}
-        names = ("dtheta1", "dtheta2", "theta1", "theta2", "T")
-        return {f"x_hat_{n}": float(v) for n, v in zip(names, x_hat, strict=True)}
+        """``u_unsaturated``: -K x_hat before the |u| <= 1 clip (the estimate itself is logged apart)."""
+        return {"u_unsaturated": self._raw}
 
     def settings(self) -> dict[str, object]:
         return dict(self._settings)

@@ -8,45 +8,71 @@ Two channels, JSON messages with ``jsonschema`` schemas, log time = t in ns from
   ``control`` (u: saturated controller command, u_applied: motor input incl. disturbance,
   torque N m, tau_disturbance N m); ``estimate`` (observer x_hat, same fields as state);
   ``controller`` (the controller's ``internals()``). In Foxglove: plot ``/rotpend/tick.state.theta1``.
-* ``/tf`` (``foxglove.FrameTransforms``): world -> link1 -> link2 per tick, for the 3D panel.
+* ``/tf`` (``foxglove.FrameTransforms``): world -> link1 -> link2 at 50 Hz (every 4th tick; the
+  3D panel needs no more), computed from the two angles.
 
-One message per tick rather than one per group: the Python mcap writer costs ~40 us per message,
-which would dominate a 5 ms tick that takes ~50 us to simulate.
+Numbers are written by ``orjson`` (shortest round-trip text, NaN as null), so a log reads back
+bit for bit; Python's own float formatting costs ~1 us per number, orjson ~0.1 us.
 
 Metadata ``rotpend.run`` holds the run settings, the controller name and settings, the model's
 source and the initial full physics state (JSON); metadata ``rotpend.status`` is written on a clean
 close; the attachment ``model.xml`` holds the MJCF text. Together they let ``rotpend replay``
 rebuild the run.
 
-Crash safety: chunks are closed every ``chunk_size`` bytes (32 KiB, well under one simulated
-second of messages) and written straight to an unbuffered file, so a SIGKILLed run loses at most
-the open chunk. :func:`read_log` reads a truncated file with mcap's StreamReader (every complete
-record) and warns with :class:`LogRecoveryWarning`.
+Crash safety: a chunk is closed every 0.25 s of log time (or 32 KiB) and written straight to an
+unbuffered file, so a SIGKILLed run loses at most the open chunk, 0.25 s of log. :func:`read_log`
+reads a truncated file with mcap's StreamReader (every complete record) and warns with
+:class:`LogRecoveryWarning`.
 """
 
-# printf-style formatting of the per-tick JSON is ~2x faster than str.format/json.dumps
-# ruff: noqa: UP031
 from __future__ import annotations
 
 import json
 import math
 import os
+import struct
 import warnings
-from collections.abc import Mapping
+import zlib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import mujoco
 import numpy as np
+import orjson
+import zstandard
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
 
 from twin.errors import LogError
 
 CHUNK_SIZE = 32 * 1024
+CHUNK_SPAN = 0.25  # s of log time per chunk at most: what a SIGKILL may lose
+TF_RATE = 50.0  # Hz of /tf messages
+TF_TOPIC = "/tf"
+MAGIC = b"\x89MCAP0\r\n"
+_OP_MESSAGE = int(Opcode.MESSAGE)
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 STATE_FIELDS = ("dtheta1", "dtheta2", "theta1", "theta2", "T")
 FRAME_SCHEMA = "foxglove.FrameTransforms"
 REQUIRED_GROUPS = ("state", "control")
@@ -108,50 +134,50 @@ _FRAME_SCHEMA = {
 TICK_TOPIC = "/rotpend/tick"
 _SCHEMAS: dict[str, bytes] = {"rotpend.Tick": json.dumps(_TICK_SCHEMA).encode(),
                               FRAME_SCHEMA: json.dumps(_FRAME_SCHEMA).encode()}
-_TOPICS = {TICK_TOPIC: "rotpend.Tick", "/tf": FRAME_SCHEMA}
-_STATE_TEMPLATE = '"state":{"dtheta1":%r,"dtheta2":%r,"theta1":%r,"theta2":%r,"T":%r}'
-_CONTROL_TEMPLATE = '"control":{"u":%r,"u_applied":%r,"torque":%r,"tau_disturbance":%r}'
-
-
-def _num(value: float) -> str:
-    """Exact JSON text for a float (repr round-trips); null for NaN/inf."""
-    value = float(value)
-    return repr(value) if math.isfinite(value) else "null"
+_TOPICS = {TICK_TOPIC: "rotpend.Tick", TF_TOPIC: FRAME_SCHEMA}
 
 
 class _Frames:
-    """Transforms world -> link1 -> link2 from MuJoCo's body poses, as Foxglove JSON."""
+    """Foxglove transforms world -> link1 -> link2 computed from the two hinge angles.
+
+    Each link body's pose in its parent is its fixed offset (``body_pos``, ``body_quat``) followed
+    by the rotation of its hinge about the hinge axis by the joint angle, so the transform needs
+    one sin/cos pair per link instead of ``mj_kinematics`` and quaternion algebra. Valid when
+    each link body has exactly that one hinge at its origin (the shipped model); otherwise
+    ``ok`` is False and no /tf is written.
+    """
 
     def __init__(self, model: mujoco.MjModel) -> None:
-        self.model = model
-        self.ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) for name in _LINKS]
         self.parents = ["world", *_LINKS[:-1]]
-        self.ok = all(i >= 0 for i in self.ids)
-        self._q = np.zeros(4)
-        self._qi = np.zeros(4)
-        self._p = np.zeros(3)
+        self._links: list[tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = []
+        self.ok = True
+        for name in _LINKS:
+            bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+            jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "theta" + name[-1])
+            if (bid < 0 or jid < 0 or int(model.body_jntnum[bid]) != 1 or int(model.jnt_bodyid[jid]) != bid
+                    or model.jnt_type[jid] != mujoco.mjtJoint.mjJNT_HINGE or np.any(model.jnt_pos[jid] != 0)):
+                self.ok = False
+                return
+            self._links.append((tuple(model.body_pos[bid].tolist()), tuple(model.body_quat[bid].tolist()),
+                                tuple(model.jnt_axis[jid].tolist())))
 
-    def json(self, data: mujoco.MjData, t_ns: int) -> str:
-        mujoco.mj_kinematics(self.model, data)  # after mj_step the poses are those of the step's start
+    def poses(self, theta: tuple[float, float]) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+        """(translation xyz, quaternion wxyz) of each link in its parent for hinge angles ``theta`` (rad)."""
+        out = []
+        for (pos, (qw, qx, qy, qz), (ax, ay, az)), angle in zip(self._links, theta, strict=True):
+            c, s = math.cos(0.5 * angle), math.sin(0.5 * angle)
+            rw, rx, ry, rz = c, s * ax, s * ay, s * az
+            out.append((pos, (qw * rw - qx * rx - qy * ry - qz * rz, qw * rx + qx * rw + qy * rz - qz * ry,
+                              qw * ry - qx * rz + qy * rw + qz * rx, qw * rz + qx * ry - qy * rx + qz * rw)))
+        return out
+
+    def json(self, theta: tuple[float, float], t_ns: int) -> bytes:
         sec, nsec = divmod(t_ns, 1_000_000_000)
-        parts = []
-        prev = None
-        for name, parent, bid in zip(_LINKS, self.parents, self.ids, strict=True):
-            if prev is None:
-                p, q = data.xpos[bid], data.xquat[bid]
-            else:
-                mujoco.mju_negQuat(self._qi, data.xquat[prev])
-                mujoco.mju_mulQuat(self._q, self._qi, data.xquat[bid])
-                mujoco.mju_rotVecQuat(self._p, data.xpos[bid] - data.xpos[prev], self._qi)
-                p, q = self._p, self._q
-            parts.append(
-                '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"%s","child_frame_id":"%s",'
-                '"translation":{"x":%r,"y":%r,"z":%r},"rotation":{"x":%r,"y":%r,"z":%r,"w":%r}}'
-                % (sec, nsec, parent, name, float(p[0]), float(p[1]), float(p[2]),
-                   float(q[1]), float(q[2]), float(q[3]), float(q[0]))
-            )
-            prev = bid
-        return '{"transforms":[' + ",".join(parts) + "]}"
+        stamp = {"sec": sec, "nsec": nsec}
+        return orjson.dumps({"transforms": [
+            {"timestamp": stamp, "parent_frame_id": parent, "child_frame_id": name,
+             "translation": {"x": p[0], "y": p[1], "z": p[2]}, "rotation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}
+            for name, parent, (p, q) in zip(_LINKS, self.parents, self.poses(theta), strict=True)]})
 
 
 def _model_text(source: str | os.PathLike[str] | None) -> str:
@@ -160,112 +186,240 @@ def _model_text(source: str | os.PathLike[str] | None) -> str:
     return ""
 
 
-class _Unbuffered:
-    """Write-through file for the mcap Writer (which would wrap a raw file in a never-flushed buffer)."""
+class _Mcap:
+    """A lean MCAP writer (the format of the ``mcap`` package, which reads it) for our two channels.
 
-    def __init__(self, path: Path) -> None:
-        self._fh = open(path, "wb", buffering=0)  # noqa: SIM115 - closed in close()
+    The ``mcap`` Writer spends ~10 us per ``add_message`` (a record object, a BytesIO with seeks,
+    statistics) and buffers a 1 MiB chunk in memory; here a message is one ``struct.pack`` onto a
+    bytearray. Chunks are closed every ``chunk_span`` s of log time or ``chunk_size`` bytes and
+    written straight to an unbuffered file, so a SIGKILLed run loses at most the open chunk.
+    Non-message records (header, schemas, channels, metadata, attachments, indexes, summary) use
+    the ``mcap.records`` classes, and the summary section is the one ``mcap.writer.Writer.finish``
+    writes (schemas, channels, statistics, chunk/attachment/metadata indexes, summary offsets).
+    """
 
-    def write(self, data: bytes) -> int:
+    def __init__(
+        self, path: str | os.PathLike[str], *, chunk_size: int = CHUNK_SIZE, chunk_span: float = CHUNK_SPAN
+    ) -> None:
+        self.path = Path(path)
+        self._fh = open(self.path, "wb", buffering=0)  # noqa: SIM115 - closed in close()
+        self._offset = 0
+        self.chunk_size = chunk_size
+        self._span_ns = round(chunk_span * 1e9)
+        self._compressor = zstandard.ZstdCompressor(level=1)
+        self._chunk = bytearray()
+        self._index: dict[int, list[int]] = {}
+        self._chunk_start = self._chunk_end = 0
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._counts: dict[int, int] = {}
+        self._first = self._last = None
+        self.closed = False
+        self._write(MAGIC)
+        self._record(Header(profile="", library="rotpend"))
+        self.schemas = [Schema(id=i + 1, name=name, encoding="jsonschema", data=data)
+                        for i, (name, data) in enumerate(_SCHEMAS.items())]
+        schema_ids = {s.name: s.id for s in self.schemas}
+        self.channels = [Channel(id=i + 1, topic=topic, message_encoding="json", schema_id=schema_ids[schema],
+                                 metadata={}) for i, (topic, schema) in enumerate(_TOPICS.items())]
+        self.channel_ids = {c.topic: c.id for c in self.channels}
+        for record in (*self.schemas, *self.channels):
+            self._record(record)
+
+    def _write(self, data: bytes | bytearray) -> None:
         view = memoryview(data)
         while view:
             view = view[self._fh.write(view):]
-        return len(data)
+        self._offset += len(data)
 
-    def tell(self) -> int:
-        return self._fh.tell()
+    def _record(self, record: object) -> int:
+        """Write one record now; returns its offset."""
+        builder = RecordBuilder()
+        record.write(builder)  # type: ignore[attr-defined]
+        offset = self._offset
+        self._write(builder.end())
+        return offset
 
-    def flush(self) -> None:
-        return None
+    def add(self, channel_id: int, t_ns: int, data: bytes) -> None:
+        """Append a message (log time = publish time = t_ns) to the open chunk."""
+        chunk = self._chunk
+        if not chunk:
+            self._chunk_start = t_ns
+        index = self._index.get(channel_id)
+        if index is None:
+            index = self._index[channel_id] = []
+        index.append(t_ns)
+        index.append(len(chunk))
+        chunk += _MESSAGE_HEAD.pack(_OP_MESSAGE, 22 + len(data), channel_id, 0, t_ns, t_ns)
+        chunk += data
+        self._chunk_end = t_ns
+        if len(chunk) >= self.chunk_size or t_ns - self._chunk_start >= self._span_ns:
+            self.end_chunk()
+
+    def end_chunk(self) -> None:
+        """Compress and write the open chunk and its message indexes."""
+        raw = bytes(self._chunk)
+        if not raw:
+            return
+        compressed = self._compressor.compress(raw)
+        chunk = Chunk(compression="zstd", data=compressed, message_start_time=self._chunk_start,
+                      message_end_time=self._chunk_end, uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw))
+        builder = RecordBuilder()
+        chunk.write(builder)
+        chunk_length = builder.count
+        offsets: dict[int, int] = {}
+        for channel_id, flat in self._index.items():
+            offsets[channel_id] = self._offset + builder.count
+            MessageIndex(channel_id=channel_id, records=list(zip(flat[::2], flat[1::2], strict=True))).write(builder)
+            self._counts[channel_id] = self._counts.get(channel_id, 0) + len(flat) // 2
+        index_length = builder.count - chunk_length
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=self._chunk_start, message_end_time=self._chunk_end,
+            chunk_start_offset=self._offset, chunk_length=chunk_length, message_index_offsets=offsets,
+            message_index_length=index_length, compression="zstd", compressed_size=len(compressed),
+            uncompressed_size=len(raw)))
+        self._first = self._chunk_start if self._first is None else min(self._first, self._chunk_start)
+        self._last = self._chunk_end if self._last is None else max(self._last, self._chunk_end)
+        self._write(builder.end())
+        self._chunk = bytearray()
+        self._index = {}
+
+    def add_metadata(self, name: str, values: Mapping[str, str]) -> None:
+        self.end_chunk()
+        record = Metadata(name=name, metadata=dict(values))
+        builder = RecordBuilder()
+        record.write(builder)
+        self._metadata_indexes.append(MetadataIndex(offset=self._offset, length=builder.count, name=name))
+        self._write(builder.end())
+
+    def add_attachment(self, name: str, media_type: str, data: bytes) -> None:
+        self.end_chunk()
+        record = Attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
+        builder = RecordBuilder()
+        record.write(builder)
+        self._attachment_indexes.append(AttachmentIndex(
+            offset=self._offset, length=builder.count, create_time=0, log_time=0, data_size=len(data),
+            name=name, media_type=media_type))
+        self._write(builder.end())
 
     def close(self) -> None:
-        self._fh.close()
-
-
-class _Mcap:
-    """An MCAP writer on an unbuffered file with small chunks (crash-safe) and our channels."""
-
-    def __init__(self, path: str | os.PathLike[str], *, chunk_size: int = CHUNK_SIZE) -> None:
-        self.path = Path(path)
-        self._fh = _Unbuffered(self.path)
-        self.writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self.writer.start(profile="", library="rotpend")
-        schema_ids = {name: self.writer.register_schema(name=name, encoding="jsonschema", data=data)
-                      for name, data in _SCHEMAS.items()}
-        self.channels = {topic: self.writer.register_channel(topic=topic, message_encoding="json",
-                                                             schema_id=schema_ids[schema])
-                         for topic, schema in _TOPICS.items()}
-
-    def add(self, topic: str, t_ns: int, text: str) -> None:
-        self.writer.add_message(self.channels[topic], log_time=t_ns, publish_time=t_ns, data=text.encode())
-
-    def close(self) -> None:
+        """End the data section and write the summary, summary offsets, footer and closing magic."""
+        if self.closed:
+            return
+        self.closed = True
         try:
-            self.writer.finish()
+            self.end_chunk()
+            self._record(DataEnd(data_section_crc=0))
+            summary_start = self._offset
+            builder = RecordBuilder()
+            offsets: list[SummaryOffset] = []
+            statistics = Statistics(
+                attachment_count=len(self._attachment_indexes), channel_count=len(self.channels),
+                channel_message_counts=dict(sorted(self._counts.items())), chunk_count=len(self._chunk_indexes),
+                message_count=sum(self._counts.values()), message_end_time=self._last or 0,
+                message_start_time=self._first or 0, metadata_count=len(self._metadata_indexes),
+                schema_count=len(self.schemas))
+            groups = ((Opcode.SCHEMA, self.schemas), (Opcode.CHANNEL, self.channels),
+                      (Opcode.STATISTICS, [statistics]), (Opcode.CHUNK_INDEX, self._chunk_indexes),
+                      (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
+                      (Opcode.METADATA_INDEX, self._metadata_indexes))
+            for opcode, records in groups:
+                group_start = builder.count
+                for record in records:
+                    record.write(builder)  # type: ignore[attr-defined]
+                offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + group_start,
+                                             group_length=builder.count - group_start))
+            summary_offset_start = summary_start + builder.count
+            for offset in offsets:
+                offset.write(builder)
+            summary = builder.end()
+            crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start),
+                             zlib.crc32(summary))
+            self._write(summary)
+            self._record(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
+                                summary_crc=crc))
+            self._write(MAGIC)
         finally:
             self._fh.close()
 
 
 class LoopLogger:
-    """Logs a :func:`twin.loop.run_loop` run to MCAP, one set of messages per 5 ms tick.
+    """Logs a :func:`twin.loop.run_loop` run to MCAP: one /rotpend/tick message per 5 ms tick, /tf at 50 Hz.
 
     The file is written in place (not via a temporary) so that a killed run leaves a readable log.
+    ``tf_rate`` (Hz) decimates the Foxglove transforms: a 3D view needs no more than 50 frames a
+    second, and at 200 Hz they would cost as much as the tick messages.
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, chunk_size: int = CHUNK_SIZE) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, chunk_size: int = CHUNK_SIZE, chunk_span: float = CHUNK_SPAN,
+                 tf_rate: float = TF_RATE) -> None:
         self.path = Path(path)
         if not self.path.parent.exists():
             raise LogError(f"{self.path}: folder {self.path.parent} does not exist")
+        if not (math.isfinite(tf_rate) and tf_rate > 0):
+            raise LogError(f"tf_rate = {tf_rate!r}: must be > 0 Hz")
         self.chunk_size = chunk_size
+        self.chunk_span = chunk_span
+        self.tf_rate = tf_rate
         self._mcap: _Mcap | None = None
         self._frames: _Frames | None = None
+        self._tf_every = 1
         self.ticks = 0
 
     def start(self, *, twin: object, controller: object, initial_state: np.ndarray, run: Mapping[str, object]) -> None:
-        self._mcap = _Mcap(self.path, chunk_size=self.chunk_size)
+        self._mcap = _Mcap(self.path, chunk_size=self.chunk_size, chunk_span=self.chunk_span)
         model = twin.model  # type: ignore[attr-defined]
         self._frames = _Frames(model)
+        h = float(run.get("h", 0.005))  # type: ignore[arg-type]
+        self._tf_every = max(1, round(1.0 / (self.tf_rate * h)))
+        self._tick_id = self._mcap.channel_ids[TICK_TOPIC]
+        self._tf_id = self._mcap.channel_ids[TF_TOPIC]
+        settings = controller.settings() if hasattr(controller, "settings") else {}
         meta = {
             "controller": str(getattr(controller, "name", type(controller).__name__)),
-            "controller_settings": json.dumps(controller.settings() if hasattr(controller, "settings") else {}),
+            "controller_settings": json.dumps(settings),
             "run": json.dumps(dict(run)),
             "model_source": str(getattr(twin, "source", "")),
             "timestep": repr(float(model.opt.timestep)),
             "initial_state": json.dumps([float(v) for v in initial_state]),
             "state_fields": ",".join(STATE_FIELDS),
+            "tf_every_ticks": str(self._tf_every),
         }
-        self._mcap.writer.add_metadata("rotpend.run", meta)
+        self._mcap.add_metadata("rotpend.run", meta)
         text = _model_text(getattr(twin, "source", None))
         if text:
-            self._mcap.writer.add_attachment(create_time=0, log_time=0, name="model.xml",
-                                             media_type="application/xml", data=text.encode())
+            self._mcap.add_attachment("model.xml", "application/xml", text.encode())
 
     def tick(
-        self, *, k: int, t: float, x: np.ndarray, v: np.ndarray, y: np.ndarray, u: float, u_applied: float,
-        tau: float, estimate: np.ndarray | None, internals: Mapping[str, float], data: mujoco.MjData,
+        self, *, k: int, t: float, x: Sequence[float], v: Sequence[float], y: Sequence[float], u: float,
+        u_applied: float, tau: float, estimate: Sequence[float] | None, internals: Mapping[str, float],
+        data: object = None,
     ) -> None:
+        """One tick: x (5,) true state, v (2,) V (NaN: ideal sensor), y (2,) rad, estimate (5,) or None."""
         m = self._mcap
-        assert m is not None, "LoopLogger.start() not called"
+        if m is None:
+            raise LogError(f"{self.path}: LoopLogger.start() was not called")
         t_ns = round(t * 1e9)
-        xl = x.tolist()
-        parts = ['{"t":' + _num(t), _STATE_TEMPLATE % tuple(xl),
-                 '"sensors":{"v_theta1":%s,"v_theta2":%s,"theta1":%r,"theta2":%r}'
-                 % (_num(v[0]), _num(v[1]), float(y[0]), float(y[1])),
-                 _CONTROL_TEMPLATE % (float(u), float(u_applied), xl[4], float(tau))]
+        message = {
+            "t": t,
+            "state": dict(zip(STATE_FIELDS, x, strict=True)),
+            "sensors": {"v_theta1": v[0], "v_theta2": v[1], "theta1": y[0], "theta2": y[1]},
+            "control": {"u": u, "u_applied": u_applied, "torque": x[4], "tau_disturbance": tau},
+        }
         if estimate is not None:
-            parts.append('"estimate":{"dtheta1":%s,"dtheta2":%s,"theta1":%s,"theta2":%s,"T":%s}'
-                         % tuple(_num(e) for e in estimate))
+            message["estimate"] = dict(zip(STATE_FIELDS, estimate, strict=True))
         if internals:
-            parts.append('"controller":' + json.dumps(internals))
-        m.add(TICK_TOPIC, t_ns, ",".join(parts) + "}")
-        if self._frames is not None and self._frames.ok:
-            m.add("/tf", t_ns, self._frames.json(data, t_ns))
+            message["controller"] = internals
+        m.add(self._tick_id, t_ns, orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY))
+        if k % self._tf_every == 0 and self._frames is not None and self._frames.ok:
+            m.add(self._tf_id, t_ns, self._frames.json((x[2], x[3]), t_ns))
         self.ticks = k + 1
 
     def close(self, *, status: str = "ok") -> None:
         if self._mcap is None:
             return
-        self._mcap.writer.add_metadata("rotpend.status", {"status": status, "ticks": str(self.ticks)})
+        self._mcap.add_metadata("rotpend.status", {"status": status, "ticks": str(self.ticks)})
         self._mcap.close()
         self._mcap = None
 
@@ -285,29 +439,28 @@ def write_trajectory_mcap(path: str | os.PathLike[str], trajectory: object, *, m
         u_arr = np.asarray(trajectory.u)  # type: ignore[attr-defined]
         data = mujoco.MjData(twin.model)
         twin.set_state(data, x_arr[0], u=float(u_arr[0]))
+        h = float(t_arr[1] - t_arr[0]) if len(t_arr) > 1 else 0.005
+        tf_every = max(1, round(1.0 / (TF_RATE * h)))
         meta = {
             "controller": "open_loop", "controller_settings": "{}",
-            "run": json.dumps({"x0": x_arr[0].tolist(), "duration": float(t_arr[-1]),
-                               "h": float(t_arr[1] - t_arr[0]) if len(t_arr) > 1 else 0.005,
+            "run": json.dumps({"x0": x_arr[0].tolist(), "duration": float(t_arr[-1]), "h": h,
                                "sensor": {"mode": "ideal"}, "seed": 0, "disturbances": []}),
             "model_source": str(source), "timestep": repr(float(twin.model.opt.timestep)),
             "initial_state": json.dumps(twin.initial_state_vector(data).tolist()),
-            "state_fields": ",".join(STATE_FIELDS),
+            "state_fields": ",".join(STATE_FIELDS), "tf_every_ticks": str(tf_every),
         }
-        m.writer.add_metadata("rotpend.run", meta)
-        m.writer.add_attachment(create_time=0, log_time=0, name="model.xml", media_type="application/xml",
-                                data=_model_text(source).encode())
+        m.add_metadata("rotpend.run", meta)
+        m.add_attachment("model.xml", "application/xml", _model_text(source).encode())
         frames = _Frames(twin.model)
-        for tk, xk, uk in zip(t_arr, x_arr, u_arr, strict=True):
-            t_ns = round(float(tk) * 1e9)
-            xl = xk.tolist()
-            m.add(TICK_TOPIC, t_ns, ",".join([
-                '{"t":' + _num(tk), _STATE_TEMPLATE % tuple(xl),
-                _CONTROL_TEMPLATE % (float(uk), float(uk), xl[4], 0.0)]) + "}")
-            twin.set_state(data, xk)
-            if frames.ok:
-                m.add("/tf", t_ns, frames.json(data, t_ns))
-        m.writer.add_metadata("rotpend.status", {"status": "ok", "ticks": str(len(t_arr))})
+        tick_id, tf_id = m.channel_ids[TICK_TOPIC], m.channel_ids[TF_TOPIC]
+        for k, (tk, xk, uk) in enumerate(zip(t_arr.tolist(), x_arr.tolist(), u_arr.tolist(), strict=True)):
+            t_ns = round(tk * 1e9)
+            m.add(tick_id, t_ns, orjson.dumps({
+                "t": tk, "state": dict(zip(STATE_FIELDS, xk, strict=True)),
+                "control": {"u": uk, "u_applied": uk, "torque": xk[4], "tau_disturbance": 0.0}}))
+            if k % tf_every == 0 and frames.ok:
+                m.add(tf_id, t_ns, frames.json((xk[2], xk[3]), t_ns))
+        m.add_metadata("rotpend.status", {"status": "ok", "ticks": str(len(t_arr))})
     finally:
         m.close()
     tmp.replace(path)
@@ -375,9 +528,9 @@ def _decode(path: Path, schemas: dict[int, Schema], channels: dict[int, Channel]
             raise LogError(f"{path}: channel {TICK_TOPIC!r} has unknown schema {got!r} "
                            f"(encoding {channel.message_encoding!r}); expected {_TOPICS[TICK_TOPIC]!r}/json")
         try:
-            item = json.loads(msg.data)
+            item = orjson.loads(msg.data)
             t = float(item["t"])
-        except (ValueError, UnicodeDecodeError, KeyError, TypeError):
+        except (orjson.JSONDecodeError, ValueError, KeyError, TypeError):
             raise LogError(f"{path}: corrupt message on {TICK_TOPIC!r} at log time {msg.log_time} ns") from None
         for group in GROUPS:
             values = item.get(group)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import mujoco
@@ -28,7 +28,7 @@ import numpy as np
 from twin.controllers import Controller
 from twin.errors import ControllerError
 from twin.model import BACKLASH_SUFFIX, JOINTS, Twin
-from twin.sensors import SensorChain, Unwrapper, calibrate_chain, sensor_chain_from_model, voltage
+from twin.sensors import TWO_PI, SensorChain, Unwrapper, calibrate_chain, sensor_chain_from_model
 from twin.signals import SAMPLE_PERIOD
 from twin.simulate import substeps
 
@@ -130,7 +130,11 @@ class LoopResult:
 
 
 class _Sensors:
-    """Ideal (identity) or realistic (chain + calibration + unwrapping) angle sensors."""
+    """Ideal (identity) or realistic (chain + calibration + unwrapping) angle sensors, scalar code.
+
+    ``read`` does per joint what :func:`twin.sensors.voltage` and :class:`twin.sensors.Unwrapper`
+    do, on two floats instead of one-element arrays (the array path costs ~20 us a tick).
+    """
 
     def __init__(self, twin: Twin, mode: str, rng: np.random.Generator, initial: np.ndarray) -> None:
         if mode not in SENSOR_MODES:
@@ -146,12 +150,26 @@ class _Sensors:
                 self.chains.append(chain)
                 self.unwrappers.append(Unwrapper(gamma0, gamma1, vmax=chain.vmax, initial=float(start)))
 
-    def read(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def voltage(self, i: int, theta: float) -> float:
+        """The raw reading of sensor i for angle theta (rad), as :func:`twin.sensors.voltage`."""
+        c = self.chains[i]
+        phi = theta % TWO_PI
+        if c.deadzone is not None and c.deadzone[0] <= phi < c.deadzone[1]:
+            phi = c.deadzone[0]
+        v = (c.gamma0 + c.gamma1 * phi) % c.vmax
+        if c.noise > 0:
+            v += float(self.rng.normal(0.0, c.noise))
+        v = min(c.vmax, max(0.0, v))
+        if c.lsb is not None:
+            v = min(2**c.bits - 1, max(0.0, round(v / c.lsb))) * c.lsb  # type: ignore[operator]
+        return v
+
+    def read(self, theta1: float, theta2: float) -> tuple[float, float, float, float]:
+        """(y1, y2, v1, v2): calibrated angles (rad) and voltages (V; NaN for ideal sensors)."""
         if self.mode == "ideal":
-            return theta.copy(), np.full(2, np.nan)
-        v = np.array([voltage(c, np.array([q]), rng=self.rng)[0] for c, q in zip(self.chains, theta, strict=True)])
-        y = np.array([w.update(vi) for w, vi in zip(self.unwrappers, v, strict=True)])
-        return y, v
+            return theta1, theta2, math.nan, math.nan
+        v1, v2 = self.voltage(0, theta1), self.voltage(1, theta2)
+        return self.unwrappers[0].update(v1), self.unwrappers[1].update(v2), v1, v2
 
     def settings(self) -> dict[str, object]:
         out: dict[str, object] = {"mode": self.mode}
@@ -165,37 +183,68 @@ class _Sensors:
         return out
 
 
-def _state_reader(twin: Twin) -> object:
-    """x of the state *after* mj_step, with addresses resolved once.
+def _plain(twin: Twin) -> bool:
+    """True when x can be read straight from qpos/qvel/act after mj_step (no held or backlash joints,
+    a first-order motor whose torque is km * act)."""
+    model = twin.model
+    if twin.fixed or not twin.has_motor or any(twin.has_joint(j + BACKLASH_SUFFIX) for j in JOINTS):
+        return False
+    a = twin.actuator_id
+    return bool(
+        model.actuator_actnum[a] == 1
+        and model.actuator_dyntype[a] in (mujoco.mjtDyn.mjDYN_FILTER, mujoco.mjtDyn.mjDYN_FILTEREXACT)
+        and model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE
+        and model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
+        and not model.actuator_forcelimited[a]
+        and not model.actuator_actearly[a]
+    )
+
+
+def _state_reader(twin: Twin, data: mujoco.MjData) -> Callable[[], tuple[float, ...]]:
+    """x (5 floats) of ``data`` *after* mj_step, with addresses resolved once.
 
     After mj_step, ``actuator_force`` still holds the force at the start of the step, so T is taken
     from the motor's filter state (T = km * act) for the plain first-order motor; any other model
     (held joints, backlash, other actuators) pays one mj_forward and uses ``twin.state``.
     """
     model = twin.model
-    plain = (
-        not twin.fixed and twin.has_motor
-        and not any(twin.has_joint(j + BACKLASH_SUFFIX) for j in JOINTS)
-        and model.actuator_actnum[twin.actuator_id] == 1
-        and model.actuator_biastype[twin.actuator_id] == mujoco.mjtBias.mjBIAS_NONE
-        and model.actuator_gaintype[twin.actuator_id] == mujoco.mjtGain.mjGAIN_FIXED
-    )
-    if not plain:
-        def slow(data: mujoco.MjData) -> np.ndarray:
+    if not _plain(twin):
+        def slow() -> tuple[float, ...]:
             mujoco.mj_forward(model, data)
-            return twin.state(data)
+            return tuple(twin.state(data).tolist())
 
         return slow
-    qpos = [twin.qpos_adr(j) for j in JOINTS]
-    dof = [twin.dof_adr(j) for j in JOINTS]
-    act = int(model.actuator_actadr[twin.actuator_id])
+    qpos, qvel, act = data.qpos, data.qvel, data.act
+    p1, p2 = (twin.qpos_adr(j) for j in JOINTS)
+    d1, d2 = (twin.dof_adr(j) for j in JOINTS)
+    a = int(model.actuator_actadr[twin.actuator_id])
     gain = twin.gain
 
-    def read(data: mujoco.MjData) -> np.ndarray:
-        return np.array([data.qvel[dof[0]], data.qvel[dof[1]], data.qpos[qpos[0]], data.qpos[qpos[1]],
-                         gain * data.act[act]])
+    def read() -> tuple[float, ...]:
+        return qvel.item(d1), qvel.item(d2), qpos.item(p1), qpos.item(p2), gain * act.item(a)
 
     return read
+
+
+def _schedules(
+    disturbances: Sequence[Disturbance], times: list[float], twin: Twin
+) -> tuple[list[float], list[float], list[tuple[tuple[int, float], ...] | None]]:
+    """Per tick: input offset, total disturbance torque and the (dof, torque) pairs to apply (None: none)."""
+    steps = [d for d in disturbances if isinstance(d, InputStep)]
+    impulses = [d for d in disturbances if isinstance(d, TorqueImpulse)]
+    dofs = sorted({twin.dof_adr(d.joint) for d in impulses})
+    offsets, taus, forces = [], [], []
+    for tk in times:
+        offsets.append(sum(s.offset(tk) for s in steps))
+        tau = 0.0
+        per_dof = dict.fromkeys(dofs, 0.0)
+        for d in impulses:
+            torque = d.torque(tk)
+            per_dof[twin.dof_adr(d.joint)] += torque
+            tau += torque
+        taus.append(tau)
+        forces.append(tuple(per_dof.items()) if any(per_dof.values()) else None)
+    return offsets, taus, forces
 
 
 def run_loop(
@@ -234,24 +283,25 @@ def run_loop(
     sensors = _Sensors(twin, sensor, rng, start_angles)
     controller.reset()
     aid = twin.actuator_id
-    impulses = [d for d in disturbances if isinstance(d, TorqueImpulse)]
-    steps = [d for d in disturbances if isinstance(d, InputStep)]
-    dofs = {d.joint: twin.dof_adr(d.joint) for d in impulses}
     has_estimate = hasattr(controller, "estimate")
-    read_state = _state_reader(twin)
-
+    read_state = _state_reader(twin, data)
+    read_sensors = sensors.read
+    step = controller.step
+    internals_of = controller.internals
     t = np.arange(n_ticks) * h
-    xs = np.empty((n_ticks, 5))
-    ys = np.empty((n_ticks, 2))
-    vs = np.empty((n_ticks, 2))
-    us = np.empty(n_ticks)
-    ua = np.empty(n_ticks)
-    taus = np.empty(n_ticks)
-    est = np.full((n_ticks, 5), np.nan) if has_estimate else None
-    internals: dict[str, list[float]] = {}
+    times = t.tolist()
+    offsets, taus, forces = _schedules(disturbances, times, twin)
+    ctrl, qfrc = data.ctrl, data.qfrc_applied
+    mj_step = mujoco.mj_step
+    xs: list[tuple[float, ...]] = []
+    ys: list[tuple[float, float, float, float]] = []
+    us: list[tuple[float, float]] = []
+    est: list[list[float] | None] = []
+    inner: list[dict[str, float]] = []
+    tick = logger.tick if logger is not None else None  # type: ignore[attr-defined]
 
     if logger is not None:
-        logger.start(
+        logger.start(  # type: ignore[attr-defined]
             twin=twin,
             controller=controller,
             initial_state=twin.initial_state_vector(data),
@@ -261,15 +311,16 @@ def run_loop(
                 "sensor_initial": start_angles.tolist(),
             },
         )
-    done = 0
     error: ControllerError | None = None
+    forced = False
+    last = n_ticks - 1
     try:
         for k in range(n_ticks):
-            tk = float(t[k])
-            x = read_state(data)
-            y, v = sensors.read(x[2:4])
+            tk = times[k]
+            x = read_state()
+            y1, y2, v1, v2 = read_sensors(x[2], x[3])
             try:
-                command = float(controller.step(tk, y))
+                command = float(step(tk, np.array((y1, y2))))
             except Exception as err:  # a user plug-in may raise anything: stop the run, keep the log
                 error = ControllerError(f"controller {controller.name!r} raised at t = {tk:.3f} s: "
                                         f"{type(err).__name__}: {err}")
@@ -277,39 +328,61 @@ def run_loop(
             if not math.isfinite(command):
                 error = ControllerError(f"controller {controller.name!r} returned u = {command} at t = {tk:.3f} s")
                 break
-            u = min(1.0, max(-1.0, command))
-            applied = u + sum(s.offset(tk) for s in steps)
-            tau = 0.0
-            data.qfrc_applied[:] = 0.0
-            for d in impulses:
-                torque = d.torque(tk)
-                data.qfrc_applied[dofs[d.joint]] += torque
-                tau += torque
-            data.ctrl[aid] = applied
-            xs[k], ys[k], vs[k], us[k], ua[k], taus[k] = x, y, v, u, applied, tau
-            inner = controller.internals()
-            for key, value in inner.items():
-                internals.setdefault(key, [math.nan] * k).append(float(value))
-            if est is not None:
-                e = controller.estimate  # type: ignore[attr-defined]
-                if e is not None:
-                    est[k] = e
-            if logger is not None:
-                logger.tick(k=k, t=tk, x=x, v=v, y=y, u=u, u_applied=applied, tau=tau,
-                            estimate=est[k] if est is not None else None, internals=inner, data=data)
-            done = k + 1
-            if k + 1 < n_ticks:
-                for _ in range(n_sub):
-                    mujoco.mj_step(model, data)
+            u = 1.0 if command > 1.0 else (-1.0 if command < -1.0 else command)
+            applied = u + offsets[k]
+            force = forces[k]
+            if force is not None:
+                for dof, torque in force:
+                    qfrc[dof] = torque
+                forced = True
+            elif forced:
+                qfrc[:] = 0.0
+                forced = False
+            ctrl[aid] = applied
+            values = internals_of()
+            e = controller.estimate if has_estimate else None  # type: ignore[attr-defined]
+            e = e.tolist() if e is not None else None
+            xs.append(x)
+            ys.append((y1, y2, v1, v2))
+            us.append((u, applied))
+            est.append(e)
+            inner.append(values)
+            if tick is not None:
+                tick(k=k, t=tk, x=x, v=(v1, v2), y=(y1, y2), u=u, u_applied=applied, tau=taus[k],
+                     estimate=e, internals=values, data=data)
+            if k < last:
+                mj_step(model, data, n_sub)
     finally:
         if logger is not None:
-            logger.close(status="ok" if error is None and done == n_ticks else f"stopped: {error}")
-    result = LoopResult(
-        t=t[:done], x=xs[:done], y=ys[:done], v=vs[:done], u=us[:done], u_applied=ua[:done], tau=taus[:done],
-        estimate=est[:done] if est is not None else None,
-        internals={key: np.asarray((vals + [math.nan] * done)[:done]) for key, vals in internals.items()},
-    )
+            done = len(xs)
+            logger.close(status="ok" if error is None and done == n_ticks else f"stopped: {error}")  # type: ignore[attr-defined]
+    result = _result(t, xs, ys, us, taus, est if has_estimate else None, inner)
     if error is not None:
         error.result = result  # type: ignore[attr-defined]
         raise error
     return result
+
+
+def _result(
+    t: np.ndarray, xs: list[tuple[float, ...]], ys: list[tuple[float, float, float, float]],
+    us: list[tuple[float, float]], taus: list[float], est: list[list[float] | None] | None,
+    inner: list[dict[str, float]],
+) -> LoopResult:
+    done = len(xs)
+    yv = np.array(ys, dtype=float).reshape(done, 4)
+    uu = np.array(us, dtype=float).reshape(done, 2)
+    names: dict[str, None] = {}
+    for values in inner:
+        names.update(dict.fromkeys(values))
+    internals = {name: np.array([float(v.get(name, math.nan)) for v in inner]) for name in names}
+    estimate = None
+    if est is not None:
+        estimate = np.full((done, 5), np.nan)
+        for k, e in enumerate(est):
+            if e is not None:
+                estimate[k] = e
+    return LoopResult(
+        t=t[:done], x=np.array(xs, dtype=float).reshape(done, 5), y=yv[:, :2].copy(), v=yv[:, 2:].copy(),
+        u=uu[:, 0].copy(), u_applied=uu[:, 1].copy(), tau=np.array(taus[:done], dtype=float),
+        estimate=estimate, internals=internals,
+    )
