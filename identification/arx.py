@@ -57,8 +57,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
+from identification.dataset import Dataset
 from identification.experiments import Experiment
 from identification.metrics import fit_percent
 from twin.errors import DatasetError
@@ -312,10 +314,10 @@ def _score(
     )
 
 
-def closed_loop_record(dataset: object, name: str | None) -> Experiment:
+def closed_loop_record(dataset: Dataset, name: str | None) -> Experiment:
     """The closed-loop record ``name`` (default: the first) of a loaded dataset."""
-    records = dataset.of_kind("closed_loop")  # type: ignore[attr-defined]
-    path = dataset.path  # type: ignore[attr-defined]
+    records = dataset.of_kind("closed_loop")
+    path = dataset.path
     if not records:
         raise DatasetError("no closed-loop record (kind = \"closed_loop\") in the dataset: ARX needs one", path=path)
     if name is None:
@@ -438,13 +440,13 @@ def analyze(
     )
 
 
-def white_box_simulation(spec: object, exp: Experiment) -> tuple[np.ndarray | None, str]:
+def white_box_simulation(spec: mujoco.MjSpec, exp: Experiment) -> tuple[np.ndarray | None, str]:
     """y_hat (N, ny) of the white-box model on a closed-loop record, controller in the loop, and a note."""
     from identification.compare import simulate_experiments
 
     if not exp.controller:
         return None, f"{exp.name} stores no controller settings: no closed-loop white-box simulation"
-    y_hat = simulate_experiments(spec, [exp])[0]  # type: ignore[arg-type]
+    y_hat = simulate_experiments(spec, [exp])[0]
     name = dict(exp.controller).get("name", "?")
     return y_hat, (
         f"white box: controller {name!r} (dataset settings) in the loop against the model, "
@@ -453,7 +455,7 @@ def white_box_simulation(spec: object, exp: Experiment) -> tuple[np.ndarray | No
     )
 
 
-def white_box_poles(spec: object, exp: Experiment) -> np.ndarray | None:
+def white_box_poles(spec: mujoco.MjSpec, exp: Experiment) -> np.ndarray | None:
     """Poles (rad/s) of the white box linearized at the equilibrium the record's controller holds."""
     from twin.analytic import equilibrium_state, linearize
     from twin.controllers import CONTROLLERS, controller_equilibrium
@@ -464,11 +466,23 @@ def white_box_poles(spec: object, exp: Experiment) -> np.ndarray | None:
     if name not in CONTROLLERS:
         return None
     equilibrium = str(settings.get("equilibrium", controller_equilibrium(name)))
-    A, _ = linearize(read_identifiable(spec), equilibrium_state(equilibrium))  # type: ignore[arg-type]
+    A, _ = linearize(read_identifiable(spec), equilibrium_state(equilibrium))
     return np.linalg.eigvals(A)
 
 
 # -- output -------------------------------------------------------------------------------------
+
+
+def _aic_table(selection: Sequence[tuple[ArxOrders, float]]) -> list[str]:
+    """The AIC grid as rows na, columns (nb, nk), values AIC - min(AIC) (0 marks the choice)."""
+    best = min(v for _, v in selection)
+    cols = sorted({(o.nb, o.nk) for o, _ in selection})
+    lines = ["  orders chosen by AIC = N log det(Lambda) + 2 d; AIC - min(AIC) over the grid:",
+             "    " + " " * 5 + "".join(f"{f'nb={nb},nk={nk}':>13}" for nb, nk in cols)]
+    for na in sorted({o.na for o, _ in selection}):
+        cells = {(o.nb, o.nk): v - best for o, v in selection if o.na == na}
+        lines.append(f"    na={na}" + "".join(f"{cells[c]:>13.1f}" if c in cells else " " * 13 for c in cols))
+    return lines
 
 
 def _complex(c: complex) -> str:
@@ -485,9 +499,7 @@ def format_report(report: ArxReport, *, dataset: str, model_name: str) -> str:
     lines = [f"ARX on {report.experiment} of {dataset}: {report.samples} samples at h = {report.model.h * 1e3:g} ms"]
     lines.append("  model: A(q) y(t) = B(q) u(t) + e(t) (MATLAB arx), y = (" + ", ".join(report.outputs) + "), u = command")
     if report.selection:
-        lines.append("  orders chosen by AIC = N log det(Lambda) + 2 d (lowest 5 of the grid):")
-        for od, val in sorted(report.selection, key=lambda r: r[1])[:5]:
-            lines.append(f"    na={od.na} nb={od.nb} nk={od.nk}  AIC {val:12.1f}")
+        lines.extend(_aic_table(report.selection))
     else:
         lines.append("  orders given (the seed did not state the orders it used)")
     lines.append(f"  orders na={o.na} nb={o.nb} nk={o.nk}; {report.model.parameter_count()} coefficients"
