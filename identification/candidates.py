@@ -21,6 +21,10 @@ verdict (:func:`verdict`) says "no missing effect" unless the best effect remove
 the test error above the noise floor (see :data:`MIN_EXCESS_DROP`) and beats the parameters-only
 refit by more than its parameter charge.
 
+Closed-loop records are left out of the fits and scores: with friction or backlash an unstable
+equilibrium held by feedback ends in a limit cycle whose phase no model reproduces sample by
+sample, so their residual measures chaos, not the effect (``compare`` still shows them).
+
 Refits run in a process pool (2 workers, each simulating on one thread), progress on stderr.
 """
 
@@ -246,7 +250,7 @@ def _effect_parameter(effect: str, joint: str, start: float) -> FitParameter:
         bound = 10.0 * hi
         return FitParameter(
             name=effect,
-            value=start,
+            value=min(max(start, -bound), bound),
             lower=-bound,
             upper=bound,
             scale=hi,
@@ -256,7 +260,7 @@ def _effect_parameter(effect: str, joint: str, start: float) -> FitParameter:
     lower = lo / 20.0  # strictly positive: value 0 removes the effect and changes the model's structure
     return FitParameter(
         name=effect,
-        value=max(start, lower),
+        value=min(max(start, lower), 10.0 * hi),
         lower=lower,
         upper=10.0 * hi,
         scale=math.sqrt(lo * hi),
@@ -585,10 +589,11 @@ def evaluate_candidates(
     import time
 
     t0 = time.perf_counter()
-    train = [e for e in experiments if e.split == "train"]
-    test = [e for e in experiments if e.split == "test"]
+    runs = _open_loop(experiments)
+    train = [e for e in runs if e.split == "train"]
+    test = [e for e in runs if e.split == "test"]
     if not train or not test:
-        raise ValueError("diagnose needs train and test runs (dataset split)")
+        raise ValueError("diagnose needs open-loop train and test runs (dataset split)")
     if progress is True:
 
         def progress(msg: str) -> None:
@@ -616,7 +621,9 @@ def evaluate_candidates(
     def start_of(sc: Screen) -> float | None:
         if sc.candidate.effect == PARAMETERS_ONLY:
             return None
-        return sc.value if sc.value > 0 or EFFECTS[sc.candidate.effect].signed else sc.probe
+        lo, hi = EFFECTS[sc.candidate.effect].typical_range(sc.candidate.joint)
+        inside = lo / 20.0 <= abs(sc.value) <= 10.0 * hi
+        return sc.value if inside and (sc.value > 0 or EFFECTS[sc.candidate.effect].signed) else sc.probe
 
     if progress:
         progress(f"refitting {len(chosen)} candidates on {len(train)} train runs ...")

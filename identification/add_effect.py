@@ -1,0 +1,209 @@
+"""``rotpend add-effect NAME [--joint J] [--value V] --model M --data DATA --out M2.xml``.
+
+Writes the model with the effect (native MJCF where MuJoCo has one, see twin.effects), refits its
+size with the parameters it interacts with on the train runs (as ``diagnose`` does for a
+candidate), and shows the error fall: a before/after table per experiment and signal and, with
+``--report``, before/after plots. The new MJCF loads in plain ``mujoco``; effects that live in the
+sensor or the command (dead zone, offset, dead band) are stored as documented custom numerics.
+``rotpend crosscheck`` compares against the analytic Lagrangian model, which has none of these
+effects: with an effect added it reports the difference the effect makes, not an error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from identification.candidates import Candidate, _interacts, noise_floor, refit_candidate
+from identification.compare import Comparison, compare, format_table
+from identification.experiments import Experiment
+from twin.effects import EFFECTS, add_effect, effect_value
+from twin.errors import ModelError
+from twin.parameters import read_identifiable, save_model
+
+
+@dataclass(frozen=True)
+class AddedEffect:
+    """The effect added: size (its unit) and standard error, refitted interacting parameters, the
+    new spec, and the comparisons before and after on every experiment."""
+
+    effect: str
+    joint: str
+    value: float
+    stderr: float
+    parameters: dict[str, float]
+    spec: mujoco.MjSpec = field(repr=False)
+    before: Comparison = field(repr=False)
+    after: Comparison = field(repr=False)
+
+    def as_dict(self) -> dict[str, object]:
+        rows = []
+        for s in self.before.scores:
+            a = self.after.score(s.experiment, s.signal)
+            rows.append(
+                {
+                    "experiment": s.experiment,
+                    "split": s.split,
+                    "signal": s.signal,
+                    "nrmse_before": _num(s.nrmse),
+                    "nrmse_after": _num(a.nrmse),
+                    "fit_percent_before": _num(s.fit_percent),
+                    "fit_percent_after": _num(a.fit_percent),
+                }
+            )
+        return {
+            "effect": self.effect,
+            "joint": self.joint,
+            "value": self.value,
+            "unit": EFFECTS[self.effect].unit,
+            "stderr": _num(self.stderr),
+            "parameters": self.parameters,
+            "table": rows,
+            "mean_nrmse": {
+                split: {
+                    "before": _num(self.before.mean_nrmse(split)),
+                    "after": _num(self.after.mean_nrmse(split)),
+                }
+                for split in ("train", "test")
+            },
+        }
+
+
+def _num(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def add_and_refit(
+    spec: mujoco.MjSpec,
+    experiments: Sequence[Experiment],
+    name: str,
+    *,
+    joint: str | None = None,
+    value: float | None = None,
+    refit: bool = True,
+    max_nfev: int = 10,
+    nthread: int = 2,
+    before: Comparison | None = None,
+) -> AddedEffect:
+    """Add effect ``name`` on ``joint`` to a copy of ``spec``; refit its size (start: ``value``, or
+    the best of a grid over its typical range) with its interacting parameters on the train runs.
+    With ``refit=False`` the given ``value`` is written as is. ``before`` reuses a comparison of
+    ``spec`` already made.
+    """
+    if name not in EFFECTS:
+        raise ModelError(f"unknown effect {name!r}: known are {', '.join(EFFECTS)}")
+    card = EFFECTS[name]
+    where = joint or card.default_joint
+    if effect_value(spec, name, joint=where) != 0:
+        raise ModelError(
+            f"effect {name} on {where} is already in the model (size {effect_value(spec, name, joint=where)})"
+        )
+    experiments = tuple(experiments)
+    if before is None:
+        before = compare(spec, experiments, model_name="before", initial="rest", nthread=nthread)
+    if not refit:
+        if value is None:
+            raise ValueError("add-effect: --no-refit needs --value")
+        new = spec.copy()
+        add_effect(new, name, value, joint=where)
+        after = compare(new, experiments, model_name="after", initial="rest", nthread=nthread)
+        return AddedEffect(name, where, float(value), float("nan"), {}, new, before, after)
+    train = [e for e in experiments if e.split == "train"]
+    test = [e for e in experiments if e.split == "test"] or train
+    if not train:
+        raise ValueError("add-effect: the dataset has no train runs to refit on")
+    available = set(read_identifiable(spec).as_dict())
+    candidate = Candidate(name, where, _interacts(name, where, available))
+    result = refit_candidate(
+        spec,
+        candidate,
+        train,
+        test,
+        floor=noise_floor(experiments),
+        max_nfev=max_nfev,
+        nthread=nthread,
+        start_value=value,
+    )
+    new = mujoco.MjSpec.from_string(result.xml)
+    after = compare(new, experiments, model_name="after", initial="rest", nthread=nthread)
+    return AddedEffect(name, where, result.value, result.stderr, result.parameters, new, before, after)
+
+
+# -- CLI ------------------------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("name", help=f"effect: {', '.join(EFFECTS)}")
+    parser.add_argument("--joint", help="joint (or actuator) to put it on (default: the effect's default)")
+    parser.add_argument(
+        "--value", type=float, help="size in the effect's unit: the refit's start (default: a grid)"
+    )
+    parser.add_argument("--no-refit", action="store_true", help="write --value as is, do not refit")
+    parser.add_argument("--model", required=True, help="MJCF model to extend")
+    parser.add_argument("--data", required=True, help="dataset folder (dataset.toml) to refit on")
+    parser.add_argument("--out", required=True, help="MJCF to write (the model with the effect)")
+    parser.add_argument("--json", action="store_true", help="print the before/after table as JSON")
+    parser.add_argument("--report", metavar="DIR", help="write before/after plots and an HTML page to DIR")
+
+
+def run(args: argparse.Namespace) -> int:
+    from identification.compare import load_inputs
+
+    if args.name not in EFFECTS:
+        raise ValueError(f"unknown effect {args.name!r}: known are {', '.join(EFFECTS)}")
+    if args.value is not None and not math.isfinite(args.value):
+        raise ValueError(f"--value {args.value}: must be finite")
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise ValueError(f"--out {out}: folder {out.parent} does not exist")
+    spec, experiments = load_inputs(args.data, args.model)
+    print(f"adding {args.name} and refitting on the train runs ...", file=sys.stderr)
+    added = add_and_refit(
+        spec, experiments, args.name, joint=args.joint, value=args.value, refit=not args.no_refit
+    )
+    save_model(added.spec, out)
+    mujoco.MjModel.from_xml_path(str(out))  # the written file loads in plain mujoco
+    if args.report:
+        from identification.compare import comparison_section
+        from identification.plots import plot_before_after
+        from identification.report import Section, write_report
+
+        rep = Path(args.report)
+        rep.mkdir(parents=True, exist_ok=True)
+        images = plot_before_after(added.before, added.after, rep)
+        page = write_report(
+            rep / "add_effect.html",
+            title=f"rotpend add-effect {args.name}",
+            sections=[
+                Section(heading="Before and after", text=[_headline(added)], images=images),
+                comparison_section(added.after, heading="After: model with the effect"),
+            ],
+        )
+        print(f"report: {page}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(added.as_dict(), indent=2))
+    else:
+        print(_headline(added))
+        print(format_table(added.before, other=added.after))
+        print(f"wrote {out}")
+        print("note: rotpend crosscheck compares with the analytic model, which lacks this effect")
+    return 0
+
+
+def _headline(added: AddedEffect) -> str:
+    card = EFFECTS[added.effect]
+    ci = f" +- {1.96 * added.stderr:.2g}" if math.isfinite(added.stderr) else ""
+    params = ", ".join(f"{k} = {v:.4g}" for k, v in added.parameters.items())
+    b, a = added.before.mean_nrmse("test"), added.after.mean_nrmse("test")
+    ratio = b / a if a > 0 else np.inf
+    return (
+        f"{card.title} on {added.joint}: {added.value:.4g}{ci} {card.unit}"
+        + (f" (refitted with {params})" if params else "")
+        + f"; mean test NRMSE {b:.4f} -> {a:.4f} ({ratio:.1f}x lower)"
+    )
