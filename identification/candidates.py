@@ -51,9 +51,10 @@ MIN_EXCESS_DROP = 0.3
 """An effect is reported missing only if it removes at least 30% of the test error above the
 noise floor (excess chi2 = chi2 - n): a refit of a correct model's parameters moves the test cost
 by O(k) noise units, so a 30% drop of an excess that is itself many noise units is not chance."""
-MIN_EXCESS = 0.25
-"""Below an excess of 25% of the noise floor (chi2 / n < 1.25) the residual is at the noise floor:
-nothing left to explain."""
+MIN_EXCESS = 2.0
+"""Below an excess of 2 (test MSE < 3 noise variances) the residual is at the noise floor: each run
+is simulated from its first reading, whose noise (one sigma) a lightly damped swing carries through
+the whole run (MSE ~ 2 sigma^2 from that alone), and the release velocity is taken as zero."""
 GRID = 5  # start values tried over each effect's typical range before the refit
 
 
@@ -523,7 +524,10 @@ def screen_candidates(
         probes[c.label] = pr
         for v in pr:
             s = spec.copy()
-            add_effect(s, c.effect, v, joint=c.joint)
+            try:
+                add_effect(s, c.effect, v, joint=c.joint)
+            except ModelError:
+                continue  # the effect cannot go into this model (e.g. backlash without rotor inertia)
             jobs.append((f"{c.label}:{v!r}", s))
 
     def one(job: tuple[str, mujoco.MjSpec]) -> tuple[str, np.ndarray]:
@@ -549,7 +553,8 @@ def screen_candidates(
                 chi2 = float(r0 @ r0)
             out.append(Screen(c, 0.0, chi2, 0.0))
             continue
-        best = Screen(c, 0.0, float(r0 @ r0), 0.0)
+        addable = any(f"{c.label}:{v!r}" in res for v in probes[c.label])
+        best = Screen(c, 0.0, float(r0 @ r0) if addable else math.inf, 0.0)
         signed = EFFECTS[c.effect].signed
         for v in probes[c.label]:
             rv = res.get(f"{c.label}:{v!r}")
@@ -613,7 +618,10 @@ def evaluate_candidates(
             progress(
                 f"  screen {sc.candidate.label:<28} predicted train chi2/n {sc.predicted_chi2 / max(current_train.n, 1):10.2f}"
             )
-    chosen = [sc for sc in screens if sc.candidate.effect != PARAMETERS_ONLY][: max(0, refit_top)]
+    chosen = [
+        sc for sc in screens if sc.candidate.effect != PARAMETERS_ONLY and math.isfinite(sc.predicted_chi2)
+    ]
+    chosen = chosen[: max(0, refit_top)]
     chosen += [sc for sc in screens if sc.candidate.effect == PARAMETERS_ONLY]
     xml = to_xml(spec)
     results: list[CandidateResult] = []

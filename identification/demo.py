@@ -1,0 +1,398 @@
+"""``rotpend demo [--out DIR] [--seed N]``: the whole workbench end to end on the built-in defaults.
+
+1. the virtual lab writes a seed-like dataset with the seed's suspects hidden (3.2): dry friction
+   between the links (theta2) and backlash between motor and link 1;
+2. staged identification fits the nominal MJCF to it;
+3. compare scores the fitted model (NRMSE / fit% per experiment and signal);
+4. diagnose + add the top-ranked effect, re-diagnose, ... until "no missing effect" (at most
+   ``rounds`` times), the error falling each time;
+5. LQR (up-up) and PID (down-down) run on the final twin with MCAP logs; the LQR log is replayed;
+6. one HTML report, and a short summary on stdout.
+
+The truth of the virtual lab is read only at the very end, to print what was hidden beside what
+was found; nothing before that sees it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_OUT = Path("rotpend-demo")
+HIDDEN = {"dry_friction": 5e-4, "backlash": 0.03}  # N m on theta2; rad on theta1 (their default joints)
+CONTROL_SECONDS = 5.0
+
+
+@dataclass(frozen=True)
+class Step:
+    """One round: the effect added (None: the diagnosis found none), its size, test NRMSE before/after."""
+
+    effect: str | None
+    joint: str
+    value: float
+    before: float
+    after: float
+    verdict: str
+    model: Path | None
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """Where the files are and what was found."""
+
+    out: Path
+    dataset: Path
+    fitted: Path
+    final: Path
+    report: Path
+    steps: tuple[Step, ...]
+    table: tuple[
+        tuple[str, float, tuple[float, ...]], ...
+    ]  # (experiment/signal, identified, after each step)
+    hidden: dict[str, float]
+    control: dict[str, dict[str, float]]
+    replay: dict[str, dict[str, float]]
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def run_demo(
+    out: str | Path = DEFAULT_OUT,
+    *,
+    seed: int = 0,
+    hidden: dict[str, float] | None = None,
+    rounds: int = 3,
+    refit_top: int = 2,
+    workers: int = 2,
+) -> DemoResult:
+    """Run the demo into folder ``out`` (created; files in it are overwritten). See module doc."""
+    from identification import plots
+    from identification.add_effect import AddedEffect
+    from identification.compare import compare, comparison_section
+    from identification.dataset import load_dataset
+    from identification.diagnose import diagnose, report_sections
+    from identification.lab import make_lab_dataset, truth_paths
+    from identification.report import Card, Section, Table, write_report
+    from identification.staged import identify
+    from twin.controllers import make_controller
+    from twin.effects import EFFECTS
+    from twin.logging import LoopLogger
+    from twin.loop import run_loop
+    from twin.model import EQUILIBRIA, Twin, load_spec
+    from twin.parameters import save_model
+    from twin.replay import replay_log
+
+    hidden = dict(HIDDEN if hidden is None else hidden)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    data = out / "data"
+    _say(f"[1/6] virtual lab: hiding {', '.join(f'{k}={v:g}' for k, v in hidden.items())} -> {data}")
+    make_lab_dataset(data, effects=hidden, seed=seed)
+    experiments = list(load_dataset(data).experiments)
+    seconds["lab"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    _say("[2/6] staged identification of the nominal model")
+    ident = identify(load_spec(), experiments, quiet=True)
+    fitted = save_model(ident.spec, out / "fitted.xml")
+    seconds["identify"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    _say("[3/6] compare the identified model with the data")
+    spec = load_spec(fitted)
+    first = compare(spec, experiments, model_name="identified", initial="rest")
+    comparisons = [first]
+    seconds["compare"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    steps: list[Step] = []
+    sections = [
+        comparison_section(
+            first,
+            images=plots.plot_comparison(first, out, prefix="identified", max_plots=4),
+            heading="The identified model against the data",
+        )
+    ]
+    current = first
+    model_path = fitted
+    for k in range(1, rounds + 1):
+        _say(f"[4/6] diagnose, round {k}")
+        d = diagnose(spec, experiments, model_name=model_path.name, refit_top=refit_top, workers=workers)
+        sections.extend(report_sections(d, out, prefix=f"round{k}"))
+        rk = d.ranking
+        if rk is None or rk.missing is None:
+            steps.append(
+                Step(None, "", 0.0, current.mean_nrmse("test"), current.mean_nrmse("test"), d.verdict, None)
+            )
+            _say(f"      {d.verdict}")
+            break
+        best = rk.missing
+        import mujoco
+
+        new = mujoco.MjSpec.from_string(best.xml)
+        after = compare(new, experiments, model_name=f"+{best.label}", initial="rest")
+        added = AddedEffect(
+            best.candidate.effect,
+            best.candidate.joint,
+            best.value,
+            best.stderr,
+            best.parameters,
+            new,
+            current,
+            after,
+        )
+        model_path = save_model(new, out / f"model_{k}_{best.candidate.effect}.xml")
+        steps.append(
+            Step(
+                best.candidate.effect,
+                best.candidate.joint,
+                best.value,
+                current.mean_nrmse("test"),
+                after.mean_nrmse("test"),
+                d.verdict,
+                model_path,
+            )
+        )
+        _say(
+            f"      added {best.label} = {best.value:.4g} {EFFECTS[best.candidate.effect].unit}: "
+            f"test NRMSE {current.mean_nrmse('test'):.4f} -> {after.mean_nrmse('test'):.4f}"
+        )
+        sections.append(
+            Section(
+                heading=f"Round {k}: adding {EFFECTS[added.effect].title} on {added.joint}",
+                text=[
+                    f"Size {added.value:.4g} {EFFECTS[added.effect].unit}; refitted "
+                    + ", ".join(f"{p} = {v:.4g}" for p, v in added.parameters.items())
+                    + f". Mean test NRMSE {current.mean_nrmse('test'):.4f} -> {after.mean_nrmse('test'):.4f}."
+                ],
+                images=plots.plot_before_after(
+                    current, after, out, prefix=f"round{k}_before_after", max_plots=3
+                ),
+            )
+        )
+        spec, current = new, after
+        comparisons.append(after)
+    seconds["diagnose"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    _say("[5/6] LQR and PID on the final twin, MCAP logs, replay")
+    final = model_path
+    twin = Twin.from_spec(spec, source=final)
+    control = {}
+    for name in ("lqr", "pid"):
+        ctrl = make_controller(name, spec)
+        eq = "up_up" if name == "lqr" else "down_down"
+        theta = np.asarray(EQUILIBRIA[eq]) + np.array([0.1, 0.0])
+        log = out / f"{name}.mcap"
+        res = run_loop(
+            twin,
+            ctrl,
+            x0=np.array([0.0, 0.0, theta[0], theta[1], 0.0]),
+            duration=CONTROL_SECONDS,
+            logger=LoopLogger(log),
+        )
+        err = res.theta[-1] - np.asarray(EQUILIBRIA[eq])
+        control[name] = {
+            "final_error_theta1": float(err[0]),
+            "final_error_theta2": float(err[1]),
+            "peak_abs_u": float(np.max(np.abs(res.u))),
+        }
+    replay = replay_log(out / "lqr.mcap", model=final, mode="closed").figures()
+    seconds["control"] = time.perf_counter() - t
+
+    _say("[6/6] report")
+    names = [(s.experiment, s.signal) for s in first.scores]
+    table = tuple(
+        (
+            f"{e}/{sig} ({first.score(e, sig).split})",
+            first.score(e, sig).nrmse,
+            tuple(c.score(e, sig).nrmse for c in comparisons[1:]),
+        )
+        for e, sig in names
+    )
+    truth_toml, _ = truth_paths(data)
+    truth = tomllib.loads(truth_toml.read_text()) if truth_toml.is_file() else {}
+    head = _headline_rows(steps, first)
+    found = Section(
+        heading="What the workbench found",
+        verdict="; ".join(f"added {s.effect} on {s.joint} = {s.value:.4g}" for s in steps if s.effect)
+        or "no missing effect found",
+        text=[
+            f"Hidden in the virtual lab (read only now, from {truth_toml.name}): "
+            + ", ".join(f"{k} = {v:g}" for k, v in hidden.items())
+        ],
+        tables=[
+            Table(
+                ["step", "model", "mean test NRMSE", "mean train NRMSE"],
+                head,
+                caption="the error falls as the missing effects are added",
+            )
+        ],
+        cards=[
+            Card(
+                f"{EFFECTS[s.effect].title} on {s.joint}",
+                [
+                    ("Physics", EFFECTS[s.effect].physics),
+                    ("Signature", EFFECTS[s.effect].signature),
+                    ("MJCF", EFFECTS[s.effect].mjcf),
+                ],
+                highlight=True,
+            )
+            for s in steps
+            if s.effect
+        ],
+    )
+    ctl = Section(
+        heading="Control on the final twin",
+        tables=[
+            Table(
+                ["controller", "final error theta1 (rad)", "final error theta2 (rad)", "peak |u|"],
+                [
+                    [
+                        n,
+                        f"{v['final_error_theta1']:.3g}",
+                        f"{v['final_error_theta2']:.3g}",
+                        f"{v['peak_abs_u']:.3f}",
+                    ]
+                    for n, v in control.items()
+                ],
+            )
+        ],
+        text=[
+            f"Replay of lqr.mcap (closed loop on {final.name}): "
+            + ", ".join(f"{k} NRMSE {v['nrmse']:.2e}" for k, v in replay.items())
+        ],
+    )
+    report = write_report(
+        out / "report.html",
+        title="rotpend demo: see where the model fails, find the missing effect, watch the error fall",
+        sections=[found, *sections, ctl],
+        subtitle=f"seed {seed}; dataset {data}; truth {truth.get('truth', {}).get('model', '')}",
+    )
+    seconds["total"] = time.perf_counter() - t0
+    return DemoResult(
+        out=out,
+        dataset=data,
+        fitted=fitted,
+        final=final,
+        report=report,
+        steps=tuple(steps),
+        table=table,
+        hidden=hidden,
+        control=control,
+        replay=replay,
+        seconds=seconds,
+    )
+
+
+def _headline_rows(steps, first) -> list[list[str]]:
+    rows = [
+        [
+            "0",
+            "identified (no effects)",
+            f"{first.mean_nrmse('test'):.4f}",
+            f"{first.mean_nrmse('train'):.4f}",
+        ]
+    ]
+    for k, s in enumerate(steps, 1):
+        if s.effect:
+            rows.append([str(k), f"+ {s.effect} on {s.joint} ({s.value:.4g})", f"{s.after:.4f}", ""])
+    return rows
+
+
+def format_summary(r: DemoResult) -> str:
+    lines = [f"rotpend demo: files in {r.out.resolve()}"]
+    lines.append("hidden in the virtual lab: " + ", ".join(f"{k} = {v:g}" for k, v in r.hidden.items()))
+    lines.append("found, one after the other:")
+    for s in r.steps:
+        if s.effect:
+            lines.append(
+                f"  + {s.effect} on {s.joint} = {s.value:.4g}: mean test NRMSE {s.before:.4f} -> {s.after:.4f}"
+            )
+        else:
+            lines.append(f"  then: {s.verdict}")
+    lines.append("")
+    header = (
+        "  "
+        + f"{'experiment/signal':<34} {'identified':>10}"
+        + "".join(f" {'+' + s.effect:>16}" for s in r.steps if s.effect)
+    )
+    lines.append("test NRMSE per experiment (0 is perfect):")
+    lines.append(header)
+    for name, first, after in r.table:
+        if "(test)" in name:
+            lines.append(
+                "  "
+                + f"{name.replace(' (test)', ''):<34} {first:10.4f}"
+                + "".join(f" {a:16.4f}" for a in after)
+            )
+    lines.append("")
+    for n, v in r.control.items():
+        lines.append(
+            f"{n}: final error ({v['final_error_theta1']:.2g}, {v['final_error_theta2']:.2g}) rad, "
+            f"peak |u| {v['peak_abs_u']:.2f}; log {r.out / (n + '.mcap')}"
+        )
+    lines.append(
+        "replay of lqr.mcap: " + ", ".join(f"{k} NRMSE {v['nrmse']:.1e}" for k, v in r.replay.items())
+    )
+    lines.append(f"final model: {r.final}")
+    lines.append(f"report: {r.report}")
+    lines.append("time: " + ", ".join(f"{k} {v:.0f} s" for k, v in r.seconds.items()))
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--out", type=Path, default=DEFAULT_OUT, help="output folder (default: ./rotpend-demo)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="virtual-lab seed (default 0)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    _say(f"rotpend demo: writing to {args.out} (default ./rotpend-demo)")
+    r = run_demo(args.out, seed=args.seed)
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "out": str(r.out),
+                    "report": str(r.report),
+                    "final_model": str(r.final),
+                    "hidden": r.hidden,
+                    "steps": [
+                        {
+                            "effect": s.effect,
+                            "joint": s.joint,
+                            "value": s.value,
+                            "test_nrmse_before": s.before,
+                            "test_nrmse_after": s.after,
+                            "verdict": s.verdict,
+                        }
+                        for s in r.steps
+                    ],
+                    "control": r.control,
+                    "replay": r.replay,
+                    "seconds": r.seconds,
+                },
+                indent=2,
+                default=lambda x: None if isinstance(x, float) and not math.isfinite(x) else str(x),
+            )
+        )
+    else:
+        print(format_summary(r))
+    return 0
