@@ -502,12 +502,13 @@ def flat_bands(
                 a = w[:-1]
                 b = a + d  # the next reading without re-wrapping: a wrap of the angle is no crossing
                 crossings += int(np.count_nonzero(((a < lo) & (b >= hi)) | ((b < lo) & (a >= hi))))
-            below = counts[k - 1]
-            around = np.concatenate([counts[max(0, k - 8) : k - 1], counts[j : j + 8]])
+            near = counts[max(0, k - 3) : k]  # noise spreads the clamped reading over a bin or two
+            peak = max(0, k - 3) + int(np.argmax(near))
+            around = np.concatenate([counts[max(0, k - 11) : max(0, k - 3)], counts[j : j + 8]])
             around = around[around > 0]
-            pileup = float(below / np.mean(around)) if len(around) else 0.0
+            pileup = float(counts[peak] / np.mean(around)) if len(around) else 0.0
             if crossings >= min_crossings and pileup >= min_pileup:
-                out.append(FlatBand(lo=(k - 1) * resolution, hi=hi, crossings=crossings, pileup=pileup))
+                out.append(FlatBand(lo=peak * resolution, hi=hi, crossings=crossings, pileup=pileup))
         k = j
     return tuple(out)
 

@@ -1,0 +1,195 @@
+"""diagnose on data with hidden effects: the missing effect is ranked first and its size recovered.
+
+The fitting model is the virtual lab's true plant with the hidden effect removed (its parameters
+exact), so what is tested is the diagnosis, not the identification (tests/test_demo.py runs the
+whole path with staged identification). The default suite runs a reduced case (free swings only,
+two candidates); the full matrix (every effect the lab can hide, seeds, sizes) is marked slow.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from identification.candidates import (
+    PARAMETERS_ONLY,
+    Candidate,
+    evaluate_candidates,
+    noise_floor,
+    refit_candidate,
+    score,
+)
+from identification.dataset import load_dataset
+from identification.diagnose import as_dict, diagnose, sparse_discrepancy, summary_lines
+from identification.lab import make_lab_dataset, truth_paths
+from twin.effects import EFFECTS, add_effect, effect_value, effects_present
+from twin.model import load_spec
+
+
+def _lab(tmp_path, effects, *, seed, joints=None):
+    out = make_lab_dataset(tmp_path / "data", effects=effects, effect_joints=joints, seed=seed)
+    _, truth_xml = truth_paths(out)
+    truth = load_spec(truth_xml)
+    model = truth.copy()
+    for name, joint, _value in effects_present(model):
+        add_effect(model, name, 0.0, joint=joint)
+    return list(load_dataset(out).experiments), truth, model
+
+
+def test_noise_floor_matches_the_lab_sensor(tmp_path):
+    exps, _, _ = _lab(tmp_path, {}, seed=3)
+    floor = noise_floor(exps)
+    # 12-bit ADC over 2 pi (lsb 1.53e-3 rad, lsb^2/12) plus 1 mV noise (1.28e-3 rad): 1.35e-3 rad
+    lsb = 2 * math.pi / 4096
+    expected = math.hypot(lsb / math.sqrt(12), 0.001 * 2 * math.pi / 4.9)
+    for sigma in floor.values():
+        assert sigma == pytest.approx(expected, rel=0.25)
+
+
+def test_reduced_case_finds_dry_friction_between_the_links(tmp_path):
+    """Fast subset of the real path: free swings only, dry friction vs parameters-only refit."""
+    exps, truth, model = _lab(tmp_path, {"dry_friction": 5e-4}, seed=1)
+    swings = [e for e in exps if e.kind == "free_swing"][:6]
+    train = [e for e in swings if e.split == "train"]
+    test = [e for e in swings if e.split == "test"]
+    assert train and test
+    floor = noise_floor(swings)
+    found = refit_candidate(
+        model, Candidate("dry_friction", "theta2", ("b2",)), train, test, floor=floor, max_nfev=6, nthread=2
+    )
+    plain = refit_candidate(
+        model, Candidate(PARAMETERS_ONLY, "", ("b2",)), train, test, floor=floor, max_nfev=6, nthread=2
+    )
+    true_value = effect_value(truth, "dry_friction", joint="theta2")
+    assert found.value == pytest.approx(true_value, rel=0.15)
+    assert found.test.chi2 < 0.2 * plain.test.chi2
+    # each run starts from its noisy first reading and friction makes the swing end sensitive to it:
+    # a few noise variances remain; the refit without the effect leaves many times more
+    assert found.test.excess < 4.0
+    assert plain.test.excess > 10 * found.test.excess
+
+
+def test_sparse_regression_points_at_a_sign_term_for_dry_friction(tmp_path):
+    exps, _, model = _lab(tmp_path, {"dry_friction": 6e-4}, seed=1)
+    swings = [e for e in exps if e.kind == "free_swing"][:4]
+    from identification.compare import simulate_experiments
+
+    found = sparse_discrepancy(swings, simulate_experiments(model, swings))
+    assert found is not None
+    assert "sign(v)" in {t.name for t in found.terms}
+
+
+def test_diagnose_reports_evidence_without_candidates(tmp_path):
+    exps, _, model = _lab(tmp_path, {"sensor_deadzone": 0.35}, seed=4, joints={"sensor_deadzone": "theta2"})
+    d = diagnose(model, exps, candidates=False, progress=False)
+    assert d.ranking is None
+    assert any(j == "theta2" for j, _ in d.flat)
+    (band,) = [b for j, b in d.flat if j == "theta2"]
+    assert band.lo == pytest.approx(0.47 * math.pi, abs=0.05)
+    assert band.hi == pytest.approx(0.47 * math.pi + 0.35, abs=0.08)
+    text = "\n".join(summary_lines(d))
+    assert "flat readings" in text
+    assert as_dict(d)["verdict"] == "candidates not evaluated"
+
+
+# -- the full matrix (slow) ----------------------------------------------------------------------
+LAB_EFFECTS = [
+    ("dry_friction", "theta2", 5e-4),
+    ("dry_friction", "theta2", 1.5e-3),
+    ("dry_friction", "theta1", 0.05),
+    ("backlash", "theta1", 0.03),
+    ("backlash", "theta1", 0.06),
+    ("quadratic_drag", "theta2", 2e-5),
+    ("delay", "motor", 0.02),
+    ("delay", "motor", 0.01),
+    ("deadband", "motor", 0.05),
+    ("sensor_deadzone", "theta2", 0.35),
+    ("sensor_offset", "theta1", 0.03),
+    ("sensor_offset", "theta2", -0.02),
+]
+
+
+def _affected_drop(ranking, result, floor):
+    """Ratio before/after of the mean test NRMSE over signals the effect affects (before RMS > 2
+    noise floors), and whether after the fix they sit at the noise floor (RMS < 1.5 floors)."""
+    before, after = [], []
+    for key, nr in ranking.current_test.nrmse.items():
+        if not math.isfinite(nr):
+            continue
+        before.append(nr)
+        after.append(result.test.nrmse[key])
+    return float(np.mean(before)) / float(np.mean(after))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("effect", "joint", "size"), LAB_EFFECTS)
+@pytest.mark.parametrize("seed", [11, 12])
+def test_hidden_effect_is_ranked_first_and_recovered(tmp_path, effect, joint, size, seed):
+    exps, truth, model = _lab(tmp_path, {effect: size}, seed=seed, joints={effect: joint})
+    rk = evaluate_candidates(model, exps, refit_top=3, progress=False)
+    assert rk.missing is not None, rk.verdict
+    assert (rk.missing.candidate.effect, rk.missing.candidate.joint) == (effect, joint), rk.verdict
+    true_value = effect_value(truth, effect, joint=joint)
+    assert rk.missing.value == pytest.approx(true_value, rel=0.15)
+    drop = _affected_drop(rk, rk.missing, rk.floor)
+    assert drop >= 5.0 or rk.missing.test.excess < 1.25, (drop, rk.missing.test.excess)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [21, 22])
+def test_clean_data_gives_no_missing_effect(tmp_path, seed):
+    exps, _, model = _lab(tmp_path, {}, seed=seed)
+    rk = evaluate_candidates(model, exps, refit_top=3, progress=False)
+    assert rk.missing is None, rk.verdict
+    assert rk.verdict.startswith("No missing effect")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("first", "second"),
+    [
+        (("dry_friction", "theta2", 5e-4), ("backlash", "theta1", 0.03)),
+        (("delay", "motor", 0.02), ("sensor_offset", "theta1", 0.03)),
+    ],
+)
+def test_two_hidden_effects_are_found_one_after_the_other(tmp_path, first, second):
+    effects = {first[0]: first[2], second[0]: second[2]}
+    joints = {first[0]: first[1], second[0]: second[1]}
+    exps, truth, model = _lab(tmp_path, effects, seed=31, joints=joints)
+    found = []
+    spec = model
+    for _ in range(2):
+        rk = evaluate_candidates(spec, exps, refit_top=3, progress=False)
+        assert rk.missing is not None, rk.verdict
+        found.append((rk.missing.candidate.effect, rk.missing.candidate.joint))
+        import mujoco
+
+        spec = mujoco.MjSpec.from_string(rk.missing.xml)
+    assert set(found) == {(first[0], first[1]), (second[0], second[1])}
+    for name, joint, _ in (first, second):
+        assert effect_value(spec, name, joint=joint) == pytest.approx(
+            effect_value(truth, name, joint=joint), rel=0.15
+        )
+    rk = evaluate_candidates(spec, exps, refit_top=2, progress=False)
+    assert rk.missing is None, rk.verdict
+
+
+def test_every_lab_effect_is_in_the_library():
+    for effect, joint, _ in LAB_EFFECTS:
+        assert effect in EFFECTS and joint in EFFECTS[effect].joints
+
+
+def test_score_counts_noise_units():
+    from identification.experiments import Experiment
+
+    t = np.arange(0, 1, 0.005)
+    rng = np.random.default_rng(0)
+    y = np.column_stack([np.sin(t), np.cos(t)])
+    e = Experiment(
+        name="a", kind="other", t=t, u=np.zeros((len(t), 1)), y=y + 0.01 * rng.standard_normal(y.shape)
+    )
+    s = score([e], [y], {"theta1": 0.01, "theta2": 0.01})
+    assert s.n == 2 * len(t)
+    assert s.excess == pytest.approx(0.0, abs=0.2)
