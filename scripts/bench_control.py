@@ -1,72 +1,164 @@
-"""Benchmark of the control loop, its MCAP logging and replay; LQR / PID figures beside the seed's.
+"""Benchmark of the control loop, its MCAP logging and replay; LQR / PID / cascade figures beside the seed's.
 
-Run: python scripts/bench_control.py   (prints figures; pin to one core with `taskset -c 0`)
+Run: taskset -c 0 python scripts/bench_control.py   (one core; add --quick to skip the control table)
+
+Times are CPU seconds of this process (time.process_time), the minimum over ``--repeat`` runs, so
+other jobs on the machine disturb them less than wall time; the load average is printed with them.
+Real-time factor = simulated seconds / CPU seconds. The per-tick breakdown times each part on its
+own: physics alone (two RK4 mj_step per 5 ms tick), the loop with u = 0 and no logging, then the
+LQR controller, then logging; the logging share is split into message formatting, /tf, message
+packing and chunk compression + write.
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from twin.cmd_control import disturbance_figures, summarize
 from twin.controllers import SEED_OBSERVER_SPEED, make_controller
-from twin.logging import LoopLogger
-from twin.loop import TorqueImpulse, run_loop
+from twin.logging import LoopLogger, _Frames, _Mcap
+from twin.loop import InputStep, TorqueImpulse, run_loop
 from twin.model import Twin
 from twin.replay import replay_log
 
-SEED_TABLE5 = {"theta1": (0.0, 5.7), "theta2": (2.39, 8.4)}
+SEED_TABLE5 = {"theta1": (0.0, 5.7), "theta2": (2.39, 8.4)}  # overshoot %, settling % of uncontrolled
+X0_UP = np.array([0, 0, 0.1, 0, 0.0])
 
 
-def _timed(twin: Twin, duration: float, logger: LoopLogger | None) -> float:
-    start = time.perf_counter()
-    run_loop(twin, make_controller("lqr"), x0=np.array([0, 0, 0.1, 0, 0.0]), duration=duration, logger=logger)
-    return time.perf_counter() - start
+def _cpu(fn: Callable[[], object], repeat: int) -> float:
+    best = math.inf
+    for _ in range(repeat):
+        start = time.process_time()
+        fn()
+        best = min(best, time.process_time() - start)
+    return best
 
 
-def main() -> int:
-    twin = Twin.from_file()
-    duration = 60.0
+def _per_call(fn: Callable[[int], object], n: int = 20000) -> float:
+    start = time.process_time()
+    for i in range(n):
+        fn(i)
+    return (time.process_time() - start) / n
+
+
+def _logging_parts(twin: Twin, path: Path, duration: float) -> dict[str, float]:
+    """CPU us per tick spent in the batched parts of LoopLogger (timers wrap the once-per-chunk calls)."""
+    spent = {"formatting JSON + packing records": 0.0, "/tf poses + JSON": 0.0,
+             "chunk compression + index + write": 0.0}
+    wrapped = ((LoopLogger, "_write_pending", "formatting JSON + packing records"),
+               (_Frames, "batch", "/tf poses + JSON"), (_Mcap, "end_chunk", "chunk compression + index + write"))
+    originals = []
+    for cls, attr, label in wrapped:
+        original = getattr(cls, attr)
+        originals.append((cls, attr, original))
+
+        def timed(*args: object, _f: Callable[..., object] = original, _label: str = label, **kw: object) -> object:
+            start = time.process_time()
+            try:
+                return _f(*args, **kw)
+            finally:
+                spent[_label] += time.process_time() - start
+
+        setattr(cls, attr, timed)
+    try:
+        run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration, logger=LoopLogger(path))
+    finally:
+        for cls, attr, original in originals:
+            setattr(cls, attr, original)
+    n_ticks = round(duration / 0.005) + 1
+    spent["formatting JSON + packing records"] -= spent["/tf poses + JSON"]  # batch() runs inside _write_pending
+    return {k: v * 1e6 / n_ticks for k, v in spent.items()}
+
+
+def speed(twin: Twin, duration: float, repeat: int) -> None:
+    n_ticks = round(duration / 0.005) + 1
+    model = twin.model
+    data = mujoco.MjData(model)
+
+    def physics() -> None:
+        twin.set_state(data, X0_UP)
+        for _ in range(n_ticks - 1):
+            mujoco.mj_step(model, data, 2)
+
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
-        plain = min(_timed(twin, duration, None) for _ in range(2))
-        logged = min(_timed(twin, duration, LoopLogger(path)) for _ in range(2))
+        t_phys = _cpu(physics, repeat)
+        t_zero = _cpu(lambda: run_loop(twin, make_controller("none"), x0=X0_UP, duration=duration), repeat)
+        t_lqr = _cpu(lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration), repeat)
+        t_log = _cpu(lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration,
+                                      logger=LoopLogger(path)), repeat)
+        t_log_notf = _cpu(lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration,
+                                           logger=LoopLogger(path, tf_rate=1e-6)), repeat)
+        run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration, logger=LoopLogger(path))
         size = os.path.getsize(path)
-        start = time.perf_counter()
-        replay_log(path, mode="open")
-        replay_open = time.perf_counter() - start
-        start = time.perf_counter()
-        replay_log(path, mode="closed")
-        replay_closed = time.perf_counter() - start
-    print(f"closed-loop LQR, {duration:.0f} s simulated (one process):", file=sys.stderr)
-    print(f"  real-time factor without logging: {duration / plain:.0f}x")
-    print(f"  real-time factor with full MCAP logging: {duration / logged:.0f}x (target >= 100x)")
-    print(f"  logging overhead: {100 * (logged / plain - 1):.0f}% (target <= 20%)")
-    print(f"  file size: {size / 1e6:.2f} MB per simulated minute")
-    print(f"  replay of a 60 s log: open loop {replay_open:.2f} s, closed loop {replay_closed:.2f} s")
+        t_open = _cpu(lambda: replay_log(path, mode="open"), 1)
+        t_closed = _cpu(lambda: replay_log(path, mode="closed"), 1)
 
-    for speed, label in ((3.0, "observer 3x faster (default)"), (SEED_OBSERVER_SPEED, "seed's eig/8 (8x slower)")):
-        r = run_loop(twin, make_controller("lqr", observer_speed=speed), x0=np.array([0, 0, 0.1, 0, 0.0]), duration=5)
+        parts = _logging_parts(twin, Path(tmp) / "parts.mcap", duration)
+    per = 1e6 / n_ticks
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; CPU time, min of {repeat} runs, "
+          f"{duration:.0f} s simulated = {n_ticks} ticks")
+    print(f"  physics alone (2 x RK4 mj_step per tick): {t_phys * per:6.1f} us/tick -> at most {duration / t_phys:.0f}x")
+    print(f"  loop, u = 0, no logging:                  {t_zero * per:6.1f} us/tick "
+          f"(loop body {(t_zero - t_phys) * per:.1f} us)")
+    print(f"  loop, LQR + observer, no logging:         {t_lqr * per:6.1f} us/tick "
+          f"(controller {(t_lqr - t_zero) * per:.1f} us) -> real-time factor {duration / t_lqr:.0f}x")
+    print(f"  loop, LQR, full MCAP logging:             {t_log * per:6.1f} us/tick "
+          f"(logging {(t_log - t_lqr) * per:.1f} us) -> real-time factor {duration / t_log:.0f}x (target >= 100x)")
+    print(f"  logging overhead: {100 * (t_log / t_lqr - 1):.0f}% (target <= 20%); without /tf "
+          f"{100 * (t_log_notf / t_lqr - 1):.0f}%")
+    log_us = (t_log - t_lqr) * per
+    print(f"  logging per tick: {log_us:.1f} us = tick() collecting the numbers "
+          f"{log_us - sum(parts.values()):.1f} us (by difference) + "
+          + " + ".join(f"{name} {us:.1f} us" for name, us in parts.items()))
+    print(f"  file size: {size / 1e6 * 60 / duration:.2f} MB per simulated minute")
+    print(f"  replay of a {duration:.0f} s log (CPU s, read included): open loop {t_open:.2f} s, "
+          f"closed loop {t_closed:.2f} s")
+
+
+def control_table(twin: Twin) -> None:
+    for speed_, label in ((3.0, "observer 3x faster (default)"), (SEED_OBSERVER_SPEED, "seed's eig/8 (8x slower)")):
+        r = run_loop(twin, make_controller("lqr", observer_speed=speed_), x0=X0_UP, duration=5)
         s = summarize(r, "up_up")
         print(f"LQR from 0.1 rad, {label}: settled (|theta| < 0.01) at {s['settled_within_0.01_rad_at_s']} s, "
               f"final error {s['final_error_rad']:.2e} rad, peak |u| {s['peak_abs_u']:.3f}")
-
     x0 = np.array([0, 0, -math.pi, 0, 0.0])
-    dist = (TorqueImpulse(0.5, 0.002),)
-    for name in ("pid", "cascade"):
-        fig = disturbance_figures(twin, name, disturbances=dist, duration=20.0, x0=x0)
-        r = run_loop(twin, make_controller(name), x0=x0, duration=20.0, disturbances=dist)
-        print(f"{name}, impulse 0.002 N m s on link 2 at down-down: peak |u| {np.max(np.abs(r.u)):.3f}")
-        for joint, row in fig.items():
-            seed_os, seed_st = SEED_TABLE5[joint]
-            print(f"  {joint}: overshoot {row['overshoot_pct']:.2f}% (seed {seed_os}%), settling "
-                  f"{row['settling_pct']:.1f}% of uncontrolled {row['uncontrolled_settling_s']:.1f} s (seed {seed_st}%)")
+    cases = (("impulse 2e-4 N m s on link 2", (TorqueImpulse(0.5, 2e-4),)),
+             ("step 0.02 on the motor input", (InputStep(0.5, 0.02),)))
+    for label, dist in cases:
+        print(f"down-down, {label} at t = 0.5 s (seed Table 5: theta1 0% / 5.7%, theta2 2.39% / 8.4%):")
+        for name in ("pid", "cascade"):
+            fig = disturbance_figures(twin, name, disturbances=dist, duration=20.0, x0=x0)
+            r = run_loop(twin, make_controller(name), x0=x0, duration=20.0, disturbances=dist)
+            cells = []
+            for joint, row in fig.items():
+                seed_os, seed_st = SEED_TABLE5[joint]
+                cells.append(f"{joint} overshoot {row['overshoot_pct']:5.1f}% (seed {seed_os}), settling "
+                             f"{row['settling_pct']:5.1f}% of {row['uncontrolled_settling_s']:.0f} s (seed {seed_st})")
+            print(f"  {name:8s} peak |u| {np.max(np.abs(r.u)):.3f}, saturated {100 * np.mean(np.abs(r.u) >= 1):.0f}%: "
+                  + "; ".join(cells))
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=60.0, help="simulated seconds per timed run")
+    p.add_argument("--repeat", type=int, default=3, help="runs per figure (the minimum is kept)")
+    p.add_argument("--quick", action="store_true", help="speed figures only")
+    args = p.parse_args()
+    twin = Twin.from_file()
+    speed(twin, args.duration, args.repeat)
+    if not args.quick:
+        control_table(twin)
     return 0
 
 

@@ -151,18 +151,27 @@ class LQRController:
         """Current state estimate x_hat (5,) in absolute coordinates, or None before the first step."""
         if self._dx is None:
             return None
-        return np.array([d + e for d, e in zip(self._dx, self._x_eq, strict=True)])
+        e = self._x_eq
+        a, b, c, d, f = self._dx
+        return np.array((a + e[0], b + e[1], c + e[2], d + e[3], f + e[4]))
 
     def step(self, t: float, y: np.ndarray) -> float:
         x_eq = self._x_eq
-        dy1, dy2 = float(y[0]) - x_eq[2], float(y[1]) - x_eq[3]
+        y1, y2 = y.tolist() if isinstance(y, np.ndarray) else (float(y[0]), float(y[1]))
+        dy1, dy2 = y1 - x_eq[2], y2 - x_eq[3]
         if self._dx is None:
             dx: tuple[float, ...] = (0.0, 0.0, dy1, dy2, 0.0)
         else:
             a, b, c, d, e = self._dx
             u = self._u
-            dx = tuple(r0 * a + r1 * b + r2 * c + r3 * d + r4 * e + r5 * u + r6 * dy1 + r7 * dy2
-                       for r0, r1, r2, r3, r4, r5, r6, r7 in self._rows)
+            r0, r1, r2, r3, r4 = self._rows
+            dx = (
+                r0[0] * a + r0[1] * b + r0[2] * c + r0[3] * d + r0[4] * e + r0[5] * u + r0[6] * dy1 + r0[7] * dy2,
+                r1[0] * a + r1[1] * b + r1[2] * c + r1[3] * d + r1[4] * e + r1[5] * u + r1[6] * dy1 + r1[7] * dy2,
+                r2[0] * a + r2[1] * b + r2[2] * c + r2[3] * d + r2[4] * e + r2[5] * u + r2[6] * dy1 + r2[7] * dy2,
+                r3[0] * a + r3[1] * b + r3[2] * c + r3[3] * d + r3[4] * e + r3[5] * u + r3[6] * dy1 + r3[7] * dy2,
+                r4[0] * a + r4[1] * b + r4[2] * c + r4[3] * d + r4[4] * e + r4[5] * u + r4[6] * dy1 + r4[7] * dy2,
+            )
         self._dx = dx
         k0, k1, k2, k3, k4 = self._K
         command = -(k0 * dx[0] + k1 * dx[1] + k2 * dx[2] + k3 * dx[3] + k4 * dx[4])

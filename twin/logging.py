@@ -55,7 +55,6 @@ from mcap.records import (
     Footer,
     Header,
     Message,
-    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -66,15 +65,19 @@ from mcap.stream_reader import StreamReader
 
 from twin.errors import LogError
 
-CHUNK_SIZE = 32 * 1024
+CHUNK_SIZE = 256 * 1024  # bytes; chunks are normally closed by CHUNK_SPAN first (~35 KB)
 CHUNK_SPAN = 0.25  # s of log time per chunk at most: what a SIGKILL may lose
 TF_RATE = 50.0  # Hz of /tf messages
+COMPRESSION_LEVEL = 1  # zstd; -1 halves the compression time for a 1.5x larger file
 TF_TOPIC = "/tf"
 MAGIC = b"\x89MCAP0\r\n"
 _OP_MESSAGE = int(Opcode.MESSAGE)
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+_OP_MESSAGE_INDEX = int(Opcode.MESSAGE_INDEX)
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, byte length of the entries
 STATE_FIELDS = ("dtheta1", "dtheta2", "theta1", "theta2", "T")
 FRAME_SCHEMA = "foxglove.FrameTransforms"
+_NUMPY = orjson.OPT_SERIALIZE_NUMPY
 REQUIRED_GROUPS = ("state", "control")
 _LINKS = ("link1", "link2")
 
@@ -149,6 +152,7 @@ class _Frames:
 
     def __init__(self, model: mujoco.MjModel) -> None:
         self.parents = ["world", *_LINKS[:-1]]
+        self._template: bytes | None = None
         self._links: list[tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = []
         self.ok = True
         for name in _LINKS:
@@ -158,26 +162,54 @@ class _Frames:
                     or model.jnt_type[jid] != mujoco.mjtJoint.mjJNT_HINGE or np.any(model.jnt_pos[jid] != 0)):
                 self.ok = False
                 return
-            self._links.append((tuple(model.body_pos[bid].tolist()), tuple(model.body_quat[bid].tolist()),
-                                tuple(model.jnt_axis[jid].tolist())))
+            q = model.body_quat[bid].copy()
+            qa = np.zeros(4)
+            mujoco.mju_mulQuat(qa, q, np.array([0.0, *model.jnt_axis[jid]]))
+            self._links.append((tuple(model.body_pos[bid].tolist()), tuple(q.tolist()), tuple(qa.tolist())))
 
     def poses(self, theta: tuple[float, float]) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
-        """(translation xyz, quaternion wxyz) of each link in its parent for hinge angles ``theta`` (rad)."""
+        """(translation xyz, quaternion wxyz) of each link in its parent for hinge angles ``theta`` (rad).
+
+        The rotation is q_body (cos(a/2), sin(a/2) axis) = cos(a/2) q_body + sin(a/2) q_axis with
+        q_axis = q_body (0, axis) precomputed.
+        """
         out = []
-        for (pos, (qw, qx, qy, qz), (ax, ay, az)), angle in zip(self._links, theta, strict=True):
+        for (pos, q, qa), angle in zip(self._links, theta, strict=True):
             c, s = math.cos(0.5 * angle), math.sin(0.5 * angle)
-            rw, rx, ry, rz = c, s * ax, s * ay, s * az
-            out.append((pos, (qw * rw - qx * rx - qy * ry - qz * rz, qw * rx + qx * rw + qy * rz - qz * ry,
-                              qw * ry - qx * rz + qy * rw + qz * rx, qw * rz + qx * ry - qy * rx + qz * rw)))
+            out.append((pos, (c * q[0] + s * qa[0], c * q[1] + s * qa[1], c * q[2] + s * qa[2], c * q[3] + s * qa[3])))
         return out
 
+    def _message_template(self) -> bytes:
+        if self._template is None:
+            parts = []
+            for name, parent, (pos, _q) in zip(_LINKS, self.parents, self.poses((0.0, 0.0)), strict=True):
+                translation = orjson.dumps({"x": pos[0], "y": pos[1], "z": pos[2]})
+                parts.append(b'{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"' + parent.encode()
+                             + b'","child_frame_id":"' + name.encode() + b'","translation":' + translation
+                             + b',"rotation":{"x":%s,"y":%s,"z":%s,"w":%s}}')
+            self._template = b'{"transforms":[' + b",".join(parts) + b"]}"
+        return self._template
+
     def json(self, theta: tuple[float, float], t_ns: int) -> bytes:
-        sec, nsec = divmod(t_ns, 1_000_000_000)
-        stamp = {"sec": sec, "nsec": nsec}
-        return orjson.dumps({"transforms": [
-            {"timestamp": stamp, "parent_frame_id": parent, "child_frame_id": name,
-             "translation": {"x": p[0], "y": p[1], "z": p[2]}, "rotation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}
-            for name, parent, (p, q) in zip(_LINKS, self.parents, self.poses(theta), strict=True)]})
+        """The FrameTransforms message at log time t_ns for hinge angles ``theta``."""
+        return self.batch([t_ns], [theta])[0]
+
+    def batch(self, t_ns: Sequence[int], theta: Sequence[tuple[float, float]]) -> list[bytes]:
+        """FrameTransforms messages for many ticks, the numbers of all of them in one orjson call."""
+        template = self._message_template()
+        (_p1, q1, a1), (_p2, q2, a2) = self._links
+        cos, sin = math.cos, math.sin
+        rows = []
+        for th1, th2 in theta:
+            c1, s1, c2, s2 = cos(0.5 * th1), sin(0.5 * th1), cos(0.5 * th2), sin(0.5 * th2)
+            rows.append((c1 * q1[1] + s1 * a1[1], c1 * q1[2] + s1 * a1[2], c1 * q1[3] + s1 * a1[3], c1 * q1[0] + s1 * a1[0],
+                         c2 * q2[1] + s2 * a2[1], c2 * q2[2] + s2 * a2[2], c2 * q2[3] + s2 * a2[3], c2 * q2[0] + s2 * a2[0]))
+        out = []
+        for t, row in zip(t_ns, orjson.dumps(rows)[2:-2].split(b"],["), strict=True):
+            sec, nsec = divmod(t, 1_000_000_000)
+            r = row.split(b",")
+            out.append(template % (sec, nsec, r[0], r[1], r[2], r[3], sec, nsec, r[4], r[5], r[6], r[7]))
+        return out
 
 
 def _model_text(source: str | os.PathLike[str] | None) -> str:
@@ -206,7 +238,8 @@ class _Mcap:
         self._offset = 0
         self.chunk_size = chunk_size
         self._span_ns = round(chunk_span * 1e9)
-        self._compressor = zstandard.ZstdCompressor(level=1)
+        self._compressor = zstandard.ZstdCompressor(level=COMPRESSION_LEVEL) if COMPRESSION_LEVEL is not None else None
+        self._compression = "zstd" if self._compressor is not None else ""
         self._chunk = bytearray()
         self._index: dict[int, list[int]] = {}
         self._chunk_start = self._chunk_end = 0
@@ -257,31 +290,52 @@ class _Mcap:
         if len(chunk) >= self.chunk_size or t_ns - self._chunk_start >= self._span_ns:
             self.end_chunk()
 
+    def add_batch(self, messages: Sequence[tuple[int, int, bytes]]) -> None:
+        """Append (channel id, t_ns, data) messages to the open chunk, then close it."""
+        chunk, index, pack = self._chunk, self._index, _MESSAGE_HEAD.pack
+        if not chunk and messages:
+            self._chunk_start = messages[0][1]
+        for channel_id, t_ns, data in messages:
+            entries = index.get(channel_id)
+            if entries is None:
+                entries = index[channel_id] = []
+            entries += (t_ns, len(chunk))
+            chunk += pack(_OP_MESSAGE, 22 + len(data), channel_id, 0, t_ns, t_ns)
+            chunk += data
+        if messages:
+            self._chunk_end = max(self._chunk_end, max(t for _c, t, _d in messages))
+        self.end_chunk()
+
     def end_chunk(self) -> None:
         """Compress and write the open chunk and its message indexes."""
-        raw = bytes(self._chunk)
+        raw = self._chunk
         if not raw:
             return
-        compressed = self._compressor.compress(raw)
-        chunk = Chunk(compression="zstd", data=compressed, message_start_time=self._chunk_start,
+        compressed = self._compressor.compress(raw) if self._compressor is not None else bytes(raw)
+        chunk = Chunk(compression=self._compression, data=compressed, message_start_time=self._chunk_start,
                       message_end_time=self._chunk_end, uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw))
         builder = RecordBuilder()
         chunk.write(builder)
         chunk_length = builder.count
         offsets: dict[int, int] = {}
+        indexes = [builder.end()]
+        position = self._offset + chunk_length
         for channel_id, flat in self._index.items():
-            offsets[channel_id] = self._offset + builder.count
-            MessageIndex(channel_id=channel_id, records=list(zip(flat[::2], flat[1::2], strict=True))).write(builder)
+            offsets[channel_id] = position
+            entries = np.array(flat, dtype="<u8").tobytes()  # (log time, offset in the chunk) pairs
+            indexes.append(_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + len(entries), channel_id, len(entries)))
+            indexes.append(entries)
+            position += _INDEX_HEAD.size + len(entries)
             self._counts[channel_id] = self._counts.get(channel_id, 0) + len(flat) // 2
-        index_length = builder.count - chunk_length
+        index_length = position - self._offset - chunk_length
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=self._chunk_start, message_end_time=self._chunk_end,
             chunk_start_offset=self._offset, chunk_length=chunk_length, message_index_offsets=offsets,
-            message_index_length=index_length, compression="zstd", compressed_size=len(compressed),
+            message_index_length=index_length, compression=self._compression, compressed_size=len(compressed),
             uncompressed_size=len(raw)))
         self._first = self._chunk_start if self._first is None else min(self._first, self._chunk_start)
         self._last = self._chunk_end if self._last is None else max(self._last, self._chunk_end)
-        self._write(builder.end())
+        self._write(b"".join(indexes))
         self._chunk = bytearray()
         self._index = {}
 
@@ -344,6 +398,23 @@ class _Mcap:
             self._fh.close()
 
 
+def _tick_template(has_estimate: bool, internals: tuple[str, ...]) -> bytes:
+    """The tick message with a ``%s`` for each number, in the order :meth:`LoopLogger.tick` lists them.
+
+    Formatting one list with orjson and splitting it is ~1.5 us cheaper than a nested dict per tick.
+    """
+    def group(name: str, fields: tuple[str, ...]) -> bytes:
+        return b'"' + name.encode() + b'":{' + b",".join(orjson.dumps(f) + b":%s" for f in fields) + b"}"
+
+    parts = [b'"t":%s', group("state", STATE_FIELDS), group("sensors", ("v_theta1", "v_theta2", "theta1", "theta2")),
+             group("control", ("u", "u_applied", "torque", "tau_disturbance"))]
+    if has_estimate:
+        parts.append(group("estimate", STATE_FIELDS))
+    if internals:
+        parts.append(group("controller", internals))
+    return b"{" + b",".join(parts) + b"}"
+
+
 class LoopLogger:
     """Logs a :func:`twin.loop.run_loop` run to MCAP: one /rotpend/tick message per 5 ms tick, /tf at 50 Hz.
 
@@ -365,6 +436,12 @@ class LoopLogger:
         self._mcap: _Mcap | None = None
         self._frames: _Frames | None = None
         self._tf_every = 1
+        self._keys: tuple[bool, tuple[str, ...]] | None = None
+        self._template = b""
+        self._fields = 0
+        self._pending: list[list[float]] = []
+        self._pending_tf: list[tuple[int, float, float]] = []
+        self._batch = 1
         self.ticks = 0
 
     def start(self, *, twin: object, controller: object, initial_state: np.ndarray, run: Mapping[str, object]) -> None:
@@ -373,6 +450,7 @@ class LoopLogger:
         self._frames = _Frames(model)
         h = float(run.get("h", 0.005))  # type: ignore[arg-type]
         self._tf_every = max(1, round(1.0 / (self.tf_rate * h)))
+        self._batch = max(1, round(self.chunk_span / h))
         self._tick_id = self._mcap.channel_ids[TICK_TOPIC]
         self._tf_id = self._mcap.channel_ids[TF_TOPIC]
         settings = controller.settings() if hasattr(controller, "settings") else {}
@@ -400,25 +478,51 @@ class LoopLogger:
         m = self._mcap
         if m is None:
             raise LogError(f"{self.path}: LoopLogger.start() was not called")
-        t_ns = round(t * 1e9)
-        message = {
-            "t": t,
-            "state": dict(zip(STATE_FIELDS, x, strict=True)),
-            "sensors": {"v_theta1": v[0], "v_theta2": v[1], "theta1": y[0], "theta2": y[1]},
-            "control": {"u": u, "u_applied": u_applied, "torque": x[4], "tau_disturbance": tau},
-        }
+        keys = (estimate is not None, tuple(internals))
+        if keys != self._keys:
+            self._write_pending()
+            self._keys, self._template = keys, _tick_template(*keys)
+            self._fields = self._template.count(b"%s")
+        row = [t, *x, v[0], v[1], y[0], y[1], u, u_applied, x[4], tau]
         if estimate is not None:
-            message["estimate"] = dict(zip(STATE_FIELDS, estimate, strict=True))
+            row += estimate
         if internals:
-            message["controller"] = internals
-        m.add(self._tick_id, t_ns, orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY))
-        if k % self._tf_every == 0 and self._frames is not None and self._frames.ok:
-            m.add(self._tf_id, t_ns, self._frames.json((x[2], x[3]), t_ns))
+            row += internals.values()
+        self._pending.append(row)
+        if k % self._tf_every == 0 and self._frames.ok:  # type: ignore[union-attr]
+            self._pending_tf.append((len(self._pending) - 1, x[2], x[3]))
         self.ticks = k + 1
+        if len(self._pending) >= self._batch:
+            self._write_pending()
+
+    def _write_pending(self) -> None:
+        """Format the pending ticks (one orjson call for all) and add them, each followed by its /tf."""
+        pending, tf = self._pending, self._pending_tf
+        if not pending:
+            return
+        self._pending, self._pending_tf = [], []
+        m = self._mcap
+        assert m is not None
+        times = [round(row[0] * 1e9) for row in pending]
+        frames = self._frames.batch([times[i] for i, _a, _b in tf], [(a, b) for _i, a, b in tf]) if tf else []  # type: ignore[union-attr]
+        tf_at = {i: frame for (i, _a, _b), frame in zip(tf, frames, strict=True)}
+        template, fields, tick_id, tf_id = self._template, self._fields, self._tick_id, self._tf_id
+        messages = []
+        for i, (t_ns, text) in enumerate(zip(times, orjson.dumps(pending, option=_NUMPY)[2:-2].split(b"],["),
+                                             strict=True)):
+            values = text.split(b",")
+            if len(values) != fields:  # an internal that is not a number: the slow, general way
+                values = [orjson.dumps(v, option=_NUMPY) for v in pending[i]]
+            messages.append((tick_id, t_ns, template % tuple(values)))
+            frame = tf_at.get(i)
+            if frame is not None:
+                messages.append((tf_id, t_ns, frame))
+        m.add_batch(messages)
 
     def close(self, *, status: str = "ok") -> None:
         if self._mcap is None:
             return
+        self._write_pending()
         self._mcap.add_metadata("rotpend.status", {"status": status, "ticks": str(self.ticks)})
         self._mcap.close()
         self._mcap = None
@@ -514,19 +618,22 @@ class LogData:
 
 def _decode(path: Path, schemas: dict[int, Schema], channels: dict[int, Channel], messages: list[Message]
             ) -> dict[str, dict[str, np.ndarray]]:
-    groups: dict[str, dict[str, list[float]]] = {}
-    count = 0
+    """Columns of the tick messages: per group, its ``t`` and one (N_group,) array per field (NaN: null/absent)."""
+    rows: dict[str, list[tuple[float, dict[str, object]]]] = {group: [] for group in GROUPS}
+    checked: set[int] = set()
     for msg in messages:
         channel = channels.get(msg.channel_id)
         if channel is None:
             raise LogError(f"{path}: message on unknown channel id {msg.channel_id}")
         if channel.topic != TICK_TOPIC:
             continue
-        schema = schemas.get(channel.schema_id)
-        if schema is None or schema.name != _TOPICS[TICK_TOPIC] or channel.message_encoding != "json":
-            got = schema.name if schema is not None else "none"
-            raise LogError(f"{path}: channel {TICK_TOPIC!r} has unknown schema {got!r} "
-                           f"(encoding {channel.message_encoding!r}); expected {_TOPICS[TICK_TOPIC]!r}/json")
+        if channel.id not in checked:
+            schema = schemas.get(channel.schema_id)
+            if schema is None or schema.name != _TOPICS[TICK_TOPIC] or channel.message_encoding != "json":
+                got = schema.name if schema is not None else "none"
+                raise LogError(f"{path}: channel {TICK_TOPIC!r} has unknown schema {got!r} "
+                               f"(encoding {channel.message_encoding!r}); expected {_TOPICS[TICK_TOPIC]!r}/json")
+            checked.add(channel.id)
         try:
             item = orjson.loads(msg.data)
             t = float(item["t"])
@@ -534,20 +641,22 @@ def _decode(path: Path, schemas: dict[int, Schema], channels: dict[int, Channel]
             raise LogError(f"{path}: corrupt message on {TICK_TOPIC!r} at log time {msg.log_time} ns") from None
         for group in GROUPS:
             values = item.get(group)
-            if not isinstance(values, dict):
-                continue
-            columns = groups.setdefault(group, {"t": []})
-            columns["t"].append(t)
-            n = len(columns["t"])
-            for name, value in values.items():
-                column = columns.setdefault(name, [math.nan] * (n - 1))
-                column.extend([math.nan] * (n - 1 - len(column)))
-                column.append(math.nan if value is None else float(value))
-        count += 1
+            if isinstance(values, dict):
+                rows[group].append((t, values))
     out: dict[str, dict[str, np.ndarray]] = {}
-    for group, columns in groups.items():
-        n = len(columns["t"])
-        out[group] = {k: np.asarray(v + [math.nan] * (n - len(v))) for k, v in columns.items()}
+    for group, items in rows.items():
+        if not items:
+            continue
+        names: dict[str, None] = {}
+        for _t, values in items:
+            names.update(dict.fromkeys(values))
+        columns = {"t": np.array([t for t, _v in items], dtype=float)}
+        for name in names:
+            try:
+                columns[name] = np.array([v.get(name) for _t, v in items], dtype=float)  # None -> NaN
+            except (TypeError, ValueError):
+                raise LogError(f"{path}: {TICK_TOPIC!r} field {group}.{name} is not a number") from None
+        out[group] = columns
     return out
 
 

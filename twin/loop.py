@@ -191,10 +191,10 @@ def _plain(twin: Twin) -> bool:
         return False
     a = twin.actuator_id
     return bool(
-        model.actuator_actnum[a] == 1
-        and model.actuator_dyntype[a] in (mujoco.mjtDyn.mjDYN_FILTER, mujoco.mjtDyn.mjDYN_FILTEREXACT)
-        and model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE
-        and model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
+        int(model.actuator_actnum[a]) == 1
+        and int(model.actuator_dyntype[a]) in (int(mujoco.mjtDyn.mjDYN_FILTER), int(mujoco.mjtDyn.mjDYN_FILTEREXACT))
+        and int(model.actuator_biastype[a]) == int(mujoco.mjtBias.mjBIAS_NONE)
+        and int(model.actuator_gaintype[a]) == int(mujoco.mjtGain.mjGAIN_FIXED)
         and not model.actuator_forcelimited[a]
         and not model.actuator_actearly[a]
     )
