@@ -87,6 +87,10 @@ def _interacts(effect: str, joint: str, available: set[str]) -> tuple[str, ...]:
     out = []
     digit = joint[-1] if joint and joint[-1].isdigit() else None
     for p in EFFECTS[effect].interacts:
+        if effect == "backlash" and p.startswith("P"):
+            # the backlash model moves rotor inertia itself; refitting P1 with the gap lets inertia
+            # trade against play (seen: gap right, P1 -30%, test error 60x the truth's)
+            continue
         if p not in available:
             continue
         if digit is None or not p[-1].isdigit() or p[-1] == digit:
@@ -304,6 +308,44 @@ def _grid_start(
     return best
 
 
+def _golden(
+    spec: mujoco.MjSpec,
+    candidate: Candidate,
+    train: Sequence[Experiment],
+    floor: dict[str, float],
+    nthread: int,
+    start: float,
+    *,
+    evaluations: int = 8,
+) -> float:
+    """Golden-section search of the effect's size alone over [start/2, 2 start] (log scale).
+
+    Effects with hard switches (backlash limits, stiction, dead bands) make the train cost rough
+    at the scale of a finite-difference step, so the least-squares polish that follows needs a
+    start already near the minimum: 8 evaluations shrink the bracket to +-3%.
+    """
+
+    def cost(log_v: float) -> float:
+        s = spec.copy()
+        add_effect(s, candidate.effect, float(math.exp(log_v)), joint=candidate.joint)
+        return score(train, _simulate(s, train, nthread), floor).chi2
+
+    a, b = math.log(start / 2.0), math.log(start * 2.0)
+    ratio = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - ratio * (b - a), a + ratio * (b - a)
+    fc, fd = cost(c), cost(d)
+    for _ in range(evaluations - 2):
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - ratio * (b - a)
+            fc = cost(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + ratio * (b - a)
+            fd = cost(d)
+    return float(math.exp(c if fc < fd else d))
+
+
 def refit_candidate(
     spec: mujoco.MjSpec,
     candidate: Candidate,
@@ -330,6 +372,8 @@ def refit_candidate(
             if start_value is not None
             else _grid_start(base, candidate, _open_loop(train), floor, nthread)
         )
+        if not EFFECTS[candidate.effect].signed:
+            start = _golden(base, candidate, _open_loop(train), floor, nthread, start)
         add_effect(base, candidate.effect, start, joint=candidate.joint)
         params.append(_effect_parameter(candidate.effect, candidate.joint, start))
     for p in candidate.interacts:
