@@ -152,7 +152,8 @@ def predict(
 ) -> list[np.ndarray]:
     """Simulate experiments (all compiled into the same ``model``) and return predicted y per run.
 
-    Each run starts at rest from its first measured angles unless ``initial[i]`` maps a joint to
+    Each run starts at rest from its first measured angles (less the model's sensor offset, if
+    any) unless ``initial[i]`` maps a joint to
     (angle rad, velocity rad/s). Commands are zero-order held for one sample period and pass
     through the input effects; readings pass through the measurement effects. Returns arrays of
     shape (N_i, len(outputs)); held outputs read their held angle. Runs of different length are
@@ -177,7 +178,9 @@ def predict(
         mujoco.mj_resetData(model, data)
         for k, name in enumerate(exp.free_outputs):
             col = exp.outputs.index(name)
-            angle, velocity = (init or {}).get(name, (float(exp.y[0, col]), 0.0))
+            offset = _numeric(model, f"effect_offset_{name}")
+            reading = float(exp.y[0, col]) - (float(offset[0]) if offset is not None else 0.0)
+            angle, velocity = (init or {}).get(name, (reading, 0.0))
             data.qpos[adr.qpos[k][0]] = angle
             data.qvel[adr.dof[k]] = velocity
         state = np.empty(mujoco.mj_stateSize(model, spec_state))
