@@ -134,7 +134,7 @@ def control_table(twin: Twin) -> None:
               f"final error {s['final_error_rad']:.2e} rad, peak |u| {s['peak_abs_u']:.3f}")
     x0 = np.array([0, 0, -math.pi, 0, 0.0])
     cases = (("impulse 2e-4 N m s on link 2", (TorqueImpulse(0.5, 2e-4),)),
-             ("step 0.02 on the motor input", (InputStep(0.5, 0.02),)))
+             ("step 0.002 on the motor input", (InputStep(0.5, 0.002),)))
     for label, dist in cases:
         print(f"down-down, {label} at t = 0.5 s (seed Table 5: theta1 0% / 5.7%, theta2 2.39% / 8.4%):")
         for name in ("pid", "cascade"):

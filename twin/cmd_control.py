@@ -61,15 +61,18 @@ def disturbance_figures(
     free = run_loop(twin, make_controller("none"), x0=x0, duration=max(duration, REFERENCE_DURATION),
                     disturbances=disturbances)
     out: dict[str, dict[str, float]] = {}
+    settled_by = float(free.t[-1]) - 1.0  # the last second is the final-value window
     for i, joint in enumerate(("theta1", "theta2")):
         c = response(controlled.t, controlled.theta[:, i], t0=t0)
         f = response(free.t, free.theta[:, i], t0=t0)
+        if f.settling >= settled_by - t0:  # never settled (e.g. a step that spins link 1): no reference
+            f = Response(f.peak, f.overshoot, math.nan)
         out[joint] = {
             "peak_rad": c.peak,
             "overshoot_pct": 100 * c.overshoot,
             "settling_s": c.settling,
             "uncontrolled_settling_s": f.settling,
-            "settling_pct": 100 * c.settling / f.settling if f.settling > 0 else math.nan,
+            "settling_pct": 100 * c.settling / f.settling if f.settling > 0 else math.nan,  # NaN stays NaN
         }
     return out
 

@@ -10,18 +10,27 @@ angles in rad, theta = 0 up, theta2 relative to link 1.
 
 PID (seed eq. 4-5): the weighted error is e = theta1 + pi + omega theta2 (rad; zero at down-down),
 and the command is ``u = P e + I int(e) dt - D de/dt`` with the seed's (P, I, D) = (1, 0, -0.4),
-omega = 2; de/dt is filtered, D s / (1 + s / N) with N = 100 rad/s (Simulink's default filter).
-The seed's D enters with a minus sign: on the twin, P and -D of the same sign is the only
-stabilizing choice. The literal ``u = P e + D de/dt`` with D = -0.4 has a real closed-loop pole at
-+156 rad/s, and negating the whole law (e = r - y) leaves one at +1.9 rad/s.
+omega = 2; de/dt is filtered, N s / (s + N), discretized by backward Euler. Why this sign
+(closed-loop poles of the linearized twin, :func:`closed_loop_poles`): in continuous time only
+``u = P e - D de/dt`` (P and -D both positive) is stable; ``u = P e + D de/dt`` has a real pole at
++156 rad/s and the negated laws ``u = -(P e +- D de/dt)`` (e = r - y) one at +1.9 rad/s. The sign of
+P looks like positive feedback but is not: link 2 hangs, so after a slow move of link 1 theta2 ~
+-delta theta1 and e ~ -delta theta1. Sampled at 5 ms the seed's D = -0.4 is stable only with a slow
+derivative filter: |z|max = 1.127 (a growing 34 Hz oscillation) with N = 100 rad/s (Simulink's
+default), stable for N <= 35 rad/s. The default N = 10 rad/s keeps the corner above the 6.5 rad/s
+closed-loop swing mode (so D still acts as a derivative there) with a margin to that limit; the
+swing is then damped with zeta = 0.067 (uncontrolled: 0.004).
 
 Cascaded PID: the outer loop turns link 2's swing into a set point for link 1,
 ``theta1_ref = -pi + Kp2 theta2 + Kd2 dtheta2/dt``, and the inner loop tracks it,
-``u = Kp1 (theta1_ref - theta1) - Kd1 dtheta1/dt`` (filtered derivatives as above).
+``u = Kp1 (theta1_ref - theta1) - Kd1 dtheta1/dt`` (filtered derivatives as above). Gains not given
+are designed on the MJCF's linearization (:func:`design_cascade`): a grid over the inner Kp1 and the
+outer Kp2, Kd2 maximizing the smallest damping ratio of the discrete closed loop's modes.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +49,7 @@ from twin.signals import SAMPLE_PERIOD
 SEED_Q = (10.0, 20.0, 200.0, 110.0, 10.0)
 SEED_R = 350.0
 SEED_OBSERVER_SPEED = 1.0 / 8.0  # the seed's `place(A', C', eig(A-B*K)/8)`: 8x slower (NOTES erratum 2)
-DERIVATIVE_FILTER = 100.0  # rad/s
+DERIVATIVE_FILTER = 10.0  # rad/s, see the module docstring
 
 
 @runtime_checkable
@@ -187,6 +196,98 @@ class LQRController:
         return dict(self._settings)
 
 
+# -- closed-loop analysis of the PID structures ----------------------------------------------
+
+
+def closed_loop_poles(
+    params: IdentifiableParameters, *, kp: tuple[float, float], kd: tuple[float, float],
+    N: float = DERIVATIVE_FILTER, h: float = SAMPLE_PERIOD, equilibrium: str = "down_down",
+) -> np.ndarray:
+    """Discrete closed-loop eigenvalues (9,) of ``u = kp . dy + kd . D[dy]`` on the ZOH twin at period h.
+
+    dy = (theta1, theta2) - equilibrium (rad); D[.] is the backward-Euler filtered derivative of
+    :class:`_FilteredDerivative`. The weighted PID (I = 0) is kp = (P, P omega), kd = (-D, -D omega);
+    the cascade is kp = (-Kp1, Kp1 Kp2), kd = (-Kd1, Kp1 Kd2).
+    """
+    A, B = linearize(params, equilibrium_state(equilibrium))
+    sysd = ct.c2d(ct.ss(A, B, C_OUT, np.zeros((2, 1))), h, method="zoh")
+    Ad, Bd, C = np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C)
+    return _closed_loop_eigs(Ad, Bd, C, np.asarray(kp, dtype=float), np.asarray(kd, dtype=float), N, h)
+
+
+def _closed_loop_eigs(Ad: np.ndarray, Bd: np.ndarray, C: np.ndarray, kp: np.ndarray, kd: np.ndarray,
+                      N: float, h: float) -> np.ndarray:
+    a, b = 1.0 / (1.0 + N * h), N / (1.0 + N * h)
+    # filter state per output i: (previous derivative v, previous sample s); v_k = a v - b s + b y_k
+    Cv = np.zeros((2, 4))
+    Dv = np.diag([b, b])
+    Ac = np.zeros((4, 4))
+    Bc = np.zeros((4, 2))
+    for i in range(2):
+        Cv[i, 2 * i], Cv[i, 2 * i + 1] = a, -b
+        Ac[2 * i] = Cv[i]
+        Bc[2 * i] = Dv[i]
+        Bc[2 * i + 1, i] = 1.0
+    Dc = kp[None] + kd[None] @ Dv
+    Cc = kd[None] @ Cv
+    M = np.block([[Ad + Bd @ Dc @ C, Bd @ Cc], [Bc @ C, Ac]])
+    return np.linalg.eigvals(M)
+
+
+def _min_damping(z: np.ndarray, h: float) -> float:
+    """Smallest damping ratio over the oscillatory modes of discrete poles z (1 if none)."""
+    s = np.log(z[np.abs(z) > 1e-12].astype(complex)) / h
+    s = s[np.abs(s.imag) > 1e-9]
+    return float(np.min(-s.real / np.abs(s))) if len(s) else 1.0
+
+
+@dataclass(frozen=True)
+class CascadeDesign:
+    """Cascade gains and what they give: ``poles`` (9,) discrete closed loop, ``zeta`` its smallest damping."""
+
+    Kp1: float
+    Kd1: float
+    Kp2: float
+    Kd2: float
+    poles: np.ndarray
+    zeta: float
+
+
+def design_cascade(
+    params: IdentifiableParameters, *, N: float = DERIVATIVE_FILTER, h: float = SAMPLE_PERIOD,
+    inner_speed: float = 2.0, Kp2: tuple[float, ...] = tuple(np.linspace(0.0, 3.0, 25)),
+    Kd2: tuple[float, ...] = tuple(np.linspace(-0.4, 0.1, 21)),
+) -> CascadeDesign:
+    """Two-step design of the cascade at down-down on the ZOH linearization at period h.
+
+    Inner loop first: with link 1 heavily damped (b1), theta1 / u ~ km / (s (b1 + P1 s)), so
+    ``u = Kp1 (theta1_ref - theta1)`` closes at ~km Kp1 / b1 rad/s; Kp1 puts that at
+    ``inner_speed`` times the link-2 swing frequency (|Im| of the lightly damped pair), so the
+    inner loop is faster than what the outer one regulates. Kd1 = 0: b1 already damps link 1.
+    Outer loop then: the (Kp2, Kd2) on the grid whose closed loop is stable with the largest
+    smallest damping ratio of its modes.
+    """
+    if not inner_speed > 0:
+        raise ValueError(f"cascade inner_speed = {inner_speed!r}: must be > 0")
+    A, B = linearize(params, equilibrium_state("down_down"))
+    swing = float(np.max(np.abs(np.linalg.eigvals(A).imag)))
+    Kp1 = inner_speed * swing * params.b1 / params.km
+    sysd = ct.c2d(ct.ss(A, B, C_OUT, np.zeros((2, 1))), h, method="zoh")
+    Ad, Bd, C = np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C)
+    best: CascadeDesign | None = None
+    for k2 in Kp2:
+        for d2 in Kd2:
+            z = _closed_loop_eigs(Ad, Bd, C, np.array([-Kp1, Kp1 * k2]), np.array([0.0, Kp1 * d2]), N, h)
+            if np.max(np.abs(z)) >= 1.0:
+                continue
+            zeta = _min_damping(z, h)
+            if best is None or zeta > best.zeta:
+                best = CascadeDesign(float(Kp1), 0.0, float(k2), float(d2), z, zeta)
+    if best is None:
+        raise ControllerError("cascade design: no stable outer gains on the grid")
+    return best
+
+
 # -- PID --------------------------------------------------------------------------------------
 
 
@@ -257,7 +358,7 @@ class CascadeController:
     name = "cascade"
 
     def __init__(
-        self, *, Kp1: float = 0.5, Kd1: float = 0.0, Kp2: float = 0.5, Kd2: float = -0.1,
+        self, *, Kp1: float = 2.9, Kd1: float = 0.0, Kp2: float = 0.25, Kd2: float = -0.05,
         N: float = DERIVATIVE_FILTER, h: float = SAMPLE_PERIOD,
     ) -> None:
         for key, value in (("Kp1", Kp1), ("Kd1", Kd1), ("Kp2", Kp2), ("Kd2", Kd2), ("N", N), ("h", h)):
@@ -325,6 +426,11 @@ CONTROLLERS: dict[str, _Entry] = {
 }
 
 
+@functools.lru_cache(maxsize=16)
+def _cached_cascade(params: IdentifiableParameters, N: float, h: float) -> CascadeDesign:
+    return design_cascade(params, N=N, h=h)
+
+
 def controller_equilibrium(name: str) -> str:
     """The equilibrium a registered controller regulates (up_up, down_down, ...)."""
     if name not in CONTROLLERS:
@@ -351,7 +457,13 @@ def make_controller(
     if name == "pid":
         return PIDController(**{k: float(v) for k, v in settings.items()})  # type: ignore[arg-type]
     if name == "cascade":
-        return CascadeController(**{k: float(v) for k, v in settings.items()})  # type: ignore[arg-type]
+        gains = {k: float(v) for k, v in settings.items()}  # type: ignore[arg-type]
+        if not {"Kp1", "Kd1", "Kp2", "Kd2"} <= set(gains):
+            spec = spec_or_model_path if isinstance(spec_or_model_path, mujoco.MjSpec) else load_spec(spec_or_model_path)
+            design = _cached_cascade(read_identifiable(spec), gains.get("N", DERIVATIVE_FILTER),
+                                     gains.get("h", SAMPLE_PERIOD))
+            gains = {"Kp1": design.Kp1, "Kd1": design.Kd1, "Kp2": design.Kp2, "Kd2": design.Kd2} | gains
+        return CascadeController(**gains)
     if name == "none":
         return ZeroController()
     spec = spec_or_model_path if isinstance(spec_or_model_path, mujoco.MjSpec) else load_spec(spec_or_model_path)
