@@ -7,7 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from twin.controllers import SEED_OBSERVER_SPEED, design_lqr, make_controller
+from twin.analytic import equilibrium_state, linearize
+from twin.controllers import (
+    DERIVATIVE_FILTER,
+    SEED_OBSERVER_SPEED,
+    closed_loop_poles,
+    design_cascade,
+    design_lqr,
+    make_controller,
+)
 from twin.errors import ControllerError
 from twin.loop import TorqueImpulse, run_loop
 from twin.model import Twin, load_spec
@@ -44,15 +52,42 @@ def test_seed_observer_setting_fails_to_stabilize(twin: Twin) -> None:
     assert np.max(np.abs(result.theta[-1])) > 0.1
 
 
+def test_pid_sign_convention_and_filter_from_closed_loop_poles() -> None:
+    """u = P e - D de/dt with the seed's gains: stable at 5 ms only with a slow derivative filter."""
+    params = read_identifiable(load_spec())
+    seed = {"kp": (1.0, 2.0), "kd": (0.4, 0.8)}  # P = 1, D = -0.4, omega = 2: kd = -D (1, omega)
+    assert np.max(np.abs(closed_loop_poles(params, **seed, N=100.0))) > 1.1  # Simulink's default N
+    assert np.max(np.abs(closed_loop_poles(params, **seed, N=DERIVATIVE_FILTER))) < 1
+    flipped = {"kp": (1.0, 2.0), "kd": (-0.4, -0.8)}  # the literal u = P e + D de/dt
+    assert np.max(np.abs(closed_loop_poles(params, **flipped, N=DERIVATIVE_FILTER))) > 1
+    negated = {"kp": (-1.0, -2.0), "kd": (-0.4, -0.8)}  # u = -(P e - D de/dt), e = r - y
+    assert np.max(np.abs(closed_loop_poles(params, **negated, N=DERIVATIVE_FILTER))) > 1
+
+
+def test_cascade_design_is_a_cascade_and_better_damped() -> None:
+    params = read_identifiable(load_spec())
+    design = design_cascade(params)
+    swing = np.max(np.abs(np.linalg.eigvals(linearize(params, equilibrium_state("down_down"))[0]).imag))
+    assert design.Kp1 * params.km / params.b1 == pytest.approx(2 * swing)  # inner loop 2x the swing
+    assert np.max(np.abs(design.poles)) < 1
+    pid = closed_loop_poles(params, kp=(1.0, 2.0), kd=(0.4, 0.8))
+    s = np.log(pid[np.abs(pid.imag) > 1e-12].astype(complex)) / 0.005
+    assert design.zeta > 2 * np.min(-s.real / np.abs(s))
+    built = make_controller("cascade")
+    assert built.settings()["Kp1"] == design.Kp1 and built.settings()["Kd2"] == design.Kd2
+
+
 @pytest.mark.parametrize("name", ["pid", "cascade"])
 def test_down_down_controllers_reject_link2_impulse(twin: Twin, name: str) -> None:
+    """A 2e-4 N m s tap on link 2 (a 0.036 rad swing): damped without saturating, far faster than free."""
     x0 = np.array([0, 0, -math.pi, 0, 0.0])
-    dist = (TorqueImpulse(0.2, 0.002),)
+    dist = (TorqueImpulse(0.2, 2e-4),)
     controlled = run_loop(twin, make_controller(name), x0=x0, duration=20.0, disturbances=dist)
     free = run_loop(twin, make_controller("none"), x0=x0, duration=20.0, disturbances=dist)
+    assert np.max(np.abs(controlled.u)) < 1
     err_c = np.abs(controlled.theta[-400:] - [-math.pi, 0]).max()
     err_f = np.abs(free.theta[-400:] - [-math.pi, 0]).max()
-    assert err_c < err_f / 2  # the uncontrolled swing (b2 tiny) is still large after 20 s
+    assert err_c < err_f / 20  # free: decay 0.044 1/s keeps 45% after 18 s; PID decays at >= 0.43 1/s
 
 
 def test_unknown_controller_and_setting() -> None:

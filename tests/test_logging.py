@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -10,13 +11,14 @@ import sys
 import time
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from twin.controllers import make_controller
 from twin.errors import LogError
-from twin.logging import LogRecoveryWarning, LoopLogger, read_dataset_arrays, read_log
+from twin.logging import CHUNK_SPAN, LogRecoveryWarning, LoopLogger, _Frames, read_dataset_arrays, read_log
 from twin.loop import TorqueImpulse, run_loop
 from twin.model import Twin
 
@@ -66,11 +68,13 @@ def test_log_is_self_describing_and_foxglove_ready(logged: tuple[Path, object]) 
 
 
 _KILLED_RUN = """
-import sys, numpy as np
+import os, sys, numpy as np
 from twin.controllers import make_controller
 from twin.logging import LoopLogger
 from twin.loop import run_loop
 from twin.model import Twin
+
+progress = os.open(sys.argv[2], os.O_WRONLY | os.O_CREAT)
 
 class Slow:
     name = "slow"
@@ -81,6 +85,7 @@ class Slow:
             print("READY", flush=True)
         if t >= 2.0:
             import time; time.sleep(0.002)
+        os.pwrite(progress, repr(t).ljust(32).encode(), 0)  # the tick being computed, for the test
         return self.inner.step(t, y)
     def internals(self): return self.inner.internals()
     def settings(self): return {}
@@ -90,11 +95,12 @@ run_loop(Twin.from_file(), Slow(), x0=np.array([0, 0, 0.1, 0, 0.0]), duration=60
 
 
 def test_sigkilled_run_is_recovered(tmp_path: Path) -> None:
-    path = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([sys.executable, "-c", _KILLED_RUN, str(path)], stdout=subprocess.PIPE, text=True)
+    path, progress = tmp_path / "killed.mcap", tmp_path / "progress"
+    proc = subprocess.Popen([sys.executable, "-c", _KILLED_RUN, str(path), str(progress)], stdout=subprocess.PIPE,
+                            text=True)
     try:
         assert proc.stdout is not None and proc.stdout.readline().strip() == "READY"
-        time.sleep(1.0)  # ~1 s of wall time at <= 2 ms per tick: a few hundred more ticks
+        time.sleep(1.0)  # ~1 s of wall time at >= 2 ms per tick: a few hundred more ticks
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
@@ -103,13 +109,15 @@ def test_sigkilled_run_is_recovered(tmp_path: Path) -> None:
             proc.wait(timeout=10)
         if proc.stdout is not None:
             proc.stdout.close()
+    last_tick = float(progress.read_text())
     with pytest.warns(LogRecoveryWarning, match="truncated"):
         log = read_log(path)
     t = log.field("state", "t")
     assert log.recovered
     assert t[-1] >= 2.0  # everything logged before the controller slowed down is there
     np.testing.assert_allclose(np.diff(t), 0.005, atol=1e-12)  # no holes
-    # the open chunk (<= 32 KiB, ~60 ticks = 0.3 s of log) is all that may be lost
+    # only the open chunk is lost: at most CHUNK_SPAN (0.25 s) of log before the tick being computed
+    assert last_tick - t[-1] <= CHUNK_SPAN + 1e-9, (last_tick, t[-1])
     with path.open("rb") as fh:
         assert os.path.getsize(path) > 0 and fh.read(8) == b"\x89MCAP0\r\n"
 
@@ -152,8 +160,66 @@ def test_unknown_schema_is_rejected(tmp_path: Path) -> None:
 
 
 def test_simulate_writes_mcap(tmp_path: Path) -> None:
+    from twin.cli import main
+
     out = tmp_path / "sim.mcap"
-    subprocess.run([sys.executable, "-m", "twin.cli", "simulate", "--duration", "1", "--out", str(out)], check=True,
-                   capture_output=True)
+    assert main(["simulate", "--duration", "1", "--out", str(out)]) == 0
     t, u, q1, q2 = read_dataset_arrays(out)
     assert len(t) == len(u) == len(q2) == 201 and np.isfinite(q1).all()
+
+
+def test_tf_from_angles_matches_mujoco_kinematics() -> None:
+    """The analytic /tf poses equal MuJoCo's body poses (parent frame) at arbitrary angles."""
+    twin = Twin.from_file()
+    model = twin.model
+    data = mujoco.MjData(model)
+    frames = _Frames(model)
+    assert frames.ok
+    ids = [model.body(name).id for name in ("link1", "link2")]
+    for theta in ((0.0, 0.0), (0.3, -1.2), (-math.pi, 2.5), (7.0, -9.0)):
+        twin.set_state(data, np.array([0, 0, *theta, 0.0]))
+        mujoco.mj_kinematics(model, data)
+        (p1, q1), (p2, q2) = frames.poses(theta)
+        np.testing.assert_allclose(p1, data.xpos[ids[0]], atol=1e-15)
+        np.testing.assert_allclose(q1, data.xquat[ids[0]], atol=1e-15)
+        rel = np.zeros(4)
+        inv = np.zeros(4)
+        mujoco.mju_negQuat(inv, data.xquat[ids[0]])
+        mujoco.mju_mulQuat(rel, inv, data.xquat[ids[1]])
+        rel_pos = np.zeros(3)
+        mujoco.mju_rotVecQuat(rel_pos, data.xpos[ids[1]] - data.xpos[ids[0]], inv)
+        np.testing.assert_allclose(q2, rel, atol=1e-15)
+        np.testing.assert_allclose(p2, rel_pos, atol=1e-15)
+        message = json.loads(frames.json(theta, 5_000_000))["transforms"][1]["rotation"]
+        assert [message[a] for a in "wxyz"] == list(q2)  # exact: the JSON round-trips
+
+
+def test_internals_that_are_not_numbers_still_log(tmp_path: Path) -> None:
+    """A plug-in's odd internals (an int, a key that disappears mid-run) are logged as numbers / null."""
+
+    class Odd:
+        name = "odd"
+
+        def __init__(self) -> None:
+            self.k = 0
+
+        def reset(self) -> None:
+            self.k = 0
+
+        def step(self, t: float, y: np.ndarray) -> float:
+            self.k += 1
+            return 0.0
+
+        def internals(self) -> dict[str, object]:
+            return {"k": self.k, "phase": 1.5} if self.k < 30 else {"k": self.k}
+
+        def settings(self) -> dict[str, object]:
+            return {}
+
+    path = tmp_path / "odd.mcap"
+    run_loop(Twin.from_file(), Odd(), x0=np.zeros(5), duration=0.5, logger=LoopLogger(path))
+    log = read_log(path)
+    k = log.field("controller", "k")
+    np.testing.assert_array_equal(k, np.arange(1, 102))
+    phase = log.field("controller", "phase")
+    assert np.all(phase[:29] == 1.5) and np.all(np.isnan(phase[29:]))

@@ -11,6 +11,7 @@ from twin.controllers import make_controller
 from twin.errors import ControllerError
 from twin.loop import InputStep, TorqueImpulse, parse_disturbance, run_loop
 from twin.model import Twin
+from twin.sensors import Unwrapper, calibrate_chain, sensor_chain_from_model, voltage
 from twin.simulate import simulate
 
 
@@ -85,3 +86,32 @@ def test_failing_controller_stops_with_partial_result(twin: Twin, bad: object) -
     with pytest.raises(ControllerError, match="schedule") as info:
         run_loop(twin, Bad(np.zeros(1)), x0=np.zeros(5), duration=1.0)
     assert len(info.value.result.t) == 20  # type: ignore[attr-defined]
+
+
+def test_realistic_sensors_match_the_sensor_module(twin: Twin) -> None:
+    """The loop's scalar sensor path gives the same voltages and angles as twin.sensors, draw for draw."""
+    x0 = np.array([0, 0, -math.pi + 0.4, 0.3, 0.0])
+    result = run_loop(twin, _Schedule(0.2 * np.ones(201)), x0=x0, duration=1.0, sensor="realistic", seed=7)
+    rng = np.random.default_rng(7)
+    chains = [sensor_chain_from_model(twin.model, joint) for joint in ("theta1", "theta2")]
+    unwrappers = []
+    for chain, start in zip(chains, x0[2:4], strict=True):
+        g0, g1 = calibrate_chain(chain, rng=rng)
+        unwrappers.append(Unwrapper(g0, g1, vmax=chain.vmax, initial=float(start)))
+    for k, theta in enumerate(result.theta):
+        v = [float(voltage(c, np.array([q]), rng=rng)[0]) for c, q in zip(chains, theta, strict=True)]
+        assert result.v[k].tolist() == v
+        assert result.y[k].tolist() == [w.update(vi) for w, vi in zip(unwrappers, v, strict=True)]
+
+
+def test_overlapping_impulses_on_both_joints(twin: Twin) -> None:
+    """Per-tick schedules: overlapping impulses add on their dofs and stop exactly after their width."""
+    x0 = np.array([0, 0, -math.pi, 0, 0.0])
+    dist = (TorqueImpulse(0.1, 1e-3, "theta1", 0.02), TorqueImpulse(0.11, 2e-4, "theta2", 0.01))
+    result = run_loop(twin, make_controller("none"), x0=x0, duration=0.5, disturbances=dist)
+    expected = [sum(d.torque(t) for d in dist) for t in result.t]
+    assert result.tau.tolist() == expected
+    assert result.tau.sum() * 0.005 == pytest.approx(1e-3 + 2e-4)
+    single = run_loop(twin, make_controller("none"), x0=x0, duration=0.5, disturbances=dist[:1])
+    assert not np.array_equal(single.theta[:, 1], result.theta[:, 1])
+    np.testing.assert_array_equal(single.theta[result.t <= 0.11], result.theta[result.t <= 0.11])

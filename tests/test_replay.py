@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -54,23 +55,31 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "twin.cli", *args], capture_output=True, text=True)
 
 
-def test_cli_bad_input_one_line(tmp_path: Path, lqr_log: Path) -> None:
+def test_cli_bad_input_one_line(tmp_path: Path, lqr_log: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """In-process through the CLI entry point (the error handling is in main; no interpreter start-up)."""
+    from twin.cli import main
+
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"junk")
     for args in (("replay", str(junk)), ("replay", str(tmp_path / "none.mcap")), ("control", "nosuch")):
-        proc = _cli(*args)
-        assert proc.returncode == 2
-        assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+        assert main(list(args)) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(lqr_log.read_bytes()[: lqr_log.stat().st_size * 2 // 3])
-    proc = _cli("replay", str(cut), "--json")
-    assert proc.returncode == 0 and "warning" in proc.stderr and '"theta1"' in proc.stdout
+    assert main(["replay", str(cut), "--json"]) == 0
+    out = capsys.readouterr()
+    assert "warning" in out.err and '"theta1"' in out.out
 
 
 def test_cli_control_and_replay_plot(tmp_path: Path) -> None:
+    """The real commands in their own processes: a logged control run, then its closed-loop replay."""
     log = tmp_path / "run.mcap"
     proc = _cli("control", "lqr", "--duration", "1", "--log", str(log), "--json")
     assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["ticks"] == 201
     plot = tmp_path / "r.png"
-    proc = _cli("replay", str(log), "--mode", "closed", "--plot", str(plot))
-    assert proc.returncode == 0 and plot.stat().st_size > 1000
+    proc = _cli("replay", str(log), "--mode", "closed", "--plot", str(plot), "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["figures"]["theta1"]["max_error"] <= 1e-9
+    assert plot.stat().st_size > 1000
