@@ -229,21 +229,35 @@ def _state_reader(twin: Twin, data: mujoco.MjData) -> Callable[[], tuple[float, 
 def _schedules(
     disturbances: Sequence[Disturbance], times: list[float], twin: Twin
 ) -> tuple[list[float], list[float], list[tuple[tuple[int, float], ...] | None]]:
-    """Per tick: input offset, total disturbance torque and the (dof, torque) pairs to apply (None: none)."""
+    """Per tick: input offset, total disturbance torque and the (dof, torque) pairs to apply (None: none).
+
+    Only the ticks where a disturbance acts are visited (a step from its start on, an impulse for
+    its width), with the same per-tick values as ``InputStep.offset`` / ``TorqueImpulse.torque``.
+    """
+    n = len(times)
+    offsets, taus = [0.0] * n, [0.0] * n
+    forces: list[tuple[tuple[int, float], ...] | None] = [None] * n
     steps = [d for d in disturbances if isinstance(d, InputStep)]
     impulses = [d for d in disturbances if isinstance(d, TorqueImpulse)]
-    dofs = sorted({twin.dof_adr(d.joint) for d in impulses})
-    offsets, taus, forces = [], [], []
-    for tk in times:
-        offsets.append(sum(s.offset(tk) for s in steps))
-        tau = 0.0
-        per_dof = dict.fromkeys(dofs, 0.0)
+    t = np.asarray(times)
+    for s in steps:
+        for k in range(int(np.searchsorted(t, s.t0 - 1e-12)), n):
+            offsets[k] += s.offset(times[k])
+    if impulses:
+        dofs = sorted({twin.dof_adr(d.joint) for d in impulses})
+        active: set[int] = set()
         for d in impulses:
-            torque = d.torque(tk)
-            per_dof[twin.dof_adr(d.joint)] += torque
-            tau += torque
-        taus.append(tau)
-        forces.append(tuple(per_dof.items()) if any(per_dof.values()) else None)
+            lo, hi = np.searchsorted(t, [d.t0 - 1e-12 - 1e-9, d.t0 + d.width + 1e-9])
+            active.update(range(int(lo), int(hi)))
+        for k in sorted(active):
+            tau = 0.0
+            per_dof = dict.fromkeys(dofs, 0.0)
+            for d in impulses:
+                torque = d.torque(times[k])
+                per_dof[twin.dof_adr(d.joint)] += torque
+                tau += torque
+            taus[k] = tau
+            forces[k] = tuple(per_dof.items()) if any(per_dof.values()) else None
     return offsets, taus, forces
 
 
@@ -371,10 +385,15 @@ def _result(
     done = len(xs)
     yv = np.array(ys, dtype=float).reshape(done, 4)
     uu = np.array(us, dtype=float).reshape(done, 2)
-    names: dict[str, None] = {}
-    for values in inner:
-        names.update(dict.fromkeys(values))
-    internals = {name: np.array([float(v.get(name, math.nan)) for v in inner]) for name in names}
+    keys = tuple(inner[0]) if inner else ()
+    if all(tuple(v) == keys for v in inner):  # the usual case: the same internals every tick
+        table = np.array([tuple(v.values()) for v in inner], dtype=float).reshape(done, len(keys))
+        internals = {name: table[:, i].copy() for i, name in enumerate(keys)}
+    else:
+        names: dict[str, None] = {}
+        for values in inner:
+            names.update(dict.fromkeys(values))
+        internals = {name: np.array([float(v.get(name, math.nan)) for v in inner]) for name in names}
     estimate = None
     if est is not None:
         estimate = np.full((done, 5), np.nan)
