@@ -2,12 +2,19 @@
 
 A :class:`FitParameter` names one scalar, its start, bounds, typical magnitude and how to write it
 into an ``MjSpec``. :func:`fit` minimizes the stacked angle residuals y - y_hat of a set of
-experiments with ``scipy.optimize.least_squares`` (trust-region reflective, bounds, ``x_scale``
-from each parameter's ``scale``), optionally estimating each experiment's unknown initial state
-(velocities of the free joints, and optionally their angles). The finite-difference Jacobian is
-computed in one ``mujoco.rollout`` call per model structure: the batch holds one model per
-perturbed parameter (all with the same size signature) plus the base model for the perturbed
-initial states, so the 2 threads run every perturbation in native code.
+experiments by a bounded Levenberg-Marquardt in the variables divided by their ``scale``,
+optionally estimating each experiment's unknown initial state (velocities of the free joints, and
+optionally their angles). The finite-difference Jacobian is computed in one ``mujoco.rollout``
+call per model structure: the batch holds one model per perturbed parameter and experiment (runs
+of different length padded to the longest) plus the base model for the perturbed initial states,
+so the 2 threads run every perturbation in native code. A perturbation that leaves an
+experiment's compiled model bitwise unchanged (a link-1 parameter on a free swing with link 1
+held) is not simulated: its column is exactly zero.
+
+Why our own solver and not ``scipy.optimize.least_squares``: its trust-region reflective method
+takes an SVD of the tall Jacobian (tens of thousands of rows) on every iteration, which cost a
+fifth of the identification's time; the normal equations of the (p, p) system need one BLAS
+product. With good start values from the earlier stages a few Gauss-Newton-like steps suffice.
 
 Why not ``mujoco.sysid.optimize``: it builds one model per ``ModelSequences`` and rolls out all
 sequences of a group on that model, with a fixed initial state per sequence. Here (1) a held
@@ -26,12 +33,12 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
-import scipy.optimize
 from mujoco import rollout
 from mujoco.sysid import calculate_intervals
 
@@ -125,6 +132,7 @@ class FitResult:
     initial: tuple[Mapping[str, tuple[float, float]], ...] = field(repr=False)
     interrupted: bool = False
     message: str = ""
+    physics_seconds: float = 0.0
 
     def strong_correlations(self, threshold: float = 0.9) -> list[tuple[str, str, float]]:
         """Pairs of fitted parameters with |rho| > threshold."""
@@ -279,18 +287,37 @@ class _Row:
 
 
 class _Simulator:
-    """Runs batches of (experiment, model, initial state) rows, one rollout call per signature."""
+    """Runs batches of (experiment, model, initial state) rows, one rollout call per model structure.
+
+    Rows whose models share a size signature (same held joints and sizes) go into one
+    ``mujoco.rollout`` call, shorter runs padded with their last command (the padded tail is
+    simulated and dropped), so the ``nthread`` native threads share all of them.
+    """
 
     def __init__(self, experiments: Sequence[Experiment], nthread: int) -> None:
         self.experiments = tuple(experiments)
         self.nthread = max(1, int(nthread))
         self.steps = 0
+        self.seconds = 0.0  # wall time inside mujoco.rollout
         self._datas: dict[tuple, list[mujoco.MjData]] = {}
+        self._controls: dict[tuple, np.ndarray] = {}
 
     def _group_key(self, row: _Row) -> tuple:
         exp = self.experiments[row.exp]
         m = row.model
-        return (tuple(sorted(exp.fixed)), len(exp.t), m.nq, m.nv, m.nu, m.na, m.nbody, m.njnt)
+        return (tuple(sorted(exp.fixed)), m.nq, m.nv, m.nu, m.na, m.nbody, m.njnt, m.nnumeric)
+
+    def _control(self, row: _Row, lay: _Layout) -> np.ndarray:
+        """Commands (N - 1, nu) as the motor sees them (input effects live in the numeric data)."""
+        key = (row.exp, row.model.nu, lay.act, row.model.numeric_data.tobytes())
+        if key not in self._controls:
+            exp = self.experiments[row.exp]
+            ctrl = np.zeros((len(exp.t) - 1, row.model.nu))
+            for j, (name, aid) in enumerate(zip(exp.inputs, lay.act, strict=True)):
+                if aid >= 0:
+                    ctrl[:, aid] = apply_input_effects(row.model, name, exp.u[:-1, j])
+            self._controls[key] = ctrl
+        return self._controls[key]
 
     def run(self, rows: Sequence[_Row]) -> list[np.ndarray]:
         """Predicted y (N, ny) per row."""
@@ -307,41 +334,41 @@ class _Simulator:
         first = rows[0].model
         layouts = [_layout(r.model, self.experiments[r.exp]) for r in rows]
         nsub = layouts[0].nsub
-        n = len(self.experiments[rows[0].exp].t)
+        if any(lay.nsub != nsub for lay in layouts):
+            raise ModelError("fit: experiments of one model structure have different sample periods")
+        n = max(len(self.experiments[r.exp].t) for r in rows)
         if key not in self._datas:
             self._datas[key] = [mujoco.MjData(first) for _ in range(self.nthread)]
         datas = self._datas[key]
         data = datas[0]
         states0 = np.empty((len(rows), mujoco.mj_stateSize(first, _STATE)))
-        controls = np.zeros((len(rows), (n - 1) * nsub, first.nu))
-        control_cache: dict[tuple[int, int], np.ndarray] = {}
+        controls = np.empty((len(rows), (n - 1) * nsub, first.nu))
         for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
-            exp = self.experiments[row.exp]
             mujoco.mj_resetData(row.model, data)
             for k, (angle, velocity) in enumerate(row.init):
                 data.qpos[lay.qpos[k][0]] = angle
                 data.qvel[lay.dof[k]] = velocity
             mujoco.mj_getState(row.model, data, states0[i], _STATE)
-            ck = (id(row.model), row.exp)
-            if ck not in control_cache:
-                ctrl = np.zeros((n - 1, first.nu))
-                for j, (name, aid) in enumerate(zip(exp.inputs, lay.act, strict=True)):
-                    if aid >= 0:
-                        ctrl[:, aid] = apply_input_effects(row.model, name, exp.u[:-1, j])
-                control_cache[ck] = np.repeat(ctrl, nsub, axis=0)
-            controls[i] = control_cache[ck]
+            ctrl = self._control(row, lay)
+            if len(ctrl) < n - 1:  # pad with the last command; the tail is dropped below
+                last = ctrl[-1:] if len(ctrl) else np.zeros((1, first.nu))
+                ctrl = np.vstack([ctrl, np.repeat(last, n - 1 - len(ctrl), axis=0)])
+            controls[i] = np.repeat(ctrl, nsub, axis=0)
         if n > 1:
             models = [r.model for r in rows]
+            t0 = time.perf_counter()
             if first.nu:
                 states, _ = rollout.rollout(models, datas, states0, controls)
             else:
                 states, _ = rollout.rollout(models, datas, states0, nstep=(n - 1) * nsub)
+            self.seconds += time.perf_counter() - t0
             self.steps += len(rows) * (n - 1) * nsub
         out = []
         for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
             exp = self.experiments[row.exp]
-            traj = np.vstack([states0[i][None], states[i, nsub - 1 :: nsub]]) if n > 1 else states0[i][None]
-            y = np.empty((n, len(exp.outputs)))
+            ni = len(exp.t)
+            traj = np.vstack([states0[i][None], states[i, nsub - 1 :: nsub][: ni - 1]]) if ni > 1 else states0[i][None]
+            y = np.empty((ni, len(exp.outputs)))
             free = exp.free_outputs
             for col, name in enumerate(exp.outputs):
                 if name in exp.fixed:
@@ -351,6 +378,13 @@ class _Simulator:
                 y[:, col] = apply_measurement_effects(row.model, name, angle)
             out.append(y)
         return out
+
+
+def _fingerprint(model: mujoco.MjModel) -> bytes:
+    """The compiled model as MJB bytes: equal bytes simulate bitwise equal trajectories."""
+    buf = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
+    mujoco.mj_saveModel(model, None, buf)
+    return buf.tobytes()
 
 
 # -- the fit -------------------------------------------------------------------------------------
@@ -380,13 +414,21 @@ def _initial_guess(exp: Experiment, col: int) -> tuple[float, float]:
     return float(y[0]), float((y[-1] - y[0]) / max(t[-1], 1e-12))
 
 
-def _init_vars(experiments: Sequence[Experiment], velocity: bool, angle: bool) -> list[_InitVar]:
+def _init_vars(
+    experiments: Sequence[Experiment],
+    velocity: bool,
+    angle: bool,
+    start: Sequence[Mapping[str, tuple[float, float]] | None],
+) -> list[_InitVar]:
     out = []
     for i, exp in enumerate(experiments):
         for k, name in enumerate(exp.free_outputs):
-            a0, v0 = _initial_guess(exp, exp.outputs.index(name))
+            a_data, v0 = _initial_guess(exp, exp.outputs.index(name))
+            given = (start[i] or {}).get(name)
+            a0 = a_data if given is None else float(given[0])
+            v0 = v0 if given is None else float(given[1])
             if angle:
-                out.append(_InitVar(i, k, "angle", a0, a0 - _ANGLE_BOUND, a0 + _ANGLE_BOUND, _ANGLE_SCALE))
+                out.append(_InitVar(i, k, "angle", a0, a_data - _ANGLE_BOUND, a_data + _ANGLE_BOUND, _ANGLE_SCALE))
             if velocity:
                 v0 = float(np.clip(v0, -0.9 * _VELOCITY_BOUND, 0.9 * _VELOCITY_BOUND))
                 out.append(_InitVar(i, k, "velocity", v0, -_VELOCITY_BOUND, _VELOCITY_BOUND, _VELOCITY_SCALE))
@@ -397,6 +439,10 @@ def _stderr_printer(iteration: int, cost: float) -> None:
     print(f"  iteration {iteration:3d}  cost {cost:.6e}", file=sys.stderr, flush=True)
 
 
+_LAMBDA0 = 1e-8  # initial Marquardt damping, relative to diag(J^T J): start at Gauss-Newton
+_MAX_REJECTS = 12  # rejected trial steps in a row before giving up
+
+
 def fit(
     spec: mujoco.MjSpec,
     experiments: Sequence[Experiment],
@@ -404,6 +450,7 @@ def fit(
     *,
     estimate_initial: bool = True,
     estimate_initial_angles: bool = False,
+    initial: Sequence[Mapping[str, tuple[float, float]] | None] | None = None,
     weights: Mapping[str, float] | None = None,
     max_nfev: int = 30,
     ftol: float = 1e-8,
@@ -417,10 +464,19 @@ def fit(
     (held outputs carry no information), stacked; ``weights`` maps output (joint) names to w_j
     (1/rad, default 1). Each experiment compiles its own model (held joints removed) from the
     candidate spec. With ``estimate_initial`` the initial velocity of each free joint of each
-    experiment is fitted too (start: slope of the first samples), with ``estimate_initial_angles``
-    its initial angle as well (otherwise the first reading is used). The motor's filter state
-    starts at 0. ``max_nfev`` bounds the number of Jacobian-iterations (trust-region reflective).
-    ``progress``: True prints (iteration, cost) on stderr, a callable receives them.
+    experiment is fitted too, with ``estimate_initial_angles`` its initial angle as well (otherwise
+    the first reading is used). ``initial`` gives per experiment {joint: (angle rad, velocity
+    rad/s)} to start from (e.g. a previous ``FitResult.initial``); without it the start is the
+    first reading and the slope of the first samples. The motor's filter state starts at 0.
+
+    Solver: bounded Levenberg-Marquardt in the variables divided by their ``scale``; the trial
+    point is projected onto the bounds. ``max_nfev`` bounds the number of Jacobians (iterations);
+    the fit stops when an accepted step lowers the cost by less than ``ftol`` times the cost or
+    moves the scaled variables by less than ``xtol`` times their norm. The finite-difference
+    Jacobian simulates a perturbed parameter only on the experiments whose compiled model it
+    changes (a parameter of link 2 on a free swing, not b2 on a motor step with link 2 held);
+    the other columns are exactly zero. ``progress``: True prints (iteration, cost) on stderr, a
+    callable receives them.
 
     Ctrl-C during the fit stops it and returns the best point evaluated so far with
     ``interrupted=True`` (uncertainties NaN). ``spec`` itself is not modified.
@@ -440,8 +496,11 @@ def fit(
         progress = _stderr_printer
     elif progress is False:
         progress = None
+    start_init = list(initial) if initial is not None else [None] * len(experiments)
+    if len(start_init) != len(experiments):
+        raise ValueError(f"fit: initial has {len(start_init)} entries for {len(experiments)} experiments")
 
-    ivars = _init_vars(experiments, estimate_initial, estimate_initial_angles)
+    ivars = _init_vars(experiments, estimate_initial, estimate_initial_angles, start_init)
     npar, nvar = len(parameters), len(parameters) + len(ivars)
     x0 = np.array([p.value for p in parameters] + [v.value for v in ivars], dtype=float)
     lower = np.array([p.lower for p in parameters] + [v.lower for v in ivars])
@@ -478,7 +537,11 @@ def fit(
         return out
 
     def initial_at(x: np.ndarray) -> list[list[tuple[float, float]]]:
-        init = [[(float(e.y[0, c]), 0.0) for c in free_cols[i]] for i, e in enumerate(experiments)]
+        init = []
+        for i, e in enumerate(experiments):
+            given = start_init[i] or {}
+            init.append([tuple(map(float, given.get(n, (e.y[0, c], 0.0)))) for n, c in
+                         zip(e.free_outputs, free_cols[i], strict=True)])  # fmt: skip
         for v, val in zip(ivars, x[npar:], strict=True):
             a, w = init[v.exp][v.joint]
             init[v.exp][v.joint] = (val, w) if v.kind == "angle" else (a, val)
@@ -493,7 +556,7 @@ def fit(
     last: dict[str, object] = {"x": None}
     counters = {"nfev": 0, "njev": 0}
 
-    def evaluate(x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], list[mujoco.MjModel]]:
+    def evaluate(x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], list[mujoco.MjModel] | None]:
         models = models_at(x[:npar])
         init = initial_at(x)
         if models is None:
@@ -502,19 +565,12 @@ def fit(
             preds = sim.run([_Row(i, models[i], tuple(init[i])) for i in range(len(experiments))])
         r = np.concatenate([residual_of(i, p) for i, p in enumerate(preds)])
         counters["nfev"] += 1
+        r = np.where(np.isfinite(r), r, _PENALTY)
         cost = 0.5 * float(r @ r)
-        if not math.isfinite(cost):
-            r = np.where(np.isfinite(r), r, _PENALTY)
-            cost = 0.5 * float(r @ r)
         if cost < best["cost"]:
             best["cost"], best["x"] = cost, x.copy()
         last.update(x=x.copy(), r=r, preds=preds, models=models, init=init)
         return r, preds, models
-
-    def fun(x: np.ndarray) -> np.ndarray:
-        if last["x"] is not None and np.array_equal(last["x"], x):
-            return last["r"]  # type: ignore[return-value]
-        return evaluate(x)[0]
 
     def jac(x: np.ndarray) -> np.ndarray:
         if last["x"] is None or not np.array_equal(last["x"], x):
@@ -522,6 +578,10 @@ def fit(
         r0 = last["r"]
         base_models = last["models"]
         init = last["init"]
+        J = np.zeros((len(r0), nvar))  # type: ignore[arg-type]
+        if base_models is None:
+            return J  # infeasible point: no information (the solver never accepts one)
+        base_prints = {id(m): _fingerprint(m) for m in base_models}  # type: ignore[union-attr]
         steps = _FD_STEP * scale
         steps = np.where(x + steps > upper, -steps, steps)
         rows: list[_Row] = []
@@ -536,8 +596,14 @@ def fit(
                 models = models_at(theta)
             if models is None:
                 continue  # infeasible on both sides: the column stays 0
+            prints: dict[int, bytes] = {}
             for i in range(len(experiments)):
-                rows.append(_Row(i, models[i], tuple(init[i])))  # type: ignore[index]
+                m = models[i]
+                if id(m) not in prints:
+                    prints[id(m)] = _fingerprint(m)
+                if prints[id(m)] == base_prints[id(base_models[i])]:  # type: ignore[index]
+                    continue  # the parameter does not reach this experiment's model: column 0
+                rows.append(_Row(i, m, tuple(init[i])))  # type: ignore[index]
                 tags.append((j, i))
         for k, v in enumerate(ivars):
             pert = list(init[v.exp])  # type: ignore[index]
@@ -546,10 +612,10 @@ def fit(
             rows.append(_Row(v.exp, base_models[v.exp], tuple(pert)))  # type: ignore[index]
             tags.append((npar + k, v.exp))
         preds = sim.run(rows) if rows else []
-        J = np.zeros((len(r0), nvar))  # type: ignore[arg-type]
         for (j, i), p in zip(tags, preds, strict=True):
             sl = slice(offsets[i], offsets[i + 1])
-            J[sl, j] = (residual_of(i, p) - r0[sl]) / steps[j]  # type: ignore[index]
+            col = (residual_of(i, p) - r0[sl]) / steps[j]  # type: ignore[index]
+            J[sl, j] = np.where(np.isfinite(col), col, 0.0)
         counters["njev"] += 1
         if progress is not None:
             progress(counters["njev"], 0.5 * float(r0 @ r0))  # type: ignore[operator]
@@ -557,34 +623,19 @@ def fit(
 
     interrupted = False
     message = ""
+    x = np.clip(x0, lower, upper)
+    J_last: np.ndarray | None = None  # Jacobian valid at the returned point (converged) or None
     try:
-        res = scipy.optimize.least_squares(
-            fun,
-            np.clip(x0, lower, upper),
-            jac=jac,
-            bounds=(lower, upper),
-            method="trf",
-            x_scale=scale,
-            max_nfev=max_nfev,
-            ftol=ftol,
-            xtol=xtol,
-            gtol=1e-10,
+        x, J_last, message = _levenberg_marquardt(
+            x, lambda z: evaluate(z)[0], jac, lower, upper, scale, max_iter=max_nfev, ftol=ftol, xtol=xtol
         )
-        x_best = res.x
-        message = str(res.message)
-        if best["cost"] < 0.5 * float(res.fun @ res.fun):
-            x_best = best["x"]
     except KeyboardInterrupt:
         interrupted = True
-        x_best = best["x"]
         message = "interrupted: best point so far"
-
-    r, preds, _ = evaluate(x_best) if not np.array_equal(last["x"], x_best) else (
-        last["r"],
-        last["preds"],
-        last["models"],
-    )
-    r = np.asarray(r)
+    x_best = best["x"] if interrupted else x  # the solver only accepts steps that lower the cost
+    if not np.array_equal(last["x"], x_best):
+        evaluate(x_best)
+    r, preds = np.asarray(last["r"]), last["preds"]
     dof = max(1, len(r) - nvar)
     sigma = math.sqrt(float(r @ r) / dof)
     nan = float("nan")
@@ -592,7 +643,9 @@ def fit(
     intervals = {n: (nan, nan) for n in names}
     correlation = np.full((npar, npar), nan)
     if not interrupted and npar:
-        Js = jac(x_best) * scale  # in units of each variable's scale: J^T J is then well conditioned
+        if J_last is None:
+            J_last = jac(x_best)
+        Js = J_last * scale  # in units of each variable's scale: J^T J is then well conditioned
         _, half = calculate_intervals([r], Js)
         half = half * scale
         Sigma = np.linalg.pinv(Js.T @ Js) * sigma**2 * np.outer(scale, scale)
@@ -603,7 +656,7 @@ def fit(
             stderr[n] = float(sd[k])
             intervals[n] = (float(x_best[k] - half[k]), float(x_best[k] + half[k]))
     init = initial_at(x_best)
-    initial = tuple(
+    initial_out = tuple(
         {n: init[i][k] for k, n in enumerate(e.free_outputs)} for i, e in enumerate(experiments)
     )
     return FitResult(
@@ -619,11 +672,75 @@ def fit(
         nfev=counters["nfev"],
         njev=counters["njev"],
         steps=sim.steps,
-        predictions=tuple(preds),
-        initial=initial,
+        predictions=tuple(preds),  # type: ignore[arg-type]
+        initial=initial_out,
         interrupted=interrupted,
         message=message,
+        physics_seconds=sim.seconds,
     )
+
+
+def _levenberg_marquardt(
+    x: np.ndarray,
+    fun: Callable[[np.ndarray], np.ndarray],
+    jac: Callable[[np.ndarray], np.ndarray],
+    lower: np.ndarray,
+    upper: np.ndarray,
+    scale: np.ndarray,
+    *,
+    max_iter: int,
+    ftol: float,
+    xtol: float,
+) -> tuple[np.ndarray, np.ndarray | None, str]:
+    """Bounded Levenberg-Marquardt on z = x / scale; returns (x, J at x if converged else None, message).
+
+    Normal equations (J^T J + lambda D) dz = -J^T r with D = diag(J^T J) (Marquardt), solved on
+    the (p, p) system: forming J^T J costs one BLAS product per iteration where an SVD of the
+    tall J would cost several times more. A trial point is projected onto the bounds and accepted
+    when it lowers the cost; lambda follows Nielsen's rule.
+    """
+    r = fun(x)
+    cost = 0.5 * float(r @ r)
+    lam, nu = _LAMBDA0, 2.0
+    if max_iter < 1 or x.size == 0:
+        return x, None, "no iterations"
+    for _ in range(max_iter):
+        J = jac(x) * scale
+        A = J.T @ J
+        g = J.T @ r
+        d = np.diag(A).copy()
+        d = np.maximum(d, 1e-12 * max(float(d.max()), 1e-300))
+        if float(np.max(np.abs(g) / np.sqrt(d))) <= 1e-12 * math.sqrt(max(2 * cost, 1e-300)):
+            return x, J / scale, "converged: gradient"
+        accepted = False
+        for _reject in range(_MAX_REJECTS):
+            try:
+                dz = np.linalg.solve(A + lam * np.diag(d), -g)
+            except np.linalg.LinAlgError:
+                lam *= nu
+                nu *= 2
+                continue
+            x_new = np.clip(x + dz * scale, lower, upper)
+            dz = (x_new - x) / scale
+            predicted = -float(g @ dz + 0.5 * dz @ A @ dz)
+            r_new = fun(x_new)
+            cost_new = 0.5 * float(r_new @ r_new)
+            rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
+            if rho > 1e-4 and cost_new < cost:
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                accepted = True
+                break
+            lam *= nu
+            nu *= 2.0
+        if not accepted:
+            return x, J / scale, "converged: no step lowers the cost"
+        small_f = cost - cost_new <= ftol * cost_new
+        small_x = float(np.linalg.norm(dz)) <= xtol * (float(np.linalg.norm(x / scale)) + xtol)
+        x, r, cost = x_new, r_new, cost_new
+        if small_f or small_x:
+            return x, J / scale, "converged: " + ("cost change below ftol" if small_f else "step below xtol")
+    return x, None, "maximum number of iterations reached"
 
 
 def read_start(spec: mujoco.MjSpec) -> tuple[IdentifiableParameters, PhysicalParameters]:

@@ -12,9 +12,18 @@ Experiments, as in the seed (3.1, appendix C, Tables 6 and 8):
 
 - 12 free swings of link 2 with theta1 held at -pi, from theta2 = pi/4, -3pi/4 (3 each),
   -5pi/6, 10pi/12, 3pi/4 (2 each), 4 s each;
-- 4 motor steps with theta2 held at 0 (u = +-0.1, +-0.2 from t = 0.5 s), 2 s each;
-- 13 unconstrained runs from down-down: 3 chirps, 3 sines, 3 sine ramps, 4 square waveforms,
-  |u| <= 0.25, 4 s each;
+- 4 motor steps with link 2 held to link 1 (u = +0.05, -0.05, +0.1, -0.1 from t = 0.5 s), 4 s
+  each, theta2 held at 0, pi, pi, 0: stretched out the rigid body has J = P1 + P2 + 2 P3 and
+  G = g1 + g2, folded back J = P1 + P2 - 2 P3 and G = g1 - g2, so the gravity torque of the two
+  holds tells g2, the scale of link 2, which the swings (ratios only) and the light coupling of
+  link 2 to the heavily damped link 1 hardly fix (95 % interval +-2.5 % with theta2 = 0 alone,
+  +-0.8 % with both; small, long steps let gravity act over a larger turn of link 1);
+- 13 unconstrained runs from down-down: 3 chirps, 3 sines, 3 sine ramps, 3 square waveforms and
+  one random-switching waveform (``waveform_04``: a full-scale PRBS, +-1 switching at the 5 ms
+  sample rate, :func:`prbs`, as a lab runs to separate the motor lag tau_e ~ 10 ms from the link-1
+  time constant J/b1 ~ 2.5 ms: with the slow runs alone (< 5 Hz) only their sum is well
+  determined, P1 and tau_e correlate at rho = -0.998; with the PRBS the 95 % interval of P1 is
+  +-1 %, of tau_e +-0.2 %), the others |u| <= 0.25, 4 s each;
 - one closed-loop record at up-up: 10 s of the LQR (twin.controllers.make_controller("lqr")
   designed on the true parameters) in the 5 ms loop (twin.loop.run_loop), stored with
   ``controller = { name = "lqr" }`` so it can be re-simulated with the controller in the loop.
@@ -67,12 +76,32 @@ SWING_STARTS = (
     (3 * math.pi / 4, 2),
 )
 SWING_DURATION = 4.0
-STEP_AMPLITUDES = (0.1, -0.1, 0.2, -0.2)
-STEP_DURATION = 2.0
+STEP_AMPLITUDES = (0.05, -0.05, 0.1, -0.1)
+STEP_HOLDS = (0.0, math.pi, math.pi, 0.0)  # theta2 held at: link 2 stretched out along link 1, or folded back
+STEP_DURATION = 4.0
 FREE_DURATION = 4.0
 CLOSED_LOOP_DURATION = 10.0
 CLOSED_LOOP_START = (0.0, 0.0, 0.05, -0.05, 0.0)  # x0 = (dtheta1, dtheta2, theta1, theta2, T)
 DOWN_DOWN = (-math.pi, 0.0)
+PRBS_AMPLITUDE = 1.0  # full-scale command of the random-switching waveform (waveform_04)
+_PRBS_TAPS = (9, 5)  # x^9 + x^5 + 1: maximum-length sequence of period 511 bits
+
+
+def prbs(t: np.ndarray, *, amplitude: float = PRBS_AMPLITUDE) -> np.ndarray:
+    """Pseudo-random binary sequence +-amplitude switching at every sample (period 511 samples).
+
+    Maximum-length 9-bit LFSR from the all-ones state, so it is the same in every dataset. Its
+    spectrum is flat up to ~1/(2 h) = 100 Hz: it excites the motor lag tau_e (~10 ms) and the
+    link-1 time constant J/b1 (~2.5 ms) separately, which the slow chirps, sines and square waves
+    (< 5 Hz) only excite through their sum.
+    """
+    n, (a, b) = len(t), _PRBS_TAPS
+    state = [1] * a
+    bits = np.empty(n)
+    for k in range(n):
+        bits[k] = state[-1]
+        state = [state[a - 1] ^ state[b - 1], *state[:-1]]
+    return amplitude * (2 * bits - 1)
 
 
 def _progress(message: str, enabled: bool) -> None:
@@ -109,15 +138,15 @@ def _plan() -> list[tuple[Experiment, dict[str, tuple[float, float]]]]:
             )
             runs.append((exp, {"theta2": (start, 0.0)}))
     t = signals.time_grid(STEP_DURATION)
-    for i, amplitude in enumerate(STEP_AMPLITUDES, start=1):
+    for i, (amplitude, hold) in enumerate(zip(STEP_AMPLITUDES, STEP_HOLDS, strict=True), start=1):
         u = signals.step(t, amplitude=amplitude, t0=0.5)
         exp = Experiment(
             name=f"step_{i:02d}",
             kind="step",
             t=t,
             u=u[:, None],
-            y=np.tile([-math.pi, 0.0], (len(t), 1)),
-            fixed={"theta2": 0.0},
+            y=np.tile([-math.pi, hold], (len(t), 1)),
+            fixed={"theta2": hold},
         )
         runs.append((exp, {"theta1": (-math.pi, 0.0)}))
     t = signals.time_grid(FREE_DURATION)
@@ -129,13 +158,16 @@ def _plan() -> list[tuple[Experiment, dict[str, tuple[float, float]]]]:
         ("sine_ramp", signals.sine_ramp, [dict(amplitude=0.25, frequency=1.0), dict(amplitude=0.2, frequency=0.6),
                                           dict(amplitude=0.15, frequency=2.0)]),
         ("waveform", signals.waveform, [dict(amplitude=0.1, frequency=0.5), dict(amplitude=0.15, frequency=1.0),
-                                        dict(amplitude=0.05, frequency=0.25), dict(amplitude=0.2, frequency=2.0)]),
+                                        dict(amplitude=0.05, frequency=0.25)]),
+        ("waveform", prbs, [dict(amplitude=PRBS_AMPLITUDE)]),
     ]  # fmt: skip
+    counts: dict[str, int] = {}
     for kind, fn, settings in free:
-        for i, kw in enumerate(settings, start=1):
+        for kw in settings:
+            counts[kind] = counts.get(kind, 0) + 1
             u = fn(t, **kw)
             exp = Experiment(
-                name=f"{kind}_{i:02d}", kind=kind, t=t, u=u[:, None], y=np.tile(DOWN_DOWN, (len(t), 1))
+                name=f"{kind}_{counts[kind]:02d}", kind=kind, t=t, u=u[:, None], y=np.tile(DOWN_DOWN, (len(t), 1))
             )
             runs.append((exp, {"theta1": (DOWN_DOWN[0], 0.0), "theta2": (DOWN_DOWN[1], 0.0)}))
     return runs

@@ -70,6 +70,7 @@ STARTS = ("model", *START_TABLES)
 _TAU_GRID = np.geomspace(1e-3, 0.2, 40)  # s, candidate motor time constants for the initializer
 _SG_WINDOW = 11  # samples (55 ms) of the Savitzky-Golay differentiator of the initializer
 _MAX_NFEV = 20  # Jacobian iterations per stage
+_FTOL = 1e-7  # relative cost change that ends a stage (see identify)
 
 
 @dataclass(frozen=True)
@@ -96,6 +97,7 @@ class IdentifyResult:
     interrupted: bool
     seconds: float
     steps: int
+    physics_seconds: float = 0.0  # wall time inside mujoco.rollout
 
 
 def start_parameters(name: str, spec: mujoco.MjSpec) -> PhysicalParameters:
@@ -143,13 +145,23 @@ def _swing_coordinates(p: IdentifiableParameters, prior: PhysicalParameters) -> 
     ]
 
 
-def _step_coordinates(p: IdentifiableParameters, prior: PhysicalParameters, reference: str) -> list[FitParameter]:
+def _step_coordinates(p: IdentifiableParameters, prior: PhysicalParameters, reference: str,
+                      steps: Sequence[Experiment]) -> list[FitParameter]:  # fmt: skip
     out = [
         _coordinate("J", _J(p), "kg m^2", lambda q, v: {"P1": v - q.P2 - 2 * q.P3}, prior),
         _coordinate("G", _G(p), "N m", lambda q, v: {"g1": v - q.g2}, prior),
     ]
+    if len({round(_hold(e), 6) for e in steps}) >= 2:  # link 2 held at two angles: its gravity torque shows
+        out.append(_coordinate("g2", p.g2, "N m", _scale_link2, prior))
     out += [identifiable_parameter(n, getattr(p, n), prior=prior) for n in ("b1", "km", "tau_e") if n != reference]
     return out
+
+
+def _scale_link2(q: IdentifiableParameters, v: float) -> dict:
+    """Link 2 scaled by k = v / g2 (its swing ratios and P3/P2 kept), J and G of theta2 = 0 kept."""
+    k = v / q.g2
+    return {"P2": q.P2 * k, "P3": q.P3 * k, "g2": v, "b2": q.b2 * k,
+            "P1": _J(q) - k * (q.P2 + 2 * q.P3), "g1": _G(q) - v}  # fmt: skip
 
 
 def _split_P2(q: IdentifiableParameters, v: float) -> dict:
@@ -202,27 +214,51 @@ def _filtered(u: np.ndarray, tau: float, h: float) -> np.ndarray:
     return z
 
 
+def _hold(e: Experiment) -> float:
+    return float(e.fixed.get("theta2", 0.0))
+
+
 def init_steps(experiments: Sequence[Experiment]) -> tuple[float, float, float, float] | None:
-    """(J/km s^2, b1/km s, G/km, tau_e s) from z = (J th1'' + b1 th1' - G sin th1)/km over a tau_e grid."""
+    """(J/km s^2, b1/km s, G/km, tau_e s) from z = (J th1'' + b1 th1' - G sin th1)/km over a tau_e grid.
+
+    J and G are those of link 2 held at theta2 = 0. With motor steps at two or more holds h the
+    regression is z = ((P1 + P2 + 2 P3 cos h) th1'' + b1 th1' - g1 sin th1 - g2 sin(th1 + h))/km,
+    and G = g1 + g2, J = P1 + P2 + 2 P3 (:func:`init_steps_split` gives g2/km too).
+    """
+    out = init_steps_split(experiments)
+    return None if out is None else out[:4]
+
+
+def init_steps_split(experiments: Sequence[Experiment]) -> tuple[float, float, float, float, float | None] | None:
+    """As :func:`init_steps`, plus g2/km when the steps hold theta2 at two or more angles (else None)."""
     if not experiments:
         return None
+    holds = sorted({round(_hold(e), 6) for e in experiments})
+    split = len(holds) >= 2
     data = []
     for e in experiments:
         th1, d1, d2 = _derivatives(e, e.outputs.index("theta1"))
         w = (len(e.t) - len(th1)) // 2
-        data.append((e, np.column_stack([d2, d1, -np.sin(th1)]), w))
+        h = _hold(e)
+        cols = [d2, 2 * math.cos(h) * d2, d1, -np.sin(th1), -np.sin(th1 + h)] if split else [d2, d1, -np.sin(th1)]
+        data.append((e, np.column_stack(cols), w))
+    A = np.vstack([a for _, a, _ in data])
     best = None
     for tau in _TAU_GRID:
-        A = np.vstack([a for _, a, _ in data])
         z = np.concatenate([_filtered(e.u[:, 0], tau, e.h)[w : w + len(a)] for e, a, w in data])
         coef, *_ = np.linalg.lstsq(A, z, rcond=None)
         sse = float(np.sum((A @ coef - z) ** 2))
         if best is None or sse < best[0]:
             best = (sse, coef, tau)
-    _, (a, b, c), tau = best  # type: ignore[misc]
+    _, coef, tau = best  # type: ignore[misc]
+    if split:
+        p12, p3, b, g1, g2 = coef
+        a, c, g2k = p12 + 2 * p3, g1 + g2, float(g2)
+    else:
+        (a, b, c), g2k = coef, None
     if not (a > 0 and b > 0):
         return None
-    return float(a), float(b), float(c), float(tau)
+    return float(a), float(b), float(c), float(tau), g2k
 
 
 def initial_guess(
@@ -239,16 +275,20 @@ def initial_guess(
     sw = init_swing(swings)
     if sw is not None:
         p = replace(p, g2=sw[0] * p.P2, b2=max(sw[1] * p.P2, 1e-6 * p.P2))
-    st = init_steps(steps)
+    st = init_steps_split(steps)
     if st is not None:
-        a, b, c, tau = st
+        a, b, c, tau, g2k = st
         km = p.km if reference == "km" else None
         if km is None:  # the scale is fixed elsewhere: keep km/b1 ratio from start
             km = p.b1 / b
         J, G = a * km, c * km
-        P1 = J - p.P2 - 2 * p.P3
-        g1 = G - p.g2
-        cand = replace(p, b1=b * km, km=km, tau_e=tau)
+        cand = p
+        if g2k is not None and g2k > 0 and sw is not None:  # link 2's scale from its gravity torque
+            k = g2k * km / p.g2
+            cand = replace(cand, P2=p.P2 * k, P3=p.P3 * k, g2=p.g2 * k, b2=p.b2 * k)
+        P1 = J - cand.P2 - 2 * cand.P3
+        g1 = G - cand.g2
+        cand = replace(cand, b1=b * km, km=km, tau_e=tau)
         if P1 > 0.05 * J:
             cand = replace(cand, P1=P1)
         if g1 > 0:
@@ -264,6 +304,51 @@ def initial_guess(
 def _prior_for(p: IdentifiableParameters) -> PhysicalParameters:
     return PhysicalParameters(l1=0.1, m1=0.2, c1=0.01, I1=0.01, b1=p.b1, m2=0.088, c2=0.07, I2=1e-4,
                               b2=p.b2, km=p.km, tau_e=p.tau_e, g=p.g)  # fmt: skip
+
+
+# -- the two lags ------------------------------------------------------------------------------------
+
+
+def _lag_swap(q: IdentifiableParameters) -> IdentifiableParameters | None:
+    """The combinations with the motor lag tau_e and the link-1 time constant J/b1 exchanged."""
+    P1 = q.tau_e * q.b1 - q.P2 - 2 * q.P3
+    if P1 <= 0:
+        return None
+    return replace(q, P1=P1, tau_e=_J(q) / q.b1)
+
+
+def _mirror_polish(spec: mujoco.MjSpec, runs: Sequence[Experiment], coords: Callable, known: dict,
+                   prior: PhysicalParameters, *, max_nfev: int, nthread: int, quiet: bool) -> FitResult | None:  # fmt: skip
+    """The polish restarted with the lags tau_e and J/b1 exchanged (None if the exchange is unphysical).
+
+    The command reaches theta1 through two first-order lags in series, 1/((tau_e s + 1)(J/b1 s + 1)):
+    symmetric in the two time constants, so the motor steps and the slow runs cannot say which is
+    which and a fit started on the wrong side converges to a mirror optimum. Only what enters
+    between the lags tells them apart (gravity and the reaction torque of link 2 act on link 1
+    after the motor lag): on the default virtual lab the mirror optimum is worse by
+    delta chi^2 = 2 delta cost / sigma^2 ~ 26, clear but only after every combination and initial
+    state is refitted (the mirror keeps the sum of the lags, not each one; at the first side's
+    other values the comparison can go either way). So the polish is run from both sides and the
+    lower cost is kept.
+    """
+    q = read_identifiable(spec)
+    other = _lag_swap(q)
+    if other is None:
+        return None
+    candidate = spec.copy()
+    try:
+        write_identifiable(candidate, other, prior)
+    except ParameterError:
+        return None
+    _say(f"identify: polish from the mirror side (tau_e = {other.tau_e * 1e3:.3g} ms, "
+         f"J/b1 = {_J(other) / other.b1 * 1e3:.3g} ms)", quiet)  # fmt: skip
+    try:
+        result = fit(candidate, runs, coords(other), estimate_initial=True, estimate_initial_angles=True,
+                     initial=[known.get(e.name) for e in runs], max_nfev=max_nfev, ftol=_FTOL,
+                     progress=not quiet, nthread=nthread)  # fmt: skip
+    except ParameterError:
+        return None
+    return result
 
 
 # -- the staged identification ---------------------------------------------------------------------
@@ -327,10 +412,11 @@ def identify(
     stages: list[StageResult] = []
     interrupted = False
     steps = 0
+    physics = 0.0
 
     plan: list[tuple[str, list[Experiment], Callable[[IdentifiableParameters], list[FitParameter]]]] = [
         ("stage 1 " + _TITLES["swing"], by_group["swing"], lambda q: _swing_coordinates(q, prior)),
-        ("stage 2 " + _TITLES["step"], by_group["step"], lambda q: _step_coordinates(q, prior, reference)),
+        ("stage 2 " + _TITLES["step"], by_group["step"], lambda q: _step_coordinates(q, prior, reference, by_group["step"])),
         ("stage 3 " + _TITLES["free"], by_group["free"], lambda q: _split_coordinates(q, prior)),
     ]
     if polish:
@@ -342,6 +428,8 @@ def identify(
                 lambda q: [identifiable_parameter(n, getattr(q, n), prior=prior) for n in IDENTIFIABLE if n != reference],
             )
         )
+    known: dict[str, dict[str, tuple[float, float]]] = {}  # initial states estimated so far, per run
+    final_preds: dict[str, np.ndarray] = {}  # predictions of the last stage that fitted each run
     for title, exps, coords in plan:
         if not exps:
             _say(f"identify: {title}: no experiments, skipped", quiet)
@@ -350,33 +438,63 @@ def identify(
         t0 = time.perf_counter()
         q = read_identifiable(current)
         result = fit(current, exps, coords(q), estimate_initial=True, estimate_initial_angles=True,
-                     max_nfev=max_nfev, progress=not quiet, nthread=nthread)  # fmt: skip
+                     initial=[known.get(e.name) for e in exps], max_nfev=max_nfev, ftol=_FTOL,
+                     progress=not quiet, nthread=nthread)  # fmt: skip
         steps += result.steps
+        physics += result.physics_seconds
         current = result.spec
+        for e, init, pred in zip(exps, result.initial, result.predictions, strict=True):
+            known[e.name] = dict(init)
+            final_preds[e.name] = pred
+        changed = {e.name for e in exps}
+        for name in list(final_preds):  # the stage moved the model under the other runs' predictions
+            if name not in changed:
+                del final_preds[name]
         stages.append(StageResult(title, tuple(e.name for e in exps), result, read_identifiable(current),
                                   time.perf_counter() - t0))  # fmt: skip
         if result.interrupted:
             interrupted = True
             _say("identify: interrupted, keeping the best model so far", quiet)
             break
+        if title.startswith("stage 4") and reference not in ("P1", "tau_e"):
+            mirror = _mirror_polish(current, exps, coords, known, prior, max_nfev=max_nfev, nthread=nthread,
+                                    quiet=quiet)  # fmt: skip
+            if mirror is not None:
+                steps += mirror.steps
+                physics += mirror.physics_seconds
+                if mirror.interrupted:
+                    interrupted = True
+                    break
+                if mirror.cost < result.cost:
+                    current = mirror.spec
+                    for e, init, pred in zip(exps, mirror.initial, mirror.predictions, strict=True):
+                        known[e.name] = dict(init)
+                        final_preds[e.name] = pred
+                    stages[-1] = StageResult(title + " (lags tau_e and J/b1 exchanged)", tuple(e.name for e in exps),
+                                             mirror, read_identifiable(current), time.perf_counter() - t0)  # fmt: skip
     ident = read_identifiable(current)
     tables: list[FitTable] = []
     if not interrupted:
-        for g in ("swing", "step", "free"):
-            exps = [e for e in experiments if _group(e) == g]
-            if not exps:
-                continue
+        scored = [e for e in experiments if _group(e) in _TITLES]
+        todo = [e for e in scored if e.name not in final_preds]
+        preds = dict(final_preds)
+        if todo:  # test runs (and runs of earlier stages): their initial states on the final model
+            _say(f"identify: initial states of {len(todo)} runs for the fit tables", quiet)
             try:
-                ev = fit(current, exps, [], estimate_initial=True, estimate_initial_angles=True, max_nfev=10,
-                         nthread=nthread)  # fmt: skip
+                ev = fit(current, todo, [], estimate_initial=True, estimate_initial_angles=True,
+                         initial=[known.get(e.name) for e in todo], max_nfev=10, ftol=_FTOL, nthread=nthread)  # fmt: skip
             except KeyboardInterrupt:
                 interrupted = True
-                break
-            steps += ev.steps
-            tables.append(fit_table(_TITLES[g], exps, ev.predictions))
-            if ev.interrupted:
-                interrupted = True
-                break
+            else:
+                steps += ev.steps
+                physics += ev.physics_seconds
+                interrupted = ev.interrupted
+                preds.update({e.name: y for e, y in zip(todo, ev.predictions, strict=True)})
+        if not interrupted:
+            for g in ("swing", "step", "free"):
+                exps = [e for e in scored if _group(e) == g]
+                if exps:
+                    tables.append(fit_table(_TITLES[g], exps, [preds[e.name] for e in exps]))
     return IdentifyResult(
         spec=current,
         identifiable=ident,
@@ -387,6 +505,7 @@ def identify(
         interrupted=interrupted,
         seconds=time.perf_counter() - t_start,
         steps=steps,
+        physics_seconds=physics,
     )
 
 
