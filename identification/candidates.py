@@ -55,6 +55,7 @@ MIN_EXCESS = 2.0
 """Below an excess of 2 (test MSE < 3 noise variances) the residual is at the noise floor: each run
 is simulated from its first reading, whose noise (one sigma) a lightly damped swing carries through
 the whole run (MSE ~ 2 sigma^2 from that alone), and the release velocity is taken as zero."""
+PROBES = (0.15, 0.5, 0.85)  # screening sizes, as fractions of each effect's log typical range
 GRID = 5  # start values tried over each effect's typical range before the refit
 
 
@@ -534,11 +535,12 @@ def screen_candidates(
     workers: int = 2,
 ) -> list[Screen]:
     """Screen candidates cheaply: r(theta) is linearized at the current model in each interacting
-    parameter (forward difference, 1e-3 relative) and, for the effect, by the secant to two probe
-    sizes (geometric 25% and 75% points of its typical range, simulated in full since effects
+    parameter (forward difference, 1e-3 relative) and, for the effect, by the secant to three probe
+    sizes (PROBES of its log typical range, simulated in full since effects
     such as dry friction or backlash are not smooth at 0). For each probe the bounded linear least
-    squares problem min ||r0 - J d|| (effect size >= 0 unless signed) gives a predicted chi2; the
-    better probe is kept. Costs one rollout per interacting parameter plus two per candidate.
+    squares problem min ||r0 - J d|| (effect size >= 0 unless signed) gives a predicted chi2, and so
+    does each probe's own simulated residual with only the parameters linearized; the best is
+    kept. Costs one rollout per interacting parameter plus three per candidate.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -561,10 +563,7 @@ def screen_candidates(
         if c.effect == PARAMETERS_ONLY:
             continue
         lo, hi = EFFECTS[c.effect].typical_range(c.joint)
-        pr = (
-            float(np.exp(np.log(lo) + 0.25 * np.log(hi / lo))),
-            float(np.exp(np.log(lo) + 0.75 * np.log(hi / lo))),
-        )
+        pr = tuple(float(np.exp(np.log(lo) + f * np.log(hi / lo))) for f in PROBES)
         probes[c.label] = pr
         for v in pr:
             s = spec.copy()
@@ -613,6 +612,15 @@ def screen_candidates(
             chi2 = float(np.sum((r0 - J @ sol.x) ** 2))
             if chi2 < best.predicted_chi2:
                 best = Screen(c, float(sol.x[0]), chi2, v)
+            # the probe itself, simulated in full, with only the interacting parameters linearized
+            # (switching effects such as dry friction are far from linear in their size)
+            if inter:
+                Jp = np.column_stack([cols[p] for p in inter])
+                chi2 = float(np.sum((rv - Jp @ lsq_linear(Jp, rv).x) ** 2))
+            else:
+                chi2 = float(rv @ rv)
+            if chi2 < best.predicted_chi2:
+                best = Screen(c, v, chi2, v)
         out.append(best)
     out.sort(key=lambda sc: sc.predicted_chi2)
     return out
