@@ -76,7 +76,8 @@ def _logging_parts(twin: Twin, path: Path, duration: float) -> dict[str, float]:
         for cls, attr, original in originals:
             setattr(cls, attr, original)
     n_ticks = round(duration / 0.005) + 1
-    spent["formatting JSON + packing records"] -= spent["/tf poses + JSON"]  # batch() runs inside _write_pending
+    # batch() and end_chunk() run inside _write_pending
+    spent["formatting JSON + packing records"] -= spent["/tf poses + JSON"] + spent["chunk compression + index + write"]
     return {k: v * 1e6 / n_ticks for k, v in spent.items()}
 
 

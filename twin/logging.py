@@ -27,6 +27,7 @@ reads a truncated file with mcap's StreamReader (every complete record) and warn
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -507,16 +508,16 @@ class LoopLogger:
         frames = self._frames.batch([times[i] for i, _a, _b in tf], [(a, b) for _i, a, b in tf]) if tf else []  # type: ignore[union-attr]
         tf_at = {i: frame for (i, _a, _b), frame in zip(tf, frames, strict=True)}
         template, fields, tick_id, tf_id = self._template, self._fields, self._tick_id, self._tf_id
-        messages = []
-        for i, (t_ns, text) in enumerate(zip(times, orjson.dumps(pending, option=_NUMPY)[2:-2].split(b"],["),
-                                             strict=True)):
-            values = text.split(b",")
-            if len(values) != fields:  # an internal that is not a number: the slow, general way
-                values = [orjson.dumps(v, option=_NUMPY) for v in pending[i]]
-            messages.append((tick_id, t_ns, template % tuple(values)))
-            frame = tf_at.get(i)
-            if frame is not None:
-                messages.append((tf_id, t_ns, frame))
+        n = len(pending)
+        values = orjson.dumps(list(itertools.chain.from_iterable(pending)), option=_NUMPY)[1:-1].split(b",")
+        if len(values) == n * fields:
+            # the whole batch in one %-format; newlines never occur in the JSON text, so they split it
+            texts = ((template + b"\n") * n % tuple(values)).split(b"\n")[:n]
+        else:  # an internal that is not a plain number: format tick by tick
+            texts = [template % tuple(orjson.dumps(v, option=_NUMPY) for v in row) for row in pending]
+        messages = list(zip(itertools.repeat(tick_id), times, texts))
+        for i, frame in sorted(tf_at.items(), reverse=True):  # each /tf right after its tick
+            messages.insert(i + 1, (tf_id, times[i], frame))
         m.add_batch(messages)
 
     def close(self, *, status: str = "ok") -> None:
