@@ -15,6 +15,8 @@ import mujoco
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Message
+from mcap.stream_reader import StreamReader
 
 from twin.controllers import make_controller
 from twin.errors import LogError
@@ -53,8 +55,11 @@ def test_log_is_self_describing_and_foxglove_ready(logged: tuple[Path, object]) 
     name, settings = log.controller
     assert name == "lqr" and settings["R"] == 350.0
     assert log.run["sensor"]["mode"] == "realistic"
+    with path.open("rb") as fh:  # our writer's records, indexes and CRCs as the mcap package checks them
+        records = list(StreamReader(fh, validate_crcs=True).records)
+        assert sum(isinstance(r, Message) for r in records) == summary_count(path)
     with path.open("rb") as fh:
-        reader = make_reader(fh)
+        reader = make_reader(fh, validate_crcs=True)
         summary = reader.get_summary()
         schemas = {s.name: s.encoding for s in summary.schemas.values()}
         assert schemas["foxglove.FrameTransforms"] == "jsonschema"
@@ -65,6 +70,11 @@ def test_log_is_self_describing_and_foxglove_ready(logged: tuple[Path, object]) 
     # link2 sits l1 = 0.0897 m along link 1 whatever the angles
     last = tf[-1]["transforms"][1]["translation"]
     assert np.hypot(last["x"], last["z"]) == pytest.approx(0.0897, abs=1e-9)
+
+
+def summary_count(path: Path) -> int:
+    with path.open("rb") as fh:
+        return make_reader(fh).get_summary().statistics.message_count
 
 
 _KILLED_RUN = """

@@ -19,7 +19,7 @@ source and the initial full physics state (JSON); metadata ``rotpend.status`` is
 close; the attachment ``model.xml`` holds the MJCF text. Together they let ``rotpend replay``
 rebuild the run.
 
-Crash safety: a chunk is closed every 0.25 s of log time (or 32 KiB) and written straight to an
+Crash safety: a chunk is closed every 0.25 s of log time (or 256 KiB) and written straight to an
 unbuffered file, so a SIGKILLed run loses at most the open chunk, 0.25 s of log. :func:`read_log`
 reads a truncated file with mcap's StreamReader (every complete record) and warns with
 :class:`LogRecoveryWarning`.
