@@ -57,7 +57,14 @@ def test_reduced_case_finds_dry_friction_between_the_links(tmp_path):
     assert train and test
     floor = noise_floor(swings)
     found = refit_candidate(
-        model, Candidate("dry_friction", "theta2", ("b2",)), train, test, floor=floor, max_nfev=6, nthread=2
+        model,
+        Candidate("dry_friction", "theta2", ("b2",)),
+        train,
+        test,
+        floor=floor,
+        max_nfev=5,
+        nthread=2,
+        start_value=1e-3,
     )
     plain = refit_candidate(
         model, Candidate(PARAMETERS_ONLY, "", ("b2",)), train, test, floor=floor, max_nfev=6, nthread=2
