@@ -2,7 +2,7 @@
 
 Run: taskset -c 0 python scripts/bench_control.py   (one core; add --quick to skip the control table)
 
-Times are CPU seconds of this process (time.process_time), the minimum over ``--repeat`` runs, so
+Times are CPU seconds of this process (time.process_time), the minimum over ``--repeat`` interleaved runs, so
 other jobs on the machine disturb them less than wall time; the load average is printed with them.
 Real-time factor = simulated seconds / CPU seconds. The per-tick breakdown times each part on its
 own: physics alone (two RK4 mj_step per 5 ms tick), the loop with u = 0 and no logging, then the
@@ -93,13 +93,20 @@ def speed(twin: Twin, duration: float, repeat: int) -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
-        t_phys = _cpu(physics, repeat)
-        t_zero = _cpu(lambda: run_loop(twin, make_controller("none"), x0=X0_UP, duration=duration), repeat)
-        t_lqr = _cpu(lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration), repeat)
-        t_log = _cpu(lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration,
-                                      logger=LoopLogger(path)), repeat)
-        t_log_notf = _cpu(lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration,
-                                           logger=LoopLogger(path, tf_rate=1e-6)), repeat)
+        configs = {
+            "physics": physics,
+            "zero": lambda: run_loop(twin, make_controller("none"), x0=X0_UP, duration=duration),
+            "lqr": lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration),
+            "log": lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration,
+                                    logger=LoopLogger(path)),
+            "log_notf": lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration,
+                                         logger=LoopLogger(path, tf_rate=1e-6)),
+        }
+        best = dict.fromkeys(configs, math.inf)
+        for _ in range(repeat):  # interleaved, so that every figure sees the same mix of machine load
+            for name, fn in configs.items():
+                best[name] = min(best[name], _cpu(fn, 1))
+        t_phys, t_zero, t_lqr, t_log, t_log_notf = (best[k] for k in configs)
         run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration, logger=LoopLogger(path))
         size = os.path.getsize(path)
         t_open = _cpu(lambda: replay_log(path, mode="open"), 1)
