@@ -697,7 +697,8 @@ def _levenberg_marquardt(
     Normal equations (J^T J + lambda D) dz = -J^T r with D = diag(J^T J) (Marquardt), solved on
     the (p, p) system: forming J^T J costs one BLAS product per iteration where an SVD of the
     tall J would cost several times more. A trial point is projected onto the bounds and accepted
-    when it lowers the cost; lambda follows Nielsen's rule.
+    when it lowers the cost; lambda follows Nielsen's rule. A trial whose model diverges (MuJoCo
+    warns about the unstable simulation) gets the penalty residual and is rejected.
     """
     r = fun(x)
     cost = 0.5 * float(r @ r)

@@ -1,27 +1,40 @@
 """``rotpend identify``: staged white-box identification of the MJCF, as in the seed (3.1).
 
 Stages (each fits only what its experiments excite, on the train runs, estimating every run's
-initial angles and velocities):
+initial angles and velocities; each stage starts from the previous one's values and initial
+states):
 
 1. free swings (theta1 held): link 2 alone, P2 th2'' + b2 th2' - g2 sin(th1 + th2) = 0. Only the
    ratios w2 = g2/P2 (1/s^2) and d2 = b2/P2 (1/s) enter: they are fitted, P2 stays.
-2. motor steps (theta2 held at 0): one rigid body, J th1'' + b1 th1' - G sin th1 = km z,
-   tau_e z' = u - z, with J = P1 + P2 + 2 P3 and G = g1 + g2. Fitted: J, G, b1, tau_e.
+2. motor steps (theta2 held): one rigid body, J th1'' + b1 th1' - G sin th1 = km z,
+   tau_e z' = u - z, with J = P1 + P2 + 2 P3 and G = g1 + g2 at theta2 = 0. Fitted: J, G, b1,
+   tau_e, and g2 (the scale of link 2, its swing ratios kept) when link 2 was held at two angles
+   (folded back, G = g1 - g2: the gravity torque of the two holds tells g2).
 3. unconstrained runs: the split of J and G between the links, P2 and P3, keeping J, G, w2, d2.
-4. polish (optional): all free combinations together on all train runs.
+4. polish (optional): all free combinations together on all train runs, from both sides of the
+   lag mirror (below); the lower cost is kept.
 
 Identifiability. The equations are invariant under scaling P1, P2, P3, g1, g2, b1, b2 and km by
 one common factor (the motor torque is never measured, only angles): the data fix 8 of the 9
 combinations, not 9 (NOTES erratum 3 says 9). One combination, the *reference* (km by default),
-is therefore held at the model's value: that is a stated prior, like the mass split. l2 does not
-enter at all; within each link (m, c, I) is split with the prior's masses
-(:func:`identification.fitting.split_identifiable`).
+is therefore held at the model's value: that is a stated prior, like the mass split, and what the
+data determine are the ratios X/km and tau_e. l2 does not enter at all; within each link
+(m, c, I) is split with the prior's masses (:func:`identification.fitting.split_identifiable`).
+
+The lag mirror. The command reaches theta1 through two first-order lags in series, the motor's
+tau_e (~10 ms) and link 1's J/b1 (~2.5 ms, link 1 is heavily damped): 1/((tau_e s + 1)(J/b1 s + 1))
+is symmetric in them, so a fit has a mirror optimum with the two exchanged. Only gravity and the
+reaction of link 2, which act between the lags, break the symmetry (see :func:`_mirror_polish`).
 
 Start values. Every stage starts from a data initializer that does not depend on the start table
 beyond the reference and the P3/P2 ratio: a linear regression of th2'' on (sin, th2') of the free
 swings gives w2, d2 (swing frequency and decay); a regression of the motor steps' filtered command
-on (th1'', th1', sin th1) over a grid of tau_e gives J/km, b1/km, G/km and tau_e (steady speed
-and rise). So the seed's Table 9 and Table 4 starts reach the same optimum.
+on (th1', sin th1) (per hold of theta2) over a grid of lags gives b1/km, G/km, g2/km and the
+sum of the two lags, split 4:1 between tau_e and J/b1 (steady speed, gravity and rise). So the seed's Table 9 and Table 4 starts reach the same optimum.
+
+A stage ends when an accepted step lowers the cost by less than 1e-7 of it: with N ~ 2e4
+residuals of variance sigma^2 the cost is ~ N sigma^2 / 2, so the last step moved the estimate by
+about sqrt(2 * 1e-7 * N / 2) ~ 0.05 of its standard deviation.
 """
 
 from __future__ import annotations
@@ -219,14 +232,20 @@ def _hold(e: Experiment) -> float:
 
 
 def init_steps(experiments: Sequence[Experiment]) -> tuple[float, float, float, float] | None:
-    """(J/km s^2, b1/km s, G/km, tau_e s) from z = (J th1'' + b1 th1' - G sin th1)/km over a tau_e grid.
+    """(J/km s^2, b1/km s, G/km, tau_e s) for link 2 held at theta2 = 0, from the motor steps.
 
-    J and G are those of link 2 held at theta2 = 0. With motor steps at two or more holds h the
-    regression is z = ((P1 + P2 + 2 P3 cos h) th1'' + b1 th1' - g1 sin th1 - g2 sin(th1 + h))/km,
-    and G = g1 + g2, J = P1 + P2 + 2 P3 (:func:`init_steps_split` gives g2/km too).
+    Link 1 is heavily damped: its inertia shows only above ~1/(2 pi J/b1) ~ 60 Hz, beyond what
+    a smoothed second derivative resolves, so the regression fits one lag S, b1 th1' - G sin th1
+    = km z with tau_s z' = u - z over a grid of S (steady speed, gravity, rise). S is the sum of
+    the two lags tau_e + J/b1; the start splits it 4:1 (motor lag larger), and the polish tries
+    the mirror side too. With steps at two or more holds h of theta2 the gravity term is
+    g1 sin th1 + g2 sin(th1 + h) (:func:`init_steps_split` gives g2/km too).
     """
     out = init_steps_split(experiments)
     return None if out is None else out[:4]
+
+
+_LAG_SHARE = 0.2  # share of the summed lag given to J/b1 in the start
 
 
 def init_steps_split(experiments: Sequence[Experiment]) -> tuple[float, float, float, float, float | None] | None:
@@ -237,10 +256,10 @@ def init_steps_split(experiments: Sequence[Experiment]) -> tuple[float, float, f
     split = len(holds) >= 2
     data = []
     for e in experiments:
-        th1, d1, d2 = _derivatives(e, e.outputs.index("theta1"))
+        th1, d1, _ = _derivatives(e, e.outputs.index("theta1"))
         w = (len(e.t) - len(th1)) // 2
         h = _hold(e)
-        cols = [d2, 2 * math.cos(h) * d2, d1, -np.sin(th1), -np.sin(th1 + h)] if split else [d2, d1, -np.sin(th1)]
+        cols = [d1, -np.sin(th1), -np.sin(th1 + h)] if split else [d1, -np.sin(th1)]
         data.append((e, np.column_stack(cols), w))
     A = np.vstack([a for _, a, _ in data])
     best = None
@@ -250,15 +269,15 @@ def init_steps_split(experiments: Sequence[Experiment]) -> tuple[float, float, f
         sse = float(np.sum((A @ coef - z) ** 2))
         if best is None or sse < best[0]:
             best = (sse, coef, tau)
-    _, coef, tau = best  # type: ignore[misc]
+    _, coef, lag = best  # type: ignore[misc]
     if split:
-        p12, p3, b, g1, g2 = coef
-        a, c, g2k = p12 + 2 * p3, g1 + g2, float(g2)
+        b, g1, g2 = coef
+        c, g2k = g1 + g2, float(g2)
     else:
-        (a, b, c), g2k = coef, None
-    if not (a > 0 and b > 0):
+        (b, c), g2k = coef, None
+    if not b > 0:
         return None
-    return float(a), float(b), float(c), float(tau), g2k
+    return float(_LAG_SHARE * lag * b), float(b), float(c), float((1 - _LAG_SHARE) * lag), g2k
 
 
 def initial_guess(
@@ -465,13 +484,18 @@ def identify(
                 if mirror.interrupted:
                     interrupted = True
                     break
+                _say(f"identify: polish cost {result.cost:.8g}, from the mirror side {mirror.cost:.8g}", quiet)
+                side = title + " (both sides of the tau_e <-> J/b1 mirror, "
                 if mirror.cost < result.cost:
+                    result, side = mirror, side + "mirror side kept)"
                     current = mirror.spec
                     for e, init, pred in zip(exps, mirror.initial, mirror.predictions, strict=True):
                         known[e.name] = dict(init)
                         final_preds[e.name] = pred
-                    stages[-1] = StageResult(title + " (lags tau_e and J/b1 exchanged)", tuple(e.name for e in exps),
-                                             mirror, read_identifiable(current), time.perf_counter() - t0)  # fmt: skip
+                else:
+                    side += "first side kept)"
+                stages[-1] = StageResult(side, tuple(e.name for e in exps), result, read_identifiable(current),
+                                         time.perf_counter() - t0)  # fmt: skip
     ident = read_identifiable(current)
     tables: list[FitTable] = []
     if not interrupted:

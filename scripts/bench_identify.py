@@ -1,17 +1,19 @@
-"""Wall time of the full staged identification and physics throughput during it.
+"""Wall and CPU time of the full staged identification and the physics throughput during it.
 
-Dataset: the default virtual lab (identification.lab.make_lab_dataset, no hidden effect) when that
-module exists, else the synthetic seed-like runs of tests/test_identify.py. Prints the wall time
-(target <= 60 s on 2 cores), the simulated steps per second during the fit and the raw
-mujoco.rollout throughput of the same model on the same machine, so the share of time spent in
-physics is (steps/s during fit) / (raw steps/s).
+Dataset: the default virtual lab (identification.lab.make_lab_dataset, seed 0, no hidden effect).
+Prints the machine's load (other work on the 2 cores inflates wall time: CPU time is printed
+too), the time per stage, the simulated steps per second during the fit, the time spent inside
+mujoco.rollout, and the raw mujoco.rollout throughput of the same model on the same machine
+(measured before and after), so the share of time spent in physics is
+(steps/s during fit) / (raw steps/s). Target: <= 60 s on this 2-core machine.
 
-    python scripts/bench_identify.py [--no-polish]
+    python scripts/bench_identify.py [--no-polish] [--start model|table4|table9]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -21,23 +23,10 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
-from identification.staged import identify
+from identification.dataset import load_dataset
+from identification.lab import make_lab_dataset
+from identification.staged import STARTS, identify, start_parameters
 from twin.model import load_spec
-
-
-def _experiments() -> tuple[list, str]:
-    try:
-        from identification.dataset import load_dataset
-        from identification.lab import make_lab_dataset
-    except ImportError:
-        sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-        from test_identify import synthetic_experiments, truth_spec
-
-        exps, _ = synthetic_experiments(truth_spec()[0])
-        return exps, "synthetic (tests/test_identify.py)"
-    folder = Path(tempfile.mkdtemp(prefix="bench_identify_"))
-    make_lab_dataset(folder / "lab", seed=0)
-    return list(load_dataset(folder / "lab").experiments), "default virtual lab"
 
 
 def raw_throughput(nthread: int = 2, nbatch: int = 20, nstep: int = 4000) -> float:
@@ -51,25 +40,44 @@ def raw_throughput(nthread: int = 2, nbatch: int = 20, nstep: int = 4000) -> flo
     return nbatch * nstep / (time.perf_counter() - t)
 
 
+def _load() -> str:
+    one, five, _ = os.getloadavg()
+    return f"load average {one:.2f} (1 min), {five:.2f} (5 min) on {os.cpu_count()} cores"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--no-polish", action="store_true")
+    parser.add_argument("--start", default="model", choices=STARTS)
     args = parser.parse_args()
-    exps, what = _experiments()
+    folder = Path(tempfile.mkdtemp(prefix="bench_identify_"))
+    make_lab_dataset(folder / "lab", seed=0)
+    exps = list(load_dataset(folder / "lab").experiments)
     seconds = sum(len(e.t) * e.h for e in exps)
-    print(f"dataset: {what}, {len(exps)} runs, {seconds:.0f} s of data")
+    print(f"dataset: default virtual lab (seed 0), {len(exps)} runs, {seconds:.0f} s of data")
+    print(f"before: {_load()}")
     raw_before = raw_throughput()
-    t = time.perf_counter()
-    result = identify(load_spec(), exps, polish=not args.no_polish, quiet=True)
-    wall = time.perf_counter() - t
+    spec = load_spec()
+    cpu0, t = os.times(), time.perf_counter()
+    result = identify(spec, exps, start=start_parameters(args.start, spec), polish=not args.no_polish, quiet=True)
+    wall, cpu1 = time.perf_counter() - t, os.times()
+    cpu = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)
     raw_after = raw_throughput()
     raw = 0.5 * (raw_before + raw_after)
-    rate = result.steps / wall
     for s in result.stages:
-        print(f"  {s.title}: {s.seconds:.1f} s, {s.fit.njev} iterations, {s.fit.steps} steps")
-    print(f"wall time of staged identification: {wall:.1f} s (target <= 60 s)")
-    print(f"simulated steps: {result.steps}, {rate:.0f} steps/s during the fit")
-    print(f"raw mujoco.rollout: {raw:.0f} steps/s (2 threads)  -> physics share ~{100 * rate / raw:.0f} %")
+        f = s.fit
+        print(f"  {s.title}: {s.seconds:.1f} s, {f.njev} iterations, {f.nfev} evaluations, {f.steps} steps, "
+              f"{f.physics_seconds:.1f} s in rollout")  # fmt: skip
+    other = result.seconds - sum(s.seconds for s in result.stages)
+    print(f"  initializer, mirror check bookkeeping and fit tables: {other:.1f} s")
+    print(f"after: {_load()}")
+    print(f"wall time of staged identification: {wall:.1f} s (target <= 60 s); CPU time (user+sys) {cpu:.1f} s")
+    rate = result.steps / wall
+    print(f"simulated steps: {result.steps}, {rate:.0f} steps/s during the fit; "
+          f"{result.physics_seconds:.1f} s of the wall time inside mujoco.rollout "
+          f"({100 * result.physics_seconds / wall:.0f} %)")  # fmt: skip
+    print(f"raw mujoco.rollout: {raw:.0f} steps/s (2 threads; {raw_before:.0f} before, {raw_after:.0f} after)"
+          f"  -> physics share ~{100 * rate / raw:.0f} %")  # fmt: skip
     return 0
 
 

@@ -1,6 +1,8 @@
-"""Staged identification on synthetic lab data with no hidden effect: recovery, noise floor, CLI errors.
+"""Staged identification: recovery and noise floor on the default virtual lab (slow), CLI end to end
+on a short synthetic dataset, CLI errors.
 
-The synthetic plant is the twin with its combinations moved 10-30 % off the shipped ones (km, the
+The slow tests run on identification.lab's dataset (seed 0, no hidden effect), compared with the
+truth written beside it. The synthetic plant of the fast end-to-end test is the twin with its combinations moved 10-30 % off the shipped ones (km, the
 reference that fixes the one common scale the angles cannot tell, stays), sensed as the rig senses:
 Gaussian noise of 1 mV on a 0.78 V/rad sensor (1.28e-3 rad) and a 12-bit ADC over 4.9 V
 (1.54e-3 rad per count). Experiments follow the seed: free swings of link 2 with link 1 held down,
@@ -10,16 +12,20 @@ motor steps with link 2 held, unconstrained chirp / sine / waveform runs, 2/3 tr
 from __future__ import annotations
 
 import math
+import tomllib
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from identification.dataset import load_dataset
 from identification.experiments import Experiment, compile_for, predict
 from identification.fitting import read_start, write_identifiable
+from identification.lab import make_lab_dataset, truth_paths
 from identification.staged import identify, start_parameters
 from twin.cli import main
 from twin.model import load_spec
+from twin.sensors import sensor_chain_from_model
 
 NOISE_RAD = 1e-3 / 0.779859  # sensor_noise V / gamma1 V/rad (model/rotpend.xml)
 COUNT_RAD = 4.9 / 2**12 / 0.779859  # one ADC count in rad
@@ -79,13 +85,6 @@ def synthetic_experiments(tspec, *, seed: int = 0, scale: float = 1.0) -> tuple[
     return exps, truths
 
 
-@pytest.fixture(scope="module")
-def lab():
-    tspec, truth = truth_spec()
-    exps, truths = synthetic_experiments(tspec)
-    return exps, truths, truth
-
-
 def test_end_to_end_identify_cli_on_a_short_dataset(tmp_path, capsys):
     """Real end-to-end run (no polish, half-length runs): the swing ratios and b1 come out within 2 %."""
     from identification.dataset import write_dataset
@@ -111,42 +110,77 @@ def test_end_to_end_identify_cli_on_a_short_dataset(tmp_path, capsys):
 
 
 @pytest.fixture(scope="module")
-def fitted(lab):
-    exps, _, _ = lab
-    spec = load_spec()
-    return identify(spec, exps, quiet=True)
+def virtual_lab(tmp_path_factory):
+    """The default virtual lab (seed 0, no hidden effect): its experiments and its truth's combinations.
 
-
-@pytest.mark.slow
-def test_recovers_the_nine_combinations_within_2_percent(lab, fitted):
-    _, _, truth = lab
-    got = fitted.identifiable.as_dict()
-    for name, value in truth.as_dict().items():
-        assert got[name] == pytest.approx(value, rel=0.02), name
-
-
-@pytest.mark.slow
-def test_test_runs_reach_the_noise_floor(lab, fitted):
-    """Floor: the NRMSE of the noiseless truth itself against the noisy readings (noise + ADC).
-
-    A model at the optimum can only approach it; 10 % above it allows for the parameter and
-    initial-state estimation error (a few parts in 1e3 on ~1e4 samples per run).
+    The truth file is read by the test only; identification never sees it.
     """
-    exps, truths, _ = lab
-    floors = {}
-    for e, y in zip(exps, truths, strict=True):
-        for j in e.free_outputs:
-            c = e.outputs.index(j)
-            floors[(e.name, j)] = np.linalg.norm(e.y[:, c] - y[:, c]) / np.linalg.norm(e.y[:, c] - e.y[:, c].mean())
-    rows = [r for t in fitted.tables for r in t.rows if r.split == "test"]
-    assert rows
-    for r in rows:
-        assert r.nrmse <= 1.1 * floors[(r.experiment, r.signal)] + 1e-4, (r, floors[(r.experiment, r.signal)])
+    out = make_lab_dataset(tmp_path_factory.mktemp("lab") / "data", seed=0)
+    truth = tomllib.loads(truth_paths(out)[0].read_text())["identifiable"]
+    return list(load_dataset(out).experiments), truth
+
+
+@pytest.fixture(scope="module")
+def fitted(virtual_lab):
+    exps, _ = virtual_lab
+    return identify(load_spec(), exps, quiet=True)
+
+
+def _scale_free(values: dict[str, float]) -> dict[str, float]:
+    """X/km for the terms the one common scale multiplies (P, g, b), tau_e as it is."""
+    return {n: (v if n == "tau_e" else v / values["km"]) for n, v in values.items() if n != "km"}
 
 
 @pytest.mark.slow
-def test_table9_start_reaches_the_same_optimum(lab, fitted):
-    exps, _, _ = lab
+def test_recovers_the_identifiable_combinations_within_2_percent(virtual_lab, fitted):
+    """The angles fix P1, P2, P3, g1, g2, b1, b2 only relative to km (torque is never measured), and
+    the lab moves km too: the eight scale-free ratios X/km and tau_e are compared with the truth's.
+
+    2 % is twice the widest 95 % interval of the fit (P1, +-1 %; link 2's common scale +-0.8 %):
+    the interval itself is checked to be that narrow, so the test fails on a design that cannot
+    tell the combinations apart, not only on an unlucky noise draw.
+    """
+    _, truth = virtual_lab
+    got, want = _scale_free(fitted.identifiable.as_dict()), _scale_free(truth)
+    polish = fitted.stages[-1].fit
+    km = fitted.identifiable.km
+    for name, value in want.items():
+        assert got[name] == pytest.approx(value, rel=0.02), name
+        lo, hi = polish.intervals[name]
+        half = 0.5 * (hi - lo) / (1.0 if name == "tau_e" else km)
+        assert half < 0.01 * got[name], (name, half / got[name])
+
+
+@pytest.mark.slow
+def test_test_runs_reach_the_noise_floor(virtual_lab, fitted):
+    """Floor: sensor noise and ADC quantization, sigma = sqrt(noise^2 + lsb^2 / 12) / gamma1 rad
+    (1 mV noise dithers the 1.2 mV ADC step, so the two add as independent errors), i.e. NRMSE
+    sigma sqrt(N) / ||y - mean(y)|| per run and signal.
+
+    A model at the optimum leaves only that noise; 10 % above it allows a model error of
+    0.46 sigma RMS and the run's own noise fluctuation (the RMS of N ~ 800 samples varies by
+    1/sqrt(2N) ~ 2.5 %, so 10 % is four of those). Estimating 4 initial values per run lowers the
+    residual by only 4/N.
+    """
+    exps, _ = virtual_lab
+    model = load_spec().compile()
+    sigma = {}
+    for joint in ("theta1", "theta2"):
+        chain = sensor_chain_from_model(model, joint)
+        sigma[joint] = math.hypot(chain.noise, chain.lsb / math.sqrt(12)) / chain.gamma1
+    by_name = {e.name: e for e in exps}
+    rows = [r for t in fitted.tables for r in t.rows if r.split == "test"]
+    assert len(rows) >= 8
+    for r in rows:
+        e = by_name[r.experiment]
+        y = e.y[:, e.outputs.index(r.signal)]
+        floor = sigma[r.signal] * math.sqrt(len(y)) / np.linalg.norm(y - y.mean())
+        assert r.nrmse <= 1.1 * floor, (r, floor)
+
+
+@pytest.mark.slow
+def test_table9_start_reaches_the_same_optimum(virtual_lab, fitted):
+    exps, _ = virtual_lab
     spec = load_spec()
     other = identify(spec, exps, start=start_parameters("table9", spec), quiet=True)
     a, b = fitted.identifiable.as_dict(), other.identifiable.as_dict()
