@@ -83,6 +83,7 @@ STARTS = ("model", *START_TABLES)
 _TAU_GRID = np.geomspace(1e-3, 0.2, 40)  # s, candidate motor time constants for the initializer
 _SG_WINDOW = 11  # samples (55 ms) of the Savitzky-Golay differentiator of the initializer
 _MAX_NFEV = 20  # Jacobian iterations per stage
+_MIRROR_ROUNDS = 3  # polishes from the mirror side at most (each only while the last one improved)
 _FTOL = 1e-7  # relative cost change that ends a stage (see identify)
 
 
@@ -347,8 +348,10 @@ def _mirror_polish(spec: mujoco.MjSpec, runs: Sequence[Experiment], coords: Call
     after the motor lag): on the default virtual lab the mirror optimum is worse by
     delta chi^2 = 2 delta cost / sigma^2 ~ 26, clear but only after every combination and initial
     state is refitted (the mirror keeps the sum of the lags, not each one; at the first side's
-    other values the comparison can go either way). So the polish is run from both sides and the
-    lower cost is kept.
+    other values the comparison can go either way). So the polish is restarted from the mirror of
+    its result, and again from the mirror of that while it improves (a start far off, e.g. the
+    seed's Table 9, may leave the first polish short of its side's optimum; the second exchange
+    starts it again from the other side's converged initial states); the lowest cost is kept.
     """
     q = read_identifiable(spec)
     other = _lag_swap(q)
@@ -476,26 +479,30 @@ def identify(
             _say("identify: interrupted, keeping the best model so far", quiet)
             break
         if title.startswith("stage 4") and reference not in ("P1", "tau_e"):
-            mirror = _mirror_polish(current, exps, coords, known, prior, max_nfev=max_nfev, nthread=nthread,
-                                    quiet=quiet)  # fmt: skip
-            if mirror is not None:
+            exchanges = 0
+            for _ in range(_MIRROR_ROUNDS):  # polish from the mirror of the best so far, while that improves
+                mirror = _mirror_polish(current, exps, coords, known, prior, max_nfev=max_nfev, nthread=nthread,
+                                        quiet=quiet)  # fmt: skip
+                if mirror is None:
+                    break
                 steps += mirror.steps
                 physics += mirror.physics_seconds
                 if mirror.interrupted:
                     interrupted = True
                     break
                 _say(f"identify: polish cost {result.cost:.8g}, from the mirror side {mirror.cost:.8g}", quiet)
-                side = title + " (both sides of the tau_e <-> J/b1 mirror, "
-                if mirror.cost < result.cost:
-                    result, side = mirror, side + "mirror side kept)"
-                    current = mirror.spec
-                    for e, init, pred in zip(exps, mirror.initial, mirror.predictions, strict=True):
-                        known[e.name] = dict(init)
-                        final_preds[e.name] = pred
-                else:
-                    side += "first side kept)"
-                stages[-1] = StageResult(side, tuple(e.name for e in exps), result, read_identifiable(current),
-                                         time.perf_counter() - t0)  # fmt: skip
+                if not mirror.cost < result.cost:
+                    break
+                exchanges += 1
+                result, current = mirror, mirror.spec
+                for e, init, pred in zip(exps, mirror.initial, mirror.predictions, strict=True):
+                    known[e.name] = dict(init)
+                    final_preds[e.name] = pred
+            side = f"{title} (polished from both sides of the tau_e <-> J/b1 mirror, exchanged {exchanges}x)"
+            stages[-1] = StageResult(side, tuple(e.name for e in exps), result, read_identifiable(current),
+                                     time.perf_counter() - t0)  # fmt: skip
+            if interrupted:
+                break
     ident = read_identifiable(current)
     tables: list[FitTable] = []
     if not interrupted:
