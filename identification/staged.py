@@ -84,6 +84,7 @@ _TAU_GRID = np.geomspace(1e-3, 0.2, 40)  # s, candidate motor time constants for
 _SG_WINDOW = 11  # samples (55 ms) of the Savitzky-Golay differentiator of the initializer
 _MAX_NFEV = 20  # Jacobian iterations per stage
 _MIRROR_ROUNDS = 3  # polishes from the mirror side at most (each only while the last one improved)
+_START_ITERATIONS = 8  # stages 1-3 only give the polish its start values
 _FTOL = 1e-7  # relative cost change that ends a stage (see identify)
 
 
@@ -460,7 +461,8 @@ def identify(
         t0 = time.perf_counter()
         q = read_identifiable(current)
         result = fit(current, exps, coords(q), estimate_initial=True, estimate_initial_angles=True,
-                     initial=[known.get(e.name) for e in exps], max_nfev=max_nfev, ftol=_FTOL,
+                     initial=[known.get(e.name) for e in exps],
+                     max_nfev=max_nfev if title.startswith("stage 4") else min(max_nfev, _START_ITERATIONS), ftol=_FTOL,
                      progress=not quiet, nthread=nthread)  # fmt: skip
         steps += result.steps
         physics += result.physics_seconds
