@@ -645,3 +645,39 @@ def effects_present(spec: mujoco.MjSpec | mujoco.MjModel) -> list[tuple[str, str
             if value != 0:
                 out.append((effect.name, where, value))
     return out
+
+
+def command_effects(model: mujoco.MjModel, actuator: str, u: np.ndarray | float) -> np.ndarray:
+    """Command as the motor sees it: the dead band ``effect_deadband_<actuator>``, if any."""
+    band = _model_numeric(model, f"effect_deadband_{actuator}")
+    u = np.asarray(u, dtype=float)
+    if band is None or band[0] <= 0:
+        return u
+    return np.sign(u) * np.maximum(np.abs(u) - band[0], 0.0)
+
+
+def reading_effects(model: mujoco.MjModel, joint: str, theta: np.ndarray | float) -> np.ndarray:
+    """A joint sensor's reading of angle ``theta`` (rad): dead-zone clamp, then offset.
+
+    ``effect_deadzone_<joint>`` "lo hi w" clamps the reading to lo while the wrapped angle lies in
+    [lo, hi]; ``effect_offset_<joint>`` adds its value.
+    """
+    out = np.array(theta, dtype=float)
+    zone = _model_numeric(model, f"effect_deadzone_{joint}")
+    if zone is not None and zone[1] > zone[0]:
+        wrapped = np.mod(out, 2 * math.pi)
+        inside = (wrapped >= zone[0]) & (wrapped <= zone[1])
+        out = np.where(inside, out - wrapped + zone[0], out)
+    offset = _model_numeric(model, f"effect_offset_{joint}")
+    if offset is not None:
+        out = out + offset[0]
+    return out
+
+
+def has_io_effects(model: mujoco.MjModel, *, actuator: str, joints: tuple[str, ...]) -> tuple[bool, bool]:
+    """Whether the model carries a command effect on ``actuator`` / reading effects on ``joints``."""
+    command = _model_numeric(model, f"effect_deadband_{actuator}") is not None
+    reading = any(
+        _model_numeric(model, f"effect_{kind}_{joint}") is not None for kind in ("deadzone", "offset") for joint in joints
+    )
+    return command, reading

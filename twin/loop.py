@@ -26,8 +26,9 @@ import mujoco
 import numpy as np
 
 from twin.controllers import Controller
+from twin.effects import command_effects, has_io_effects, reading_effects
 from twin.errors import ControllerError
-from twin.model import BACKLASH_SUFFIX, JOINTS, Twin
+from twin.model import ACTUATOR, BACKLASH_SUFFIX, JOINTS, Twin
 from twin.sensors import TWO_PI, SensorChain, Unwrapper, calibrate_chain, sensor_chain_from_model
 from twin.signals import SAMPLE_PERIOD
 from twin.simulate import substeps
@@ -300,6 +301,14 @@ def run_loop(
     has_estimate = hasattr(controller, "estimate")
     read_state = _state_reader(twin, data)
     read_sensors = sensors.read
+    command_fx, reading_fx = has_io_effects(model, actuator=ACTUATOR, joints=JOINTS)
+    if reading_fx:
+        raw_read = sensors.read
+
+        def read_sensors(q1: float, q2: float) -> tuple[float, float, float, float]:
+            y1, y2, v1, v2 = raw_read(q1, q2)
+            return (float(reading_effects(model, JOINTS[0], y1)), float(reading_effects(model, JOINTS[1], y2)),
+                    v1, v2)
     step = controller.step
     internals_of = controller.internals
     t = np.arange(n_ticks) * h
@@ -352,7 +361,7 @@ def run_loop(
             elif forced:
                 qfrc[:] = 0.0
                 forced = False
-            ctrl[aid] = applied
+            ctrl[aid] = float(command_effects(model, ACTUATOR, applied)) if command_fx else applied
             values = internals_of()
             e = controller.estimate if has_estimate else None  # type: ignore[attr-defined]
             e = e.tolist() if e is not None else None
