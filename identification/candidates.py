@@ -249,13 +249,14 @@ class CandidateResult:
         return self.candidate.label
 
 
-def _effect_parameter(effect: str, joint: str, start: float) -> FitParameter:
+def _effect_parameter(effect: str, joint: str, start: float, *, name: str | None = None) -> FitParameter:
     card = EFFECTS[effect]
+    name = name or effect
     lo, hi = card.typical_range(joint)
     if card.signed:
         bound = 10.0 * hi
         return FitParameter(
-            name=effect,
+            name=name,
             value=min(max(start, -bound), bound),
             lower=-bound,
             upper=bound,
@@ -265,7 +266,7 @@ def _effect_parameter(effect: str, joint: str, start: float) -> FitParameter:
         )
     lower = lo / 20.0  # strictly positive: value 0 removes the effect and changes the model's structure
     return FitParameter(
-        name=effect,
+        name=name,
         value=min(max(start, lower), 10.0 * hi),
         lower=lower,
         upper=10.0 * hi,
@@ -357,9 +358,16 @@ def refit_candidate(
     max_nfev: int = 8,
     nthread: int = 1,
     start_value: float | None = None,
+    full: bool = False,
 ) -> CandidateResult:
     """Add ``candidate`` to a copy of ``spec``, refit it with its interacting parameters on ``train``
-    (open-loop runs, each started at rest from its first reading), score on ``train`` and ``test``."""
+    (open-loop runs, each started at rest from its first reading), score on ``train`` and ``test``.
+
+    ``full=True`` refits instead ALL identifiable combinations (the reference held) and the sizes of
+    every effect in the model, the candidate's included, by the polish stage of the staged
+    identification (identification.staged.identify, initial states estimated, from ``spec``'s
+    values): a model identified without the effect is biased by its absence, and a refit of only
+    the interacting parameters cannot undo that bias."""
     import time
 
     t0 = time.perf_counter()
@@ -386,7 +394,24 @@ def refit_candidate(
         )
     fit_runs = _open_loop(train)
     message = ""
-    if params:
+    if full:
+        from identification.staged import identify
+
+        res = identify(base, fit_runs, initialize=False, groups=("polish",), mirror=False, max_nfev=max_nfev,
+                       nthread=nthread, quiet=True)  # fmt: skip
+        fitted = res.spec
+        stage = res.stages[-1].fit
+        values = dict(read_identifiable(fitted).as_dict())
+        stderr = {}
+        if candidate.effect != PARAMETERS_ONLY:
+            label = f"{candidate.effect}@{candidate.joint}"
+            values[candidate.effect] = effect_value(fitted, candidate.effect, joint=candidate.joint)
+            stderr[candidate.effect] = stage.stderr.get(label, float("nan"))
+        params = list(stage.names)
+        message = stage.message
+        candidate = Candidate(candidate.effect, candidate.joint,
+                              tuple(n for n in stage.names if n in values and n != candidate.effect))  # fmt: skip
+    elif params:
         weights = {j: 1.0 / s for j, s in floor.items()}
         result = fit(
             base,
@@ -425,10 +450,10 @@ def refit_candidate(
 
 
 def _worker(args: tuple) -> CandidateResult:
-    xml, candidate, train, test, floor, max_nfev, start = args
+    xml, candidate, train, test, floor, max_nfev, start, full = args
     spec = mujoco.MjSpec.from_string(xml)
     return refit_candidate(
-        spec, candidate, train, test, floor=floor, max_nfev=max_nfev, nthread=1, start_value=start
+        spec, candidate, train, test, floor=floor, max_nfev=max_nfev, nthread=1, start_value=start, full=full
     )
 
 
@@ -636,6 +661,7 @@ def evaluate_candidates(
     max_nfev: int = 8,
     workers: int = 2,
     progress: Callable[[str], None] | bool | None = True,
+    full: bool = True,
 ) -> Ranking:
     """Screen every candidate (:func:`screen_candidates`), refit the ``refit_top`` best effects and
     the parameters-only candidate on the train runs, score them on the test runs; best first.
@@ -690,7 +716,7 @@ def evaluate_candidates(
     if workers > 1 and len(chosen) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             futures = [
-                pool.submit(_worker, (xml, sc.candidate, train, test, floor, max_nfev, start_of(sc)))
+                pool.submit(_worker, (xml, sc.candidate, train, test, floor, max_nfev, start_of(sc), full))
                 for sc in chosen
             ]
             for k, fut in enumerate(as_completed(futures), 1):
@@ -711,6 +737,7 @@ def evaluate_candidates(
                 max_nfev=max_nfev,
                 nthread=2,
                 start_value=start_of(sc),
+                full=full,
             )
             results.append(r)
             if progress:

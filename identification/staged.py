@@ -67,6 +67,7 @@ from identification.fitting import (
     write_identifiable,
 )
 from identification.tables import FitTable, fit_table
+from twin.effects import EFFECTS, effects_present
 from twin.errors import ParameterError
 from twin.model import load_spec
 from twin.parameters import IdentifiableParameters, PhysicalParameters, read_identifiable, read_parameters
@@ -113,6 +114,11 @@ class IdentifyResult:
     seconds: float
     steps: int
     physics_seconds: float = 0.0  # wall time inside mujoco.rollout
+    effects: tuple[tuple[str, str, float], ...] = ()  # (effect, joint, fitted size) of the effects in the model
+
+    def effect_interval(self, effect: str, joint: str) -> tuple[float, float] | None:
+        """95% interval of an effect's fitted size (from the last stage that fitted it), or None."""
+        return _interval_of(self, f"{effect}@{joint}")
 
 
 def start_parameters(name: str, spec: mujoco.MjSpec) -> PhysicalParameters:
@@ -188,6 +194,34 @@ def _split_coordinates(p: IdentifiableParameters, prior: PhysicalParameters) -> 
     return [
         _coordinate("P2", p.P2, "kg m^2", _split_P2, prior),
         _coordinate("P3", p.P3, "kg m^2", lambda q, v: {"P3": v, "P1": _J(q) - q.P2 - 2 * v}, prior),
+    ]
+
+
+# -- effects in the model ---------------------------------------------------------------------------
+
+_HELD = {"swing": "theta1", "step": "theta2"}  # the joint each stage's experiments hold still
+
+
+def exercised(effect: str, joint: str, group: str) -> bool:
+    """Whether the experiments of stage ``group`` ("swing", "step", "free", "polish") exercise
+    effect ``effect`` on ``joint``: an effect on a held joint does nothing there, and the motor does
+    not act in the free swings (theta1 held)."""
+    held = _HELD.get(group)
+    if EFFECTS[effect].target == "actuator":
+        return group != "swing"
+    return joint != held
+
+
+def effect_coordinates(spec: mujoco.MjSpec, group: str) -> list[FitParameter]:
+    """A FitParameter ``effect@joint`` for the size of every effect present in ``spec`` that stage
+    ``group``'s experiments exercise (bounds from the effect's typical range, see
+    identification.candidates), starting at its current size."""
+    from identification.candidates import _effect_parameter
+
+    return [
+        _effect_parameter(name, joint, value, name=f"{name}@{joint}")
+        for name, joint, value in effects_present(spec)
+        if exercised(name, joint, group)
     ]
 
 
@@ -366,7 +400,7 @@ def _mirror_polish(spec: mujoco.MjSpec, runs: Sequence[Experiment], coords: Call
     _say(f"identify: polish from the mirror side (tau_e = {other.tau_e * 1e3:.3g} ms, "
          f"J/b1 = {_J(other) / other.b1 * 1e3:.3g} ms)", quiet)  # fmt: skip
     try:
-        result = fit(candidate, runs, coords(other), estimate_initial=True, estimate_initial_angles=True,
+        result = fit(candidate, runs, coords(other, candidate), estimate_initial=True, estimate_initial_angles=True,
                      initial=[known.get(e.name) for e in runs], max_nfev=max_nfev, ftol=_FTOL,
                      progress=not quiet, nthread=nthread)  # fmt: skip
     except ParameterError:
@@ -409,6 +443,9 @@ def identify(
     max_nfev: int = _MAX_NFEV,
     nthread: int = 2,
     quiet: bool = False,
+    initialize: bool = True,
+    groups: Sequence[str] | None = None,
+    mirror: bool = True,
 ) -> IdentifyResult:
     """Staged identification of ``spec``'s nine combinations from the dataset's train runs.
 
@@ -417,6 +454,13 @@ def identify(
     Closed-loop records are not used (they are for ``rotpend arx``). Progress goes to stderr
     unless ``quiet``. Ctrl-C ends the current stage at its best point, skips the rest and returns
     what was reached (``interrupted=True``).
+
+    Effects in ``spec`` (twin.effects.effects_present) have their sizes fitted too, in every stage
+    whose experiments exercise them (:func:`exercised`); the result lists them with intervals.
+    ``initialize=False`` starts from ``spec``'s own combinations instead of the data initializer
+    (to refit a model already identified, e.g. with an effect added); ``groups`` picks stages by
+    group ("swing", "step", "free", "polish"; default all); ``mirror=False`` skips the polish from
+    the lag mirror.
     """
     if reference not in IDENTIFIABLE:
         raise ValueError(f"--reference {reference!r}: not one of {', '.join(IDENTIFIABLE)}")
@@ -428,8 +472,8 @@ def identify(
     by_group = {g: [e for e in train if _group(e) == g] for g in ("swing", "step", "free")}
     if not any(by_group.values()):
         raise ValueError("dataset: no train experiments to identify from (closed-loop records are not used)")
-    p = initial_guess(train, p0, reference=reference)
-    _say("identify: data initializer " + ", ".join(f"{k}={v:.4g}" for k, v in p.as_dict().items()), quiet)
+    p = initial_guess(train, p0, reference=reference) if initialize else model_ident
+    _say("identify: " + ("data initializer " if initialize else "start from the model ") + ", ".join(f"{k}={v:.4g}" for k, v in p.as_dict().items()), quiet)
     current = spec.copy()
     write_identifiable(current, p, prior)
     stages: list[StageResult] = []
@@ -437,30 +481,41 @@ def identify(
     steps = 0
     physics = 0.0
 
-    plan: list[tuple[str, list[Experiment], Callable[[IdentifiableParameters], list[FitParameter]]]] = [
-        ("stage 1 " + _TITLES["swing"], by_group["swing"], lambda q: _swing_coordinates(q, prior)),
-        ("stage 2 " + _TITLES["step"], by_group["step"], lambda q: _step_coordinates(q, prior, reference, by_group["step"])),
-        ("stage 3 " + _TITLES["free"], by_group["free"], lambda q: _split_coordinates(q, prior)),
+    plan: list[tuple[str, str, list[Experiment], Callable[[IdentifiableParameters], list[FitParameter]]]] = [
+        ("stage 1 " + _TITLES["swing"], "swing", by_group["swing"], lambda q: _swing_coordinates(q, prior)),
+        ("stage 2 " + _TITLES["step"], "step", by_group["step"], lambda q: _step_coordinates(q, prior, reference, by_group["step"])),
+        ("stage 3 " + _TITLES["free"], "free", by_group["free"], lambda q: _split_coordinates(q, prior)),
     ]
     if polish:
         everything = by_group["swing"] + by_group["step"] + by_group["free"]
         plan.append(
             (
                 "stage 4 polish: all combinations, all train runs",
+                "polish",
                 everything,
                 lambda q: [identifiable_parameter(n, getattr(q, n), prior=prior) for n in IDENTIFIABLE if n != reference],
             )
         )
+    if groups is not None:
+        plan = [row for row in plan if row[1] in groups]
+    effects = [(n, j) for n, j, _ in effects_present(spec)]
+    if effects:
+        _say("identify: effects in the model, fitted with the stages that exercise them: "
+             + ", ".join(f"{n}@{j}" for n, j in effects), quiet)  # fmt: skip
     known: dict[str, dict[str, tuple[float, float]]] = {}  # initial states estimated so far, per run
     final_preds: dict[str, np.ndarray] = {}  # predictions of the last stage that fitted each run
-    for title, exps, coords in plan:
+    for title, group, exps, base_coords in plan:
         if not exps:
             _say(f"identify: {title}: no experiments, skipped", quiet)
             continue
+
+        def coords(q: IdentifiableParameters, s: mujoco.MjSpec, base_coords=base_coords, group=group) -> list[FitParameter]:
+            return base_coords(q) + effect_coordinates(s, group)
+
         _say(f"identify: {title} ({len(exps)} runs)", quiet)
         t0 = time.perf_counter()
         q = read_identifiable(current)
-        result = fit(current, exps, coords(q), estimate_initial=True, estimate_initial_angles=True,
+        result = fit(current, exps, coords(q, current), estimate_initial=True, estimate_initial_angles=True,
                      initial=[known.get(e.name) for e in exps],
                      max_nfev=max_nfev if title.startswith("stage 4") else min(max_nfev, _START_ITERATIONS), ftol=_FTOL,
                      progress=not quiet, nthread=nthread)  # fmt: skip
@@ -480,7 +535,7 @@ def identify(
             interrupted = True
             _say("identify: interrupted, keeping the best model so far", quiet)
             break
-        if title.startswith("stage 4") and reference not in ("P1", "tau_e"):
+        if mirror and title.startswith("stage 4") and reference not in ("P1", "tau_e"):
             exchanges = 0
             for _ in range(_MIRROR_ROUNDS):  # polish from the mirror of the best so far, while that improves
                 mirror = _mirror_polish(current, exps, coords, known, prior, max_nfev=max_nfev, nthread=nthread,
@@ -539,6 +594,7 @@ def identify(
         seconds=time.perf_counter() - t_start,
         steps=steps,
         physics_seconds=physics,
+        effects=tuple((n, j, float(v)) for n, j, v in effects_present(current)),
     )
 
 
@@ -644,6 +700,16 @@ def result_dict(result: IdentifyResult) -> dict[str, object]:
             f"one common scale of P1, P2, P3, g1, g2, b1, b2, km: {result.reference} held at the model's value",
         ],
         "stages": stages,
+        "effects": [
+            {
+                "effect": n,
+                "joint": j,
+                "value": v,
+                "unit": EFFECTS[n].unit,
+                "interval95": [_finite(x) for x in (result.effect_interval(n, j) or (math.nan, math.nan))],
+            }
+            for n, j, v in result.effects
+        ],
         "tables": [t.as_dict() for t in result.tables],
         "interrupted": result.interrupted,
         "seconds": result.seconds,
@@ -666,6 +732,11 @@ def format_result(result: IdentifyResult) -> str:
     for n, v in result.identifiable.as_dict().items():
         tag = "  (reference, held: one common scale is not identifiable)" if n == result.reference else ""
         lines.append(f"  {n:6s} = {v:.6g} {UNITS[n]}{tag}")
+    if result.effects:
+        lines.append("Effects in the model (fitted sizes):")
+        for n, j, v in result.effects:
+            ci = result.effect_interval(n, j)
+            lines.append(f"  {n}@{j} = {v:.6g} {EFFECTS[n].unit}" + (f"   95% [{ci[0]:.6g}, {ci[1]:.6g}]" if ci else ""))
     ph = result.physical
     lines.append("Physical split (prior masses; l2 does not enter): " + ", ".join(
         f"{k}={v:.5g} {_PHYS_UNITS[k]}" for k, v in ph.as_dict().items() if k != "g"))  # fmt: skip
