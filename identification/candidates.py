@@ -363,11 +363,13 @@ def refit_candidate(
     """Add ``candidate`` to a copy of ``spec``, refit it with its interacting parameters on ``train``
     (open-loop runs, each started at rest from its first reading), score on ``train`` and ``test``.
 
-    ``full=True`` refits instead ALL identifiable combinations (the reference held) and the sizes of
-    every effect in the model, the candidate's included, by the polish stage of the staged
-    identification (identification.staged.identify, initial states estimated, from ``spec``'s
-    values): a model identified without the effect is biased by its absence, and a refit of only
-    the interacting parameters cannot undo that bias."""
+    ``full=True`` re-runs instead the staged identification (identification.staged.identify, from
+    ``spec``'s values, initial states estimated) with the candidate added: ALL identifiable
+    combinations (the reference held) and the sizes of every effect in the model, the candidate's
+    included, each stage fitting what its experiments exercise. A model identified without the
+    effect is biased by its absence (with backlash hidden the nominal fit had P1 2x, g1 0.3x), and a
+    refit of only the interacting parameters from there cannot undo that bias. The parameters-only
+    candidate gets the polish stage (all combinations together) from ``spec``."""
     import time
 
     t0 = time.perf_counter()
@@ -397,16 +399,18 @@ def refit_candidate(
     if full:
         from identification.staged import identify
 
-        res = identify(base, fit_runs, initialize=False, groups=("polish",), mirror=False, max_nfev=max_nfev,
-                       nthread=nthread, quiet=True)  # fmt: skip
+        effect = candidate.effect != PARAMETERS_ONLY
+        res = identify(base, fit_runs, initialize=False, groups=None if effect else ("polish",), mirror=False,
+                       max_nfev=max_nfev, nthread=nthread, quiet=True)  # fmt: skip
         fitted = res.spec
         stage = res.stages[-1].fit
         values = dict(read_identifiable(fitted).as_dict())
         stderr = {}
-        if candidate.effect != PARAMETERS_ONLY:
+        if effect:
             label = f"{candidate.effect}@{candidate.joint}"
             values[candidate.effect] = effect_value(fitted, candidate.effect, joint=candidate.joint)
-            stderr[candidate.effect] = stage.stderr.get(label, float("nan"))
+            fitted_in = [st.fit for st in res.stages if label in st.fit.stderr]
+            stderr[candidate.effect] = fitted_in[-1].stderr[label] if fitted_in else float("nan")
         params = list(stage.names)
         message = stage.message
         candidate = Candidate(candidate.effect, candidate.joint,

@@ -61,6 +61,7 @@ class DemoResult:
     control: dict[str, dict[str, float]]
     replay: dict[str, dict[str, float]]
     seconds: dict[str, float] = field(default_factory=dict)
+    found: tuple[tuple[str, str, float], ...] = ()  # effects in the final model: (effect, joint, size)
 
 
 def _say(msg: str) -> None:
@@ -75,6 +76,7 @@ def run_demo(
     rounds: int = 3,
     refit_top: int = 2,
     workers: int = 2,
+    max_nfev: int = 10,
 ) -> DemoResult:
     """Run the demo into folder ``out`` (created; files in it are overwritten). See module doc."""
     from identification import plots
@@ -86,7 +88,7 @@ def run_demo(
     from identification.report import Card, Section, Table, write_report
     from identification.staged import identify
     from twin.controllers import make_controller
-    from twin.effects import EFFECTS
+    from twin.effects import EFFECTS, effects_present
     from twin.logging import LoopLogger
     from twin.loop import run_loop
     from twin.model import EQUILIBRIA, Twin, load_spec
@@ -131,7 +133,8 @@ def run_demo(
     model_path = fitted
     for k in range(1, rounds + 1):
         _say(f"[4/6] diagnose, round {k}")
-        d = diagnose(spec, experiments, model_name=model_path.name, refit_top=refit_top, workers=workers)
+        d = diagnose(spec, experiments, model_name=model_path.name, refit_top=refit_top, workers=workers,
+                     max_nfev=max_nfev)  # fmt: skip
         sections.extend(report_sections(d, out, prefix=f"round{k}"))
         rk = d.ranking
         if rk is None or rk.missing is None:
@@ -296,6 +299,7 @@ def run_demo(
         control=control,
         replay=replay,
         seconds=seconds,
+        found=tuple((n, j, float(v)) for n, j, v in effects_present(spec)),
     )
 
 
@@ -325,6 +329,12 @@ def format_summary(r: DemoResult) -> str:
             )
         else:
             lines.append(f"  then: {s.verdict}")
+    if r.found:
+        lines.append("sizes in the final model (every effect refitted with all combinations) vs hidden:")
+        for n, j, v in r.found:
+            h = r.hidden.get(n)
+            rel = f" ({100 * (v / h - 1):+.1f}%)" if h else ""
+            lines.append(f"  {n} on {j}: {v:.4g} (hidden {h:g}){rel}" if h else f"  {n} on {j}: {v:.4g} (not hidden)")
     lines.append("")
     header = (
         "  "

@@ -175,6 +175,7 @@ def diagnose(
     workers: int = 2,
     sparse: bool = False,
     progress: bool = True,
+    max_nfev: int = 8,
 ) -> Diagnosis:
     """Where the model fails, the residual tests and (with ``candidates``) the ranking of effects."""
     experiments = tuple(experiments)
@@ -237,8 +238,9 @@ def diagnose(
     ranking = None
     if candidates:
         ranking = evaluate_candidates(
-            spec, experiments, effects=effects, refit_top=refit_top, workers=workers, progress=progress
-        )
+            spec, experiments, effects=effects, refit_top=refit_top, workers=workers, progress=progress,
+            max_nfev=max_nfev,
+        )  # fmt: skip
     sp = ()
     if sparse:
         found = sparse_discrepancy(experiments, preds)

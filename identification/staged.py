@@ -205,8 +205,12 @@ _HELD = {"swing": "theta1", "step": "theta2"}  # the joint each stage's experime
 def exercised(effect: str, joint: str, group: str) -> bool:
     """Whether the experiments of stage ``group`` ("swing", "step", "free", "polish") exercise
     effect ``effect`` on ``joint``: an effect on a held joint does nothing there, and the motor does
-    not act in the free swings (theta1 held)."""
+    not act in the free swings (theta1 held). Backlash shows only where the motor reverses (the
+    unconstrained runs); in a step the link rests against one side of the gap, and a fit of the
+    gap there runs to its lower bound, where the gap's derivative vanishes."""
     held = _HELD.get(group)
+    if effect == "backlash":  # the motor steps push the link against one side of the gap: only reversals show it
+        return group in ("free", "polish")
     if EFFECTS[effect].target == "actuator":
         return group != "swing"
     return joint != held
@@ -498,6 +502,7 @@ def identify(
         )
     if groups is not None:
         plan = [row for row in plan if row[1] in groups]
+    polished = any(row[1] == "polish" for row in plan)  # stages 1-3 only give a polish its start values
     effects = [(n, j) for n, j, _ in effects_present(spec)]
     if effects:
         _say("identify: effects in the model, fitted with the stages that exercise them: "
@@ -517,7 +522,7 @@ def identify(
         q = read_identifiable(current)
         result = fit(current, exps, coords(q, current), estimate_initial=True, estimate_initial_angles=True,
                      initial=[known.get(e.name) for e in exps],
-                     max_nfev=max_nfev if title.startswith("stage 4") else min(max_nfev, _START_ITERATIONS), ftol=_FTOL,
+                     max_nfev=max_nfev if group == "polish" or not polished else min(max_nfev, _START_ITERATIONS), ftol=_FTOL,
                      progress=not quiet, nthread=nthread)  # fmt: skip
         steps += result.steps
         physics += result.physics_seconds

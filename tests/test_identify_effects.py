@@ -1,0 +1,59 @@
+"""Staged identification with effects in the model: which stages fit which effect, and the real path
+on short synthetic free swings with dry friction on theta2 (fast).
+
+The swings hold theta1, so they show link 2's torques only relative to its inertia P2 (g2/P2,
+b2/P2, F/P2): with P2 held at the model's value (the truth's P2 is 0.85x it, tests/test_identify's
+plant) the fitted friction torque F is the truth's F/P2 times the model's P2.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from identification.staged import effect_coordinates, exercised, format_result, identify, result_dict
+from tests.test_identify import synthetic_experiments, truth_spec
+from twin.effects import add_effect, effect_value
+from twin.model import load_spec
+from twin.parameters import read_identifiable
+
+F_TRUE = 8e-4  # N m, dry friction between the links in the synthetic plant
+
+
+def test_stages_fit_the_effects_their_experiments_exercise():
+    assert not exercised("dry_friction", "theta2", "step")  # link 2 held to link 1
+    assert exercised("dry_friction", "theta2", "swing") and exercised("dry_friction", "theta2", "polish")
+    assert not exercised("dry_friction", "theta1", "swing") and exercised("dry_friction", "theta1", "step")
+    assert not exercised("delay", "motor", "swing") and exercised("delay", "motor", "step")
+    assert not exercised("backlash", "theta1", "step") and exercised("backlash", "theta1", "free")
+    spec = load_spec()
+    assert effect_coordinates(spec, "polish") == []
+    add_effect(spec, "dry_friction", 1e-3, joint="theta2")
+    add_effect(spec, "backlash", 0.02, joint="theta1")
+    names = {g: [p.name for p in effect_coordinates(spec, g)] for g in ("swing", "step", "free")}
+    assert names == {"swing": ["dry_friction@theta2"], "step": [], "free": ["dry_friction@theta2", "backlash@theta1"]}
+    p = effect_coordinates(spec, "swing")[0]
+    assert p.value == pytest.approx(1e-3) and p.lower > 0
+
+
+def test_free_swing_stage_recovers_dry_friction_relative_to_link_2_inertia():
+    tspec, truth = truth_spec()
+    add_effect(tspec, "dry_friction", F_TRUE, joint="theta2")
+    exps, _ = synthetic_experiments(tspec, scale=0.5, seed=5)
+    swings = [e for e in exps if e.kind == "free_swing"]
+    spec = load_spec()
+    add_effect(spec, "dry_friction", 2.5 * F_TRUE, joint="theta2")  # start well off
+    p2_model = read_identifiable(spec).P2
+    r = identify(spec, swings, groups=("swing",), quiet=True)  # no polish follows: the stage runs to convergence
+    got = effect_value(r.spec, "dry_friction", joint="theta2")
+    assert got / p2_model == pytest.approx(F_TRUE / truth.P2, rel=0.05)
+    assert r.identifiable.g2 / r.identifiable.P2 == pytest.approx(truth.g2 / truth.P2, rel=0.01)
+    (name, joint, value), = r.effects
+    assert (name, joint, value) == ("dry_friction", "theta2", pytest.approx(got))
+    lo, hi = r.effect_interval("dry_friction", "theta2")
+    assert lo < got < hi
+    d = result_dict(r)
+    json.dumps(d)
+    assert d["effects"][0]["effect"] == "dry_friction" and d["effects"][0]["interval95"][0] == pytest.approx(lo)
+    assert "dry_friction@theta2" in format_result(r)
