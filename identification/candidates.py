@@ -43,7 +43,7 @@ from identification.compare import simulate_experiments
 from identification.experiments import Experiment
 from identification.fitting import FitParameter, fit, identifiable_parameter
 from twin.effects import EFFECTS, add_effect, effect_value
-from twin.errors import ModelError
+from twin.errors import ModelError, ParameterError
 from twin.parameters import read_identifiable, read_parameters, to_xml
 
 PARAMETERS_ONLY = "parameters_only"
@@ -400,8 +400,13 @@ def refit_candidate(
         from identification.staged import identify
 
         effect = candidate.effect != PARAMETERS_ONLY
-        res = identify(base, fit_runs, initialize=False, groups=None if effect else ("polish",), mirror=False,
-                       max_nfev=max_nfev, nthread=nthread, quiet=True)  # fmt: skip
+        try:
+            res = identify(base, fit_runs, initialize=False, groups=None if effect else ("polish",), mirror=False,
+                           max_nfev=max_nfev, nthread=nthread, quiet=True)  # fmt: skip
+        except ParameterError as err:  # a stage's coordinates left the physical region (e.g. g1 = G - g2 < 0)
+            res = identify(base, fit_runs, initialize=False, groups=("polish",), mirror=False,
+                           max_nfev=max_nfev, nthread=nthread, quiet=True)  # fmt: skip
+            message = f"staged refit failed ({err}); polish only"
         fitted = res.spec
         stage = res.stages[-1].fit
         values = dict(read_identifiable(fitted).as_dict())
@@ -412,7 +417,7 @@ def refit_candidate(
             fitted_in = [st.fit for st in res.stages if label in st.fit.stderr]
             stderr[candidate.effect] = fitted_in[-1].stderr[label] if fitted_in else float("nan")
         params = list(stage.names)
-        message = stage.message
+        message = "; ".join(m for m in (message, stage.message) if m)
         candidate = Candidate(candidate.effect, candidate.joint,
                               tuple(n for n in stage.names if n in values and n != candidate.effect))  # fmt: skip
     elif params:

@@ -32,6 +32,11 @@ def test_demo_finds_both_suspects_and_the_error_falls(tmp_path):
     assert r.steps[-1].effect is None and r.steps[-1].verdict.startswith("No missing effect")
     first, last = r.steps[0].before, [s for s in r.steps if s.effect][-1].after
     assert first > 5 * last
+    sizes = {n: v for n, _, v in r.found}
+    for name, hidden in r.hidden.items():
+        assert sizes[name] == pytest.approx(hidden, rel=0.15), (name, sizes)
+    summary = demo.format_summary(r)
+    assert "hidden" in summary and all(name in summary for name in r.hidden)
     text = r.report.read_text()
     assert "data:image/png;base64," in text and "https://" not in text
     for name in ("lqr.mcap", "pid.mcap", "fitted.xml"):
