@@ -16,7 +16,6 @@ and applied here, so a model file carries them with it:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -24,6 +23,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
+from twin.effects import command_effects, reading_effects
 from twin.errors import ModelError
 from twin.model import BACKLASH_SUFFIX, compile_spec, fix_joints
 
@@ -89,25 +89,13 @@ def _numeric(model: mujoco.MjModel, name: str) -> np.ndarray | None:
 
 
 def apply_input_effects(model: mujoco.MjModel, actuator: str, u: np.ndarray) -> np.ndarray:
-    """Command as the motor sees it: the dead band ``effect_deadband_<actuator>``, if any."""
-    band = _numeric(model, f"effect_deadband_{actuator}")
-    if band is None or band[0] <= 0:
-        return u
-    return np.sign(u) * np.maximum(np.abs(u) - band[0], 0.0)
+    """Command as the motor sees it (the dead band); see :func:`twin.effects.command_effects`."""
+    return command_effects(model, actuator, u)
 
 
 def apply_measurement_effects(model: mujoco.MjModel, joint: str, theta: np.ndarray) -> np.ndarray:
-    """Reading of a joint's sensor: dead zone clamp and offset (``effect_deadzone_*``, ``effect_offset_*``)."""
-    out = np.array(theta, dtype=float)
-    zone = _numeric(model, f"effect_deadzone_{joint}")
-    if zone is not None and zone[1] > zone[0]:
-        wrapped = np.mod(out, 2 * math.pi)
-        inside = (wrapped >= zone[0]) & (wrapped <= zone[1])
-        out = np.where(inside, out - wrapped + zone[0], out)
-    offset = _numeric(model, f"effect_offset_{joint}")
-    if offset is not None:
-        out = out + offset[0]
-    return out
+    """Reading of a joint's sensor (dead zone, offset); see :func:`twin.effects.reading_effects`."""
+    return reading_effects(model, joint, theta)
 
 
 @dataclass(frozen=True)

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import base64
 import html
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from identification.dataset import atomic_write
 
 _CSS = """
 body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 2em auto;
@@ -121,14 +121,5 @@ def render(*, title: str, sections: Sequence[Section], subtitle: str = "") -> st
 def write_report(path: str | Path, *, title: str, sections: Sequence[Section], subtitle: str = "") -> Path:
     """Render and write the page to ``path`` atomically; returns the path."""
     path = Path(path)
-    text = render(title=title, sections=sections, subtitle=subtitle)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".report-", suffix=".html", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, render(title=title, sections=sections, subtitle=subtitle))
     return path
