@@ -99,13 +99,16 @@ def apply_measurement_effects(model: mujoco.MjModel, joint: str, theta: np.ndarr
 
 
 @dataclass(frozen=True)
-class _Addresses:
+class Addresses:
+    """Where an experiment's free output joints and its inputs live in a compiled model."""
+
     qpos: tuple[tuple[int, ...], ...]  # per output joint: its qpos address and its backlash's
     dof: tuple[int, ...]
     act: tuple[int, ...]  # per input: actuator id
 
 
-def _addresses(model: mujoco.MjModel, exp: Experiment) -> _Addresses:
+def addresses(model: mujoco.MjModel, exp: Experiment) -> Addresses:
+    """Resolve, by name, the qpos/dof addresses of ``exp``'s free outputs and its actuator ids."""
     qpos, dof = [], []
     for name in exp.free_outputs:
         jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
@@ -121,7 +124,7 @@ def _addresses(model: mujoco.MjModel, exp: Experiment) -> _Addresses:
     for name in exp.inputs:
         aid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
         acts.append(aid)  # -1: actuator removed with a held joint; its command is ignored
-    return _Addresses(tuple(qpos), tuple(dof), tuple(acts))
+    return Addresses(tuple(qpos), tuple(dof), tuple(acts))
 
 
 def compile_for(spec: mujoco.MjSpec, exp: Experiment) -> mujoco.MjModel:
@@ -161,7 +164,7 @@ def predict(
     nmax = max(len(e.t) for e in experiments)
     states0, controls, addrs = [], [], []
     for exp, init in zip(experiments, initial, strict=True):
-        adr = _addresses(model, exp)
+        adr = addresses(model, exp)
         addrs.append(adr)
         mujoco.mj_resetData(model, data)
         for k, name in enumerate(exp.free_outputs):

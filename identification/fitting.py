@@ -44,12 +44,12 @@ from mujoco.sysid import calculate_intervals
 
 from identification.experiments import (
     Experiment,
+    addresses,
     apply_input_effects,
     apply_measurement_effects,
     compile_for,
 )
 from twin.errors import ModelError, ParameterError
-from twin.model import BACKLASH_SUFFIX
 from twin.parameters import (
     IdentifiableParameters,
     PhysicalParameters,
@@ -258,23 +258,12 @@ class _Layout:
 
 def _layout(model: mujoco.MjModel, exp: Experiment) -> _Layout:
     where = exp.source or exp.name
-    qpos, dof = [], []
-    for name in exp.free_outputs:
-        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
-        if jid < 0:
-            raise ModelError(f"{where}: model has no joint {name!r}")
-        adrs = [int(model.jnt_qposadr[jid])]
-        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name + BACKLASH_SUFFIX)
-        if bid >= 0:
-            adrs.append(int(model.jnt_qposadr[bid]))
-        qpos.append(tuple(adrs))
-        dof.append(int(model.jnt_dofadr[jid]))
-    act = tuple(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in exp.inputs)
+    adr = addresses(model, exp)
     nsub_f = exp.h / model.opt.timestep
     nsub = round(nsub_f)
     if abs(nsub_f - nsub) > 1e-6 or nsub < 1:
         raise ModelError(f"{where}: timestep {model.opt.timestep} s does not divide the sample period {exp.h} s")
-    return _Layout(tuple(qpos), tuple(dof), act, nsub)
+    return _Layout(adr.qpos, adr.dof, adr.act, nsub)
 
 
 @dataclass(frozen=True)
