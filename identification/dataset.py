@@ -251,42 +251,16 @@ def _read_mat(path: Path) -> tuple[dict[str, np.ndarray], int | None]:
 
 
 def _read_mcap(path: Path) -> tuple[dict[str, np.ndarray], int | None]:
+    """t, u, theta1, theta2 of a twin MCAP log (twin.logging.read_dataset_arrays)."""
+    from twin.logging import read_dataset_arrays
+
     try:
-        from twin import logging as twin_logging
-    except ImportError:
-        raise DatasetError("MCAP files need twin.logging, which this build lacks", path=path) from None
-    reader = getattr(twin_logging, "read_log", None)
-    if reader is None:
-        raise DatasetError("twin.logging has no read_log(); cannot read MCAP", path=path)
-    try:
-        log = reader(path)
+        t, u, theta1, theta2 = read_dataset_arrays(path)
     except (ValueError, OSError) as err:
-        raise DatasetError(f"cannot read MCAP log: {err}", path=path) from None
-    columns = _columns_of_log(log)
-    if columns is None:
+        raise DatasetError(f"cannot read MCAP log: {str(err).splitlines()[0] if str(err) else err!r}", path=path) from None
+    if len(t) == 0:
         raise DatasetError("MCAP log has no t,u,theta1,theta2 samples", path=path)
-    return columns, None
-
-
-def _columns_of_log(log: object) -> dict[str, np.ndarray] | None:
-    """t, u and the measured angles of a twin log (mapping, or object with attributes)."""
-    get = log.get if isinstance(log, Mapping) else (lambda k, d=None: getattr(log, k, d))
-    t, u = get("t"), get("u")
-    y = get("y", None)
-    if y is None:
-        y = get("theta", None)
-    if t is None or u is None:
-        return None
-    out = {"t": np.asarray(t, dtype=float), "u": np.asarray(u, dtype=float).reshape(-1)}
-    if y is not None:
-        y = np.asarray(y, dtype=float)
-        out["theta1"], out["theta2"] = y[:, 0], y[:, 1]
-    else:
-        for name in ("theta1", "theta2"):
-            if get(name) is None:
-                return None
-            out[name] = np.asarray(get(name), dtype=float)
-    return out
+    return {"t": t, "u": u, "theta1": theta1, "theta2": theta2}, None
 
 
 _READERS = {".csv": _read_csv, ".mat": _read_mat, ".mcap": _read_mcap}

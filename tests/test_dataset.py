@@ -119,3 +119,23 @@ def test_column_map_on_a_second_mjcf(tmp_path):
     assert np.abs(again - exp.y).max() < 1e-12
     with pytest.raises(DatasetError, match="not in the model"):
         load_dataset(tmp_path)  # against the rotpend model the names do not exist
+
+
+def test_a_twin_mcap_log_imports_as_an_experiment(tmp_path: Path) -> None:
+    """A closed-loop log written by the twin loads with the angles the controller saw and u applied."""
+    from twin.controllers import make_controller
+    from twin.logging import LoopLogger
+    from twin.loop import run_loop
+    from twin.model import Twin
+
+    log = tmp_path / "run.mcap"
+    result = run_loop(Twin.from_file(), make_controller("lqr"), x0=np.array([0.0, 0.0, 0.1, 0.0, 0.0]),
+                      duration=1.0, logger=LoopLogger(log))
+    (tmp_path / "dataset.toml").write_text(
+        '[[experiment]]\nname = "lqr_run"\nfile = "run.mcap"\nkind = "closed_loop"\nsplit = "test"\n'
+        'controller = { name = "lqr" }\n'
+    )
+    exp = load_dataset(tmp_path).experiments[0]
+    np.testing.assert_array_equal(exp.t, result.t)
+    np.testing.assert_array_equal(exp.u[:, 0], result.u_applied)
+    np.testing.assert_array_equal(exp.y, result.y)
