@@ -350,7 +350,11 @@ def _write_truth(
     chains: Mapping[str, SensorChain],
 ) -> None:
     toml_path, xml_path = truth_paths(out)
-    params = read_parameters(plant)
+    rigid = plant.copy()  # the backlash rotor's inertia back on link 1: the combinations a fit sees
+    for name, joint, _ in hidden:
+        if name == "backlash":
+            add_effect(rigid, "backlash", 0.0, joint=joint)
+    params = read_parameters(rigid)
     base = read_parameters(nominal)
     tables: dict[str, dict[str, object]] = {
         "truth": {
@@ -369,7 +373,10 @@ def _write_truth(
     }
     rows = [{"name": n, "joint": j, "value": v, "unit": EFFECTS[n].unit} for n, j, v in hidden]
     if any(n == "backlash" for n, _, _ in hidden):
-        tables["truth"]["note"] = "backlash moves a rotor share of I1 into armature on theta1 (twin.effects)"
+        tables["truth"]["note"] = (
+            "backlash moves a rotor share of I1 into armature on theta1 (twin.effects); [parameters] and "
+            "[identifiable] give the link and rotor together, as with the gap closed"
+        )
     atomic_write(toml_path, toml_text(tables, {"effect": rows}))
     atomic_write(xml_path, plant.to_xml())
     mujoco.MjModel.from_xml_path(str(xml_path))  # the truth loads in plain mujoco
