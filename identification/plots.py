@@ -23,6 +23,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 
+def _signal_axes(n: int) -> tuple[object, np.ndarray]:
+    """A figure with one column per signal: the signals on top (2/3), their residuals beneath."""
+    return plt.subplots(
+        2, n, figsize=(5.5 * n, 4.2), sharex=True, squeeze=False, gridspec_kw={"height_ratios": [2, 1]}
+    )
+
+
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
 
@@ -49,14 +56,7 @@ def plot_comparison(
     for i in order[:max_plots]:
         exp, pred = comparison.experiments[i], comparison.predictions[i]
         free = exp.free_outputs
-        fig, axes = plt.subplots(
-            2,
-            len(free),
-            figsize=(5.5 * len(free), 4.2),
-            sharex=True,
-            squeeze=False,
-            gridspec_kw={"height_ratios": [2, 1]},
-        )
+        fig, axes = _signal_axes(len(free))
         for k, name in enumerate(free):
             col = exp.outputs.index(name)
             axes[0, k].plot(exp.t, exp.y[:, col], "k", lw=1, label="measured")
@@ -95,14 +95,7 @@ def plot_before_after(
         exp = before.experiments[i]
         pb, pa = before.predictions[i], after.predictions[i]
         free = exp.free_outputs
-        fig, axes = plt.subplots(
-            2,
-            len(free),
-            figsize=(5.5 * len(free), 4.2),
-            sharex=True,
-            squeeze=False,
-            gridspec_kw={"height_ratios": [2, 1]},
-        )
+        fig, axes = _signal_axes(len(free))
         for k, name in enumerate(free):
             col = exp.outputs.index(name)
             b, a = before.score(exp.name, name), after.score(exp.name, name)
