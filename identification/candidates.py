@@ -34,15 +34,15 @@ import math
 import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
 
 from identification.compare import simulate_experiments
 from identification.experiments import Experiment
-from identification.fitting import FitParameter, fit, identifiable_parameter
-from twin.effects import EFFECTS, add_effect, effect_value
+from identification.fitting import IDENTIFIABLE, FitParameter, fit, identifiable_parameter
+from twin.effects import EFFECTS, add_effect, effect_value, effects_present
 from twin.errors import ModelError, ParameterError
 from twin.parameters import read_identifiable, read_parameters, to_xml
 
@@ -348,6 +348,25 @@ def _golden(
     return float(math.exp(c if fc < fd else d))
 
 
+def start_combinations(spec: mujoco.MjSpec, start: mujoco.MjSpec | None) -> mujoco.MjSpec:
+    """Copy of ``spec`` (its structure and effects) with the identifiable combinations of ``start``
+    (None: ``spec``'s own), the reference km kept at ``spec``'s value. Combinations are compared
+    with any backlash gap closed (identification.staged.gap_closed), as a fit of a rigid drive
+    sees them."""
+    from identification.fitting import write_identifiable
+    from identification.staged import gap_closed
+
+    if start is None:
+        return spec.copy()
+    out = gap_closed(spec).copy()
+    combos = replace(read_identifiable(gap_closed(start)), km=read_identifiable(out).km)
+    write_identifiable(out, combos, read_parameters(out))
+    for name, joint, value in effects_present(spec):
+        if name == "backlash":
+            add_effect(out, name, value, joint=joint)
+    return out
+
+
 def refit_candidate(
     spec: mujoco.MjSpec,
     candidate: Candidate,
@@ -359,34 +378,43 @@ def refit_candidate(
     nthread: int = 1,
     start_value: float | None = None,
     full: bool = False,
+    start: mujoco.MjSpec | None = None,
+    polish: int = 0,
 ) -> CandidateResult:
-    """Add ``candidate`` to a copy of ``spec``, refit it with its interacting parameters on ``train``
-    (open-loop runs, each started at rest from its first reading), score on ``train`` and ``test``.
+    """Add ``candidate`` to a copy of ``spec``, refit it on ``train`` (open-loop runs), score on
+    ``train`` and ``test`` (each run simulated from rest at its first reading).
 
-    ``full=True`` re-runs instead the staged identification (identification.staged.identify, from
-    ``spec``'s values, initial states estimated) with the candidate added: ALL identifiable
-    combinations (the reference held) and the sizes of every effect in the model, the candidate's
-    included, each stage fitting what its experiments exercise. A model identified without the
-    effect is biased by its absence (with backlash hidden the nominal fit had P1 2x, g1 0.3x), and a
-    refit of only the interacting parameters from there cannot undo that bias. The parameters-only
-    candidate gets the polish stage (all combinations together) from ``spec``."""
+    ``full=False``: the effect's size and the identifiable parameters it interacts with, from
+    ``spec``'s values, initial states not estimated (cheap; it cannot undo a bias elsewhere).
+
+    ``full=True``: the staged identification (identification.staged.identify, initial states
+    estimated) is re-run with the candidate added, stages 1-3 (free swings, motor steps,
+    unconstrained runs; then ``polish`` iterations of stage 4, all combinations together), fitting every
+    combination (the reference held) and the size of every effect in the model. It starts from the
+    combinations of ``start`` (e.g. the twin's prior values; None: ``spec``'s own), not from
+    ``spec``'s: a model identified without the effect is biased by its absence (with backlash hidden
+    the nominal fit had P1 2x, g1 0.3x, tau_e 0.4x) and a refit from there stays in that basin (seen:
+    the backlash gap ran to its lower bound), while the stages from a neutral start decouple the
+    parameters again. The parameters-only candidate is the polish from ``spec`` itself (its
+    parameters refitted where they are, ``polish`` iterations, or ``max_nfev`` if 0)."""
     import time
 
     t0 = time.perf_counter()
-    base = spec.copy()
+    effect = candidate.effect != PARAMETERS_ONLY
+    base = start_combinations(spec, start) if full and effect else spec.copy()
     prior = read_parameters(base)
     ident = read_identifiable(base).as_dict()
     params: list[FitParameter] = []
     if candidate.effect != PARAMETERS_ONLY:
-        start = (
+        value0 = (
             start_value
             if start_value is not None
             else _grid_start(base, candidate, _open_loop(train), floor, nthread)
         )
         if not EFFECTS[candidate.effect].signed:
-            start = _golden(base, candidate, _open_loop(train), floor, nthread, start)
-        add_effect(base, candidate.effect, start, joint=candidate.joint)
-        params.append(_effect_parameter(candidate.effect, candidate.joint, start))
+            value0 = _golden(base, candidate, _open_loop(train), floor, nthread, value0)
+        add_effect(base, candidate.effect, value0, joint=candidate.joint)
+        params.append(_effect_parameter(candidate.effect, candidate.joint, value0))
     for p in candidate.interacts:
         v = ident[p]
         if v <= 0:
@@ -399,14 +427,26 @@ def refit_candidate(
     if full:
         from identification.staged import identify
 
-        effect = candidate.effect != PARAMETERS_ONLY
-        try:
-            res = identify(base, fit_runs, initialize=False, groups=None if effect else ("polish",), mirror=False,
-                           max_nfev=max_nfev, nthread=nthread, quiet=True)  # fmt: skip
-        except ParameterError as err:  # a stage's coordinates left the physical region (e.g. g1 = G - g2 < 0)
-            res = identify(base, fit_runs, initialize=False, groups=("polish",), mirror=False,
-                           max_nfev=max_nfev, nthread=nthread, quiet=True)  # fmt: skip
-            message = f"staged refit failed ({err}); polish only"
+        def polished(start_spec: mujoco.MjSpec, iterations: int):
+            return identify(start_spec, fit_runs, initialize=False, groups=("polish",), mirror=False,
+                            max_nfev=iterations, nthread=nthread, quiet=True, tables=False)  # fmt: skip
+
+        if not effect:  # the parameters refitted where they are: all combinations together
+            res = polished(base, polish or max_nfev)
+        else:
+            try:
+                staged = identify(base, fit_runs, initialize=False, groups=("swing", "step", "free"), mirror=False,
+                                  max_nfev=max_nfev, nthread=nthread, quiet=True, tables=False)  # fmt: skip
+            except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
+                message = f"staged refit failed ({err}); polish from the model under test"
+                here = spec.copy()
+                add_effect(here, candidate.effect, value0, joint=candidate.joint)
+                res = polished(here, polish or max_nfev)
+            else:
+                res = staged
+                if polish:
+                    res = polished(staged.spec, polish)
+                    res = replace(res, stages=staged.stages + res.stages)
         fitted = res.spec
         stage = res.stages[-1].fit
         values = dict(read_identifiable(fitted).as_dict())
@@ -416,10 +456,10 @@ def refit_candidate(
             values[candidate.effect] = effect_value(fitted, candidate.effect, joint=candidate.joint)
             fitted_in = [st.fit for st in res.stages if label in st.fit.stderr]
             stderr[candidate.effect] = fitted_in[-1].stderr[label] if fitted_in else float("nan")
-        params = list(stage.names)
+        params = sorted({n for st in res.stages for n in st.fit.names})
         message = "; ".join(m for m in (message, stage.message) if m)
         candidate = Candidate(candidate.effect, candidate.joint,
-                              tuple(n for n in stage.names if n in values and n != candidate.effect))  # fmt: skip
+                              tuple(n for n in IDENTIFIABLE if n in values and n != "km"))  # fmt: skip
     elif params:
         weights = {j: 1.0 / s for j, s in floor.items()}
         result = fit(
@@ -436,34 +476,42 @@ def refit_candidate(
         message = result.message
     else:
         fitted, values, stderr = base, {}, {}
+    return _scored(fitted, candidate, train, test, floor=floor, nthread=nthread, k=len(params),
+                   value=values.get(candidate.effect, 0.0), stderr=stderr.get(candidate.effect, float("nan")),
+                   parameters={p: float(values[p]) for p in candidate.interacts if p in values},
+                   seconds=time.perf_counter() - t0, message=message)  # fmt: skip
+
+
+def _scored(fitted: mujoco.MjSpec, candidate: Candidate, train: Sequence[Experiment], test: Sequence[Experiment],
+            *, floor: dict[str, float], nthread: int, k: int, value: float, stderr: float,
+            parameters: dict[str, float], seconds: float, message: str) -> CandidateResult:  # fmt: skip
+    """A CandidateResult for ``fitted``: train and test scores and the train BIC with k parameters."""
     train_pred = _simulate(fitted, train, nthread)
     train_scores = score(train, train_pred, floor)
     test_scores = score(test, _simulate(fitted, test, nthread), floor)
-    k = len(params)
     tau = _correlation_time(train, train_pred)
     n_eff = max(train_scores.n / tau, 1.0)
     bic = n_eff * math.log(max(train_scores.rss, 1e-300) / train_scores.n) + k * math.log(n_eff)
-    value = values.get(candidate.effect, 0.0)
     return CandidateResult(
         candidate=candidate,
         value=float(value),
-        stderr=float(stderr.get(candidate.effect, float("nan"))),
-        parameters={p: float(values[p]) for p in candidate.interacts if p in values},
+        stderr=float(stderr),
+        parameters=parameters,
         train=train_scores,
         test=test_scores,
         bic=bic,
         xml=to_xml(fitted),
-        seconds=time.perf_counter() - t0,
+        seconds=seconds,
         message=message,
     )
 
 
 def _worker(args: tuple) -> CandidateResult:
-    xml, candidate, train, test, floor, max_nfev, start, full = args
+    xml, candidate, train, test, floor, max_nfev, value, full, start_xml, polish = args
     spec = mujoco.MjSpec.from_string(xml)
-    return refit_candidate(
-        spec, candidate, train, test, floor=floor, max_nfev=max_nfev, nthread=1, start_value=start, full=full
-    )
+    start = mujoco.MjSpec.from_string(start_xml) if start_xml is not None else None
+    return refit_candidate(spec, candidate, train, test, floor=floor, max_nfev=max_nfev, nthread=1,
+                           start_value=value, full=full, start=start, polish=polish)  # fmt: skip
 
 
 # -- all candidates -------------------------------------------------------------------------------
@@ -671,12 +719,17 @@ def evaluate_candidates(
     workers: int = 2,
     progress: Callable[[str], None] | bool | None = True,
     full: bool = True,
+    start: mujoco.MjSpec | None = None,
+    polish: int = 4,
 ) -> Ranking:
     """Screen every candidate (:func:`screen_candidates`), refit the ``refit_top`` best effects and
     the parameters-only candidate on the train runs, score them on the test runs; best first.
 
-    ``workers`` > 1 runs the refits in a process pool (each on one simulation thread); 1 runs them
-    here on two threads. Progress lines go to stderr (or to a callable).
+    ``full`` refits are staged re-identifications from the combinations of ``start`` followed by
+    ``polish`` iterations of the polish stage (see :func:`refit_candidate`): the missing effect's
+    refitted model is the one to continue from. ``workers`` > 1 runs the
+    refits in a process pool (each on one simulation thread); 1 runs them here on two threads.
+    Progress lines go to stderr (or to a callable).
     """
     import time
 
@@ -711,6 +764,7 @@ def evaluate_candidates(
     chosen = chosen[: max(0, refit_top)]
     chosen += [sc for sc in screens if sc.candidate.effect == PARAMETERS_ONLY]
     xml = to_xml(spec)
+    start_xml = to_xml(start) if start is not None and full else None
     results: list[CandidateResult] = []
 
     def start_of(sc: Screen) -> float | None:
@@ -725,7 +779,7 @@ def evaluate_candidates(
     if workers > 1 and len(chosen) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             futures = [
-                pool.submit(_worker, (xml, sc.candidate, train, test, floor, max_nfev, start_of(sc), full))
+                pool.submit(_worker, (xml, sc.candidate, train, test, floor, max_nfev, start_of(sc), full, start_xml, polish))
                 for sc in chosen
             ]
             for k, fut in enumerate(as_completed(futures), 1):
@@ -747,6 +801,8 @@ def evaluate_candidates(
                 nthread=2,
                 start_value=start_of(sc),
                 full=full,
+                start=start if full else None,
+                polish=polish,
             )
             results.append(r)
             if progress:

@@ -81,7 +81,7 @@ def run_demo(
     rounds: int = 3,
     refit_top: int = 2,
     workers: int = 2,
-    max_nfev: int = 10,
+    max_nfev: int = 8,
 ) -> DemoResult:
     """Run the demo into folder ``out`` (created; files in it are overwritten). See module doc."""
     from identification import plots
@@ -139,7 +139,7 @@ def run_demo(
     for k in range(1, rounds + 1):
         _say(f"[4/6] diagnose, round {k}")
         d = diagnose(spec, experiments, model_name=model_path.name, refit_top=refit_top, workers=workers,
-                     max_nfev=max_nfev)  # fmt: skip
+                     max_nfev=max_nfev, start=load_spec())  # fmt: skip
         sections.extend(report_sections(d, out, prefix=f"round{k}"))
         rk = d.ranking
         if rk is None or rk.missing is None:

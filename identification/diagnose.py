@@ -176,8 +176,14 @@ def diagnose(
     sparse: bool = False,
     progress: bool = True,
     max_nfev: int = 8,
+    start: mujoco.MjSpec | None = None,
+    polish: int = 4,
 ) -> Diagnosis:
-    """Where the model fails, the residual tests and (with ``candidates``) the ranking of effects."""
+    """Where the model fails, the residual tests and (with ``candidates``) the ranking of effects.
+
+    Candidate refits re-run the staged identification from the combinations of ``start`` (None:
+    ``spec``'s own) plus ``polish`` polish iterations (identification.candidates.refit_candidate).
+    """
     experiments = tuple(experiments)
     comp = compare(spec, experiments, model_name=model_name, initial="rest")
     preds = comp.predictions
@@ -239,7 +245,7 @@ def diagnose(
     if candidates:
         ranking = evaluate_candidates(
             spec, experiments, effects=effects, refit_top=refit_top, workers=workers, progress=progress,
-            max_nfev=max_nfev,
+            max_nfev=max_nfev, start=start, polish=polish,
         )  # fmt: skip
     sp = ()
     if sparse:
@@ -604,6 +610,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--workers", type=int, default=2, help="parallel refits (default 2)")
     parser.add_argument("--sparse", action="store_true", help="also run the sparse (SINDy-style) regression")
+    parser.add_argument(
+        "--start",
+        default="twin",
+        help="combinations the candidate refits start from: twin (the shipped model's, default), model "
+        "(the model under test's), table4, table9 (the seed's tables) or an MJCF file",
+    )
+
+
+def start_spec(name: str, spec: mujoco.MjSpec) -> mujoco.MjSpec | None:
+    """The start of the candidate refits for ``--start NAME`` (None: the model under test's own)."""
+    from identification.staged import START_TABLES, start_parameters
+    from twin.model import load_spec
+    from twin.parameters import write_parameters
+
+    if name == "model":
+        return None
+    if name == "twin":
+        return load_spec()
+    if name in START_TABLES:
+        out = spec.copy()
+        write_parameters(out, start_parameters(name, spec))
+        return out
+    if not Path(name).is_file():
+        raise ValueError(f"--start {name!r}: not twin, model, {', '.join(START_TABLES)} or an MJCF file")
+    return load_spec(name)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -621,6 +652,7 @@ def run(args: argparse.Namespace) -> int:
         refit_top=args.refit_top,
         workers=args.workers,
         sparse=args.sparse,
+        start=start_spec(args.start, spec),
     )
     if args.report:
         from identification.compare import comparison_section

@@ -55,6 +55,7 @@ import mujoco
 import numpy as np
 from scipy.signal import savgol_filter
 
+from identification.compare import simulate_experiments
 from identification.experiments import Experiment
 from identification.fitting import (
     IDENTIFIABLE,
@@ -67,7 +68,7 @@ from identification.fitting import (
     write_identifiable,
 )
 from identification.tables import FitTable, fit_table
-from twin.effects import EFFECTS, effects_present
+from twin.effects import EFFECTS, add_effect, effects_present
 from twin.errors import ParameterError
 from twin.model import load_spec
 from twin.parameters import IdentifiableParameters, PhysicalParameters, read_identifiable, read_parameters
@@ -85,6 +86,7 @@ _TAU_GRID = np.geomspace(1e-3, 0.2, 40)  # s, candidate motor time constants for
 _SG_WINDOW = 11  # samples (55 ms) of the Savitzky-Golay differentiator of the initializer
 _MAX_NFEV = 20  # Jacobian iterations per stage
 _MIRROR_ROUNDS = 3  # polishes from the mirror side at most (each only while the last one improved)
+_MIRROR_DISTINCT = 1.5  # lags closer than this ratio: the mirror is the same point (no polish from it)
 _START_ITERATIONS = 8  # stages 1-3 only give the polish its start values
 _FTOL = 1e-7  # relative cost change that ends a stage (see identify)
 
@@ -167,14 +169,21 @@ def _swing_coordinates(p: IdentifiableParameters, prior: PhysicalParameters) -> 
 
 
 def _step_coordinates(p: IdentifiableParameters, prior: PhysicalParameters, reference: str,
-                      steps: Sequence[Experiment]) -> list[FitParameter]:  # fmt: skip
+                      steps: Sequence[Experiment], *, lag: bool = True) -> list[FitParameter]:  # fmt: skip
+    """J, G (and g2 with two holds), b1, km, tau_e (``lag=False``: tau_e held) but the reference.
+
+    With a backlash gap in the model the steps do not tell tau_e: the rise of link 1 is the rotor
+    crossing the gap and the link rattling in it under gravity, and the fitted lag follows the
+    noise (two noise draws of the same four steps gave tau_e = 10.3 and 1.0 ms); it is held there
+    and fitted by the polish, where the PRBS run separates it from J/b1."""
     out = [
         _coordinate("J", _J(p), "kg m^2", lambda q, v: {"P1": v - q.P2 - 2 * q.P3}, prior),
         _coordinate("G", _G(p), "N m", lambda q, v: {"g1": v - q.g2}, prior),
     ]
     if len({round(_hold(e), 6) for e in steps}) >= 2:  # link 2 held at two angles: its gravity torque shows
         out.append(_coordinate("g2", p.g2, "N m", _scale_link2, prior))
-    out += [identifiable_parameter(n, getattr(p, n), prior=prior) for n in ("b1", "km", "tau_e") if n != reference]
+    names = ("b1", "km", "tau_e") if lag else ("b1", "km")
+    out += [identifiable_parameter(n, getattr(p, n), prior=prior) for n in names if n != reference]
     return out
 
 
@@ -227,6 +236,22 @@ def effect_coordinates(spec: mujoco.MjSpec, group: str) -> list[FitParameter]:
         for name, joint, value in effects_present(spec)
         if exercised(name, joint, group)
     ]
+
+
+def _gaps(spec: mujoco.MjSpec) -> list[tuple[str, str, float]]:
+    return [(n, j, v) for n, j, v in effects_present(spec) if n == "backlash"]
+
+
+def gap_closed(spec: mujoco.MjSpec) -> mujoco.MjSpec:
+    """``spec`` itself, or a copy with its backlash removed: the rotor's inertia back on the link,
+    the combinations as a rigid drive has them (and as a model without the gap was fitted)."""
+    gaps = _gaps(spec)
+    if not gaps:
+        return spec
+    out = spec.copy()
+    for name, joint, _ in gaps:
+        add_effect(out, name, 0.0, joint=joint)
+    return out
 
 
 # -- data initializer -----------------------------------------------------------------------------
@@ -360,6 +385,18 @@ def initial_guess(
     return p
 
 
+def _start_cost(spec: mujoco.MjSpec, runs: Sequence[Experiment], nthread: int) -> float:
+    """Sum of squared angle residuals (rad^2) of ``runs`` simulated on ``spec`` from their first
+    readings at rest: the cheap comparison of two start points (one rollout of the train runs)."""
+    runs = [e for e in runs if _group(e) in _TITLES]
+    total = 0.0
+    for e, y in zip(runs, simulate_experiments(spec, runs, nthread=nthread), strict=True):
+        cols = [e.outputs.index(n) for n in e.free_outputs]
+        r = e.y[:, cols] - y[:, cols]
+        total += float(np.sum(np.where(np.isfinite(r), r, 10.0) ** 2))
+    return total
+
+
 def _prior_for(p: IdentifiableParameters) -> PhysicalParameters:
     return PhysicalParameters(l1=0.1, m1=0.2, c1=0.01, I1=0.01, b1=p.b1, m2=0.088, c2=0.07, I2=1e-4,
                               b2=p.b2, km=p.km, tau_e=p.tau_e, g=p.g)  # fmt: skip
@@ -369,7 +406,12 @@ def _prior_for(p: IdentifiableParameters) -> PhysicalParameters:
 
 
 def _lag_swap(q: IdentifiableParameters) -> IdentifiableParameters | None:
-    """The combinations with the motor lag tau_e and the link-1 time constant J/b1 exchanged."""
+    """The combinations with the motor lag tau_e and the link-1 time constant J/b1 exchanged; None
+    when that is unphysical or the two lags are within a ratio _MIRROR_DISTINCT of each other (the
+    exchanged point then lies in the same basin and a polish from it only repeats the first)."""
+    lags = sorted((q.tau_e, _J(q) / q.b1))
+    if lags[1] < _MIRROR_DISTINCT * lags[0]:
+        return None
     P1 = q.tau_e * q.b1 - q.P2 - 2 * q.P3
     if P1 <= 0:
         return None
@@ -450,6 +492,7 @@ def identify(
     initialize: bool = True,
     groups: Sequence[str] | None = None,
     mirror: bool = True,
+    tables: bool = True,
 ) -> IdentifyResult:
     """Staged identification of ``spec``'s nine combinations from the dataset's train runs.
 
@@ -464,7 +507,8 @@ def identify(
     ``initialize=False`` starts from ``spec``'s own combinations instead of the data initializer
     (to refit a model already identified, e.g. with an effect added); ``groups`` picks stages by
     group ("swing", "step", "free", "polish"; default all); ``mirror=False`` skips the polish from
-    the lag mirror.
+    the lag mirror; ``tables=False`` skips the fit tables (and the fit of the test runs' initial
+    states they need).
     """
     if reference not in IDENTIFIABLE:
         raise ValueError(f"--reference {reference!r}: not one of {', '.join(IDENTIFIABLE)}")
@@ -476,18 +520,32 @@ def identify(
     by_group = {g: [e for e in train if _group(e) == g] for g in ("swing", "step", "free")}
     if not any(by_group.values()):
         raise ValueError("dataset: no train experiments to identify from (closed-loop records are not used)")
-    p = initial_guess(train, p0, reference=reference) if initialize else model_ident
-    _say("identify: " + ("data initializer " if initialize else "start from the model ") + ", ".join(f"{k}={v:.4g}" for k, v in p.as_dict().items()), quiet)
+    origin = "start from the model"
     current = spec.copy()
-    write_identifiable(current, p, prior)
+    if initialize:
+        p = initial_guess(train, p0, reference=reference)
+        start_spec = spec.copy()
+        write_identifiable(start_spec, p0, prior)
+        write_identifiable(current, p, prior)
+        init_cost = _start_cost(current, train, nthread)
+        start_cost = _start_cost(start_spec, train, nthread)
+        origin = "data initializer"
+        if start_cost < init_cost:  # an effect the regression does not model (backlash) spoilt it
+            p, current = p0, start_spec
+            origin = f"start values (train RSS {start_cost:.4g} rad^2 < data initializer's {init_cost:.4g})"
+    else:
+        p = model_ident
+        write_identifiable(current, p, prior)
+    _say(f"identify: {origin} " + ", ".join(f"{k}={v:.4g}" for k, v in p.as_dict().items()), quiet)
     stages: list[StageResult] = []
     interrupted = False
     steps = 0
     physics = 0.0
 
+    gapped = bool(_gaps(spec))
     plan: list[tuple[str, str, list[Experiment], Callable[[IdentifiableParameters], list[FitParameter]]]] = [
         ("stage 1 " + _TITLES["swing"], "swing", by_group["swing"], lambda q: _swing_coordinates(q, prior)),
-        ("stage 2 " + _TITLES["step"], "step", by_group["step"], lambda q: _step_coordinates(q, prior, reference, by_group["step"])),
+        ("stage 2 " + _TITLES["step"], "step", by_group["step"], lambda q: _step_coordinates(q, prior, reference, by_group["step"], lag=not gapped)),
         ("stage 3 " + _TITLES["free"], "free", by_group["free"], lambda q: _split_coordinates(q, prior)),
     ]
     if polish:
@@ -566,8 +624,8 @@ def identify(
             if interrupted:
                 break
     ident = read_identifiable(current)
-    tables: list[FitTable] = []
-    if not interrupted:
+    fit_tables: list[FitTable] = []
+    if tables and not interrupted:
         scored = [e for e in experiments if _group(e) in _TITLES]
         todo = [e for e in scored if e.name not in final_preds]
         preds = dict(final_preds)
@@ -587,14 +645,14 @@ def identify(
             for g in ("swing", "step", "free"):
                 exps = [e for e in scored if _group(e) == g]
                 if exps:
-                    tables.append(fit_table(_TITLES[g], exps, [preds[e.name] for e in exps]))
+                    fit_tables.append(fit_table(_TITLES[g], exps, [preds[e.name] for e in exps]))
     return IdentifyResult(
         spec=current,
         identifiable=ident,
         physical=split_identifiable(ident, prior),
         reference=reference,
         stages=tuple(stages),
-        tables=tuple(tables),
+        tables=tuple(fit_tables),
         interrupted=interrupted,
         seconds=time.perf_counter() - t_start,
         steps=steps,

@@ -24,7 +24,11 @@
     The motor uses dyntype "filter" so RK4 integrates its state to 4th order too ("filterexact"
     under RK4 lags the filter state by half a step, a first-order error).
   -->
-  <option timestep="0.0025" integrator="RK4" gravity="0 0 -9.81"/>
+  <!-- No geom collides (contype = conaffinity = 0): collision detection is switched off, which
+       saves ~20% of a step (the backlash gap is a joint limit, not a contact). -->
+  <option timestep="0.0025" integrator="RK4" gravity="0 0 -9.81">
+    <flag contact="disable"/>
+  </option>
 
   <default>
     <joint type="hinge" axis="0 -1 0" limited="false"/>

@@ -398,11 +398,18 @@ def _set_backlash(spec: mujoco.MjSpec, name: str, gap: float) -> None:
         if play is None:
             return
         before = _qpos_layout(spec)
+        spec.compile()  # MjSpec.delete checks keyframes against the last compiled sizes (a fresh copy has none)
         rotor_numeric = _numeric_spec(spec, rotor_key)
         rotor = float(rotor_numeric.data[0]) if rotor_numeric is not None else 0.0
         index = _axis_inertia(body, np.asarray(joint.axis, dtype=float), "backlash")
         inertia = list(body.inertia)
         inertia[index] += rotor
+        others = [k for k in range(3) if k != index]
+        if sum(inertia[k] for k in others) < inertia[index]:
+            # the link share was rewritten on all axes (twin.parameters.write_parameters): only the
+            # hinge-axis moment enters the planar dynamics, so the others follow it, as in the twin
+            for k in others:
+                inertia[k] = inertia[index]
         body.inertia = inertia
         joint.armature = max(0.0, float(joint.armature) - rotor)
         spec.delete(play)
