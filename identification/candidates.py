@@ -19,7 +19,11 @@ Scores, per candidate:
 The ranking is by test chi2 plus the BIC's charge k ln(n_eff) for the effect's own parameter; the
 verdict (:func:`verdict`) says "no missing effect" unless the best effect removes a clear share of
 the test error above the noise floor (see :data:`MIN_EXCESS_DROP`) and beats the parameters-only
-refit by more than its parameter charge.
+refit by more than its parameter charge, at a size that is not negligible (:data:`NEGLIGIBLE`).
+
+The refits of effects are staged re-identifications from the start values (the twin's, by
+default), so a bias that the missing effect put into the model under test is undone; the
+parameters-only candidate is a shorter polish of the model under test.
 
 Closed-loop records are left out of the fits and scores: with friction or backlash an unstable
 equilibrium held by feedback ends in a limit cycle whose phase no model reproduces sample by
@@ -437,16 +441,15 @@ def refit_candidate(
             try:
                 staged = identify(base, fit_runs, initialize=False, groups=("swing", "step", "free"), mirror=False,
                                   max_nfev=max_nfev, nthread=nthread, quiet=True, tables=False)  # fmt: skip
+                res = staged
+                if polish:
+                    res = polished(staged.spec, polish)
+                    res = replace(res, stages=staged.stages + res.stages)
             except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
                 message = f"staged refit failed ({err}); polish from the model under test"
                 here = spec.copy()
                 add_effect(here, candidate.effect, value0, joint=candidate.joint)
                 res = polished(here, polish or max_nfev)
-            else:
-                res = staged
-                if polish:
-                    res = polished(staged.spec, polish)
-                    res = replace(res, stages=staged.stages + res.stages)
         fitted = res.spec
         stage = res.stages[-1].fit
         values = dict(read_identifiable(fitted).as_dict())
@@ -557,11 +560,26 @@ def rank_key(result: CandidateResult) -> float:
     return result.test.chi2 + result.candidate.n_extra * math.log(max(result.test.n, 2))
 
 
+NEGLIGIBLE = 0.5
+"""An effect refitted to less than half the low end of its plausible range (EffectCard.typical) is
+negligible: whatever it gains comes from the other parameters the refit moved (a full refit
+re-identifies them all), not from the effect."""
+
+
+def negligible(result: CandidateResult) -> bool:
+    """Whether a refitted effect's size is below NEGLIGIBLE x its typical range's low end."""
+    if result.candidate.effect == PARAMETERS_ONLY:
+        return False
+    lo, _ = EFFECTS[result.candidate.effect].typical_range(result.candidate.joint)
+    return abs(result.value) < NEGLIGIBLE * lo
+
+
 def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[str, CandidateResult | None]:
     """The plain-language answer and the missing effect (None when there is none), see module doc."""
     ranked = sorted(results, key=rank_key)
     params_only = next((r for r in ranked if r.candidate.effect == PARAMETERS_ONLY), None)
-    effects = [r for r in ranked if r.candidate.effect != PARAMETERS_ONLY]
+    tried = [r for r in ranked if r.candidate.effect != PARAMETERS_ONLY]
+    effects = [r for r in tried if not negligible(r)]
     reference = min([current_test] + ([params_only.test] if params_only else []), key=lambda s: s.chi2)
     if current_test.excess < MIN_EXCESS:
         return (
@@ -569,8 +587,17 @@ def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[s
             "the sensor noise variance).",
             None,
         )
-    if not effects:
+    if not tried:
         return "No candidate effects to try.", None
+    if not effects:
+        best = tried[0]
+        return (
+            "No missing effect: every candidate refitted to a negligible size (best: "
+            f"{best.label} = {best.value:.3g} {EFFECTS[best.candidate.effect].unit}, below its plausible "
+            f"{EFFECTS[best.candidate.effect].typical_range(best.candidate.joint)[0]:g}); what the refits gain "
+            f"(test NRMSE {current_test.mean_nrmse:.4f} -> {best.test.mean_nrmse:.4f}) comes from the other parameters.",
+            None,
+        )
     best = effects[0]
     ref_excess = max(reference.chi2 - reference.n, 0.0)
     best_excess = max(best.test.chi2 - best.test.n, 0.0)
@@ -788,6 +815,7 @@ def evaluate_candidates(
                 if progress:
                     progress(
                         f"  [{k}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
+                        + (f"  [{r.message}]" if r.message.startswith("staged refit failed") else "")
                     )
     else:
         for k, sc in enumerate(chosen, 1):

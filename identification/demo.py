@@ -67,6 +67,9 @@ class DemoResult:
     replay: dict[str, dict[str, float]]
     seconds: dict[str, float] = field(default_factory=dict)
     found: tuple[tuple[str, str, float], ...] = ()  # effects in the final model: (effect, joint, size)
+    # (effect, joint, combination, found size / combination, hidden size / true combination): the
+    # scale-free comparison of torque-like sizes (twin.effects.size_scale)
+    relative: tuple[tuple[str, str, str, float, float], ...] = ()
 
 
 def _say(msg: str) -> None:
@@ -305,7 +308,27 @@ def run_demo(
         replay=replay,
         seconds=seconds,
         found=tuple((n, j, float(v)) for n, j, v in effects_present(spec)),
+        relative=_relative_sizes(spec, truth),
     )
+
+
+def _relative_sizes(spec, truth: dict) -> tuple[tuple[str, str, str, float, float], ...]:
+    """Torque-like effect sizes of the final model and of the truth as ratios to the combination
+    that sets their scale (twin.effects.size_scale), read from the model with any gap closed."""
+    from identification.staged import gap_closed
+    from twin.effects import effects_present, size_scale
+    from twin.parameters import read_identifiable
+
+    combos = read_identifiable(gap_closed(spec)).as_dict()
+    true_combos = truth.get("identifiable", {})
+    hidden = {(row["name"], row["joint"]): float(row["value"]) for row in truth.get("effect", [])}
+    out = []
+    for name, joint, value in effects_present(spec):
+        scale = size_scale(name, joint)
+        if scale is None or (name, joint) not in hidden or scale not in true_combos:
+            continue
+        out.append((name, joint, scale, float(value) / combos[scale], hidden[(name, joint)] / float(true_combos[scale])))
+    return tuple(out)
 
 
 def _headline_rows(steps, first) -> list[list[str]]:
@@ -340,6 +363,9 @@ def format_summary(r: DemoResult) -> str:
             h = r.hidden.get(n)
             rel = f" ({100 * (v / h - 1):+.1f}%)" if h else ""
             lines.append(f"  {n} on {j}: {v:.4g} (hidden {h:g}){rel}" if h else f"  {n} on {j}: {v:.4g} (not hidden)")
+    for n, j, scale, mine, true in r.relative:
+        lines.append(f"  {n} on {j} relative to {scale} (what angle data fix, the km scale being a prior): "
+                     f"{mine:.4g} (hidden {true:.4g}, {100 * (mine / true - 1):+.1f}%)")  # fmt: skip
     lines.append("")
     header = (
         "  "

@@ -39,7 +39,7 @@ def main() -> int:
         samples = sum(len(e.t) for e in experiments)
         print(f"dataset: {len(experiments)} runs, {samples} samples ({samples * 0.005:.0f} s of data)")
         t0 = time.perf_counter()
-        d = diagnose(model, experiments, progress=False)
+        d = diagnose(model, experiments, progress=False, start=load_spec())  # as the CLI: --start twin
         wall = time.perf_counter() - t0
         rk = d.ranking
         print(

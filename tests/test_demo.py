@@ -33,8 +33,13 @@ def test_demo_finds_both_suspects_and_the_error_falls(tmp_path):
     first, last = r.steps[0].before, [s for s in r.steps if s.effect][-1].after
     assert first > 5 * last
     sizes = {n: v for n, _, v in r.found}
+    relative = {n: (mine, true) for n, _, _, mine, true in r.relative}
     for name, hidden in r.hidden.items():
-        assert sizes[name] == pytest.approx(hidden, rel=0.15), (name, sizes)
+        if name in relative:  # a torque: angle data fix it relative to its combination (km is a prior)
+            mine, true = relative[name]
+            assert mine == pytest.approx(true, rel=0.15), (name, relative)
+        else:
+            assert sizes[name] == pytest.approx(hidden, rel=0.15), (name, sizes)
     summary = demo.format_summary(r)
     assert "hidden" in summary and all(name in summary for name in r.hidden)
     text = r.report.read_text()

@@ -629,6 +629,20 @@ def _candidates(spec: mujoco.MjSpec, effect: Effect) -> list[str]:
     ]
 
 
+def size_scale(name: str, joint: str) -> str | None:
+    """The identifiable combination an effect's size is measured against, or None if the size is
+    scale-free (an angle, a time, a command).
+
+    Angle data fix torques and inertias only up to one common scale (the reference km is a
+    prior), so a torque-like size is compared as a ratio: on theta2 to link 2's gravity torque g2
+    (dry friction F/g2 is the angle from the bottom within which link 2 sticks), elsewhere to km
+    (the command that overcomes it); rotor inertia to km as well."""
+    unit = _effect(name).unit
+    if "N m" not in unit and "kg m^2" not in unit:
+        return None
+    return "g2" if joint == "theta2" else "km"
+
+
 def effects_present(spec: mujoco.MjSpec | mujoco.MjModel) -> list[tuple[str, str, float]]:
     """Every effect with a non-zero size: (name, joint or actuator, value), in EFFECTS order.
 
