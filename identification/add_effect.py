@@ -92,11 +92,15 @@ def add_and_refit(
     max_nfev: int = 10,
     nthread: int = 2,
     before: Comparison | None = None,
+    full: bool = False,
+    start: mujoco.MjSpec | None = None,
 ) -> AddedEffect:
     """Add effect ``name`` on ``joint`` to a copy of ``spec``; refit its size (start: ``value``, or
-    the best of a grid over its typical range) with its interacting parameters on the train runs.
-    With ``refit=False`` the given ``value`` is written as is. ``before`` reuses a comparison of
-    ``spec`` already made.
+    the best of a grid over its typical range) on the train runs: with its interacting parameters
+    (``full=False``), or (``full=True``) by the staged re-identification of every combination and
+    effect size from the combinations of ``start`` that diagnose uses
+    (identification.candidates.refit_candidate). With ``refit=False`` the given ``value`` is
+    written as is. ``before`` reuses a comparison of ``spec`` already made.
     """
     if name not in EFFECTS:
         raise ModelError(f"unknown effect {name!r}: known are {', '.join(EFFECTS)}")
@@ -131,6 +135,9 @@ def add_and_refit(
         max_nfev=max_nfev,
         nthread=nthread,
         start_value=value,
+        full=full,
+        start=start,
+        polish=4 if full else 0,
     )
     new = mujoco.MjSpec.from_string(result.xml)
     after = compare(new, experiments, model_name="after", initial="rest", nthread=nthread)
@@ -145,6 +152,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--value", type=float, help="size in the effect's unit: the refit's start (default: a grid)"
     )
     parser.add_argument("--no-refit", action="store_true", help="write --value as is, do not refit")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="refit only the effect and the parameters it interacts with (default: the staged "
+        "re-identification of all combinations from --start, as diagnose does)",
+    )
+    parser.add_argument(
+        "--start",
+        default="twin",
+        help="start values of the staged refit: twin (default), model, table4, table9 or an MJCF file",
+    )
     parser.add_argument("--model", required=True, help="MJCF model to extend")
     parser.add_argument("--data", required=True, help="dataset folder (dataset.toml) to refit on")
     parser.add_argument("--out", required=True, help="MJCF to write (the model with the effect)")
@@ -162,11 +180,13 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if not out.parent.is_dir():
         raise ValueError(f"--out {out}: folder {out.parent} does not exist")
+    from identification.diagnose import start_spec
+
     spec, experiments = load_inputs(args.data, args.model)
+    start = start_spec(args.start, spec)
     print(f"adding {args.name} and refitting on the train runs ...", file=sys.stderr)
-    added = add_and_refit(
-        spec, experiments, args.name, joint=args.joint, value=args.value, refit=not args.no_refit
-    )
+    added = add_and_refit(spec, experiments, args.name, joint=args.joint, value=args.value,
+                          refit=not args.no_refit, full=not args.quick, start=start, max_nfev=8)  # fmt: skip
     save_model(added.spec, out)
     mujoco.MjModel.from_xml_path(str(out))  # the written file loads in plain mujoco
     if args.report:

@@ -574,6 +574,26 @@ def negligible(result: CandidateResult) -> bool:
     return abs(result.value) < NEGLIGIBLE * lo
 
 
+OCCAM = 0.5
+"""A general effect is preferred to a simpler one it contains (twin.effects.Effect.generalizes) on
+the same joint only if its test error above the noise floor is lower by more than this share of
+the general one's: both refits stop at an iteration cap, and on the demo data two runs that
+differed only in the backlash start (0.0313 vs 0.0316 rad) put static friction ahead (test
+NRMSE 0.0162 vs 0.0176) and behind (0.0357 vs 0.0230) of plain dry friction in turn."""
+
+
+def _simplest_alike(best: CandidateResult, effects: Sequence[CandidateResult]) -> CandidateResult:
+    """``best``, or the simpler effect it generalizes on the same joint when that explains the test
+    error about as well (:data:`OCCAM`)."""
+    simpler = EFFECTS[best.candidate.effect].generalizes
+    bound = (1.0 + OCCAM) * max(best.test.chi2 - best.test.n, 0.0)
+    for r in effects:
+        same = (r.candidate.effect, r.candidate.joint) == (simpler, best.candidate.joint)
+        if same and max(r.test.chi2 - r.test.n, 0.0) <= bound:
+            return _simplest_alike(r, effects)
+    return best
+
+
 def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[str, CandidateResult | None]:
     """The plain-language answer and the missing effect (None when there is none), see module doc."""
     ranked = sorted(results, key=rank_key)
@@ -598,7 +618,7 @@ def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[s
             f"(test NRMSE {current_test.mean_nrmse:.4f} -> {best.test.mean_nrmse:.4f}) comes from the other parameters.",
             None,
         )
-    best = effects[0]
+    best = _simplest_alike(effects[0], effects)
     ref_excess = max(reference.chi2 - reference.n, 0.0)
     best_excess = max(best.test.chi2 - best.test.n, 0.0)
     if ref_excess > 0 and best_excess <= (1.0 - MIN_EXCESS_DROP) * ref_excess:
@@ -606,7 +626,9 @@ def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[s
         return (
             f"Missing effect: {EFFECTS[best.candidate.effect].title} on {best.candidate.joint}, "
             f"size {best.value:.4g} {EFFECTS[best.candidate.effect].unit}; it removes {100 * drop:.0f}% of the "
-            f"test error above the noise floor (test NRMSE {current_test.mean_nrmse:.4f} -> {best.test.mean_nrmse:.4f}).",
+            f"test error above the noise floor (test NRMSE {current_test.mean_nrmse:.4f} -> {best.test.mean_nrmse:.4f})"
+            + (f"; preferred to {effects[0].label} (test NRMSE {effects[0].test.mean_nrmse:.4f}), which contains it "
+               "and does not fit clearly better." if best is not effects[0] else "."),
             best,
         )
     if params_only is not None and params_only.test.chi2 < current_test.chi2 * (1.0 - MIN_EXCESS_DROP):

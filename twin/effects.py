@@ -73,7 +73,9 @@ class Effect:
     joint). ``joints`` are the names it may go on in the rotpend model (another rig's model may use
     any hinge / actuator of its own), ``default_joint`` the one used when none is given.
     ``typical`` is (low, high) of a plausible size per name in ``joints``. ``interacts`` lists the
-    identifiable parameters a refit with this effect should free as well.
+    identifiable parameters a refit with this effect should free as well. ``generalizes`` names a
+    simpler effect this one contains as a special case (LuGre static friction contains Coulomb
+    friction: breakaway = Coulomb level, no Stribeck drop, rigid bristles).
     """
 
     name: str
@@ -91,6 +93,7 @@ class Effect:
     native: bool = True
     signed: bool = False
     extra: Mapping[str, float] = field(default_factory=dict)
+    generalizes: str = ""
 
     def __post_init__(self) -> None:
         if self.target not in (_JOINT, _ACTUATOR, _SENSOR):
@@ -143,6 +146,7 @@ EFFECTS: dict[str, Effect] = {
             "low speed.",
             mjcf='passive <dcmotor joint="J" input="" lugre="s0 0 Fs/2 Fs 0.1"/> (MuJoCo\'s LuGre model)',
             interacts=("b1", "b2"),
+            generalizes="dry_friction",
         ),
         Effect(
             name="quadratic_drag",
