@@ -509,6 +509,47 @@ def _scored(fitted: mujoco.MjSpec, candidate: Candidate, train: Sequence[Experim
     )
 
 
+def _nested_pair(results: Sequence[CandidateResult]) -> tuple[CandidateResult, CandidateResult] | None:
+    """The best non-negligible effect and the refitted effect it contains or is contained in on the
+    same joint (twin.effects.Effect.generalizes), if both are there: they carry the same parameter
+    charge, so only converged fits can tell them apart."""
+    effects = [r for r in results if r.candidate.effect != PARAMETERS_ONLY and not negligible(r)]
+    if not effects:
+        return None
+    best = effects[0]
+    for r in effects[1:]:
+        if r.candidate.joint != best.candidate.joint:
+            continue
+        a, b = EFFECTS[best.candidate.effect], EFFECTS[r.candidate.effect]
+        if a.generalizes == b.name or b.generalizes == a.name:
+            return best, r
+    return None
+
+
+def _continue_polish(args: tuple) -> CandidateResult:
+    """A candidate's refit continued by ``max_nfev`` iterations of the polish stage, rescored."""
+    import time
+
+    from identification.staged import identify
+
+    result, train, test, floor, max_nfev = args
+    t0 = time.perf_counter()
+    c = result.candidate
+    spec = mujoco.MjSpec.from_string(result.xml)
+    try:
+        res = identify(spec, _open_loop(train), initialize=False, groups=("polish",), mirror=False,
+                       max_nfev=max_nfev, nthread=1, quiet=True, tables=False)  # fmt: skip
+    except ParameterError:
+        return result
+    fit_ = res.stages[-1].fit
+    values = dict(read_identifiable(res.spec).as_dict())
+    label = f"{c.effect}@{c.joint}"
+    return _scored(res.spec, c, train, test, floor=floor, nthread=1, k=len(fit_.names),
+                   value=effect_value(res.spec, c.effect, joint=c.joint), stderr=fit_.stderr.get(label, float("nan")),
+                   parameters={p: float(values[p]) for p in c.interacts if p in values},
+                   seconds=result.seconds + time.perf_counter() - t0, message=fit_.message)  # fmt: skip
+
+
 def _worker(args: tuple) -> CandidateResult:
     xml, candidate, train, test, floor, max_nfev, value, full, start_xml, polish = args
     spec = mujoco.MjSpec.from_string(xml)
@@ -576,20 +617,24 @@ def negligible(result: CandidateResult) -> bool:
 
 OCCAM = 0.5
 """A general effect is preferred to a simpler one it contains (twin.effects.Effect.generalizes) on
-the same joint only if its test error above the noise floor is lower by more than this share of
-the general one's: both refits stop at an iteration cap, and on the demo data two runs that
-differed only in the backlash start (0.0313 vs 0.0316 rad) put static friction ahead (test
-NRMSE 0.0162 vs 0.0176) and behind (0.0357 vs 0.0230) of plain dry friction in turn."""
+the same joint only if it fits the train runs better too and its test error above the noise floor
+is lower by more than this share of its own. The two carry the same parameter charge, and the
+test score of a few chaotic runs scatters: on the demo data, after a runoff of 8 more polish
+iterations each, static friction had test excess 9.6 against dry friction's 25.6 but train
+excess 47.2 against 38.4 (its Coulomb level Fs/2 = 4.78e-4 N m, dry friction 5.14e-4, the hidden
+Coulomb friction 4.79e-4 in the model's scale); runs differing only in the backlash start put
+either ahead on test."""
 
 
 def _simplest_alike(best: CandidateResult, effects: Sequence[CandidateResult]) -> CandidateResult:
-    """``best``, or the simpler effect it generalizes on the same joint when that explains the test
-    error about as well (:data:`OCCAM`)."""
+    """``best``, or the simpler effect it generalizes on the same joint unless ``best`` fits
+    clearly better (:data:`OCCAM`)."""
     simpler = EFFECTS[best.candidate.effect].generalizes
     bound = (1.0 + OCCAM) * max(best.test.chi2 - best.test.n, 0.0)
     for r in effects:
-        same = (r.candidate.effect, r.candidate.joint) == (simpler, best.candidate.joint)
-        if same and max(r.test.chi2 - r.test.n, 0.0) <= bound:
+        if (r.candidate.effect, r.candidate.joint) != (simpler, best.candidate.joint):
+            continue
+        if max(r.test.chi2 - r.test.n, 0.0) <= bound or r.train.chi2 <= best.train.chi2:
             return _simplest_alike(r, effects)
     return best
 
@@ -860,6 +905,21 @@ def evaluate_candidates(
                     f"  [{k}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
                 )
     results.sort(key=rank_key)
+    pair = _nested_pair(results)
+    if pair and full:
+        if progress:
+            progress(f"runoff {pair[0].label} vs {pair[1].label} (one contains the other): "
+                     f"{max_nfev} more polish iterations each ...")  # fmt: skip
+        args = [(r, train, test, floor, max_nfev) for r in pair]
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=2) as pool:
+                longer = list(pool.map(_continue_polish, args))
+        else:
+            longer = [_continue_polish(a) for a in args]
+        for old, new in zip(pair, longer, strict=True):
+            if progress:
+                progress(f"  {new.label:<28} test NRMSE {old.test.mean_nrmse:.4f} -> {new.test.mean_nrmse:.4f}")
+        results = sorted([r for r in results if r not in pair] + longer, key=rank_key)
     text, missing = verdict(results, current_test)
     return Ranking(
         results=tuple(results),

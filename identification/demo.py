@@ -5,12 +5,12 @@
 2. staged identification fits the nominal MJCF to it;
 3. compare scores the fitted model (NRMSE / fit% per experiment and signal);
 4. diagnose + add the top-ranked effect, re-diagnose, ... until "no missing effect" (at most
-   ``rounds`` times), the error falling each time. diagnose evaluates its top candidates by
-   re-running the staged identification from the current fit with the candidate added (every
-   combination and every effect size present refitted, identification.candidates.refit_candidate
-   with ``full=True``): that refit is the re-identified model the next round starts from, so a
-   bias the missing effect caused in the nominal fit (with backlash hidden: P1 ~2x, g1 ~0.3x) is
-   undone, not frozen;
+   ``rounds`` times), the error falling each time. diagnose refits its top candidates by re-running
+   the staged identification with the candidate added (every combination and every effect size
+   present refitted, identification.candidates.refit_candidate with ``full=True``) from the
+   twin's start values, not from the fit under test: a bias the missing effect put into the
+   nominal fit (with backlash hidden: P1 ~2x, g1 ~0.3x) is undone, not frozen. The missing
+   effect's refit is the model the next round starts from;
 5. LQR (up-up) and PID (down-down) run on the final twin with MCAP logs; the LQR log is replayed;
 6. one HTML report, and a short summary on stdout.
 

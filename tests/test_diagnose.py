@@ -200,3 +200,36 @@ def test_score_counts_noise_units():
     s = score([e], [y], {"theta1": 0.01, "theta2": 0.01})
     assert s.n == 2 * len(t)
     assert s.excess == pytest.approx(0.0, abs=0.2)
+
+
+def _result(effect, *, train, test, value, n=1000):
+    from identification.candidates import CandidateResult, Scores
+
+    def scores(excess):
+        return Scores(chi2=(1 + excess) * n, n=n, mean_nrmse=0.01, nrmse={})
+
+    return CandidateResult(Candidate(effect, "theta2", ()), value, 0.0, {}, scores(train), scores(test), 0.0, "")
+
+
+def test_the_simpler_of_two_nested_effects_wins_unless_the_general_fits_clearly_better():
+    from identification.candidates import OCCAM, Scores, verdict
+
+    current = Scores(chi2=601e3, n=1000, mean_nrmse=0.1, nrmse={})
+    # the demo's runoff: LuGre better on test, worse on train -> plain Coulomb friction
+    text, found = verdict([_result("static_friction", train=47.2, test=9.6, value=9.5e-4),
+                           _result("dry_friction", train=38.4, test=25.6, value=5.1e-4)], current)  # fmt: skip
+    assert found.candidate.effect == "dry_friction" and "preferred to static_friction" in text
+    # better on train and on test by more than the margin -> the general effect
+    clearly = 10.0 * (1 + OCCAM) + 1
+    _, found = verdict([_result("static_friction", train=30.0, test=10.0, value=9.5e-4),
+                        _result("dry_friction", train=38.4, test=clearly, value=5.1e-4)], current)  # fmt: skip
+    assert found.candidate.effect == "static_friction"
+
+
+def test_an_effect_refitted_to_a_negligible_size_is_not_reported():
+    from identification.candidates import Scores, verdict
+
+    current = Scores(chi2=16e3, n=1000, mean_nrmse=0.02, nrmse={})
+    lo = EFFECTS["static_friction"].typical_range("theta2")[0]
+    text, found = verdict([_result("static_friction", train=20.0, test=9.8, value=0.2 * lo)], current)
+    assert found is None and text.startswith("No missing effect") and "negligible" in text
