@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 DEFAULT_OUT = Path("rotpend-demo")
+PARAMETERS_OFF = "No missing effect: the parameters were off"  # identification.candidates.verdict
 HIDDEN = {"dry_friction": 5e-4, "backlash": 0.03}  # N m on theta2; rad on theta1 (their default joints)
 CONTROL_SECONDS = 5.0
 
@@ -89,6 +90,7 @@ def run_demo(
     """Run the demo into folder ``out`` (created; files in it are overwritten). See module doc."""
     from identification import plots
     from identification.add_effect import AddedEffect
+    from identification.candidates import PARAMETERS_ONLY
     from identification.compare import compare, comparison_section
     from identification.dataset import load_dataset
     from identification.diagnose import diagnose, report_sections
@@ -146,10 +148,23 @@ def run_demo(
         sections.extend(report_sections(d, out, prefix=f"round{k}"))
         rk = d.ranking
         if rk is None or rk.missing is None:
-            steps.append(
-                Step(None, "", 0.0, current.mean_nrmse("test"), current.mean_nrmse("test"), d.verdict, None)
-            )
-            _say(f"      {d.verdict}")
+            refit = None
+            if rk is not None and d.verdict.startswith(PARAMETERS_OFF):
+                import mujoco
+
+                # nothing is missing but the parameters were off: the refit of the parameters is the twin
+                refit = mujoco.MjSpec.from_string(rk.result(PARAMETERS_ONLY).xml)
+                after = compare(refit, experiments, model_name="parameters refitted", initial="rest")
+                model_path = save_model(refit, out / f"model_{k}_parameters.xml")
+                steps.append(Step(None, "", 0.0, current.mean_nrmse("test"), after.mean_nrmse("test"), d.verdict,
+                                  model_path))  # fmt: skip
+                spec, current = refit, after
+                comparisons.append(after)
+            else:
+                steps.append(
+                    Step(None, "", 0.0, current.mean_nrmse("test"), current.mean_nrmse("test"), d.verdict, None)
+                )
+            _say(f"      {d.verdict}" + ("; the refitted parameters are kept" if refit is not None else ""))
             break
         best = rk.missing
         import mujoco
@@ -343,6 +358,8 @@ def _headline_rows(steps, first) -> list[list[str]]:
     for k, s in enumerate(steps, 1):
         if s.effect:
             rows.append([str(k), f"+ {s.effect} on {s.joint} ({s.value:.4g})", f"{s.after:.4f}", ""])
+        elif s.model is not None:
+            rows.append([str(k), "no effect missing: parameters refitted", f"{s.after:.4f}", ""])
     return rows
 
 
@@ -357,6 +374,8 @@ def format_summary(r: DemoResult) -> str:
             )
         else:
             lines.append(f"  then: {s.verdict}")
+            if s.model is not None:
+                lines.append(f"  the refitted parameters are kept: mean test NRMSE {s.before:.4f} -> {s.after:.4f}")
     if r.found:
         lines.append("sizes in the final model (every effect refitted with all combinations) vs hidden:")
         for n, j, v in r.found:
@@ -370,7 +389,7 @@ def format_summary(r: DemoResult) -> str:
     header = (
         "  "
         + f"{'experiment/signal':<34} {'identified':>10}"
-        + "".join(f" {'+' + s.effect:>16}" for s in r.steps if s.effect)
+        + "".join(f" {'+' + (s.effect or 'parameters'):>16}" for s in r.steps if s.model is not None)
     )
     lines.append("test NRMSE per experiment (0 is perfect):")
     lines.append(header)

@@ -48,3 +48,31 @@ def test_demo_finds_both_suspects_and_the_error_falls(tmp_path):
         assert (r.out / name).is_file()
     assert r.final.is_file()
     assert "report:" in demo.format_summary(r)
+
+
+def test_parameters_off_verdict_keeps_the_refitted_parameters(tmp_path, monkeypatch):
+    """The demo's control flow when diagnose finds nothing missing but the parameters off: the
+    parameters-only refit becomes the final twin (identify and diagnose stubbed, the rest real)."""
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    import identification.diagnose as diag
+    import identification.staged as staged
+    from twin.model import load_spec
+    from twin.parameters import read_identifiable, read_parameters, to_xml, write_parameters
+
+    nominal = load_spec()
+    off = nominal.copy()
+    write_parameters(off, replace(read_parameters(off), b2=2 * read_parameters(off).b2))
+    refit = SimpleNamespace(xml=to_xml(nominal))
+    ranking = SimpleNamespace(missing=None, result=lambda label: refit)
+    verdict = demo.PARAMETERS_OFF + " (stub)"
+    monkeypatch.setattr(staged, "identify", lambda spec, exps, **kw: SimpleNamespace(spec=off))
+    monkeypatch.setattr(diag, "diagnose", lambda *a, **kw: SimpleNamespace(ranking=ranking, verdict=verdict))
+    monkeypatch.setattr(diag, "report_sections", lambda *a, **kw: [])
+    r = demo.run_demo(tmp_path / "demo", seed=0, hidden={})
+    (step,) = r.steps
+    assert step.effect is None and step.model is not None and step.verdict == verdict
+    assert r.final == step.model and r.final.is_file()
+    assert read_identifiable(load_spec(r.final)).b2 == pytest.approx(read_identifiable(nominal).b2)
+    assert "refitted parameters are kept" in demo.format_summary(r)
