@@ -511,7 +511,9 @@ def _load_experiment(
             values = angles_from_voltage(values, gamma0, gamma1, vmax=vmax, initial=start)
         else:
             span = float(values.max() - values.min())
-            if span > _DEGREE_SPAN:
+            if span > _DEGREE_SPAN and entry["kind"] != "closed_loop":
+                # a controller that lost the pendulum may spin link 1 for many turns; open-loop runs of
+                # the rig do not turn 2 revolutions, but 720 degrees do
                 raise DatasetError(
                     f"column {column!r} spans {span:.4g} (more than 4 pi): looks like degrees; angles are in rad",
                     path=file,

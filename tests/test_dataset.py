@@ -139,3 +139,18 @@ def test_a_twin_mcap_log_imports_as_an_experiment(tmp_path: Path) -> None:
     np.testing.assert_array_equal(exp.t, result.t)
     np.testing.assert_array_equal(exp.u[:, 0], result.u_applied)
     np.testing.assert_array_equal(exp.y, result.y)
+
+
+def test_a_closed_loop_record_may_spin_link_1_for_many_turns(tmp_path):
+    """A controller that lost the pendulum spins link 1: more than 4 pi is not degrees there."""
+    t = np.arange(0, 2, 0.005)
+    spin = np.column_stack([-math.pi + 7.0 * t, 0.1 * np.sin(t)])  # 14 rad in 2 s
+    runs = [Experiment(name=name, kind=kind, t=t, u=np.zeros((len(t), 1)), y=spin, split="train",
+                       controller={"name": "lqr"} if kind == "closed_loop" else None)  # fmt: skip
+            for name, kind in (("record", "closed_loop"), ("chirp", "chirp"))]
+    write_dataset(tmp_path / "a", runs[:1])
+    (exp,) = load_dataset(tmp_path / "a").experiments
+    assert np.ptp(exp.y[:, 0]) == pytest.approx(7.0 * t[-1], rel=1e-9)
+    write_dataset(tmp_path / "b", runs[1:])
+    with pytest.raises(DatasetError, match="degrees"):
+        load_dataset(tmp_path / "b")
