@@ -144,9 +144,9 @@ def test_a_twin_mcap_log_imports_as_an_experiment(tmp_path: Path) -> None:
 def test_a_closed_loop_record_may_spin_link_1_for_many_turns(tmp_path):
     """A controller that lost the pendulum spins link 1: more than 4 pi is not degrees there."""
     t = np.arange(0, 2, 0.005)
-    spin = np.column_stack([-math.pi + 7.0 * t, 0.1 * np.sin(t)])  # 14 rad in 2 s
+    spin = np.column_stack([-math.pi + 7.0 * t, 0.1 * np.sin(t)])  # 7 rad/s: 14 rad in 2 s
     runs = [Experiment(name=name, kind=kind, t=t, u=np.zeros((len(t), 1)), y=spin, split="train",
-                       controller={"name": "lqr"} if kind == "closed_loop" else None)  # fmt: skip
+                       controller={"name": "lqr"} if kind == "closed_loop" else None)
             for name, kind in (("record", "closed_loop"), ("chirp", "chirp"))]
     write_dataset(tmp_path / "a", runs[:1])
     (exp,) = load_dataset(tmp_path / "a").experiments
