@@ -620,7 +620,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def start_spec(name: str, spec: mujoco.MjSpec) -> mujoco.MjSpec | None:
     """The start of the candidate refits for ``--start NAME`` (None: the model under test's own)."""
-    from identification.staged import START_TABLES, start_parameters
+    from identification.staged import START_TABLES, gap_closed, start_parameters
     from twin.model import load_spec
     from twin.parameters import write_parameters
 
@@ -628,8 +628,8 @@ def start_spec(name: str, spec: mujoco.MjSpec) -> mujoco.MjSpec | None:
         return None
     if name == "twin":
         return load_spec()
-    if name in START_TABLES:
-        out = spec.copy()
+    if name in START_TABLES:  # the table's rigid-drive values, so written into the model with any gap closed
+        out = gap_closed(spec).copy()
         write_parameters(out, start_parameters(name, spec))
         return out
     if not Path(name).is_file():

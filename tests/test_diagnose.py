@@ -233,3 +233,28 @@ def test_an_effect_refitted_to_a_negligible_size_is_not_reported():
     lo = EFFECTS["static_friction"].typical_range("theta2")[0]
     text, found = verdict([_result("static_friction", train=20.0, test=9.8, value=0.2 * lo)], current)
     assert found is None and text.startswith("No missing effect") and "negligible" in text
+
+
+@pytest.mark.parametrize("start", ["twin", "table4"])
+def test_start_combinations_count_the_rotor_once_in_a_model_with_a_gap(start):
+    """Start values written into a model with backlash: its combinations with the gap closed are the
+    start's (the rotor share of link 1's inertia counted once), the gap and other effects kept."""
+    from dataclasses import replace
+
+    from identification.candidates import start_combinations
+    from identification.diagnose import start_spec
+    from identification.staged import gap_closed
+    from twin.parameters import read_identifiable, read_parameters, write_parameters
+
+    spec = load_spec()
+    params = read_parameters(spec)
+    write_parameters(spec, replace(params, I1=1.3 * params.I1, b2=2 * params.b2))
+    add_effect(spec, "backlash", 0.03)
+    add_effect(spec, "dry_friction", 5e-4, joint="theta2")
+    out = start_combinations(spec, start_spec(start, spec))
+    want = read_identifiable(load_spec()).as_dict()
+    got = read_identifiable(gap_closed(out)).as_dict()
+    for name, value in want.items():
+        assert got[name] == pytest.approx(value, rel=1e-9), name
+    assert effect_value(out, "backlash", joint="theta1") == pytest.approx(0.03)
+    assert effect_value(out, "dry_friction", joint="theta2") == pytest.approx(5e-4)
