@@ -164,7 +164,7 @@ def run_demo(
                 steps.append(
                     Step(None, "", 0.0, current.mean_nrmse("test"), current.mean_nrmse("test"), d.verdict, None)
                 )
-            _say(f"      {d.verdict}" + ("; the refitted parameters are kept" if refit is not None else ""))
+            _say(f"      {d.verdict}" if refit is None else f"      {d.verdict.rstrip('.')}; the refitted parameters are kept.")
             break
         best = rk.missing
         import mujoco
