@@ -450,20 +450,9 @@ def refit_candidate(
                 here = spec.copy()
                 add_effect(here, candidate.effect, value0, joint=candidate.joint)
                 res = polished(here, polish or max_nfev)
-        fitted = res.spec
-        stage = res.stages[-1].fit
-        values = dict(read_identifiable(fitted).as_dict())
-        stderr = {}
-        if effect:
-            label = f"{candidate.effect}@{candidate.joint}"
-            values[candidate.effect] = effect_value(fitted, candidate.effect, joint=candidate.joint)
-            fitted_in = [st.fit for st in res.stages if label in st.fit.stderr]
-            stderr[candidate.effect] = fitted_in[-1].stderr[label] if fitted_in else float("nan")
-        params = sorted({n for st in res.stages for n in st.fit.names})
-        message = "; ".join(m for m in (message, stage.message) if m)
-        candidate = Candidate(candidate.effect, candidate.joint,
-                              tuple(n for n in IDENTIFIABLE if n in values and n != "km"))  # fmt: skip
-    elif params:
+        return _from_identify(res, candidate, train, test, floor=floor, nthread=nthread,
+                              seconds=time.perf_counter() - t0, message=message)  # fmt: skip
+    if params:
         weights = {j: 1.0 / s for j, s in floor.items()}
         result = fit(
             base,
@@ -541,13 +530,28 @@ def _continue_polish(args: tuple) -> CandidateResult:
                        max_nfev=max_nfev, nthread=1, quiet=True, tables=False)  # fmt: skip
     except ParameterError:
         return result
-    fit_ = res.stages[-1].fit
-    values = dict(read_identifiable(res.spec).as_dict())
-    label = f"{c.effect}@{c.joint}"
-    return _scored(res.spec, c, train, test, floor=floor, nthread=1, k=len(fit_.names),
-                   value=effect_value(res.spec, c.effect, joint=c.joint), stderr=fit_.stderr.get(label, float("nan")),
-                   parameters={p: float(values[p]) for p in c.interacts if p in values},
-                   seconds=result.seconds + time.perf_counter() - t0, message=fit_.message)  # fmt: skip
+    return _from_identify(res, c, train, test, floor=floor, nthread=1,
+                          seconds=result.seconds + time.perf_counter() - t0)  # fmt: skip
+
+
+def _from_identify(res, candidate: Candidate, train: Sequence[Experiment], test: Sequence[Experiment], *,
+                   floor: dict[str, float], nthread: int, seconds: float, message: str = "") -> CandidateResult:  # fmt: skip
+    """The CandidateResult of a staged refit (identification.staged.IdentifyResult ``res``): the
+    effect's size and standard error from the last stage that fitted it, every combination."""
+    fitted = res.spec
+    values = dict(read_identifiable(fitted).as_dict())
+    value, stderr = 0.0, float("nan")
+    if candidate.effect != PARAMETERS_ONLY:
+        label = f"{candidate.effect}@{candidate.joint}"
+        value = effect_value(fitted, candidate.effect, joint=candidate.joint)
+        fitted_in = [st.fit for st in res.stages if label in st.fit.stderr]
+        stderr = fitted_in[-1].stderr[label] if fitted_in else float("nan")
+    refitted = Candidate(candidate.effect, candidate.joint,
+                         tuple(n for n in IDENTIFIABLE if n in values and n != "km"))  # fmt: skip
+    return _scored(fitted, refitted, train, test, floor=floor, nthread=nthread,
+                   k=len({n for st in res.stages for n in st.fit.names}), value=value, stderr=stderr,
+                   parameters={p: float(values[p]) for p in refitted.interacts},
+                   seconds=seconds, message="; ".join(m for m in (message, res.stages[-1].fit.message) if m))  # fmt: skip
 
 
 def _worker(args: tuple) -> CandidateResult:
