@@ -438,18 +438,33 @@ def refit_candidate(
         if not effect:  # the parameters refitted where they are: all combinations together
             res = polished(base, polish or max_nfev)
         else:
+            here = spec.copy()  # the second start: the model under test with the effect added
+            add_effect(here, candidate.effect, start_value if start_value is not None else value0,
+                       joint=candidate.joint)  # fmt: skip
+            tries, notes = [], []
             try:
                 staged = identify(base, fit_runs, initialize=False, groups=("swing", "step", "free"), mirror=False,
                                   max_nfev=max_nfev, nthread=nthread, quiet=True, tables=False)  # fmt: skip
-                res = staged
-                if polish:
-                    res = polished(staged.spec, polish)
-                    res = replace(res, stages=staged.stages + res.stages)
+                res = polished(staged.spec, polish) if polish else staged
+                tries.append(("staged refit from the start values", replace(res, stages=staged.stages + res.stages)
+                              if polish else res))  # fmt: skip
             except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
-                message = f"staged refit failed ({err}); polish from the model under test"
-                here = spec.copy()
-                add_effect(here, candidate.effect, value0, joint=candidate.joint)
-                res = polished(here, polish or max_nfev)
+                notes.append(f"staged refit failed ({err})")
+            try:
+                tries.append(("polish from the model under test", polished(here, polish or max_nfev)))
+            except ParameterError as err:
+                notes.append(f"polish from the model under test failed ({err})")
+            if not tries:
+                raise ParameterError(f"{candidate.label}: " + "; ".join(notes))
+            # the start whose refit fits the train runs better (scored as every candidate is: from rest)
+            scored = [(_from_identify(r, candidate, train, test, floor=floor, nthread=nthread, seconds=0.0), how)
+                      for how, r in tries]  # fmt: skip
+            best, how = min(scored, key=lambda t: t[0].train.chi2)
+            if len(scored) > 1:
+                other = next(r for r, h in scored if h != how)
+                notes.append(f"kept the {how} (train chi2/n {best.train.chi2 / best.train.n:.4g} against "
+                             f"{other.train.chi2 / other.train.n:.4g})")  # fmt: skip
+            return replace(best, seconds=time.perf_counter() - t0, message="; ".join(notes))
         return _from_identify(res, candidate, train, test, floor=floor, nthread=nthread,
                               seconds=time.perf_counter() - t0, message=message)  # fmt: skip
     if params:
@@ -886,7 +901,7 @@ def evaluate_candidates(
                 if progress:
                     progress(
                         f"  [{k}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
-                        + (f"  [{r.message}]" if r.message.startswith("staged refit failed") else "")
+                        + (f"  [{r.message}]" if r.message else "")
                     )
     else:
         for k, sc in enumerate(chosen, 1):

@@ -68,7 +68,7 @@ from identification.fitting import (
     write_identifiable,
 )
 from identification.tables import FitTable, fit_table
-from twin.effects import EFFECTS, add_effect, effects_present
+from twin.effects import EFFECTS, add_effect, effects_present, size_scale
 from twin.errors import ParameterError
 from twin.model import load_spec
 from twin.parameters import IdentifiableParameters, PhysicalParameters, read_identifiable, read_parameters
@@ -89,6 +89,7 @@ _MIRROR_ROUNDS = 3  # polishes from the mirror side at most (each only while the
 _MIRROR_DISTINCT = 1.5  # lags closer than this ratio: the mirror is the same point (no polish from it)
 _START_ITERATIONS = 8  # stages 1-3 only give the polish its start values
 _FTOL = 1e-7  # relative cost change that ends a stage (see identify)
+_HORIZON = 1.0  # s: stage 3 first fits this much of each run (see identify)
 
 
 @dataclass(frozen=True)
@@ -139,7 +140,9 @@ def _coordinate(name: str, value: float, unit: str, setter: Callable[[Identifiab
                 prior: PhysicalParameters, *, lower: float | None = None) -> FitParameter:  # fmt: skip
     def apply(spec: mujoco.MjSpec, v: float) -> None:
         ident = read_identifiable(spec)
-        write_identifiable(spec, replace(ident, **setter(ident, float(v))), prior)
+        new = replace(ident, **setter(ident, float(v)))
+        write_identifiable(spec, new, prior)
+        _follow_link2(spec, new.P2 / ident.P2)
 
     value = float(value)
     return FitParameter(
@@ -200,9 +203,14 @@ def _split_P2(q: IdentifiableParameters, v: float) -> dict:
 
 
 def _split_coordinates(p: IdentifiableParameters, prior: PhysicalParameters) -> list[FitParameter]:
+    """Link 2's scale and coupling, and J again: the steps tell J poorly (the motor's fast pole
+    -b1/J ~ -450 rad/s decays within one 5 ms sample), and the unconstrained runs, where link 1
+    throws link 2, tell it well (demo data, backlash in the model: J from the steps 1.5x the truth;
+    held, stage 3 ran link 2's scale to 1.7x and the train error stayed 35x the truth's; refitted, 5x)."""
     return [
         _coordinate("P2", p.P2, "kg m^2", _split_P2, prior),
         _coordinate("P3", p.P3, "kg m^2", lambda q, v: {"P3": v, "P1": _J(q) - q.P2 - 2 * v}, prior),
+        _coordinate("J", _J(p), "kg m^2", lambda q, v: {"P1": v - q.P2 - 2 * q.P3}, prior),
     ]
 
 
@@ -212,12 +220,18 @@ _HELD = {"swing": "theta1", "step": "theta2"}  # the joint each stage's experime
 
 
 def exercised(effect: str, joint: str, group: str) -> bool:
-    """Whether the experiments of stage ``group`` ("swing", "step", "free", "polish") exercise
-    effect ``effect`` on ``joint``: an effect on a held joint does nothing there, and the motor does
-    not act in the free swings (theta1 held). Backlash shows only where the motor reverses (the
+    """Whether stage ``group`` ("swing", "step", "free", "polish") fits the size of effect
+    ``effect`` on ``joint``: where its experiments exercise it and tell it best. An effect on a held
+    joint does nothing there, and the motor does not act in the free swings (theta1 held); link 2's
+    effects are the swings' (below). Backlash shows only where the motor reverses (the
     unconstrained runs); in a step the link rests against one side of the gap, and a fit of the
     gap there runs to its lower bound, where the gap's derivative vanishes."""
     held = _HELD.get(group)
+    if group == "free" and joint == "theta2":
+        # the swings tell link 2's effects best (stage 1); in the unconstrained runs their size
+        # trades against link 1's split (seen: the dry friction ran to 3.3x and the free swings'
+        # error went 10^4x up), so they are held there (their scale following link 2's) until the polish
+        return False
     if effect == "backlash":  # the motor steps push the link against one side of the gap: only reversals show it
         return group in ("free", "polish")
     if EFFECTS[effect].target == "actuator":
@@ -236,6 +250,17 @@ def effect_coordinates(spec: mujoco.MjSpec, group: str) -> list[FitParameter]:
         for name, joint, value in effects_present(spec)
         if exercised(name, joint, group)
     ]
+
+
+def _follow_link2(spec: mujoco.MjSpec, k: float) -> None:
+    """Scale the torque-like effects on theta2 (twin.effects.size_scale "g2": friction, drag,
+    armature) by k, as a stage coordinate scales link 2 (P2, g2, b2 by k): the free swings'
+    ratios, their decay included, stay what stage 1 fitted."""
+    if k == 1.0:
+        return
+    for name, joint, value in effects_present(spec):
+        if joint == "theta2" and size_scale(name, joint) == "g2":
+            add_effect(spec, name, value * k, joint=joint)
 
 
 def _gaps(spec: mujoco.MjSpec) -> list[tuple[str, str, float]]:
@@ -457,6 +482,12 @@ def _mirror_polish(spec: mujoco.MjSpec, runs: Sequence[Experiment], coords: Call
 # -- the staged identification ---------------------------------------------------------------------
 
 
+def _first_seconds(e: Experiment, seconds: float) -> Experiment:
+    """The first ``seconds`` of run ``e`` (all of it if shorter)."""
+    n = min(len(e.t), int(round(seconds / e.h)) + 1)
+    return replace(e, t=e.t[:n], u=e.u[:n], y=e.y[:n])
+
+
 def _group(e: Experiment) -> str:
     if "theta1" in e.fixed:
         return "swing"
@@ -577,6 +608,21 @@ def identify(
 
         _say(f"identify: {title} ({len(exps)} runs)", quiet)
         t0 = time.perf_counter()
+        if group == "free" and _HORIZON > 0:
+            short = [_first_seconds(e, _HORIZON) for e in exps]
+            _say(f"identify:   first the first {_HORIZON:g} s of each run", quiet)
+            pre = fit(current, short, coords(read_identifiable(current), current), estimate_initial=True,
+                      estimate_initial_angles=True, initial=[known.get(e.name) for e in exps],
+                      max_nfev=_START_ITERATIONS, ftol=_FTOL, progress=not quiet, nthread=nthread)  # fmt: skip
+            steps += pre.steps
+            physics += pre.physics_seconds
+            current = pre.spec
+            for e, init in zip(exps, pre.initial, strict=True):
+                known[e.name] = dict(init)
+            if pre.interrupted:
+                interrupted = True
+                _say("identify: interrupted, keeping the best model so far", quiet)
+                break
         q = read_identifiable(current)
         result = fit(current, exps, coords(q, current), estimate_initial=True, estimate_initial_angles=True,
                      initial=[known.get(e.name) for e in exps],

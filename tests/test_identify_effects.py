@@ -10,13 +10,22 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
-from identification.staged import effect_coordinates, exercised, format_result, identify, result_dict
+from identification.staged import (
+    _first_seconds,
+    _split_coordinates,
+    effect_coordinates,
+    exercised,
+    format_result,
+    identify,
+    result_dict,
+)
 from tests.test_identify import synthetic_experiments, truth_spec
 from twin.effects import add_effect, effect_value
 from twin.model import load_spec
-from twin.parameters import read_identifiable
+from twin.parameters import read_identifiable, read_parameters
 
 F_TRUE = 8e-4  # N m, dry friction between the links in the synthetic plant
 
@@ -32,9 +41,36 @@ def test_stages_fit_the_effects_their_experiments_exercise():
     add_effect(spec, "dry_friction", 1e-3, joint="theta2")
     add_effect(spec, "backlash", 0.02, joint="theta1")
     names = {g: [p.name for p in effect_coordinates(spec, g)] for g in ("swing", "step", "free")}
-    assert names == {"swing": ["dry_friction@theta2"], "step": [], "free": ["dry_friction@theta2", "backlash@theta1"]}
+    # link 2's effects are the swings': held in the unconstrained runs, refitted by the polish
+    assert names == {"swing": ["dry_friction@theta2"], "step": [], "free": ["backlash@theta1"]}
+    assert [p.name for p in effect_coordinates(spec, "polish")] == ["dry_friction@theta2", "backlash@theta1"]
     p = effect_coordinates(spec, "swing")[0]
     assert p.value == pytest.approx(1e-3) and p.lower > 0
+
+
+def test_stage_coordinates_that_scale_link_2_carry_its_friction_along():
+    """Stage 3 scales link 2 (P2, g2, b2 by k): the swings' friction F/P2 must stay what stage 1
+    fitted, so F scales by k too; an effect on theta1 does not move."""
+    spec = load_spec()
+    add_effect(spec, "dry_friction", 1e-3, joint="theta2")
+    add_effect(spec, "dry_friction", 2e-2, joint="theta1")
+    q = read_identifiable(spec)
+    p2 = next(c for c in _split_coordinates(q, read_parameters(spec)) if c.name == "P2")
+    p2.apply(spec, 1.5 * q.P2)
+    after = read_identifiable(spec)
+    assert after.P2 == pytest.approx(1.5 * q.P2, rel=1e-9) and after.g2 / after.P2 == pytest.approx(q.g2 / q.P2)
+    assert effect_value(spec, "dry_friction", joint="theta2") / after.P2 == pytest.approx(1e-3 / q.P2, rel=1e-9)
+    assert effect_value(spec, "dry_friction", joint="theta1") == pytest.approx(2e-2)
+
+
+def test_first_seconds_keeps_the_start_of_a_run():
+    tspec, _ = truth_spec()
+    exps, _ = synthetic_experiments(tspec, scale=0.5, seed=5)
+    e = exps[0]
+    short = _first_seconds(e, 1.0)
+    assert len(short.t) == round(1.0 / e.h) + 1 and short.t[-1] == pytest.approx(e.t[0] + 1.0)
+    assert np.array_equal(short.y, e.y[: len(short.t)]) and short.name == e.name
+    assert len(_first_seconds(e, 1e3).t) == len(e.t)
 
 
 def test_free_swing_stage_recovers_dry_friction_relative_to_link_2_inertia():
