@@ -56,9 +56,9 @@ MIN_EXCESS_DROP = 0.3
 noise floor (excess chi2 = chi2 - n): a refit of a correct model's parameters moves the test cost
 by O(k) noise units, so a 30% drop of an excess that is itself many noise units is not chance."""
 MIN_EXCESS = 2.0
-"""Below an excess of 2 (test MSE < 3 noise variances) the residual is at the noise floor: each run
-is simulated from its first reading, whose noise (one sigma) a lightly damped swing carries through
-the whole run (MSE ~ 2 sigma^2 from that alone), and the release velocity is taken as zero."""
+"""Below an excess of 2 (test MSE < 3 noise variances) the residual is at the noise floor: with each
+run's initial state estimated (:func:`_predict`) a correct model scores an excess near 0 (4 of ~1600
+residuals a run fitted), and a test run's own chaos after a swing-up adds a little more."""
 PROBES = (0.15, 0.5, 0.85)  # screening sizes, as fractions of each effect's log typical range
 GRID = 5  # start values tried over each effect's typical range before the refit
 
@@ -284,6 +284,25 @@ def _simulate(spec: mujoco.MjSpec, experiments: Sequence[Experiment], nthread: i
     return simulate_experiments(spec, experiments, initial=None, nthread=nthread)
 
 
+INITIAL_ITERATIONS = 5
+"""Gauss-Newton iterations of the initial-state estimate behind every score (:func:`_predict`)."""
+
+
+def _predict(spec: mujoco.MjSpec, experiments: Sequence[Experiment], nthread: int) -> list[np.ndarray]:
+    """Predictions of ``experiments`` (open loop) from initial states estimated on each run itself:
+    the free joints' angles and velocities at the first sample (4 numbers for ~1600 readings a run),
+    as system identification's ``compare`` estimates them on validation data. From the raw first
+    reading instead, its one-sigma noise grows through a swing-up into a late error that no model
+    parameter causes, and a few such runs decide a test sum of squares (seen on the demo data: the
+    ranking put the motor delay ahead of the backlash that fitted train 2x better)."""
+    try:
+        res = fit(spec, experiments, [], estimate_initial=True, estimate_initial_angles=True,
+                  max_nfev=INITIAL_ITERATIONS, nthread=nthread)  # fmt: skip
+    except (ModelError, ValueError):
+        return _simulate(spec, experiments, nthread)
+    return list(res.predictions)
+
+
 def _open_loop(experiments: Sequence[Experiment]) -> list[Experiment]:
     return [e for e in experiments if not (e.kind == "closed_loop" and e.controller)]
 
@@ -386,7 +405,7 @@ def refit_candidate(
     polish: int = 0,
 ) -> CandidateResult:
     """Add ``candidate`` to a copy of ``spec``, refit it on ``train`` (open-loop runs), score on
-    ``train`` and ``test`` (each run simulated from rest at its first reading).
+    ``train`` and ``test`` (each run from its estimated initial state, :func:`_predict`).
 
     ``full=False``: the effect's size and the identifiable parameters it interacts with, from
     ``spec``'s values, initial states not estimated (cheap; it cannot undo a bias elsewhere).
@@ -456,7 +475,7 @@ def refit_candidate(
                 notes.append(f"polish from the model under test failed ({err})")
             if not tries:
                 raise ParameterError(f"{candidate.label}: " + "; ".join(notes))
-            # the start whose refit fits the train runs better (scored as every candidate is: from rest)
+            # the start whose refit fits the train runs better (scored as every candidate is)
             scored = [(_from_identify(r, candidate, train, test, floor=floor, nthread=nthread, seconds=0.0), how)
                       for how, r in tries]  # fmt: skip
             best, how = min(scored, key=lambda t: t[0].train.chi2)
@@ -493,9 +512,9 @@ def _scored(fitted: mujoco.MjSpec, candidate: Candidate, train: Sequence[Experim
             *, floor: dict[str, float], nthread: int, k: int, value: float, stderr: float,
             parameters: dict[str, float], seconds: float, message: str) -> CandidateResult:  # fmt: skip
     """A CandidateResult for ``fitted``: train and test scores and the train BIC with k parameters."""
-    train_pred = _simulate(fitted, train, nthread)
+    train_pred = _predict(fitted, train, nthread)
     train_scores = score(train, train_pred, floor)
-    test_scores = score(test, _simulate(fitted, test, nthread), floor)
+    test_scores = score(test, _predict(fitted, test, nthread), floor)
     tau = _correlation_time(train, train_pred)
     n_eff = max(train_scores.n / tau, 1.0)
     bic = n_eff * math.log(max(train_scores.rss, 1e-300) / train_scores.n) + k * math.log(n_eff)
@@ -861,8 +880,8 @@ def evaluate_candidates(
         progress = None
     cands = list(candidates) if candidates is not None else candidates_for(spec, effects=effects)
     floor = noise_floor(experiments)
-    current_train = score(train, _simulate(spec, train, 2), floor)
-    current_test = score(test, _simulate(spec, test, 2), floor)
+    current_train = score(train, _predict(spec, train, 2), floor)
+    current_test = score(test, _predict(spec, test, 2), floor)
     if progress:
         progress(f"screening {len(cands)} candidates (one Gauss-Newton step each) ...")
     screens = screen_candidates(spec, cands, train, floor=floor, workers=workers)
