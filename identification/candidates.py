@@ -16,7 +16,8 @@ Scores, per candidate:
   BIC = n_eff ln(RSS / n) + k ln(n_eff), with n_eff = n / tau the number of independent samples
   (tau the residual correlation time in samples, since the residuals of a wrong model are not white).
 
-The ranking is by test chi2 plus the BIC's charge k ln(n_eff) for the effect's own parameter; the
+The ranking is by the typical test error (the geometric mean over test signals of each one's MSE
+in noise variances, :class:`Scores`) plus the BIC's charge for the effect's own parameter; the
 verdict (:func:`verdict`) says "no missing effect" unless the best effect removes a clear share of
 the test error above the noise floor (see :data:`MIN_EXCESS_DROP`) and beats the parameters-only
 refit by more than its parameter charge, at a size that is not negligible (:data:`NEGLIGIBLE`).
@@ -53,8 +54,9 @@ from twin.parameters import read_identifiable, read_parameters, to_xml
 PARAMETERS_ONLY = "parameters_only"
 MIN_EXCESS_DROP = 0.3
 """An effect is reported missing only if it removes at least 30% of the test error above the
-noise floor (excess chi2 = chi2 - n): a refit of a correct model's parameters moves the test cost
-by O(k) noise units, so a 30% drop of an excess that is itself many noise units is not chance."""
+noise floor (Scores.excess, the typical test MSE less 1, in noise variances): a refit of a correct
+model's k parameters moves it by O(k / n), so a 30% drop of an excess of several noise variances
+is not chance."""
 MIN_EXCESS = 2.0
 """Below an excess of 2 (test MSE < 3 noise variances) the residual is at the noise floor: with each
 run's initial state estimated (:func:`_predict`) a correct model scores an excess near 0 (4 of ~1600
@@ -196,38 +198,53 @@ def _correlation_time(experiments: Sequence[Experiment], predictions: Sequence[n
 @dataclass(frozen=True)
 class Scores:
     """Cost of a model on a set of runs: chi2 (RSS over the noise floor, summed), n samples,
-    mean NRMSE over signals, and the per-signal NRMSE keyed by (experiment, joint)."""
+    mean NRMSE over signals, the per-signal NRMSE keyed by (experiment, joint), and ``typical``:
+    the geometric mean over signals of each signal's MSE in noise variances.
+
+    The ranking and the verdict use ``typical``, not chi2: a run that swings up over the top is
+    chaotic, and a sum of squares is decided by it (demo data, initial states estimated: the true
+    plant scores 1.0 noise variances on 8 of 9 test runs and 36 on the swing-up; a backlash refit
+    lowered every one of the 9 runs of the model under test, its sum by only 30%). The geometric
+    mean counts each run once, so an effect is judged by how many runs it explains."""
 
     chi2: float
     n: int
     mean_nrmse: float
     nrmse: dict[tuple[str, str], float] = field(repr=False)
+    typical: float
     rss: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.typical > 0:
+            raise ValueError(f"Scores: typical MSE/noise {self.typical!r} must be > 0")
 
     @property
     def excess(self) -> float:
-        """chi2 / n - 1: the mean squared error above the noise floor, in noise variances."""
-        return self.chi2 / self.n - 1.0 if self.n else 0.0
+        """typical - 1: the typical mean squared error above the noise floor, in noise variances."""
+        return self.typical - 1.0
 
 
 def score(
     experiments: Sequence[Experiment], predictions: Sequence[np.ndarray], floor: dict[str, float]
 ) -> Scores:
     """Scores of predictions against experiments with the per-joint noise floor ``floor``."""
-    chi2, n, rss, nrmses = 0.0, 0, 0.0, {}
+    chi2, n, rss, nrmses, logs = 0.0, 0, 0.0, {}, []
     k = 0
     per = _signal_rss(experiments, predictions)
     for exp in experiments:
         for _ in exp.free_outputs:
             joint, r2, m, nr = per[k]
             k += 1
-            chi2 += r2 / floor.get(joint, 1.0) ** 2
+            c = r2 / floor.get(joint, 1.0) ** 2
+            chi2 += c
             rss += r2
             n += m
             nrmses[(exp.name, joint)] = nr
+            logs.append(math.log(max(c / m, 1e-12)))
     vals = [v for v in nrmses.values() if math.isfinite(v)]
     return Scores(
-        chi2=chi2, n=n, mean_nrmse=float(np.mean(vals)) if vals else float("nan"), nrmse=nrmses, rss=rss
+        chi2=chi2, n=n, mean_nrmse=float(np.mean(vals)) if vals else float("nan"), nrmse=nrmses, rss=rss,
+        typical=math.exp(float(np.mean(logs))) if logs else 1.0,
     )
 
 
@@ -478,11 +495,11 @@ def refit_candidate(
             # the start whose refit fits the train runs better (scored as every candidate is)
             scored = [(_from_identify(r, candidate, train, test, floor=floor, nthread=nthread, seconds=0.0), how)
                       for how, r in tries]  # fmt: skip
-            best, how = min(scored, key=lambda t: t[0].train.chi2)
+            best, how = min(scored, key=lambda t: t[0].train.typical)
             if len(scored) > 1:
                 other = next(r for r, h in scored if h != how)
-                notes.append(f"kept the {how} (train chi2/n {best.train.chi2 / best.train.n:.4g} against "
-                             f"{other.train.chi2 / other.train.n:.4g})")  # fmt: skip
+                notes.append(f"kept the {how} (typical train MSE/noise {best.train.typical:.4g} against "
+                             f"{other.train.typical:.4g})")  # fmt: skip
             return replace(best, seconds=time.perf_counter() - t0, message="; ".join(notes))
         return _from_identify(res, candidate, train, test, floor=floor, nthread=nthread,
                               seconds=time.perf_counter() - t0, message=message)  # fmt: skip
@@ -635,8 +652,10 @@ class Ranking:
 
 
 def rank_key(result: CandidateResult) -> float:
-    """Test chi2 plus the charge ln(n_eff)-free BIC penalty for the effect's own parameter."""
-    return result.test.chi2 + result.candidate.n_extra * math.log(max(result.test.n, 2))
+    """ln of the typical test MSE (Scores.typical) plus the BIC's charge for the effect's own
+    parameter in the same units, k ln(n) / n."""
+    n = max(result.test.n, 2)
+    return math.log(max(result.test.typical, 1e-12)) + result.candidate.n_extra * math.log(n) / n
 
 
 NEGLIGIBLE = 0.5
@@ -668,11 +687,11 @@ def _simplest_alike(best: CandidateResult, effects: Sequence[CandidateResult]) -
     """``best``, or the simpler effect it generalizes on the same joint unless ``best`` fits
     clearly better (:data:`OCCAM`)."""
     simpler = EFFECTS[best.candidate.effect].generalizes
-    bound = (1.0 + OCCAM) * max(best.test.chi2 - best.test.n, 0.0)
+    bound = (1.0 + OCCAM) * max(best.test.excess, 0.0)
     for r in effects:
         if (r.candidate.effect, r.candidate.joint) != (simpler, best.candidate.joint):
             continue
-        if max(r.test.chi2 - r.test.n, 0.0) <= bound or r.train.chi2 <= best.train.chi2:
+        if max(r.test.excess, 0.0) <= bound or r.train.typical <= best.train.typical:
             return _simplest_alike(r, effects)
     return best
 
@@ -683,7 +702,7 @@ def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[s
     params_only = next((r for r in ranked if r.candidate.effect == PARAMETERS_ONLY), None)
     tried = [r for r in ranked if r.candidate.effect != PARAMETERS_ONLY]
     effects = [r for r in tried if not negligible(r)]
-    reference = min([current_test] + ([params_only.test] if params_only else []), key=lambda s: s.chi2)
+    reference = min([current_test] + ([params_only.test] if params_only else []), key=lambda s: s.typical)
     if current_test.excess < MIN_EXCESS:
         return (
             f"No missing effect: the residual is at the noise floor (test MSE {1 + current_test.excess:.2f}x "
@@ -702,8 +721,8 @@ def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[s
             None,
         )
     best = _simplest_alike(effects[0], effects)
-    ref_excess = max(reference.chi2 - reference.n, 0.0)
-    best_excess = max(best.test.chi2 - best.test.n, 0.0)
+    ref_excess = max(reference.excess, 0.0)
+    best_excess = max(best.test.excess, 0.0)
     if ref_excess > 0 and best_excess <= (1.0 - MIN_EXCESS_DROP) * ref_excess:
         drop = 1.0 - best_excess / ref_excess
         return (
@@ -714,7 +733,7 @@ def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[s
                "and does not fit clearly better." if best is not effects[0] else "."),
             best,
         )
-    if params_only is not None and params_only.test.chi2 < current_test.chi2 * (1.0 - MIN_EXCESS_DROP):
+    if params_only is not None and params_only.test.excess < current_test.excess * (1.0 - MIN_EXCESS_DROP):
         return (
             "No missing effect: the parameters were off (refitting them without any effect does as well as "
             f"any effect: test NRMSE {current_test.mean_nrmse:.4f} -> {params_only.test.mean_nrmse:.4f}).",

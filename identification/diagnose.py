@@ -576,7 +576,8 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                     "Each candidate was added to a copy of the model and refitted on the train runs with the parameters it "
                     "interacts with, then scored on the test runs. Noise floor (from third differences of the data): "
                     + ", ".join(f"{j} {1000 * s:.2f} mrad" for j, s in rk.floor.items())
-                    + ". 'test MSE/noise' is the test mean squared error in units of the noise variance (1 = at the floor)."
+                    + ". 'test MSE/noise' is the typical test mean squared error in units of the noise variance (the "
+                    "geometric mean over test signals, each run from its estimated initial state; 1 = at the floor)."
                 ],
                 tables=[
                     Table(

@@ -206,7 +206,7 @@ def _result(effect, *, train, test, value, n=1000):
     from identification.candidates import CandidateResult, Scores
 
     def scores(excess):
-        return Scores(chi2=(1 + excess) * n, n=n, mean_nrmse=0.01, nrmse={})
+        return Scores(chi2=(1 + excess) * n, n=n, mean_nrmse=0.01, nrmse={}, typical=1 + excess)
 
     return CandidateResult(Candidate(effect, "theta2", ()), value, 0.0, {}, scores(train), scores(test), 0.0, "")
 
@@ -214,7 +214,7 @@ def _result(effect, *, train, test, value, n=1000):
 def test_the_simpler_of_two_nested_effects_wins_unless_the_general_fits_clearly_better():
     from identification.candidates import OCCAM, Scores, verdict
 
-    current = Scores(chi2=601e3, n=1000, mean_nrmse=0.1, nrmse={})
+    current = Scores(chi2=601e3, n=1000, mean_nrmse=0.1, nrmse={}, typical=601.0)
     # the demo's runoff: LuGre better on test, worse on train -> plain Coulomb friction
     text, found = verdict([_result("static_friction", train=47.2, test=9.6, value=9.5e-4),
                            _result("dry_friction", train=38.4, test=25.6, value=5.1e-4)], current)  # fmt: skip
@@ -229,7 +229,7 @@ def test_the_simpler_of_two_nested_effects_wins_unless_the_general_fits_clearly_
 def test_an_effect_refitted_to_a_negligible_size_is_not_reported():
     from identification.candidates import Scores, verdict
 
-    current = Scores(chi2=16e3, n=1000, mean_nrmse=0.02, nrmse={})
+    current = Scores(chi2=16e3, n=1000, mean_nrmse=0.02, nrmse={}, typical=16.0)
     lo = EFFECTS["static_friction"].typical_range("theta2")[0]
     text, found = verdict([_result("static_friction", train=20.0, test=9.8, value=0.2 * lo)], current)
     assert found is None and text.startswith("No missing effect") and "negligible" in text
