@@ -484,7 +484,7 @@ def _mirror_polish(spec: mujoco.MjSpec, runs: Sequence[Experiment], coords: Call
 
 def _first_seconds(e: Experiment, seconds: float) -> Experiment:
     """The first ``seconds`` of run ``e`` (all of it if shorter)."""
-    n = min(len(e.t), int(round(seconds / e.h)) + 1)
+    n = min(len(e.t), round(seconds / e.h) + 1)
     return replace(e, t=e.t[:n], u=e.u[:n], y=e.y[:n])
 
 

@@ -58,7 +58,9 @@ def test_stage_coordinates_that_scale_link_2_carry_its_friction_along():
     p2 = next(c for c in _split_coordinates(q, read_parameters(spec)) if c.name == "P2")
     p2.apply(spec, 1.5 * q.P2)
     after = read_identifiable(spec)
-    assert after.P2 == pytest.approx(1.5 * q.P2, rel=1e-9) and after.g2 / after.P2 == pytest.approx(q.g2 / q.P2)
+    scaled = after.P2 / q.P2
+    assert scaled == pytest.approx(1.5, rel=1e-9)
+    assert after.g2 / after.P2 == pytest.approx(q.g2 / q.P2)
     assert effect_value(spec, "dry_friction", joint="theta2") / after.P2 == pytest.approx(1e-3 / q.P2, rel=1e-9)
     assert effect_value(spec, "dry_friction", joint="theta1") == pytest.approx(2e-2)
 
