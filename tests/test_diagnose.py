@@ -200,6 +200,31 @@ def test_score_counts_noise_units():
     s = score([e], [y], {"theta1": 0.01, "theta2": 0.01})
     assert s.n == 2 * len(t)
     assert s.excess == pytest.approx(0.0, abs=0.2)
+    assert s.typical == pytest.approx(s.chi2 / s.n, rel=0.05)  # one run, similar signals: the two agree
+
+
+def test_typical_error_counts_each_run_once():
+    """Ten runs: model A explains nine to the noise floor and misses a chaotic tenth by 30 noise
+    sigmas; model B halves the tenth's error and misses every other by 3 sigmas. chi2 prefers B;
+    the typical (geometric-mean) error prefers A, the model that explains more runs."""
+    from identification.experiments import Experiment
+
+    t = np.arange(0, 1, 0.005)
+    rng = np.random.default_rng(1)
+    sigma = 0.01
+    runs, truth = [], []
+    for k in range(10):
+        y = np.column_stack([np.sin(t + k), np.cos(t + k)])
+        truth.append(y)
+        runs.append(Experiment(name=f"r{k}", kind="other", t=t, u=np.zeros((len(t), 1)),
+                               y=y + sigma * rng.standard_normal(y.shape)))  # fmt: skip
+    floor = {"theta1": sigma, "theta2": sigma}
+    a = [y + (30 * sigma if k == 9 else 0.0) for k, y in enumerate(truth)]
+    b = [y + (15 * sigma if k == 9 else 3 * sigma) for k, y in enumerate(truth)]
+    sa, sb = score(runs, a, floor), score(runs, b, floor)
+    assert sb.chi2 < sa.chi2
+    assert sa.typical < sb.typical
+    assert sa.typical == pytest.approx(901 ** 0.1, rel=0.1)  # nine runs at 1, one at 1 + 30^2
 
 
 def _result(effect, *, train, test, value, n=1000):
