@@ -479,11 +479,10 @@ def refit_candidate(
                        joint=candidate.joint)  # fmt: skip
             tries, notes = [], []
             try:
-                staged = identify(base, fit_runs, initialize=False, groups=("swing", "step", "free"), mirror=False,
-                                  max_nfev=max_nfev, nthread=nthread, quiet=True, tables=False)  # fmt: skip
-                res = polished(staged.spec, polish) if polish else staged
-                tries.append(("staged refit from the start values", replace(res, stages=staged.stages + res.stages)
-                              if polish else res))  # fmt: skip
+                groups = ("swing", "step", "free", "polish") if polish else ("swing", "step", "free")
+                tries.append(("staged refit from the start values",
+                              identify(base, fit_runs, initialize=False, groups=groups, mirror=False, max_nfev=max_nfev,
+                                       polish_nfev=polish, nthread=nthread, quiet=True, tables=False)))  # fmt: skip
             except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
                 notes.append(f"staged refit failed ({err})")
             try:
@@ -618,11 +617,11 @@ def _worker(args: tuple) -> CandidateResult:
 class Screen:
     """One-step Gauss-Newton screen of a candidate from the current model (train runs, open loop):
     the effect's size and its interacting parameters' steps that minimize the linearized train
-    chi2, and that chi2 (predicted, not simulated)."""
+    chi2, and the typical train MSE/noise there (Scores.typical; predicted, not simulated)."""
 
     candidate: Candidate
     value: float
-    predicted_chi2: float
+    predicted: float
     probe: float
 
 
@@ -771,9 +770,11 @@ def screen_candidates(
     parameter (forward difference, 1e-3 relative) and, for the effect, by the secant to three probe
     sizes (PROBES of its log typical range, simulated in full since effects
     such as dry friction or backlash are not smooth at 0). For each probe the bounded linear least
-    squares problem min ||r0 - J d|| (effect size >= 0 unless signed) gives a predicted chi2, and so
-    does each probe's own simulated residual with only the parameters linearized; the best is
-    kept. Costs one rollout per interacting parameter plus three per candidate.
+    squares problem min ||r0 - J d|| (effect size >= 0 unless signed) gives a predicted residual, and
+    so does each probe's own simulated residual with only the parameters linearized; the one with
+    the lowest typical error (Scores.typical: each run counts once, so dry friction that explains
+    the eight free swings is not outweighed by a swing-up's chaos) is kept. Costs one rollout per
+    interacting parameter plus three per candidate.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -817,6 +818,14 @@ def screen_candidates(
         res = dict(pool.map(one, jobs))
     r0 = res["base"]
     cols = {p: (r0 - res[p]) / steps[p] for p in params if len(res[p]) == len(r0)}  # d(y_hat)/dp in r units
+    bounds = np.cumsum([0] + [len(e.t) for e in runs for _ in e.free_outputs])
+
+    def typical(r: np.ndarray) -> float:
+        """Scores.typical of a residual vector in noise units (one segment per run and signal)."""
+        if len(r) != bounds[-1]:
+            return math.inf
+        mse = np.add.reduceat(r * r, bounds[:-1]) / np.diff(bounds)
+        return float(np.exp(np.mean(np.log(np.maximum(mse, 1e-12)))))
     out = []
     for c in candidates:
         inter = [p for p in c.interacts if p in cols]
@@ -824,13 +833,13 @@ def screen_candidates(
             if inter:
                 J = np.column_stack([cols[p] for p in inter])
                 sol = lsq_linear(J, r0)
-                chi2 = float(np.sum((r0 - J @ sol.x) ** 2))
+                cost = typical(r0 - J @ sol.x)
             else:
-                chi2 = float(r0 @ r0)
-            out.append(Screen(c, 0.0, chi2, 0.0))
+                cost = typical(r0)
+            out.append(Screen(c, 0.0, cost, 0.0))
             continue
         addable = any(f"{c.label}:{v!r}" in res for v in probes[c.label])
-        best = Screen(c, 0.0, float(r0 @ r0) if addable else math.inf, 0.0)
+        best = Screen(c, 0.0, typical(r0) if addable else math.inf, 0.0)
         signed = EFFECTS[c.effect].signed
         for v in probes[c.label]:
             rv = res.get(f"{c.label}:{v!r}")
@@ -842,20 +851,20 @@ def screen_candidates(
             if not signed:
                 lb[0] = 0.0
             sol = lsq_linear(J, r0, bounds=(lb, np.full(J.shape[1], np.inf)))
-            chi2 = float(np.sum((r0 - J @ sol.x) ** 2))
-            if chi2 < best.predicted_chi2:
-                best = Screen(c, float(sol.x[0]), chi2, v)
+            cost = typical(r0 - J @ sol.x)
+            if cost < best.predicted:
+                best = Screen(c, float(sol.x[0]), cost, v)
             # the probe itself, simulated in full, with only the interacting parameters linearized
             # (switching effects such as dry friction are far from linear in their size)
             if inter:
                 Jp = np.column_stack([cols[p] for p in inter])
-                chi2 = float(np.sum((rv - Jp @ lsq_linear(Jp, rv).x) ** 2))
+                cost = typical(rv - Jp @ lsq_linear(Jp, rv).x)
             else:
-                chi2 = float(rv @ rv)
-            if chi2 < best.predicted_chi2:
-                best = Screen(c, v, chi2, v)
+                cost = typical(rv)
+            if cost < best.predicted:
+                best = Screen(c, v, cost, v)
         out.append(best)
-    out.sort(key=lambda sc: sc.predicted_chi2)
+    out.sort(key=lambda sc: sc.predicted)
     return out
 
 
@@ -907,10 +916,10 @@ def evaluate_candidates(
     if progress:
         for sc in screens:
             progress(
-                f"  screen {sc.candidate.label:<28} predicted train chi2/n {sc.predicted_chi2 / max(current_train.n, 1):10.2f}"
+                f"  screen {sc.candidate.label:<28} predicted typical train MSE/noise {sc.predicted:10.2f}"
             )
     chosen = [
-        sc for sc in screens if sc.candidate.effect != PARAMETERS_ONLY and math.isfinite(sc.predicted_chi2)
+        sc for sc in screens if sc.candidate.effect != PARAMETERS_ONLY and math.isfinite(sc.predicted)
     ]
     chosen = chosen[: max(0, refit_top)]
     chosen += [sc for sc in screens if sc.candidate.effect == PARAMETERS_ONLY]

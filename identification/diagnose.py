@@ -454,7 +454,7 @@ def as_dict(d: Diagnosis) -> dict[str, object]:
                 for r in rk.results
             ],
             "screened": [
-                {"candidate": s.candidate.label, "predicted_train_chi2": s.predicted_chi2} for s in rk.screens
+                {"candidate": s.candidate.label, "predicted_typical_train_mse_over_noise": s.predicted} for s in rk.screens
             ],
         }
     if d.sparse:

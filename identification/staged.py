@@ -524,6 +524,7 @@ def identify(
     groups: Sequence[str] | None = None,
     mirror: bool = True,
     tables: bool = True,
+    polish_nfev: int | None = None,
 ) -> IdentifyResult:
     """Staged identification of ``spec``'s nine combinations from the dataset's train runs.
 
@@ -539,7 +540,12 @@ def identify(
     (to refit a model already identified, e.g. with an effect added); ``groups`` picks stages by
     group ("swing", "step", "free", "polish"; default all); ``mirror=False`` skips the polish from
     the lag mirror; ``tables=False`` skips the fit tables (and the fit of the test runs' initial
-    states they need).
+    states they need); ``polish_nfev`` bounds the polish's iterations (default ``max_nfev``).
+
+    Stage 3 first fits the first ``_HORIZON`` s of each unconstrained run, then the whole runs
+    from there: a swing-up is chaotic, and from start values a few percent off the whole run's
+    cost has local minima that its first second does not have. Initial states estimated in a
+    stage are where the later stages start theirs.
     """
     if reference not in IDENTIFIABLE:
         raise ValueError(f"--reference {reference!r}: not one of {', '.join(IDENTIFIABLE)}")
@@ -626,7 +632,8 @@ def identify(
         q = read_identifiable(current)
         result = fit(current, exps, coords(q, current), estimate_initial=True, estimate_initial_angles=True,
                      initial=[known.get(e.name) for e in exps],
-                     max_nfev=max_nfev if group == "polish" or not polished else min(max_nfev, _START_ITERATIONS), ftol=_FTOL,
+                     max_nfev=((max_nfev if polish_nfev is None else polish_nfev) if group == "polish"
+                               else max_nfev if not polished else min(max_nfev, _START_ITERATIONS)), ftol=_FTOL,
                      progress=not quiet, nthread=nthread)  # fmt: skip
         steps += result.steps
         physics += result.physics_seconds
