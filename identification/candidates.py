@@ -877,6 +877,19 @@ def screen_candidates(
     return out
 
 
+def to_refit(screens: Sequence[Screen], refit_top: int) -> list[Screen]:
+    """The screens to refit: the ``refit_top`` best effects (screens sorted best first), the simpler
+    effect each general one contains on the same joint (static friction -> dry friction: OCCAM
+    judges the two against each other), and the parameters-only candidate."""
+    effects = [sc for sc in screens if sc.candidate.effect != PARAMETERS_ONLY and math.isfinite(sc.predicted)]
+    chosen = effects[: max(0, refit_top)]
+    for sc in list(chosen):
+        simpler = (EFFECTS[sc.candidate.effect].generalizes, sc.candidate.joint)
+        if simpler[0] and not any((c.candidate.effect, c.candidate.joint) == simpler for c in chosen):
+            chosen += [c for c in effects if (c.candidate.effect, c.candidate.joint) == simpler]
+    return chosen + [sc for sc in screens if sc.candidate.effect == PARAMETERS_ONLY]
+
+
 def evaluate_candidates(
     spec: mujoco.MjSpec,
     experiments: Sequence[Experiment],
@@ -891,8 +904,9 @@ def evaluate_candidates(
     start: mujoco.MjSpec | None = None,
     polish: int = 4,
 ) -> Ranking:
-    """Screen every candidate (:func:`screen_candidates`), refit the ``refit_top`` best effects and
-    the parameters-only candidate on the train runs, score them on the test runs; best first.
+    """Screen every candidate (:func:`screen_candidates`), refit the ``refit_top`` best effects (and
+    the simpler effect each general one contains, for :data:`OCCAM`) and the parameters-only
+    candidate on the train runs, score them on the test runs; best first.
 
     ``full`` refits are staged re-identifications from the combinations of ``start`` followed by
     ``polish`` iterations of the polish stage (see :func:`refit_candidate`): the missing effect's
@@ -927,11 +941,7 @@ def evaluate_candidates(
             progress(
                 f"  screen {sc.candidate.label:<28} predicted typical train MSE/noise {sc.predicted:10.2f}"
             )
-    chosen = [
-        sc for sc in screens if sc.candidate.effect != PARAMETERS_ONLY and math.isfinite(sc.predicted)
-    ]
-    chosen = chosen[: max(0, refit_top)]
-    chosen += [sc for sc in screens if sc.candidate.effect == PARAMETERS_ONLY]
+    chosen = to_refit(screens, refit_top)
     xml = to_xml(spec)
     start_xml = to_xml(start) if start is not None and full else None
     results: list[CandidateResult] = []

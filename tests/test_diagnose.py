@@ -283,3 +283,20 @@ def test_start_combinations_count_the_rotor_once_in_a_model_with_a_gap(start):
         assert got[name] == pytest.approx(value, rel=1e-9), name
     assert effect_value(out, "backlash", joint="theta1") == pytest.approx(0.03)
     assert effect_value(out, "dry_friction", joint="theta2") == pytest.approx(5e-4)
+
+
+def test_a_general_effect_is_refitted_with_the_simpler_one_it_contains():
+    from identification.candidates import Screen, to_refit
+
+    def sc(effect, joint, predicted):
+        return Screen(Candidate(effect, joint, ()), 0.0, predicted, 0.0)
+
+    screens = [sc("static_friction", "theta2", 10.0), sc("quadratic_drag", "theta2", 11.0),
+               sc("dry_friction", "theta2", 12.0), sc("static_friction", "theta1", 13.0),
+               sc("dry_friction", "theta1", 14.0), sc(PARAMETERS_ONLY, "", 15.0)]  # fmt: skip
+    labels = [s.candidate.label for s in to_refit(screens, 2)]
+    assert labels == ["static_friction@theta2", "quadratic_drag@theta2", "dry_friction@theta2", PARAMETERS_ONLY]
+    labels = [s.candidate.label for s in to_refit(screens[2:], 2)]  # on its own joint only
+    assert labels == ["dry_friction@theta2", "static_friction@theta1", "dry_friction@theta1", PARAMETERS_ONLY]
+    labels = [s.candidate.label for s in to_refit([screens[0], screens[2], screens[5]], 2)]  # already in
+    assert labels == ["static_friction@theta2", "dry_friction@theta2", PARAMETERS_ONLY]
