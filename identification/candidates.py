@@ -108,6 +108,9 @@ def _interacts(effect: str, joint: str, available: set[str]) -> tuple[str, ...]:
 def candidates_for(spec: mujoco.MjSpec, *, effects: Sequence[str] | None = None) -> list[Candidate]:
     """Every (effect, joint) the library allows on ``spec`` not already present, plus parameters-only.
 
+    An effect that contains or is contained in one already on the joint (static and dry friction)
+    is not a candidate there: the model has its Coulomb level already.
+
     ``effects`` restricts the effect names. Joints/actuators come from each effect's list,
     intersected with the model's own names.
     """
@@ -127,6 +130,10 @@ def candidates_for(spec: mujoco.MjSpec, *, effects: Sequence[str] | None = None)
         pool = actuators if effect.target == "actuator" else joints
         for where in effect.joints:
             if where not in pool or effect_value(spec, name, joint=where) != 0:
+                continue
+            nested = [n for n, j, _ in effects_present(spec)
+                      if j == where and (EFFECTS[n].generalizes == name or effect.generalizes == n)]  # fmt: skip
+            if nested:  # dry friction on a joint with static friction (or the reverse): one Coulomb level, not two
                 continue
             inter = _interacts(name, where, available)
             out.append(Candidate(name, where, inter))

@@ -16,6 +16,7 @@ import pytest
 from identification.candidates import (
     PARAMETERS_ONLY,
     Candidate,
+    candidates_for,
     evaluate_candidates,
     noise_floor,
     refit_candidate,
@@ -300,3 +301,11 @@ def test_a_general_effect_is_refitted_with_the_simpler_one_it_contains():
     assert labels == ["dry_friction@theta2", "static_friction@theta1", "dry_friction@theta1", PARAMETERS_ONLY]
     labels = [s.candidate.label for s in to_refit([screens[0], screens[2], screens[5]], 2)]  # already in
     assert labels == ["static_friction@theta2", "dry_friction@theta2", PARAMETERS_ONLY]
+
+
+def test_an_effect_nested_with_one_present_is_not_a_candidate():
+    spec = load_spec()
+    add_effect(spec, "static_friction", 1e-3, joint="theta2")
+    labels = {c.label for c in candidates_for(spec)}
+    assert "dry_friction@theta2" not in labels and "static_friction@theta2" not in labels
+    assert "dry_friction@theta1" in labels and "static_friction@theta1" in labels
