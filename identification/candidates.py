@@ -23,8 +23,10 @@ the test error above the noise floor (see :data:`MIN_EXCESS_DROP`) and beats the
 refit by more than its parameter charge, at a size that is not negligible (:data:`NEGLIGIBLE`).
 
 The refits of effects are staged re-identifications from the start values (the twin's, by
-default), so a bias that the missing effect put into the model under test is undone; the
-parameters-only candidate is a shorter polish of the model under test.
+default), so a bias that the missing effect put into the model under test is undone, and a
+polish of the model under test with the effect added; the better on train is kept. The
+parameters-only candidate gets the same two refits without an effect, so what a
+re-identification alone gains is not credited to an effect.
 
 Closed-loop records are left out of the fits and scores: with friction or backlash an unstable
 equilibrium held by feedback ends in a limit cycle whose phase no model reproduces sample by
@@ -442,13 +444,14 @@ def refit_candidate(
     ``spec``'s: a model identified without the effect is biased by its absence (with backlash hidden
     the nominal fit had P1 2x, g1 0.3x, tau_e 0.4x) and a refit from there stays in that basin (seen:
     the backlash gap ran to its lower bound), while the stages from a neutral start decouple the
-    parameters again. The parameters-only candidate is the polish from ``spec`` itself (its
-    parameters refitted where they are, ``polish`` iterations, or ``max_nfev`` if 0)."""
+    parameters again. A second refit polishes ``spec`` with the effect added (``polish``
+    iterations, or ``max_nfev`` if 0); the one with the lower typical train error is kept. The
+    parameters-only candidate gets the same two refits with no effect added."""
     import time
 
     t0 = time.perf_counter()
     effect = candidate.effect != PARAMETERS_ONLY
-    base = start_combinations(spec, start) if full and effect else spec.copy()
+    base = start_combinations(spec, start) if full else spec.copy()
     prior = read_parameters(base)
     ident = read_identifiable(base).as_dict()
     params: list[FitParameter] = []
@@ -478,37 +481,34 @@ def refit_candidate(
             return identify(start_spec, fit_runs, initialize=False, groups=("polish",), mirror=False,
                             max_nfev=iterations, nthread=nthread, quiet=True, tables=False)  # fmt: skip
 
-        if not effect:  # the parameters refitted where they are: all combinations together
-            res = polished(base, polish or max_nfev)
-        else:
-            here = spec.copy()  # the second start: the model under test with the effect added
+        here = spec.copy()  # the second start: the model under test (with the effect added)
+        if effect:
             add_effect(here, candidate.effect, start_value if start_value is not None else value0,
                        joint=candidate.joint)  # fmt: skip
-            tries, notes = [], []
-            try:
-                groups = ("swing", "step", "free", "polish") if polish else ("swing", "step", "free")
-                tries.append(("staged refit from the start values",
-                              identify(base, fit_runs, initialize=False, groups=groups, mirror=False, max_nfev=max_nfev,
-                                       polish_nfev=polish, nthread=nthread, quiet=True, tables=False)))  # fmt: skip
-            except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
-                notes.append(f"staged refit failed ({err})")
-            try:
-                tries.append(("polish from the model under test", polished(here, polish or max_nfev)))
-            except ParameterError as err:
-                notes.append(f"polish from the model under test failed ({err})")
-            if not tries:
-                raise ParameterError(f"{candidate.label}: " + "; ".join(notes))
-            # the start whose refit fits the train runs better (scored as every candidate is)
-            scored = [(_from_identify(r, candidate, train, test, floor=floor, nthread=nthread, seconds=0.0), how)
-                      for how, r in tries]  # fmt: skip
-            best, how = min(scored, key=lambda t: t[0].train.typical)
-            if len(scored) > 1:
-                other = next(r for r, h in scored if h != how)
-                notes.append(f"kept the {how} (typical train MSE/noise {best.train.typical:.4g} against "
-                             f"{other.train.typical:.4g})")  # fmt: skip
-            return replace(best, seconds=time.perf_counter() - t0, message="; ".join(notes))
-        return _from_identify(res, candidate, train, test, floor=floor, nthread=nthread,
-                              seconds=time.perf_counter() - t0, message=message)  # fmt: skip
+        # the same two starts for parameters only: a re-identification is not an effect's gain
+        tries, notes = [], []
+        try:
+            groups = ("swing", "step", "free", "polish") if polish else ("swing", "step", "free")
+            tries.append(("staged refit from the start values",
+                          identify(base, fit_runs, initialize=False, groups=groups, mirror=False, max_nfev=max_nfev,
+                                   polish_nfev=polish, nthread=nthread, quiet=True, tables=False)))  # fmt: skip
+        except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
+            notes.append(f"staged refit failed ({err})")
+        try:
+            tries.append(("polish from the model under test", polished(here, polish or max_nfev)))
+        except ParameterError as err:
+            notes.append(f"polish from the model under test failed ({err})")
+        if not tries:
+            raise ParameterError(f"{candidate.label}: " + "; ".join(notes))
+        # the start whose refit fits the train runs better (scored as every candidate is)
+        scored = [(_from_identify(r, candidate, train, test, floor=floor, nthread=nthread, seconds=0.0), how)
+                  for how, r in tries]  # fmt: skip
+        best, how = min(scored, key=lambda t: t[0].train.typical)
+        if len(scored) > 1:
+            other = next(r for r, h in scored if h != how)
+            notes.append(f"kept the {how} (typical train MSE/noise {best.train.typical:.4g} against "
+                         f"{other.train.typical:.4g})")  # fmt: skip
+        return replace(best, seconds=time.perf_counter() - t0, message="; ".join(notes))
     if params:
         weights = {j: 1.0 / s for j, s in floor.items()}
         result = fit(
