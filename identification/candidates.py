@@ -19,8 +19,8 @@ Scores, per candidate:
 The ranking is by the typical error over the train and test runs (the geometric mean over signals
 of each one's MSE in noise variances, :class:`Scores`, :func:`rank_key`) plus the BIC's charge for
 the effect's own parameter; the verdict (:func:`verdict`) says "no missing effect" unless the best effect removes a clear share of
-the test error above the noise floor (see :data:`MIN_EXCESS_DROP`) and beats the parameters-only
-refit by more than its parameter charge, at a size that is not negligible (:data:`NEGLIGIBLE`).
+the current model's test error above the noise floor (see :data:`MIN_EXCESS_DROP`) and half that
+share of the parameters-only refit's, at a size that is not negligible (:data:`NEGLIGIBLE`).
 
 The refits of effects are staged re-identifications from the start values (the twin's, by
 default), so a bias that the missing effect put into the model under test is undone, and a
@@ -59,6 +59,10 @@ MIN_EXCESS_DROP = 0.3
 noise floor (Scores.excess, the typical test MSE less 1, in noise variances): a refit of a correct
 model's k parameters moves it by O(k / n), so a 30% drop of an excess of several noise variances
 is not chance."""
+# ... of the current model's, and half that share of the parameters-only refit's: that refit is a
+# re-identification from the same two starts, and with two effects missing one of them alone
+# removes a third of the excess (demo data: backlash 34% of the current model's, 26% of the
+# parameters-only refit's), while a refit of the parameters alone can remove some too.
 MIN_EXCESS = 2.0
 """Below an excess of 2 (test MSE < 3 noise variances) the residual is at the noise floor: with each
 run's initial state estimated (:func:`_predict`) a correct model scores an excess near 0 (4 of ~1600
@@ -736,10 +740,12 @@ def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[s
             None,
         )
     best = _simplest_alike(effects[0], effects)
+    cur_excess = max(current_test.excess, 0.0)
     ref_excess = max(reference.excess, 0.0)
     best_excess = max(best.test.excess, 0.0)
-    if ref_excess > 0 and best_excess <= (1.0 - MIN_EXCESS_DROP) * ref_excess:
-        drop = 1.0 - best_excess / ref_excess
+    if (cur_excess > 0 and best_excess <= (1.0 - MIN_EXCESS_DROP) * cur_excess
+            and best_excess <= (1.0 - MIN_EXCESS_DROP / 2) * ref_excess):  # fmt: skip
+        drop = 1.0 - best_excess / cur_excess
         return (
             f"Missing effect: {EFFECTS[best.candidate.effect].title} on {best.candidate.joint}, "
             f"size {best.value:.4g} {EFFECTS[best.candidate.effect].unit}; it removes {100 * drop:.0f}% of the "
