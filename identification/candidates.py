@@ -55,14 +55,13 @@ from twin.parameters import read_identifiable, read_parameters, to_xml
 
 PARAMETERS_ONLY = "parameters_only"
 MIN_EXCESS_DROP = 0.3
-"""An effect is reported missing only if it removes at least 30% of the test error above the
-noise floor (Scores.excess, the typical test MSE less 1, in noise variances): a refit of a correct
-model's k parameters moves it by O(k / n), so a 30% drop of an excess of several noise variances
-is not chance."""
-# ... of the current model's, and half that share of the parameters-only refit's: that refit is a
-# re-identification from the same two starts, and with two effects missing one of them alone
-# removes a third of the excess (demo data: backlash 34% of the current model's, 26% of the
-# parameters-only refit's), while a refit of the parameters alone can remove some too.
+"""An effect is reported missing only if it removes at least 30% of the current model's test error
+above the noise floor (Scores.excess, the typical test MSE less 1, in noise variances) and half
+that share of the parameters-only refit's. A refit of a correct model's k parameters moves the
+excess by O(k / n), so a 30% drop of an excess of several noise variances is not chance; the
+parameters-only refit is a re-identification from the same two starts and can remove some error
+itself, and with two effects missing one of them alone removes about a third (demo data: the
+backlash 34% of the current model's excess, 26% of the parameters-only refit's)."""
 MIN_EXCESS = 2.0
 """Below an excess of 2 (test MSE < 3 noise variances) the residual is at the noise floor: with each
 run's initial state estimated (:func:`_predict`) a correct model scores an excess near 0 (4 of ~1600
@@ -241,7 +240,7 @@ def score(
     experiments: Sequence[Experiment], predictions: Sequence[np.ndarray], floor: dict[str, float]
 ) -> Scores:
     """Scores of predictions against experiments with the per-joint noise floor ``floor``."""
-    chi2, n, rss, nrmses, logs = 0.0, 0, 0.0, {}, []
+    chi2, n, rss, nrmses, mses = 0.0, 0, 0.0, {}, []
     k = 0
     per = _signal_rss(experiments, predictions)
     for exp in experiments:
@@ -253,12 +252,17 @@ def score(
             rss += r2
             n += m
             nrmses[(exp.name, joint)] = nr
-            logs.append(math.log(max(c / m, 1e-12)))
+            mses.append(c / m)
     vals = [v for v in nrmses.values() if math.isfinite(v)]
     return Scores(
         chi2=chi2, n=n, mean_nrmse=float(np.mean(vals)) if vals else float("nan"), nrmse=nrmses, rss=rss,
-        typical=math.exp(float(np.mean(logs))) if logs else 1.0,
+        typical=_geometric_mean(np.array(mses)) if mses else 1.0,
     )
+
+
+def _geometric_mean(mse: np.ndarray) -> float:
+    """Geometric mean of per-signal MSEs in noise variances (Scores.typical), floored at 1e-12."""
+    return float(np.exp(np.mean(np.log(np.maximum(mse, 1e-12)))))
 
 
 # -- one candidate --------------------------------------------------------------------------------
@@ -667,8 +671,9 @@ def rank_key(result: CandidateResult) -> float:
     k ln(n) / n.
 
     Ranking on the 9 test runs alone put a motor delay ahead of the backlash that was hidden in
-    each of four demo runs (scores from rest or from estimated states, sums or typical), while the backlash fitted the 20 train runs 1.5-2x better with
-    the same parameter count: with a second effect still missing, a few test runs decide. Every
+    each of four demo runs (scores from rest or from estimated states, sums or typical), while
+    the backlash fitted the 20 train runs 1.5-2x better with the same parameter count: with a
+    second effect still missing, a few test runs decide. Every
     effect carries one parameter, so pooling costs no overfitting guard; the verdict then asks the
     best one to lower the *test* error clearly (:data:`MIN_EXCESS_DROP`)."""
     a, b = len(result.train.nrmse), len(result.test.nrmse)
@@ -846,8 +851,7 @@ def screen_candidates(
         """Scores.typical of a residual vector in noise units (one segment per run and signal)."""
         if len(r) != bounds[-1]:
             return math.inf
-        mse = np.add.reduceat(r * r, bounds[:-1]) / np.diff(bounds)
-        return float(np.exp(np.mean(np.log(np.maximum(mse, 1e-12)))))
+        return _geometric_mean(np.add.reduceat(r * r, bounds[:-1]) / np.diff(bounds))
     out = []
     for c in candidates:
         inter = [p for p in c.interacts if p in cols]
