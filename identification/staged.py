@@ -205,7 +205,7 @@ def _split_P2(q: IdentifiableParameters, v: float) -> dict:
 def _split_coordinates(p: IdentifiableParameters, prior: PhysicalParameters) -> list[FitParameter]:
     """Link 2's scale and coupling, and J again: the steps tell J poorly (the motor's fast pole
     -b1/J ~ -450 rad/s decays within one 5 ms sample), and the unconstrained runs, where link 1
-    throws link 2, tell it well (demo data, backlash in the model: J from the steps 1.5x the truth;
+    throws link 2, tell it well (demo data, backlash in the model: J from the steps 1.4x the truth;
     held, stage 3 ran link 2's scale to 1.7x and the train error stayed 35x the truth's; refitted, 5x)."""
     return [
         _coordinate("P2", p.P2, "kg m^2", _split_P2, prior),
@@ -230,7 +230,7 @@ def exercised(effect: str, joint: str, group: str) -> bool:
     if group == "free" and joint == "theta2":
         # the swings tell link 2's effects best (stage 1); in the unconstrained runs their size
         # trades against link 1's split (seen: the dry friction ran to 3.3x and the free swings'
-        # error went 10^4x up), so they are held there (their scale following link 2's) until the polish
+        # error went 2x10^4x up), so they are held there (their scale following link 2's) until the polish
         return False
     if effect == "backlash":  # the motor steps push the link against one side of the gap: only reversals show it
         return group in ("free", "polish")
