@@ -964,11 +964,15 @@ def evaluate_candidates(
     results: list[CandidateResult] = []
 
     def start_of(sc: Screen) -> float | None:
+        """The screen's size if plausible, else its best probe; None (a grid start) if no probe
+        beat the current model (the screen then keeps size and probe at 0)."""
         if sc.candidate.effect == PARAMETERS_ONLY:
             return None
         lo, hi = EFFECTS[sc.candidate.effect].typical_range(sc.candidate.joint)
         inside = lo / 20.0 <= abs(sc.value) <= 10.0 * hi
-        return sc.value if inside and (sc.value > 0 or EFFECTS[sc.candidate.effect].signed) else sc.probe
+        if inside and (sc.value > 0 or EFFECTS[sc.candidate.effect].signed):
+            return sc.value
+        return sc.probe if sc.probe > 0 else None
 
     if progress:
         progress(f"refitting {len(chosen)} candidates on {len(train)} train runs ...")
