@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -95,3 +96,19 @@ def test_unknown_controller_and_setting() -> None:
         make_controller("foo")
     with pytest.raises(ControllerError, match="unknown setting"):
         make_controller("pid", Kp1=1.0)
+
+
+
+def test_observer_placement_with_a_near_double_pole_at_zero() -> None:
+    # The parameters the demo fitted with dry friction (seed 0, round 2): link 1's inertia halved
+    # makes the fast mode -960 rad/s, the observer's complex pair lands at |z| ~ 1e-5 and YT's
+    # robustness iteration no longer converges (control.place warned: an error under this suite).
+    params = replace(
+        read_identifiable(load_spec()),
+        P1=0.006092, P2=0.0006183, P3=0.0006268, g1=0.1451, g2=0.07003, b1=5.2397, b2=4.289e-5, tau_e=0.008142,
+    )
+    d = design_lqr(params, equilibrium="up_up")
+    assert np.min(np.abs(d.observer_poles)) < 1e-4
+    achieved = np.sort_complex(np.linalg.eigvals(d.Ad - d.L @ d.C @ d.Ad))
+    # eigenvector condition ~1e7 times eps: ~1e-9 is what placement can reach
+    np.testing.assert_allclose(achieved, np.sort_complex(d.observer_poles), atol=1e-8)

@@ -39,6 +39,7 @@ from typing import Protocol, runtime_checkable
 import control as ct
 import mujoco
 import numpy as np
+from scipy.signal import place_poles
 
 from twin.analytic import C_OUT, equilibrium_state, linearize
 from twin.errors import ControllerError
@@ -106,7 +107,7 @@ def design_lqr(
     h: float = SAMPLE_PERIOD,
     observer_speed: float = 3.0,
 ) -> LQRDesign:
-    """LQR (``control.dlqr`` on ``control.c2d``) and observer (``control.place``) at ``equilibrium``.
+    """LQR (``control.dlqr`` on ``control.c2d``) and observer (YT pole placement) at ``equilibrium``.
 
     The observer poles are the controller's continuous-time equivalents scaled by
     ``observer_speed``: z_obs = exp(observer_speed * log(z_ctrl)). 3 (default) is faster than the
@@ -124,10 +125,31 @@ def design_lqr(
     Ad, Bd, C = np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C)
     K, _S, E = ct.dlqr(Ad, Bd, np.diag(Q), np.array([[R]]))
     poles = np.exp(observer_speed * np.log(E.astype(complex)))
-    L = np.asarray(ct.place(Ad.T, (C @ Ad).T, poles)).T
+    L = _place_observer(Ad, C, poles)
     return LQRDesign(
         Ad=Ad, Bd=Bd, C=C, K=np.asarray(K), L=L, E=np.asarray(E), observer_poles=poles, x_eq=x_eq, h=h
     )
+
+
+_POLE_TOLERANCE = 1e-6  # on z, |z| <= 1: an observer time constant off by < 1e-6 h
+
+
+def _place_observer(Ad: np.ndarray, C: np.ndarray, poles: np.ndarray) -> np.ndarray:
+    """L (5, 2) with eig(Ad - L C Ad) = poles, by scipy's YT placement (what ``control.place`` calls).
+
+    YT's robustness iteration need not converge: the fast motor mode gives a complex pair that the
+    observer puts near z = 0, and for a fitted model the two nearly coincide (|z| ~ 1e-5,
+    eigenvector condition ~1e7), so the iteration swaps between equivalent bases. The placement is
+    exact regardless (error ~cond * eps ~ 1e-9), so the iteration runs its fixed count (``rtol=-1``,
+    scipy's way to ask for no convergence test) and the achieved poles are checked here instead.
+    """
+    result = place_poles(Ad.T, (C @ Ad).T, poles, method="YT", rtol=-1, maxiter=30)
+    L = np.asarray(result.gain_matrix).T
+    achieved = np.sort_complex(np.linalg.eigvals(Ad - L @ C @ Ad))
+    error = float(np.max(np.abs(achieved - np.sort_complex(poles))))
+    if not error < _POLE_TOLERANCE:
+        raise ControllerError(f"observer placement missed its poles by {error:.2e} (tolerance {_POLE_TOLERANCE:g})")
+    return L
 
 
 class LQRController:
