@@ -281,6 +281,7 @@ class CandidateResult:
     xml: str = field(repr=False)
     seconds: float = 0.0
     message: str = ""
+    start: str = ""  # which of STARTS the kept refit came from ("" for a refit without starts)
 
     @property
     def label(self) -> str:
@@ -424,6 +425,28 @@ def start_combinations(spec: mujoco.MjSpec, start: mujoco.MjSpec | None) -> mujo
     return out
 
 
+STARTS = ("staged refit from the start values", "polish from the model under test")
+
+
+def _kept_note(how: str, typical: float, other: float | None) -> str:
+    if other is None:
+        return f"{how} (typical train MSE/noise {typical:.4g})"
+    return f"kept the {how} (typical train MSE/noise {typical:.4g} against {other:.4g})"
+
+
+def keep_better(tries: Sequence[CandidateResult | str]) -> CandidateResult:
+    """One candidate's refits from the :data:`STARTS` (or the note of a start that failed, a str):
+    the one with the lower typical train error, its message saying which, seconds summed."""
+    done = [t for t in tries if isinstance(t, CandidateResult)]
+    failed = [t for t in tries if isinstance(t, str)]
+    if not done:
+        raise ParameterError("; ".join(failed))
+    best = min(done, key=lambda r: r.train.typical)
+    others = [r.train.typical for r in done if r is not best]
+    notes = [*failed, _kept_note(best.start, best.train.typical, others[0] if others else None)]
+    return replace(best, seconds=sum(r.seconds for r in done), message="; ".join(notes))
+
+
 def refit_candidate(
     spec: mujoco.MjSpec,
     candidate: Candidate,
@@ -437,6 +460,7 @@ def refit_candidate(
     full: bool = False,
     start: mujoco.MjSpec | None = None,
     polish: int = 0,
+    starts: Sequence[str] = STARTS,
 ) -> CandidateResult:
     """Add ``candidate`` to a copy of ``spec``, refit it on ``train`` (open-loop runs), score on
     ``train`` and ``test`` (each run from its estimated initial state, :func:`_predict`).
@@ -454,7 +478,8 @@ def refit_candidate(
     the backlash gap ran to its lower bound), while the stages from a neutral start decouple the
     parameters again. A second refit polishes ``spec`` with the effect added (``polish``
     iterations, or ``max_nfev`` if 0); the one with the lower typical train error is kept. The
-    parameters-only candidate gets the same two refits with no effect added."""
+    parameters-only candidate gets the same two refits with no effect added. ``starts`` picks
+    among :data:`STARTS` (a process pool runs the two as separate tasks, :func:`keep_better`)."""
     import time
 
     t0 = time.perf_counter()
@@ -463,13 +488,17 @@ def refit_candidate(
     prior = read_parameters(base)
     ident = read_identifiable(base).as_dict()
     params: list[FitParameter] = []
+    unknown = [s for s in starts if s not in STARTS] if full else []
+    if unknown or (full and not starts):
+        raise ValueError(f"refit starts {list(starts)!r}: choose from {', '.join(STARTS)}")
+    searched = not full or STARTS[0] in starts or start_value is None  # the size search is for the start values
     if candidate.effect != PARAMETERS_ONLY:
         value0 = (
             start_value
             if start_value is not None
             else _grid_start(base, candidate, _open_loop(train), floor, nthread)
         )
-        if not EFFECTS[candidate.effect].signed:
+        if searched and not EFFECTS[candidate.effect].signed:
             value0 = _golden(base, candidate, _open_loop(train), floor, nthread, value0)
         add_effect(base, candidate.effect, value0, joint=candidate.joint)
         params.append(_effect_parameter(candidate.effect, candidate.joint, value0))
@@ -495,28 +524,30 @@ def refit_candidate(
                        joint=candidate.joint)  # fmt: skip
         # the same two starts for parameters only: a re-identification is not an effect's gain
         tries, notes = [], []
-        try:
-            groups = ("swing", "step", "free", "polish") if polish else ("swing", "step", "free")
-            tries.append(("staged refit from the start values",
-                          identify(base, fit_runs, initialize=False, groups=groups, mirror=False, max_nfev=max_nfev,
-                                   polish_nfev=polish, nthread=nthread, quiet=True, tables=False)))  # fmt: skip
-        except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
-            notes.append(f"staged refit failed ({err})")
-        try:
-            tries.append(("polish from the model under test", polished(here, polish or max_nfev)))
-        except ParameterError as err:
-            notes.append(f"polish from the model under test failed ({err})")
+        if STARTS[0] in starts:
+            try:
+                groups = ("swing", "step", "free", "polish") if polish else ("swing", "step", "free")
+                tries.append((STARTS[0], identify(base, fit_runs, initialize=False, groups=groups, mirror=False,
+                                                  max_nfev=max_nfev, polish_nfev=polish, nthread=nthread, quiet=True,
+                                                  tables=False)))  # fmt: skip
+            except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
+                notes.append(f"{STARTS[0]} failed ({err})")
+        if STARTS[1] in starts:
+            try:
+                tries.append((STARTS[1], polished(here, polish or max_nfev)))
+            except ParameterError as err:
+                notes.append(f"{STARTS[1]} failed ({err})")
         if not tries:
             raise ParameterError(f"{candidate.label}: " + "; ".join(notes))
-        # the start whose refit fits the train runs better (scored as every candidate is)
-        scored = [(_from_identify(r, candidate, train, test, floor=floor, nthread=nthread, seconds=0.0), how)
-                  for how, r in tries]  # fmt: skip
-        best, how = min(scored, key=lambda t: t[0].train.typical)
-        if len(scored) > 1:
-            other = next(r for r, h in scored if h != how)
-            notes.append(f"kept the {how} (typical train MSE/noise {best.train.typical:.4g} against "
-                         f"{other.train.typical:.4g})")  # fmt: skip
-        return replace(best, seconds=time.perf_counter() - t0, message="; ".join(notes))
+        # the start whose refit fits the train runs better; only the one kept is scored on test
+        preds = [_train_predictions(r, train, nthread) for _, r in tries]
+        typicals = [score(train, p, floor).typical for p in preds]
+        k_best = int(np.argmin(typicals))
+        how, res = tries[k_best]
+        best = _from_identify(res, candidate, train, test, floor=floor, nthread=nthread, seconds=0.0,
+                              train_pred=preds[k_best])
+        notes.append(_kept_note(how, typicals[k_best], typicals[1 - k_best] if len(tries) > 1 else None))
+        return replace(best, seconds=time.perf_counter() - t0, message="; ".join(notes), start=how)
     if params:
         weights = {j: 1.0 / s for j, s in floor.items()}
         result = fit(
@@ -541,9 +572,12 @@ def refit_candidate(
 
 def _scored(fitted: mujoco.MjSpec, candidate: Candidate, train: Sequence[Experiment], test: Sequence[Experiment],
             *, floor: dict[str, float], nthread: int, k: int, value: float, stderr: float,
-            parameters: dict[str, float], seconds: float, message: str) -> CandidateResult:  # fmt: skip
-    """A CandidateResult for ``fitted``: train and test scores and the train BIC with k parameters."""
-    train_pred = _predict(fitted, train, nthread)
+            parameters: dict[str, float], seconds: float, message: str,
+            train_pred: list[np.ndarray] | None = None) -> CandidateResult:  # fmt: skip
+    """A CandidateResult for ``fitted``: train and test scores and the train BIC with k parameters
+    (``train_pred``: the train runs' predictions if the refit already made them, else :func:`_predict`)."""
+    if train_pred is None:
+        train_pred = _predict(fitted, train, nthread)
     train_scores = score(train, train_pred, floor)
     test_scores = score(test, _predict(fitted, test, nthread), floor)
     tau = _correlation_time(train, train_pred)
@@ -599,10 +633,22 @@ def _continue_polish(args: tuple) -> CandidateResult:
                           seconds=result.seconds + time.perf_counter() - t0)  # fmt: skip
 
 
+def _train_predictions(res, train: Sequence[Experiment], nthread: int) -> list[np.ndarray]:
+    """The train runs' predictions of a staged refit's last stage, if it fitted all of them (the
+    polish does): their initial states were estimated there with the parameters, which is what
+    :func:`_predict` would do again on the fitted model. Otherwise :func:`_predict`."""
+    last = res.stages[-1] if res.stages else None
+    if last is not None and last.experiments == tuple(e.name for e in train):
+        return list(last.fit.predictions)
+    return _predict(res.spec, train, nthread)
+
+
 def _from_identify(res, candidate: Candidate, train: Sequence[Experiment], test: Sequence[Experiment], *,
-                   floor: dict[str, float], nthread: int, seconds: float, message: str = "") -> CandidateResult:  # fmt: skip
+                   floor: dict[str, float], nthread: int, seconds: float, message: str = "",
+                   train_pred: list[np.ndarray] | None = None) -> CandidateResult:  # fmt: skip
     """The CandidateResult of a staged refit (identification.staged.IdentifyResult ``res``): the
-    effect's size and standard error from the last stage that fitted it, every combination."""
+    effect's size and standard error from the last stage that fitted it, every combination
+    (``train_pred``: :func:`_train_predictions` if already made)."""
     fitted = res.spec
     values = dict(read_identifiable(fitted).as_dict())
     value, stderr = 0.0, float("nan")
@@ -616,15 +662,22 @@ def _from_identify(res, candidate: Candidate, train: Sequence[Experiment], test:
     return _scored(fitted, refitted, train, test, floor=floor, nthread=nthread,
                    k=len({n for st in res.stages for n in st.fit.names}), value=value, stderr=stderr,
                    parameters={p: float(values[p]) for p in refitted.interacts},
-                   seconds=seconds, message="; ".join(m for m in (message, res.stages[-1].fit.message) if m))  # fmt: skip
+                   seconds=seconds, message="; ".join(m for m in (message, res.stages[-1].fit.message) if m),
+                   train_pred=train_pred if train_pred is not None else _train_predictions(res, train, nthread))  # fmt: skip
 
 
-def _worker(args: tuple) -> CandidateResult:
-    xml, candidate, train, test, floor, max_nfev, value, full, start_xml, polish = args
+def _worker(args: tuple) -> CandidateResult | str:
+    """One refit in a pool process (one simulation thread); a start that fails gives its note."""
+    xml, candidate, train, test, floor, max_nfev, value, full, start_xml, polish, starts = args
     spec = mujoco.MjSpec.from_string(xml)
     start = mujoco.MjSpec.from_string(start_xml) if start_xml is not None else None
-    return refit_candidate(spec, candidate, train, test, floor=floor, max_nfev=max_nfev, nthread=1,
-                           start_value=value, full=full, start=start, polish=polish)  # fmt: skip
+    try:
+        return refit_candidate(spec, candidate, train, test, floor=floor, max_nfev=max_nfev, nthread=1,
+                               start_value=value, full=full, start=start, polish=polish, starts=starts)  # fmt: skip
+    except ParameterError as err:
+        if not full:
+            raise
+        return str(err)
 
 
 # -- all candidates -------------------------------------------------------------------------------
@@ -977,17 +1030,31 @@ def evaluate_candidates(
     if progress:
         progress(f"refitting {len(chosen)} candidates on {len(train)} train runs ...")
     if workers > 1 and len(chosen) > 1:
+        # a task per (candidate, start), the longer staged refits first: three candidates make six
+        # tasks that two workers share evenly, where three whole refits left one worker idle
+        tasks = [(k, (s,) if full else STARTS) for s in (STARTS if full else STARTS[:1]) for k in range(len(chosen))]
+        parts: dict[int, list[CandidateResult | str]] = {}
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = [
-                pool.submit(_worker, (xml, sc.candidate, train, test, floor, max_nfev, start_of(sc), full, start_xml, polish))
-                for sc in chosen
-            ]
-            for k, fut in enumerate(as_completed(futures), 1):
-                r = fut.result()
+            futures = {
+                pool.submit(_worker, (xml, chosen[k].candidate, train, test, floor, max_nfev, start_of(chosen[k]),
+                                      full, start_xml, polish, starts)): k
+                for k, starts in tasks
+            }  # fmt: skip
+            for fut in as_completed(futures):
+                k = futures[fut]
+                parts.setdefault(k, []).append(fut.result())
+                if len(parts[k]) < len(tasks) // len(chosen):
+                    continue
+                try:
+                    r = keep_better(parts[k]) if full else parts[k][0]
+                except ParameterError as err:  # no start gave a physical model: not a candidate
+                    if progress:
+                        progress(f"  {chosen[k].candidate.label:<28} refit failed: {err}")
+                    continue
                 results.append(r)
                 if progress:
                     progress(
-                        f"  [{k}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
+                        f"  [{len(results)}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
                         + (f"  [{r.message}]" if r.message else "")
                     )
     else:
