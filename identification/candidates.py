@@ -529,7 +529,7 @@ def refit_candidate(
                 groups = ("swing", "step", "free", "polish") if polish else ("swing", "step", "free")
                 tries.append((STARTS[0], identify(base, fit_runs, initialize=False, groups=groups, mirror=False,
                                                   max_nfev=max_nfev, polish_nfev=polish, nthread=nthread, quiet=True,
-                                                  tables=False)))  # fmt: skip
+                                                  tables=False, stage_intervals=False)))  # fmt: skip
             except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
                 notes.append(f"{STARTS[0]} failed ({err})")
         if STARTS[1] in starts:

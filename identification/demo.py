@@ -73,7 +73,11 @@ class DemoResult:
     relative: tuple[tuple[str, str, str, float, float], ...] = ()
 
 
-def _say(msg: str) -> None:
+def _say(msg: str, *, since: float | None = None) -> None:
+    """A progress line on stderr; with ``since`` (a perf_counter time) it ends with the time elapsed."""
+    if since is not None:
+        minutes, seconds = divmod(int(time.perf_counter() - since), 60)
+        msg = f"{msg}  [{minutes}:{seconds:02d} elapsed]"
     print(msg, file=sys.stderr, flush=True)
 
 
@@ -112,19 +116,19 @@ def run_demo(
     t0 = time.perf_counter()
 
     data = out / "data"
-    _say(f"[1/6] virtual lab: hiding {', '.join(f'{k}={v:g}' for k, v in hidden.items())} -> {data}")
+    _say(f"[1/6] virtual lab: hiding {', '.join(f'{k}={v:g}' for k, v in hidden.items())} -> {data}", since=t0)
     make_lab_dataset(data, effects=hidden, seed=seed)
     experiments = list(load_dataset(data).experiments)
     seconds["lab"] = time.perf_counter() - t0
 
     t = time.perf_counter()
-    _say("[2/6] staged identification of the nominal model")
+    _say("[2/6] staged identification of the nominal model", since=t0)
     ident = identify(load_spec(), experiments, quiet=True)
     fitted = save_model(ident.spec, out / "fitted.xml")
     seconds["identify"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    _say("[3/6] compare the identified model with the data")
+    _say("[3/6] compare the identified model with the data", since=t0)
     spec = load_spec(fitted)
     first = compare(spec, experiments, model_name="identified", initial="rest")
     comparisons = [first]
@@ -142,7 +146,7 @@ def run_demo(
     current = first
     model_path = fitted
     for k in range(1, rounds + 1):
-        _say(f"[4/6] diagnose, round {k}")
+        _say(f"[4/6] diagnose, round {k}", since=t0)
         d = diagnose(spec, experiments, model_name=model_path.name, refit_top=refit_top, workers=workers,
                      max_nfev=max_nfev, start=load_spec())  # fmt: skip
         sections.extend(report_sections(d, out, prefix=f"round{k}"))
@@ -215,7 +219,7 @@ def run_demo(
     seconds["diagnose"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    _say("[5/6] LQR and PID on the final twin, MCAP logs, replay")
+    _say("[5/6] LQR and PID on the final twin, MCAP logs, replay", since=t0)
     final = model_path
     twin = Twin.from_spec(spec, source=final)
     control = {}
@@ -240,7 +244,7 @@ def run_demo(
     replay = replay_log(out / "lqr.mcap", model=final, mode="closed").figures()
     seconds["control"] = time.perf_counter() - t
 
-    _say("[6/6] report")
+    _say("[6/6] report", since=t0)
     names = [(s.experiment, s.signal) for s in first.scores]
     table = tuple(
         (

@@ -446,6 +446,7 @@ def fit(
     xtol: float = 1e-8,
     progress: ProgressFn | bool | None = None,
     nthread: int = 2,
+    uncertainties: bool = True,
 ) -> FitResult:
     """Least-squares fit of ``parameters`` (and initial states) to the experiments' measured angles.
 
@@ -466,6 +467,9 @@ def fit(
     changes (a parameter of link 2 on a free swing, not b2 on a motor step with link 2 held);
     the other columns are exactly zero. ``progress``: True prints (iteration, cost) on stderr, a
     callable receives them.
+
+    ``uncertainties=False`` leaves standard errors, intervals and correlations NaN (the Jacobian at
+    the end point they need costs one more iteration when the solver stopped on its budget).
 
     Ctrl-C during the fit stops it and returns the best point evaluated so far with
     ``interrupted=True`` (uncertainties NaN). ``spec`` itself is not modified.
@@ -631,7 +635,7 @@ def fit(
     stderr = dict.fromkeys(names, nan)
     intervals = {n: (nan, nan) for n in names}
     correlation = np.full((npar, npar), nan)
-    if not interrupted and npar:
+    if uncertainties and not interrupted and npar:
         if J_last is None:
             J_last = jac(x_best)
         Js = J_last * scale  # in units of each variable's scale: J^T J is then well conditioned

@@ -525,6 +525,7 @@ def identify(
     mirror: bool = True,
     tables: bool = True,
     polish_nfev: int | None = None,
+    stage_intervals: bool = True,
 ) -> IdentifyResult:
     """Staged identification of ``spec``'s nine combinations from the dataset's train runs.
 
@@ -540,7 +541,9 @@ def identify(
     (to refit a model already identified, e.g. with an effect added); ``groups`` picks stages by
     group ("swing", "step", "free", "polish"; default all); ``mirror=False`` skips the polish from
     the lag mirror; ``tables=False`` skips the fit tables (and the fit of the test runs' initial
-    states they need); ``polish_nfev`` bounds the polish's iterations (default ``max_nfev``).
+    states they need); ``polish_nfev`` bounds the polish's iterations (default ``max_nfev``);
+    ``stage_intervals=False`` computes uncertainties in the last stage only (a candidate refit
+    reads its effect's from there; the others would cost a Jacobian each).
 
     Stage 3 first fits the first ``_HORIZON`` s of each unconstrained run, then the whole runs
     from there: a swing-up is chaotic, and from start values a few percent off the whole run's
@@ -619,7 +622,8 @@ def identify(
             _say(f"identify:   first the first {_HORIZON:g} s of each run", quiet)
             pre = fit(current, short, coords(read_identifiable(current), current), estimate_initial=True,
                       estimate_initial_angles=True, initial=[known.get(e.name) for e in exps],
-                      max_nfev=_START_ITERATIONS, ftol=_FTOL, progress=not quiet, nthread=nthread)  # fmt: skip
+                      max_nfev=_START_ITERATIONS, ftol=_FTOL, progress=not quiet, nthread=nthread,
+                      uncertainties=False)  # fmt: skip
             steps += pre.steps
             physics += pre.physics_seconds
             current = pre.spec
@@ -634,7 +638,8 @@ def identify(
                      initial=[known.get(e.name) for e in exps],
                      max_nfev=((max_nfev if polish_nfev is None else polish_nfev) if group == "polish"
                                else max_nfev if not polished else min(max_nfev, _START_ITERATIONS)), ftol=_FTOL,
-                     progress=not quiet, nthread=nthread)  # fmt: skip
+                     progress=not quiet, nthread=nthread,
+                     uncertainties=stage_intervals or title == plan[-1][0])  # fmt: skip
         steps += result.steps
         physics += result.physics_seconds
         current = result.spec
