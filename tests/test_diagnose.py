@@ -309,3 +309,20 @@ def test_an_effect_nested_with_one_present_is_not_a_candidate():
     labels = {c.label for c in candidates_for(spec)}
     assert "dry_friction@theta2" not in labels and "static_friction@theta2" not in labels
     assert "dry_friction@theta1" in labels and "static_friction@theta1" in labels
+
+
+def test_the_refit_from_the_start_that_fits_train_better_is_kept():
+    from dataclasses import replace
+
+    from identification.candidates import STARTS, keep_better
+    from twin.errors import ParameterError
+
+    staged = replace(_result("dry_friction", train=9.6, test=5.0, value=5e-4), seconds=40.0, start=STARTS[0])
+    polish = replace(_result("dry_friction", train=65.9, test=2.0, value=6e-4), seconds=25.0, start=STARTS[1])
+    kept = keep_better([polish, staged])
+    assert kept.value == 5e-4 and kept.seconds == 65.0  # train decides, not the test score
+    assert kept.message.startswith(f"kept the {STARTS[0]}")
+    alone = keep_better(["polish from the model under test failed (g1 < 0)", staged])
+    assert "failed" in alone.message and alone.value == 5e-4
+    with pytest.raises(ParameterError):
+        keep_better(["staged failed", "polish failed"])
