@@ -26,6 +26,21 @@ def test_help_lists_the_commands():
     assert "simulate" in out.stdout and "crosscheck" in out.stdout
 
 
+def test_help_imports_no_command():
+    """`rotpend --help` loads none of the commands (it took ~1.2 s of imports before, 4 s on a busy
+    machine); `rotpend diagnose --help` loads diagnose and what it needs, not the other commands."""
+    code = (
+        "import sys, contextlib, io\n"
+        "from twin import cli\n"
+        "for argv in (['--help'], ['diagnose', '--help']):\n"
+        "    with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()):\n"
+        "        cli.main(argv)\n"
+        "    print(argv[0], 'mujoco' in sys.modules, 'twin.crosscheck' in sys.modules, 'identification.diagnose' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.splitlines() == ["--help False False False", "diagnose True False True"]
+
+
 @pytest.mark.parametrize("signal", ["step", "chirp", "sine"])
 def test_simulate_writes_the_dataset_columns(tmp_path, capsys, signal):
     out = tmp_path / "run.csv"

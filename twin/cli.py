@@ -11,7 +11,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-# name -> (module, one-line help). Modules are imported lazily so `rotpend --help` stays fast.
+# name -> (module, one-line help). Only the chosen command's module is imported (build_parser), so
+# `rotpend --help` does not load scipy, mujoco and matplotlib for eleven commands.
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("twin.cmd_simulate", "run the twin headless and write t,u,theta1,theta2 (CSV or MCAP)"),
     "crosscheck": ("twin.crosscheck", "check MuJoCo against the analytic Lagrangian model"),
@@ -32,7 +33,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 EXIT_BAD_INPUT = 2
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only ``command``'s arguments are added (None: every command's)."""
     parser = argparse.ArgumentParser(
         prog="rotpend",
         description="MuJoCo twin of the rotational double pendulum: simulate, identify, diagnose, control.",
@@ -41,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module_name, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text.replace("%%", "%"))
         p.set_defaults(_module=module_name)
+        if command is not None and name != command:
+            continue
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as err:
@@ -52,8 +56,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_of(argv: Sequence[str]) -> str:
+    """The subcommand named in ``argv`` ("" if none: the parser then reports it)."""
+    return next((a for a in argv if not a.startswith("-")), "")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     if getattr(args, "_missing", False):
         print(f"rotpend {args.command}: not available in this build", file=sys.stderr)
