@@ -119,16 +119,32 @@ LAB_EFFECTS = [
 ]
 
 
-def _affected_drop(ranking, result, floor):
-    """Ratio before/after of the mean test NRMSE over signals the effect affects (before RMS > 2
-    noise floors), and whether after the fix they sit at the noise floor (RMS < 1.5 floors)."""
+def _truth_test_scores(truth, exps, floor):
+    """The true plant's test scores, each run from its estimated initial state like every candidate:
+    the floor a model can reach on these runs. On a run that swings up over the top the sensor
+    noise in the estimated initial state grows chaotically, so even the truth misses it (seed 12,
+    backlash 0.03: the truth's test typical is 2.29 noise variances, sine_ramp_03 NRMSE 0.33)."""
+    from identification.candidates import _open_loop, _predict
+
+    test = [e for e in _open_loop(exps) if e.split == "test"]
+    return score(test, _predict(truth, test, 2), floor)
+
+
+def _affected_drop(ranking, result, truth_scores):
+    """Ratio before/after of the mean test NRMSE over the signals the effect affects: those whose
+    error before is more than twice the true plant's (the others are at the truth's floor already)."""
     before, after = [], []
     for key, nr in ranking.current_test.nrmse.items():
-        if not math.isfinite(nr):
-            continue
-        before.append(nr)
-        after.append(result.test.nrmse[key])
-    return float(np.mean(before)) / float(np.mean(after))
+        if math.isfinite(nr) and nr > 2.0 * truth_scores.nrmse[key]:
+            before.append(nr)
+            after.append(result.test.nrmse[key])
+    return float(np.mean(before)) / float(np.mean(after)) if before else math.inf
+
+
+FLOOR_ALLOWANCE = 1.25
+"""A refit is "at the noise floor" when its typical test MSE exceeds the true plant's by less than
+this many noise variances: where the truth reaches 1 (no chaotic run), that is 2.25 sensor noise
+variances, 1.5x the RMS of the noise."""
 
 
 @pytest.mark.slow
@@ -141,8 +157,10 @@ def test_hidden_effect_is_ranked_first_and_recovered(tmp_path, effect, joint, si
     assert (rk.missing.candidate.effect, rk.missing.candidate.joint) == (effect, joint), rk.verdict
     true_value = effect_value(truth, effect, joint=joint)
     assert rk.missing.value == pytest.approx(true_value, rel=0.15)
-    drop = _affected_drop(rk, rk.missing, rk.floor)
-    assert drop >= 5.0 or rk.missing.test.excess < 1.25, (drop, rk.missing.test.excess)
+    truth_scores = _truth_test_scores(truth, exps, rk.floor)
+    drop = _affected_drop(rk, rk.missing, truth_scores)
+    above_truth = rk.missing.test.typical - truth_scores.typical
+    assert drop >= 5.0 or above_truth < FLOOR_ALLOWANCE, (drop, rk.missing.test.typical, truth_scores.typical)
 
 
 @pytest.mark.slow
