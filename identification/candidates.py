@@ -929,7 +929,9 @@ def screen_candidates(
             lb = np.full(J.shape[1], -np.inf)
             if not signed:
                 lb[0] = 0.0
-            sol = lsq_linear(J, r0, bounds=(lb, np.full(J.shape[1], np.inf)))
+            # BVLS: the exact active-set solution for these few columns. The default TRF's reflected
+            # step is unbounded along a flat direction and computed inf * 0 (seen on seed 12, delay 10 ms)
+            sol = lsq_linear(J, r0, bounds=(lb, np.full(J.shape[1], np.inf)), method="bvls")
             cost = typical(r0 - J @ sol.x)
             if cost < best.predicted:
                 best = Screen(c, float(sol.x[0]), cost, v)
