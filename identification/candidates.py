@@ -691,6 +691,12 @@ class Screen:
     value: float
     predicted: float
     probe: float
+    current: float = math.nan  # the current model's typical train MSE/noise on the same residual
+
+    @property
+    def gain(self) -> float:
+        """How much the screen predicts the candidate lowers the typical train error."""
+        return self.current - self.predicted
 
 
 @dataclass(frozen=True)
@@ -945,16 +951,33 @@ def screen_candidates(
             if cost < best.predicted:
                 best = Screen(c, v, cost, v)
         out.append(best)
+    base = typical(r0)
+    out = [replace(sc, current=base) for sc in out]
     out.sort(key=lambda sc: sc.predicted)
     return out
 
 
+CLOSE_GAIN = 0.5
+EXTRA_REFITS = 2
+"""Beyond the ``refit_top`` best screens, up to EXTRA_REFITS more are refitted whose predicted gain
+is at least CLOSE_GAIN of the best one's. The screen is one linearized step from a model that the
+missing effect's absence has biased; it separates candidates far apart, not ones this close. Seen:
+seed 31, dry friction and backlash hidden, round 2 (backlash found): armature, sensor offset,
+quadratic drag and dry friction on theta2 predicted 77.3, 78.8, 80.0 and 80.1 from 87.6, so dry
+friction was fourth and not refitted; refitted, it fitted train to 2.95 noise variances, the
+three others to 31 or worse."""
+
+
 def to_refit(screens: Sequence[Screen], refit_top: int) -> list[Screen]:
-    """The screens to refit: the ``refit_top`` best effects (screens sorted best first), the simpler
-    effect each general one contains on the same joint (static friction -> dry friction: OCCAM
-    judges the two against each other), and the parameters-only candidate."""
+    """The screens to refit: the ``refit_top`` best effects (screens sorted best first), the next
+    ones that the screen cannot tell from the best (:data:`CLOSE_GAIN`), the simpler effect each
+    general one contains on the same joint (static friction -> dry friction: OCCAM judges the two
+    against each other), and the parameters-only candidate."""
     effects = [sc for sc in screens if sc.candidate.effect != PARAMETERS_ONLY and math.isfinite(sc.predicted)]
     chosen = effects[: max(0, refit_top)]
+    if chosen and chosen[0].gain > 0:
+        close = [sc for sc in effects[len(chosen) : len(chosen) + EXTRA_REFITS] if sc.gain >= CLOSE_GAIN * chosen[0].gain]
+        chosen += close
     for sc in list(chosen):
         simpler = (EFFECTS[sc.candidate.effect].generalizes, sc.candidate.joint)
         if simpler[0] and not any((c.candidate.effect, c.candidate.joint) == simpler for c in chosen):

@@ -344,3 +344,22 @@ def test_the_refit_from_the_start_that_fits_train_better_is_kept():
     assert "failed" in alone.message and alone.value == 5e-4
     with pytest.raises(ParameterError):
         keep_better(["staged failed", "polish failed"])
+
+
+def test_screens_too_close_to_tell_apart_are_refitted_too():
+    from identification.candidates import Screen, to_refit
+
+    def sc(effect, joint, predicted, current=87.6):
+        return Screen(Candidate(effect, joint, ()), 0.0, predicted, 0.0, current)
+
+    # seed 31, round 2 of two hidden effects: the missing dry friction screened fourth
+    screens = [sc("armature", "theta2", 77.3), sc("sensor_offset", "theta2", 78.8), sc("quadratic_drag", "theta2", 80.0),
+               sc("dry_friction", "theta2", 80.1), sc("static_friction", "theta2", 80.1),
+               sc("deadband", "motor", 82.9), sc(PARAMETERS_ONLY, "", 90.5)]  # fmt: skip
+    labels = [s.candidate.label for s in to_refit(screens, 3)]
+    assert labels == ["armature@theta2", "sensor_offset@theta2", "quadratic_drag@theta2", "dry_friction@theta2",
+                      "static_friction@theta2", PARAMETERS_ONLY]  # fmt: skip
+    # a screen that separates them: the best gains 30, the fourth 5 -> only the top three
+    screens = [sc("armature", "theta2", 57.6), *screens[1:]]
+    labels = [s.candidate.label for s in to_refit(screens, 3)]
+    assert labels == ["armature@theta2", "sensor_offset@theta2", "quadratic_drag@theta2", PARAMETERS_ONLY]
