@@ -1057,7 +1057,8 @@ def evaluate_candidates(
     if workers > 1 and len(chosen) > 1:
         # a task per (candidate, start), the longer staged refits first: three candidates make six
         # tasks that two workers share evenly, where three whole refits left one worker idle
-        tasks = [(k, (s,) if full else STARTS) for s in (STARTS if full else STARTS[:1]) for k in range(len(chosen))]
+        per_candidate = [(s,) for s in STARTS] if full else [STARTS]
+        tasks = [(k, starts) for starts in per_candidate for k in range(len(chosen))]
         parts: dict[int, list[CandidateResult | str]] = {}
         with ProcessPoolExecutor(max_workers=workers) as pool:
             futures = {
@@ -1068,7 +1069,7 @@ def evaluate_candidates(
             for fut in as_completed(futures):
                 k = futures[fut]
                 parts.setdefault(k, []).append(fut.result())
-                if len(parts[k]) < len(tasks) // len(chosen):
+                if len(parts[k]) < len(per_candidate):
                     continue
                 try:
                     r = keep_better(parts[k]) if full else parts[k][0]
