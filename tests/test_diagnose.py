@@ -363,3 +363,19 @@ def test_screens_too_close_to_tell_apart_are_refitted_too():
     screens = [sc("armature", "theta2", 57.6), *screens[1:]]
     labels = [s.candidate.label for s in to_refit(screens, 3)]
     assert labels == ["armature@theta2", "sensor_offset@theta2", "quadratic_drag@theta2", PARAMETERS_ONLY]
+
+
+def test_the_pool_refits_each_candidate_from_both_starts(tmp_path):
+    """evaluate_candidates' process pool on the free swings: a task per (candidate, start), put back
+    together per candidate; dry friction found at its size, parameters-only refitted the same way."""
+    from identification.candidates import STARTS
+
+    exps, truth, model = _lab(tmp_path, {"dry_friction": 5e-4}, seed=1)
+    swings = [e for e in exps if e.kind == "free_swing"][:6]
+    cands = [Candidate("dry_friction", "theta2", ("b2",)), Candidate(PARAMETERS_ONLY, "", ("b2",))]
+    rk = evaluate_candidates(model, swings, candidates=cands, max_nfev=2, polish=1, start=load_spec(),
+                             workers=2, progress=False)  # fmt: skip
+    assert sorted(r.label for r in rk.results) == sorted(c.label for c in cands)
+    assert all(r.start in STARTS and "against" in r.message for r in rk.results)  # both starts ran
+    assert rk.missing is not None and rk.missing.label == "dry_friction@theta2"
+    assert rk.missing.value == pytest.approx(effect_value(truth, "dry_friction", joint="theta2"), rel=0.15)
