@@ -294,7 +294,10 @@ class _Simulator:
     def _group_key(self, row: _Row) -> tuple:
         exp = self.experiments[row.exp]
         m = row.model
-        return (tuple(sorted(exp.fixed)), m.nq, m.nv, m.nu, m.na, m.nbody, m.njnt, m.nnumeric)
+        # the state size too: an actuator delay's history buffer grows by one sample when the delay
+        # crosses a whole number of timesteps (a finite-difference step from exactly 0.02 s does)
+        return (tuple(sorted(exp.fixed)), m.nq, m.nv, m.nu, m.na, m.nbody, m.njnt, m.nnumeric,
+                mujoco.mj_stateSize(m, _STATE))
 
     def _control(self, row: _Row, lay: _Layout) -> np.ndarray:
         """Commands (N - 1, nu) as the motor sees them (input effects live in the numeric data)."""

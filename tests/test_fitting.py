@@ -174,3 +174,30 @@ def test_fit_refuses_duplicate_parameters_and_no_data():
     with pytest.raises(ValueError, match="no experiments"):
         fit(spec, [], [p])
 
+
+
+def test_a_delay_fit_crosses_whole_timesteps():
+    """An actuator delay's history buffer grows by one sample each time the delay crosses a whole
+    timestep (twin.effects), and with it MuJoCo's state. A fit from 11 ms to a true 20 ms crosses
+    12.5, 15 and 17.5 ms: with the simulation's MjData cached per model structure and the state size
+    left out of the key, a model past 12.5 ms ran on the shorter buffer (or failed on the state size)
+    and the fit stopped there (seen in a candidate refit: delay 12.5 ms, train error 88 noise
+    variances; started at exactly 20 ms it crashed). Noise-free step
+    response, so the fit must land on the truth to the LM's own tolerance, far below 1 %."""
+    from twin.effects import add_effect, effect_value
+    from twin.model import load_spec
+
+    t = time_grid(1.0)
+    u = np.where(t >= 0.2, 0.1, 0.0)[:, None]
+    blank = Experiment(name="step", kind="step", t=t, u=u, y=np.tile([-math.pi, 0.0], (len(t), 1)),
+                       fixed={"theta2": 0.0})  # fmt: skip
+    truth = load_spec()
+    add_effect(truth, "delay", 0.02, joint="motor")
+    y = predict(compile_for(truth, blank), [blank])[0]
+    run = Experiment(name="step", kind="step", t=t, u=u, y=y, fixed={"theta2": 0.0})
+    start = load_spec()
+    add_effect(start, "delay", 0.011, joint="motor")
+    delay = FitParameter(name="delay", value=0.011, lower=1e-3, upper=0.05, scale=0.01, unit="s",
+                         apply=lambda s, v: add_effect(s, "delay", v, joint="motor"))  # fmt: skip
+    result = fit(start, [run], [delay], max_nfev=20, nthread=1)
+    assert effect_value(result.spec, "delay", joint="motor") == pytest.approx(0.02, rel=1e-3)
