@@ -51,6 +51,7 @@ from identification.experiments import Experiment
 from identification.fitting import IDENTIFIABLE, FitParameter, fit, identifiable_parameter
 from twin.effects import EFFECTS, add_effect, effect_value, effects_present
 from twin.errors import ModelError, ParameterError
+from twin.mjwarnings import collected_warnings
 from twin.parameters import read_identifiable, read_parameters, to_xml
 
 PARAMETERS_ONLY = "parameters_only"
@@ -316,7 +317,10 @@ def _effect_parameter(effect: str, joint: str, start: float, *, name: str | None
 
 
 def _simulate(spec: mujoco.MjSpec, experiments: Sequence[Experiment], nthread: int) -> list[np.ndarray]:
-    return simulate_experiments(spec, experiments, initial=None, nthread=nthread)
+    """The runs from rest on ``spec``, for the size searches: a size whose simulation diverges
+    scores NaN and is passed over, so MuJoCo's warning about it is collected, not printed."""
+    with collected_warnings():
+        return simulate_experiments(spec, experiments, initial=None, nthread=nthread)
 
 
 INITIAL_ITERATIONS = 5
@@ -900,7 +904,8 @@ def screen_candidates(
         except (ModelError, ValueError):
             return key, np.array([])
 
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+    # a probe that diverges gives NaN residuals and a NaN screen: its warning is collected
+    with collected_warnings(), ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         res = dict(pool.map(one, jobs))
     r0 = res["base"]
     cols = {p: (r0 - res[p]) / steps[p] for p in params if len(res[p]) == len(r0)}  # d(y_hat)/dp in r units

@@ -50,6 +50,7 @@ from identification.experiments import (
     compile_for,
 )
 from twin.errors import ModelError, ParameterError
+from twin.mjwarnings import collected_warnings
 from twin.parameters import (
     IdentifiableParameters,
     PhysicalParameters,
@@ -113,7 +114,9 @@ class FitResult:
     marginal over the estimated initial states and NaN when the fit was interrupted. ``cost`` is
     0.5 sum r^2 of the weighted residuals, ``sigma`` the residual standard deviation. ``predictions``
     holds y_hat (N_i, ny) per experiment, ``initial`` the initial state used per experiment
-    ({joint: (angle rad, velocity rad/s)}).
+    ({joint: (angle rad, velocity rad/s)}). ``diverged`` counts the simulations (trial points,
+    Jacobian columns) MuJoCo warned were unstable: their residuals got the penalty, the solver
+    rejected them, and the warnings were collected (twin.mjwarnings), not printed.
     """
 
     spec: mujoco.MjSpec = field(repr=False)
@@ -133,6 +136,7 @@ class FitResult:
     interrupted: bool = False
     message: str = ""
     physics_seconds: float = 0.0
+    diverged: int = 0
 
     def strong_correlations(self, threshold: float = 0.9) -> list[tuple[str, str, float]]:
         """Pairs of fitted parameters with |rho| > threshold."""
@@ -288,6 +292,7 @@ class _Simulator:
         self.nthread = max(1, int(nthread))
         self.steps = 0
         self.seconds = 0.0  # wall time inside mujoco.rollout
+        self.diverged = 0  # runs MuJoCo warned were unstable (twin.mjwarnings)
         self._datas: dict[tuple, list[mujoco.MjData]] = {}
         self._controls: dict[tuple, np.ndarray] = {}
 
@@ -349,10 +354,12 @@ class _Simulator:
         if n > 1:
             models = [r.model for r in rows]
             t0 = time.perf_counter()
-            if first.nu:
-                states, _ = rollout.rollout(models, datas, states0, controls)
-            else:
-                states, _ = rollout.rollout(models, datas, states0, nstep=(n - 1) * nsub)
+            with collected_warnings() as warned:
+                if first.nu:
+                    states, _ = rollout.rollout(models, datas, states0, controls)
+                else:
+                    states, _ = rollout.rollout(models, datas, states0, nstep=(n - 1) * nsub)
+            self.diverged += len(warned)
             self.seconds += time.perf_counter() - t0
             self.steps += len(rows) * (n - 1) * nsub
         out = []
@@ -673,6 +680,7 @@ def fit(
         interrupted=interrupted,
         message=message,
         physics_seconds=sim.seconds,
+        diverged=sim.diverged,
     )
 
 

@@ -843,7 +843,8 @@ def format_result(result: IdentifyResult) -> str:
     for s in result.stages:
         f = s.fit
         lines.append(f"{s.title}: {len(s.experiments)} runs, {f.njev} iterations, {s.seconds:.1f} s, "
-                     f"residual sigma {f.sigma:.3g} rad")  # fmt: skip
+                     f"residual sigma {f.sigma:.3g} rad"
+                     + (f", {f.diverged} trial simulations diverged (rejected)" if f.diverged else ""))  # fmt: skip
         for n in f.names:
             lo, hi = f.intervals[n]
             lines.append(f"  {n:8s} {f.values[n]:12.6g}   95% [{lo:.6g}, {hi:.6g}]   start {f.start[n]:.6g}")

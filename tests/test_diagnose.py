@@ -179,6 +179,7 @@ def test_clean_data_gives_no_missing_effect(tmp_path, seed):
         (("dry_friction", "theta2", 5e-4), ("backlash", "theta1", 0.03)),
         (("delay", "motor", 0.02), ("sensor_offset", "theta1", 0.03)),
     ],
+    ids=["dry_friction+backlash", "delay+sensor_offset"],
 )
 def test_two_hidden_effects_are_found_one_after_the_other(tmp_path, first, second):
     effects = {first[0]: first[2], second[0]: second[2]}
