@@ -55,6 +55,7 @@ from twin.mjwarnings import collected_warnings
 from twin.parameters import read_identifiable, read_parameters, to_xml
 
 PARAMETERS_ONLY = "parameters_only"
+REFERENCE = "km"  # the combination a full refit holds (identification.staged.identify's default reference)
 MIN_EXCESS_DROP = 0.3
 """An effect is reported missing only if it removes at least 30% of the current model's test error
 above the noise floor (Scores.excess, the typical test MSE less 1, in noise variances) and half
@@ -662,7 +663,7 @@ def _from_identify(res, candidate: Candidate, train: Sequence[Experiment], test:
         fitted_in = [st.fit for st in res.stages if label in st.fit.stderr]
         stderr = fitted_in[-1].stderr[label] if fitted_in else float("nan")
     refitted = Candidate(candidate.effect, candidate.joint,
-                         tuple(n for n in IDENTIFIABLE if n in values and n != "km"))  # fmt: skip
+                         tuple(n for n in IDENTIFIABLE if n in values and n != REFERENCE))  # fmt: skip
     return _scored(fitted, refitted, train, test, floor=floor, nthread=nthread,
                    k=len({n for st in res.stages for n in st.fit.names}), value=value, stderr=stderr,
                    parameters={p: float(values[p]) for p in refitted.interacts},
@@ -855,9 +856,12 @@ def screen_candidates(
     *,
     floor: dict[str, float],
     workers: int = 2,
+    parameters: Sequence[str] | None = None,
 ) -> list[Screen]:
     """Screen candidates cheaply: r(theta) is linearized at the current model in each interacting
-    parameter (forward difference, 1e-3 relative) and, for the effect, by the secant to three probe
+    parameter (forward difference, 1e-3 relative; ``parameters``: these combinations for every
+    candidate, the parameters-only one included, instead of each candidate's ``interacts``) and,
+    for the effect, by the secant to three probe
     sizes (PROBES of its log typical range, simulated in full since effects
     such as dry friction or backlash are not smooth at 0). For each probe the bounded linear least
     squares problem min ||r0 - J d|| (effect size >= 0 unless signed) gives a predicted residual, and
@@ -873,7 +877,10 @@ def screen_candidates(
     runs = _open_loop(train)
     ident = read_identifiable(spec).as_dict()
     prior = read_parameters(spec)
-    params = sorted({p for c in candidates for p in c.interacts})
+    def moved(c: Candidate) -> tuple[str, ...]:
+        return tuple(parameters) if parameters is not None else c.interacts
+
+    params = sorted({p for c in candidates for p in moved(c)})
     jobs: list[tuple[str, mujoco.MjSpec]] = [("base", spec)]
     steps = {}
     for p in params:
@@ -918,7 +925,7 @@ def screen_candidates(
         return _geometric_mean(np.add.reduceat(r * r, bounds[:-1]) / np.diff(bounds))
     out = []
     for c in candidates:
-        inter = [p for p in c.interacts if p in cols]
+        inter = [p for p in moved(c) if p in cols]
         if c.effect == PARAMETERS_ONLY:
             if inter:
                 J = np.column_stack([cols[p] for p in inter])
@@ -1035,7 +1042,9 @@ def evaluate_candidates(
     current_test = score(test, _predict(spec, test, 2), floor)
     if progress:
         progress(f"screening {len(cands)} candidates (one Gauss-Newton step each) ...")
-    screens = screen_candidates(spec, cands, train, floor=floor, workers=workers)
+    # a full refit re-identifies every combination but the reference: so does each screen's step
+    refitted = tuple(p for p in IDENTIFIABLE if p != REFERENCE) if full else None
+    screens = screen_candidates(spec, cands, train, floor=floor, workers=workers, parameters=refitted)
     if progress:
         for sc in screens:
             progress(
