@@ -380,3 +380,34 @@ def test_the_pool_refits_each_candidate_from_both_starts(tmp_path):
     assert all(r.start in STARTS and "against" in r.message for r in rk.results)  # both starts ran
     assert rk.missing is not None and rk.missing.label == "dry_friction@theta2"
     assert rk.missing.value == pytest.approx(effect_value(truth, "dry_friction", joint="theta2"), rel=0.15)
+
+
+def test_a_screen_moving_every_refitted_combination_sees_an_effect_the_model_absorbed(tmp_path):
+    """Seed 31 with a 20 ms motor delay and a theta1 sensor offset hidden: round 1 found the offset,
+    and its refit took up the delay in the rotor inertia (P1 7x) and tau_e (12.3 ms) (the model here:
+    the combinations and offset that refit reached). Screened with
+    only its interacting parameters (tau_e, km) the delay predicted 47.6 of 50.8 noise variances,
+    tenth, and was not refitted; with every combination the full refit fits moving in each screen
+    step, the step can undo the bias and the delay screens first (4.5 against armature on theta1's 9.0)."""
+    from dataclasses import replace as dc_replace
+
+    from identification.candidates import REFERENCE, _open_loop, screen_candidates
+    from identification.fitting import IDENTIFIABLE, write_identifiable
+    from twin.parameters import read_identifiable, read_parameters
+
+    effects, joints = {"delay": 0.02, "sensor_offset": 0.03}, {"delay": "motor", "sensor_offset": "theta1"}
+    exps, _, model = _lab(tmp_path, effects, seed=31, joints=joints)
+    add_effect(model, "sensor_offset", 0.02996, joint="theta1")
+    round1 = dict(P1=0.08025, P2=4.737e-4, P3=5.561e-4, g1=0.09531, g2=0.05496, b1=5.410, b2=4.257e-5, tau_e=0.01227)
+    write_identifiable(model, dc_replace(read_identifiable(model), **round1), read_parameters(model))
+    train = [e for e in _open_loop(exps) if e.split == "train"]
+    floor = noise_floor(exps)
+    cands = [c for c in candidates_for(model) if c.label in
+             ("delay@motor", "armature@theta1", "armature@theta2", "quadratic_drag@theta1", "dry_friction@theta2",
+              PARAMETERS_ONLY)]  # fmt: skip
+    every = tuple(p for p in IDENTIFIABLE if p != REFERENCE)
+    narrow = screen_candidates(model, cands, train, floor=floor)
+    wide = screen_candidates(model, cands, train, floor=floor, parameters=every)
+    assert narrow[0].candidate.label != "delay@motor"
+    assert wide[0].candidate.label == "delay@motor"
+    assert wide[0].predicted < 0.5 * wide[1].predicted  # it leaves half the runner-up's error, or less
