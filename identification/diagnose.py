@@ -573,8 +573,10 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                 heading="Which physical effect is missing",
                 verdict=rk.verdict,
                 text=[
-                    "Each candidate was added to a copy of the model and refitted on the train runs with the parameters it "
-                    "interacts with, then scored on the test runs. Noise floor (from third differences of the data): "
+                    "Every candidate was screened (one linearized least-squares step from the model under test), and the "
+                    "best were refitted: the effect added to a copy of the model and every combination re-identified with "
+                    "it on the train runs (the staged identification from the start values, and a polish of the model "
+                    "under test; the one that fits train better is kept), then scored on the test runs. Noise floor (from third differences of the data): "
                     + ", ".join(f"{j} {1000 * s:.2f} mrad" for j, s in rk.floor.items())
                     + ". 'test MSE/noise' is the typical test mean squared error in units of the noise variance (the "
                     "geometric mean over test signals, each run from its estimated initial state; 1 = at the floor)."

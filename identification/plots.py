@@ -177,7 +177,7 @@ def plot_ranking(labels: Sequence[str], values: Sequence[float], baseline: float
     ax.axvline(baseline, color="k", ls="--", lw=1, label="current model")
     ax.set_yticks(y, labels, fontsize=8)
     ax.invert_yaxis()
-    ax.set_xlabel("mean test NRMSE")
+    ax.set_xlabel("mean test NRMSE (each run from its estimated initial state)")
     ax.legend(fontsize=7)
     fig.tight_layout()
     return _save(fig, Path(path))
