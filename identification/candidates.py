@@ -717,6 +717,7 @@ class Ranking:
     verdict: str
     missing: CandidateResult | None
     seconds: float = 0.0
+    not_refitted: str = ""  # why no candidate was refitted, if none was on purpose
 
     @property
     def best(self) -> CandidateResult:
@@ -1010,10 +1011,16 @@ def evaluate_candidates(
     full: bool = True,
     start: mujoco.MjSpec | None = None,
     polish: int = 4,
+    refit_at_floor: bool = False,
 ) -> Ranking:
     """Screen every candidate (:func:`screen_candidates`), refit the ``refit_top`` best effects (and
     the simpler effect each general one contains, for :data:`OCCAM`) and the parameters-only
     candidate on the train runs, score them on the test runs; best first.
+
+    A model under test whose test error is already at the noise floor (excess below
+    :data:`MIN_EXCESS`) has that verdict whatever the refits find, so it is screened but not
+    refitted unless ``refit_at_floor`` (the refits then only fill the ranking table; in the demo's
+    third round they took 281 s of its 793 s).
 
     ``full`` refits are staged re-identifications from the combinations of ``start`` followed by
     ``polish`` iterations of the polish stage (see :func:`refit_candidate`): the missing effect's
@@ -1051,6 +1058,13 @@ def evaluate_candidates(
                 f"  screen {sc.candidate.label:<28} predicted typical train MSE/noise {sc.predicted:10.2f}"
             )
     chosen = to_refit(screens, refit_top)
+    not_refitted = ""
+    if current_test.excess < MIN_EXCESS and not refit_at_floor:
+        not_refitted = (f"the model under test is at the noise floor (test MSE {1 + current_test.excess:.2f}x the "
+                        "sensor noise variance): no refit can show a missing effect")  # fmt: skip
+        chosen = []
+        if progress:
+            progress(f"not refitting: {not_refitted}")
     xml = to_xml(spec)
     start_xml = to_xml(start) if start is not None and full else None
     results: list[CandidateResult] = []
@@ -1066,7 +1080,7 @@ def evaluate_candidates(
             return sc.value
         return sc.probe if sc.probe > 0 else None
 
-    if progress:
+    if progress and chosen:
         progress(f"refitting {len(chosen)} candidates on {len(train)} train runs ...")
     if workers > 1 and len(chosen) > 1:
         # a task per (candidate, start), the longer staged refits first: three candidates make six
@@ -1143,4 +1157,5 @@ def evaluate_candidates(
         verdict=text,
         missing=missing,
         seconds=time.perf_counter() - t0,
+        not_refitted=not_refitted,
     )

@@ -178,11 +178,14 @@ def diagnose(
     max_nfev: int = 8,
     start: mujoco.MjSpec | None = None,
     polish: int = 4,
+    refit_at_floor: bool = False,
 ) -> Diagnosis:
     """Where the model fails, the residual tests and (with ``candidates``) the ranking of effects.
 
     Candidate refits re-run the staged identification from the combinations of ``start`` (None:
-    ``spec``'s own) plus ``polish`` polish iterations (identification.candidates.refit_candidate).
+    ``spec``'s own) plus ``polish`` polish iterations (identification.candidates.refit_candidate);
+    a model at the noise floor is screened, not refitted, unless ``refit_at_floor``
+    (identification.candidates.evaluate_candidates).
     """
     experiments = tuple(experiments)
     comp = compare(spec, experiments, model_name=model_name, initial="rest")
@@ -245,7 +248,7 @@ def diagnose(
     if candidates:
         ranking = evaluate_candidates(
             spec, experiments, effects=effects, refit_top=refit_top, workers=workers, progress=progress,
-            max_nfev=max_nfev, start=start, polish=polish,
+            max_nfev=max_nfev, start=start, polish=polish, refit_at_floor=refit_at_floor,
         )  # fmt: skip
     sp = ()
     if sparse:
@@ -350,7 +353,10 @@ def summary_lines(d: Diagnosis) -> list[str]:
             )
         refit = {r.label for r in d.ranking.results}
         rest = [s for s in d.ranking.screens if s.candidate.label not in refit]
-        if rest:
+        if d.ranking.not_refitted:
+            lines.append(f"  none refitted: {d.ranking.not_refitted} (--refit-at-floor refits anyway); screened, "
+                         "best first: " + ", ".join(s.candidate.label for s in d.ranking.screens))  # fmt: skip
+        elif rest:
             lines.append(
                 "  screened out (one Gauss-Newton step did not reach the top): "
                 + ", ".join(s.candidate.label for s in rest)
@@ -456,6 +462,7 @@ def as_dict(d: Diagnosis) -> dict[str, object]:
             "screened": [
                 {"candidate": s.candidate.label, "predicted_typical_train_mse_over_noise": s.predicted} for s in rk.screens
             ],
+            "not_refitted": rk.not_refitted or None,
         }
     if d.sparse:
         out["sparse"] = [
@@ -561,13 +568,15 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                         highlight=rk.missing is not None and r is rk.missing,
                     )
                 )
-        labels = [r.label for r in rk.results]
-        img = plots.plot_ranking(
-            labels,
-            [r.test.mean_nrmse for r in rk.results],
-            rk.current_test.mean_nrmse,
-            out_dir / f"{prefix}_ranking.png",
-        )
+        ranked_images = []
+        if rk.results:
+            img = plots.plot_ranking(
+                [r.label for r in rk.results],
+                [r.test.mean_nrmse for r in rk.results],
+                rk.current_test.mean_nrmse,
+                out_dir / f"{prefix}_ranking.png",
+            )
+            ranked_images.append((img, "mean test NRMSE per refitted candidate"))
         sections.append(
             Section(
                 heading="Which physical effect is missing",
@@ -580,7 +589,9 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                     + ", ".join(f"{j} {1000 * s:.2f} mrad" for j, s in rk.floor.items())
                     + ". 'test MSE/noise' is the typical test mean squared error in units of the noise variance (the "
                     "geometric mean over test signals, each run from its estimated initial state; 1 = at the floor)."
-                ],
+                ]
+                + ([f"None was refitted: {rk.not_refitted}. Screened, best first: "
+                    + ", ".join(sc.candidate.label for sc in rk.screens) + "."] if rk.not_refitted else []),
                 tables=[
                     Table(
                         [
@@ -595,7 +606,7 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                     )
                 ],
                 cards=cards,
-                images=[(img, "mean test NRMSE per refitted candidate")],
+                images=ranked_images,
             )
         )
     return sections
@@ -612,6 +623,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--refit-top", type=int, default=3, help="screened candidates refitted in full (default 3)"
     )
     parser.add_argument("--workers", type=int, default=2, help="parallel refits (default 2)")
+    parser.add_argument("--refit-at-floor", action="store_true",
+                        help="refit the top candidates even when the model is at the noise floor (the verdict "
+                        "is then fixed; the refits only fill the ranking table)")  # fmt: skip
     parser.add_argument("--sparse", action="store_true", help="also run the sparse (SINDy-style) regression")
     parser.add_argument(
         "--start",
@@ -656,6 +670,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         sparse=args.sparse,
         start=start_spec(args.start, spec),
+        refit_at_floor=args.refit_at_floor,
     )
     if args.report:
         from identification.compare import comparison_section

@@ -23,7 +23,7 @@ from identification.candidates import (
     score,
 )
 from identification.dataset import load_dataset
-from identification.diagnose import as_dict, diagnose, sparse_discrepancy, summary_lines
+from identification.diagnose import as_dict, diagnose, report_sections, sparse_discrepancy, summary_lines
 from identification.lab import make_lab_dataset, truth_paths
 from twin.effects import EFFECTS, add_effect, effect_value, effects_present
 from twin.model import load_spec
@@ -411,3 +411,26 @@ def test_a_screen_moving_every_refitted_combination_sees_an_effect_the_model_abs
     assert narrow[0].candidate.label != "delay@motor"
     assert wide[0].candidate.label == "delay@motor"
     assert wide[0].predicted < 0.5 * wide[1].predicted  # it leaves half the runner-up's error, or less
+
+
+def test_a_model_at_the_noise_floor_is_screened_not_refitted(tmp_path):
+    """The true plant on clean free swings is at the noise floor, and that verdict does not depend
+    on the refits (identification.candidates.verdict checks the model under test first): the
+    candidates are screened and none refitted, unless asked; asked, the verdict is the same."""
+    exps, _, model = _lab(tmp_path, {}, seed=1)
+    swings = [e for e in exps if e.kind == "free_swing"][:6]
+    cands = [Candidate("dry_friction", "theta2", ("b2",)), Candidate(PARAMETERS_ONLY, "", ("b2",))]
+    kw = dict(candidates=cands, max_nfev=1, polish=1, start=load_spec(), workers=1, progress=False)
+    rk = evaluate_candidates(model, swings, **kw)
+    assert rk.current_test.excess < 2.0  # the premise: the truth is at the floor (MIN_EXCESS)
+    assert rk.results == () and len(rk.screens) == 2 and "noise floor" in rk.not_refitted
+    assert rk.missing is None and rk.verdict.startswith("No missing effect: the residual is at the noise floor")
+    asked = evaluate_candidates(model, swings, refit_at_floor=True, **kw)
+    assert len(asked.results) == 2 and asked.not_refitted == "" and asked.verdict == rk.verdict
+    d = diagnose(model, swings, progress=False)  # the whole library screened, nothing refitted
+    assert d.ranking is not None and d.ranking.results == ()
+    text = "\n".join(summary_lines(d))
+    assert "none refitted" in text and "--refit-at-floor" in text
+    assert as_dict(d)["ranking"]["not_refitted"] == d.ranking.not_refitted
+    (section,) = [s for s in report_sections(d, tmp_path) if s.heading == "Which physical effect is missing"]
+    assert section.images == [] and any("None was refitted" in t for t in section.text)
