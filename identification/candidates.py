@@ -697,11 +697,15 @@ class Screen:
     predicted: float
     probe: float
     current: float = math.nan  # the current model's typical train MSE/noise on the same residual
+    # what the same step reaches with the parameters alone, when every screen moves the same ones
+    # (screen_candidates ``parameters``); NaN when each moves its own interacting parameters
+    baseline: float = math.nan
 
     @property
     def gain(self) -> float:
-        """How much the screen predicts the candidate lowers the typical train error."""
-        return self.current - self.predicted
+        """How much the screen predicts the effect lowers the typical train error: below the
+        parameters' own step if every screen moves the same parameters, else below the current model."""
+        return (self.baseline if math.isfinite(self.baseline) else self.current) - self.predicted
 
 
 @dataclass(frozen=True)
@@ -924,17 +928,21 @@ def screen_candidates(
         if len(r) != bounds[-1]:
             return math.inf
         return _geometric_mean(np.add.reduceat(r * r, bounds[:-1]) / np.diff(bounds))
+
+    def parameters_step(r: np.ndarray, names: Sequence[str]) -> float:
+        """typical() after the unbounded linear least-squares step of parameters ``names`` (exact
+        lstsq: lsq_linear's default TRF stopped short of it on these badly scaled columns, seen
+        56.8 where the exact step reaches 52.0)."""
+        if not names:
+            return typical(r)
+        J = np.column_stack([cols[p] for p in names])
+        return typical(r - J @ np.linalg.lstsq(J, r, rcond=None)[0])
+
     out = []
     for c in candidates:
         inter = [p for p in moved(c) if p in cols]
         if c.effect == PARAMETERS_ONLY:
-            if inter:
-                J = np.column_stack([cols[p] for p in inter])
-                sol = lsq_linear(J, r0)
-                cost = typical(r0 - J @ sol.x)
-            else:
-                cost = typical(r0)
-            out.append(Screen(c, 0.0, cost, 0.0))
+            out.append(Screen(c, 0.0, parameters_step(r0, inter), 0.0))
             continue
         addable = any(f"{c.label}:{v!r}" in res for v in probes[c.label])
         best = Screen(c, 0.0, typical(r0) if addable else math.inf, 0.0)
@@ -956,16 +964,13 @@ def screen_candidates(
                 best = Screen(c, float(sol.x[0]), cost, v)
             # the probe itself, simulated in full, with only the interacting parameters linearized
             # (switching effects such as dry friction are far from linear in their size)
-            if inter:
-                Jp = np.column_stack([cols[p] for p in inter])
-                cost = typical(rv - Jp @ lsq_linear(Jp, rv).x)
-            else:
-                cost = typical(rv)
+            cost = parameters_step(rv, inter)
             if cost < best.predicted:
                 best = Screen(c, v, cost, v)
         out.append(best)
     base = typical(r0)
-    out = [replace(sc, current=base) for sc in out]
+    shared = parameters_step(r0, [p for p in parameters if p in cols]) if parameters is not None else math.nan
+    out = [replace(sc, current=base, baseline=shared) for sc in out]
     out.sort(key=lambda sc: sc.predicted)
     return out
 

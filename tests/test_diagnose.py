@@ -366,6 +366,26 @@ def test_screens_too_close_to_tell_apart_are_refitted_too():
     assert labels == ["armature@theta2", "sensor_offset@theta2", "quadratic_drag@theta2", PARAMETERS_ONLY]
 
 
+def test_when_every_screen_moves_the_same_parameters_gains_count_from_their_own_step():
+    """The demo's round 1 with every combination in each screen step: the parameters alone reach
+    463.8 from 701.0; backlash and delay gain 120 and 93 beyond that, the next three 9-10. Counted
+    from the current model (238-357) all five would be "too close to tell apart" and refitted."""
+    from dataclasses import replace as dc_replace
+
+    from identification.candidates import Screen, to_refit
+
+    def sc(effect, joint, predicted):
+        return Screen(Candidate(effect, joint, ()), 0.0, predicted, 0.0, 701.0, 463.8)
+
+    screens = [sc("backlash", "theta1", 343.7), sc("delay", "motor", 371.2), sc("static_friction", "theta2", 453.8),
+               sc("sensor_offset", "theta1", 454.9), sc("armature", "theta1", 455.2), sc(PARAMETERS_ONLY, "", 463.8)]  # fmt: skip
+    assert screens[2].gain == pytest.approx(10.0)
+    assert [s.candidate.label for s in to_refit(screens, 2)] == ["backlash@theta1", "delay@motor", PARAMETERS_ONLY]
+    narrow = [dc_replace(s, baseline=math.nan) for s in screens]  # gains from the current model
+    assert [s.candidate.label for s in to_refit(narrow, 2)] == [
+        "backlash@theta1", "delay@motor", "static_friction@theta2", "sensor_offset@theta1", PARAMETERS_ONLY]  # fmt: skip
+
+
 def test_the_pool_refits_each_candidate_from_both_starts(tmp_path):
     """evaluate_candidates' process pool on the free swings: a task per (candidate, start), put back
     together per candidate; dry friction found at its size, parameters-only refitted the same way."""
