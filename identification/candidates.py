@@ -930,13 +930,14 @@ def screen_candidates(
         return _geometric_mean(np.add.reduceat(r * r, bounds[:-1]) / np.diff(bounds))
 
     def parameters_step(r: np.ndarray, names: Sequence[str]) -> float:
-        """typical() after the unbounded linear least-squares step of parameters ``names`` (exact
-        lstsq: lsq_linear's default TRF stopped short of it on these badly scaled columns, seen
-        56.8 where the exact step reaches 52.0)."""
+        """typical() after the unbounded linear least-squares step of parameters ``names``, or
+        without it if that is lower: the step minimizes the sum of squares, which a swing-up's chaos
+        dominates, and can raise typical() (a geometric mean over runs; seen 56.8 from 51.98). An
+        effect's screen keeps "no step" too, so an effect screened to size 0 gains exactly 0."""
         if not names:
             return typical(r)
         J = np.column_stack([cols[p] for p in names])
-        return typical(r - J @ np.linalg.lstsq(J, r, rcond=None)[0])
+        return min(typical(r), typical(r - J @ lsq_linear(J, r, method="bvls").x))
 
     out = []
     for c in candidates:
