@@ -407,7 +407,7 @@ def test_a_screen_moving_every_refitted_combination_sees_an_effect_the_model_abs
     and its refit took up the delay in the rotor inertia (P1 7x) and tau_e (12.3 ms) (the model here:
     the combinations and offset that refit reached). Screened with
     only its interacting parameters (tau_e, km) the delay predicted 47.6 of 50.8 noise variances,
-    tenth, and was not refitted; with every combination the full refit fits moving in each screen
+    tenth of all 15, and was not refitted (39.4 since a probe may also skip the parameters' step); with every combination the full refit fits moving in each screen
     step, the step can undo the bias and the delay screens first (4.5 against armature on theta1's 9.0)."""
     from dataclasses import replace as dc_replace
 
@@ -428,8 +428,9 @@ def test_a_screen_moving_every_refitted_combination_sees_an_effect_the_model_abs
     every = tuple(p for p in IDENTIFIABLE if p != REFERENCE)
     narrow = screen_candidates(model, cands, train, floor=floor)
     wide = screen_candidates(model, cands, train, floor=floor, parameters=every)
-    assert narrow[0].candidate.label != "delay@motor"
+    delay = {sc.candidate.label: sc for sc in narrow}["delay@motor"]
     assert wide[0].candidate.label == "delay@motor"
+    assert wide[0].predicted < 0.25 * delay.predicted  # 4.5 against 39.4 with tau_e and km alone
     assert wide[0].predicted < 0.5 * wide[1].predicted  # it leaves half the runner-up's error, or less
 
 
