@@ -722,6 +722,7 @@ class Ranking:
     missing: CandidateResult | None
     seconds: float = 0.0
     not_refitted: str = ""  # why no candidate was refitted, if none was on purpose
+    widened: int = 0  # candidates refitted beyond the screen's choice because none explained the error
 
     @property
     def best(self) -> CandidateResult:
@@ -840,6 +841,17 @@ def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[s
         "look at the residual tests for a term outside the library.",
         None,
     )
+
+
+def _unexplained(results: Sequence[CandidateResult], current_test: Scores) -> bool:
+    """Whether refits leave the error unexplained: no missing effect found, the model under test
+    above the noise floor, and the parameters-only refit not explaining it either (the verdict
+    would say the library has nothing, or that every effect refitted negligible)."""
+    _, missing = verdict(results, current_test)
+    if missing is not None or current_test.excess < MIN_EXCESS:
+        return False
+    params_only = next((r for r in results if r.candidate.effect == PARAMETERS_ONLY), None)
+    return not (params_only is not None and params_only.test.excess < current_test.excess * (1.0 - MIN_EXCESS_DROP))
 
 
 def _residual_vector(
@@ -1018,6 +1030,7 @@ def evaluate_candidates(
     start: mujoco.MjSpec | None = None,
     polish: int = 4,
     refit_at_floor: bool = False,
+    widen: bool = True,
 ) -> Ranking:
     """Screen every candidate (:func:`screen_candidates`), refit the ``refit_top`` best effects (and
     the simpler effect each general one contains, for :data:`OCCAM`) and the parameters-only
@@ -1027,6 +1040,13 @@ def evaluate_candidates(
     :data:`MIN_EXCESS`) has that verdict whatever the refits find, so it is screened but not
     refitted unless ``refit_at_floor`` (the refits then only fill the ranking table; in the demo's
     third round they took 281 s of its 793 s).
+
+    The screen is one linearized step and can rank the missing effect low: from a model that
+    absorbed it in other parameters, a probe of the true size can fit worse than none (seen on the
+    demo data, round 2: dry friction on theta2, 12th of 15, where its refit fitted train 13x better
+    than the parameters alone). So with ``widen``, when no refitted candidate explains the error
+    (:func:`_unexplained`), every other screened candidate is refitted before the verdict says the
+    library has nothing; this costs time only then.
 
     ``full`` refits are staged re-identifications from the combinations of ``start`` followed by
     ``polish`` iterations of the polish stage (see :func:`refit_candidate`): the missing effect's
@@ -1086,57 +1106,72 @@ def evaluate_candidates(
             return sc.value
         return sc.probe if sc.probe > 0 else None
 
-    if progress and chosen:
-        progress(f"refitting {len(chosen)} candidates on {len(train)} train runs ...")
-    if workers > 1 and len(chosen) > 1:
-        # a task per (candidate, start), the longer staged refits first: three candidates make six
-        # tasks that two workers share evenly, where three whole refits left one worker idle
-        per_candidate = [(s,) for s in STARTS] if full else [STARTS]
-        tasks = [(k, starts) for starts in per_candidate for k in range(len(chosen))]
-        parts: dict[int, list[CandidateResult | str]] = {}
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = {
-                pool.submit(_worker, (xml, chosen[k].candidate, train, test, floor, max_nfev, start_of(chosen[k]),
-                                      full, start_xml, polish, starts)): k
-                for k, starts in tasks
-            }  # fmt: skip
-            for fut in as_completed(futures):
-                k = futures[fut]
-                parts.setdefault(k, []).append(fut.result())
-                if len(parts[k]) < len(per_candidate):
-                    continue
-                try:
-                    r = keep_better(parts[k]) if full else parts[k][0]
-                except ParameterError as err:  # no start gave a physical model: not a candidate
+    def refit_all(chosen: list[Screen]) -> list[CandidateResult]:
+        """Refit ``chosen`` (in the pool if ``workers`` > 1), in completion order."""
+        results: list[CandidateResult] = []
+        if progress and chosen:
+            progress(f"refitting {len(chosen)} candidates on {len(train)} train runs ...")
+        if workers > 1 and len(chosen) > 1:
+            # a task per (candidate, start), the longer staged refits first: three candidates make six
+            # tasks that two workers share evenly, where three whole refits left one worker idle
+            per_candidate = [(s,) for s in STARTS] if full else [STARTS]
+            tasks = [(k, starts) for starts in per_candidate for k in range(len(chosen))]
+            parts: dict[int, list[CandidateResult | str]] = {}
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                futures = {
+                    pool.submit(_worker, (xml, chosen[k].candidate, train, test, floor, max_nfev, start_of(chosen[k]),
+                                          full, start_xml, polish, starts)): k
+                    for k, starts in tasks
+                }  # fmt: skip
+                for fut in as_completed(futures):
+                    k = futures[fut]
+                    parts.setdefault(k, []).append(fut.result())
+                    if len(parts[k]) < len(per_candidate):
+                        continue
+                    try:
+                        r = keep_better(parts[k]) if full else parts[k][0]
+                    except ParameterError as err:  # no start gave a physical model: not a candidate
+                        if progress:
+                            progress(f"  {chosen[k].candidate.label:<28} refit failed: {err}")
+                        continue
+                    results.append(r)
                     if progress:
-                        progress(f"  {chosen[k].candidate.label:<28} refit failed: {err}")
-                    continue
+                        progress(
+                            f"  [{len(results)}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
+                            + (f"  [{r.message}]" if r.message else "")
+                        )
+        else:
+            for k, sc in enumerate(chosen, 1):
+                r = refit_candidate(
+                    spec,
+                    sc.candidate,
+                    train,
+                    test,
+                    floor=floor,
+                    max_nfev=max_nfev,
+                    nthread=2,
+                    start_value=start_of(sc),
+                    full=full,
+                    start=start if full else None,
+                    polish=polish,
+                )
                 results.append(r)
                 if progress:
                     progress(
-                        f"  [{len(results)}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
-                        + (f"  [{r.message}]" if r.message else "")
+                        f"  [{k}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
                     )
-    else:
-        for k, sc in enumerate(chosen, 1):
-            r = refit_candidate(
-                spec,
-                sc.candidate,
-                train,
-                test,
-                floor=floor,
-                max_nfev=max_nfev,
-                nthread=2,
-                start_value=start_of(sc),
-                full=full,
-                start=start if full else None,
-                polish=polish,
-            )
-            results.append(r)
+        return results
+
+    results = refit_all(chosen)
+    widened = 0
+    refitted_labels = {sc.candidate.label for sc in chosen}
+    if widen and chosen and _unexplained(results, current_test):
+        rest = [sc for sc in screens if sc.candidate.label not in refitted_labels and math.isfinite(sc.predicted)]
+        if rest:
             if progress:
-                progress(
-                    f"  [{k}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
-                )
+                progress(f"no refitted candidate explains the error: refitting the {len(rest)} the screen ranked lower ...")
+            results += refit_all(rest)
+            widened = len(rest)
     results.sort(key=rank_key)
     pair = _nested_pair(results)
     if pair and full:
@@ -1164,4 +1199,5 @@ def evaluate_candidates(
         missing=missing,
         seconds=time.perf_counter() - t0,
         not_refitted=not_refitted,
+        widened=widened,
     )

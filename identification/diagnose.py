@@ -179,12 +179,14 @@ def diagnose(
     start: mujoco.MjSpec | None = None,
     polish: int = 4,
     refit_at_floor: bool = False,
+    widen: bool = True,
 ) -> Diagnosis:
     """Where the model fails, the residual tests and (with ``candidates``) the ranking of effects.
 
     Candidate refits re-run the staged identification from the combinations of ``start`` (None:
     ``spec``'s own) plus ``polish`` polish iterations (identification.candidates.refit_candidate);
-    a model at the noise floor is screened, not refitted, unless ``refit_at_floor``
+    a model at the noise floor is screened, not refitted, unless ``refit_at_floor``; with ``widen``,
+    when no refitted candidate explains the error every other screened one is refitted too
     (identification.candidates.evaluate_candidates).
     """
     experiments = tuple(experiments)
@@ -249,6 +251,7 @@ def diagnose(
         ranking = evaluate_candidates(
             spec, experiments, effects=effects, refit_top=refit_top, workers=workers, progress=progress,
             max_nfev=max_nfev, start=start, polish=polish, refit_at_floor=refit_at_floor,
+            widen=widen,
         )  # fmt: skip
     sp = ()
     if sparse:
@@ -356,6 +359,9 @@ def summary_lines(d: Diagnosis) -> list[str]:
         if d.ranking.not_refitted:
             lines.append(f"  none refitted: {d.ranking.not_refitted} (--refit-at-floor refits anyway); screened, "
                          "best first: " + ", ".join(s.candidate.label for s in d.ranking.screens))  # fmt: skip
+        elif d.ranking.widened:
+            lines.append(f"  no candidate the screen chose explained the error: the other {d.ranking.widened} "
+                         "were refitted too (--no-widen stops at the screen's choice)")  # fmt: skip
         elif rest:
             lines.append(
                 "  screened out (one Gauss-Newton step did not reach the top): "
@@ -463,6 +469,7 @@ def as_dict(d: Diagnosis) -> dict[str, object]:
                 {"candidate": s.candidate.label, "predicted_typical_train_mse_over_noise": s.predicted} for s in rk.screens
             ],
             "not_refitted": rk.not_refitted or None,
+            "widened": rk.widened,
         }
     if d.sparse:
         out["sparse"] = [
@@ -591,7 +598,9 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                     "geometric mean over test signals, each run from its estimated initial state; 1 = at the floor)."
                 ]
                 + ([f"None was refitted: {rk.not_refitted}. Screened, best first: "
-                    + ", ".join(sc.candidate.label for sc in rk.screens) + "."] if rk.not_refitted else []),
+                    + ", ".join(sc.candidate.label for sc in rk.screens) + "."] if rk.not_refitted else [])
+                + ([f"No candidate the screen chose explained the error, so the other {rk.widened} were refitted "
+                    "too before the verdict."] if rk.widened else []),
                 tables=[
                     Table(
                         [
@@ -623,6 +632,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--refit-top", type=int, default=3, help="screened candidates refitted in full (default 3)"
     )
     parser.add_argument("--workers", type=int, default=2, help="parallel refits (default 2)")
+    parser.add_argument("--no-widen", action="store_true",
+                        help="when no refitted candidate explains the error, say so instead of refitting the "
+                        "candidates the screen ranked lower")  # fmt: skip
     parser.add_argument("--refit-at-floor", action="store_true",
                         help="refit the top candidates even when the model is at the noise floor (the verdict "
                         "is then fixed; the refits only fill the ranking table)")  # fmt: skip
@@ -671,6 +683,7 @@ def run(args: argparse.Namespace) -> int:
         sparse=args.sparse,
         start=start_spec(args.start, spec),
         refit_at_floor=args.refit_at_floor,
+        widen=not args.no_widen,
     )
     if args.report:
         from identification.compare import comparison_section

@@ -455,3 +455,24 @@ def test_a_model_at_the_noise_floor_is_screened_not_refitted(tmp_path):
     assert as_dict(d)["ranking"]["not_refitted"] == d.ranking.not_refitted
     (section,) = [s for s in report_sections(d, tmp_path) if s.heading == "Which physical effect is missing"]
     assert section.images == [] and any("None was refitted" in t for t in section.text)
+
+
+def test_when_no_chosen_candidate_explains_the_error_the_others_are_refitted(tmp_path):
+    """The screen is one linearized step and can rank the missing effect low (the demo's round 2
+    once put dry friction on theta2 12th of 15, from a model that had absorbed it in its other
+    parameters). Made to choose no effect here (refit_top=0: the parameters only), the refits explain
+    nothing, so before its verdict the ranking refits the candidates it had screened out and finds
+    the hidden dry friction; without widening it says no candidate was tried."""
+    exps, truth, model = _lab(tmp_path, {"dry_friction": 1.5e-3}, seed=1)
+    swings = [e for e in exps if e.kind == "free_swing"][:6]
+    cands = [Candidate("armature", "theta2", ("P3",)), Candidate("dry_friction", "theta2", ("b2",)),
+             Candidate(PARAMETERS_ONLY, "", ("b2",))]  # fmt: skip
+    kw = dict(candidates=cands, refit_top=0, max_nfev=2, polish=1, start=load_spec(), workers=1, progress=False)
+    narrow = evaluate_candidates(model, swings, widen=False, **kw)
+    assert narrow.current_test.excess > 10  # the premise: dry friction this size is far above the floor
+    assert [r.label for r in narrow.results] == [PARAMETERS_ONLY] and narrow.widened == 0
+    assert narrow.missing is None
+    rk = evaluate_candidates(model, swings, **kw)
+    assert rk.widened == 2 and len(rk.results) == 3
+    assert rk.missing is not None and rk.missing.label == "dry_friction@theta2", rk.verdict
+    assert rk.missing.value == pytest.approx(effect_value(truth, "dry_friction", joint="theta2"), rel=0.15)
