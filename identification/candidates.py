@@ -1162,19 +1162,12 @@ def evaluate_candidates(
                     )
         return results
 
-    results = refit_all(chosen)
-    widened = 0
-    refitted_labels = {sc.candidate.label for sc in chosen}
-    if widen and chosen and _unexplained(results, current_test):
-        rest = [sc for sc in screens if sc.candidate.label not in refitted_labels and math.isfinite(sc.predicted)]
-        if rest:
-            if progress:
-                progress(f"no refitted candidate explains the error: refitting the {len(rest)} the screen ranked lower ...")
-            results += refit_all(rest)
-            widened = len(rest)
-    results.sort(key=rank_key)
-    pair = _nested_pair(results)
-    if pair and full:
+    def with_runoff(results: list[CandidateResult]) -> list[CandidateResult]:
+        """``results`` best first, a nested pair (:func:`_nested_pair`) polished further first."""
+        results = sorted(results, key=rank_key)
+        pair = _nested_pair(results)
+        if not (pair and full):
+            return results
         if progress:
             progress(f"runoff {pair[0].label} vs {pair[1].label} (one contains the other): "
                      f"{max_nfev} more polish iterations each ...")  # fmt: skip
@@ -1187,7 +1180,22 @@ def evaluate_candidates(
         for old, new in zip(pair, longer, strict=True):
             if progress:
                 progress(f"  {new.label:<28} test NRMSE {old.test.mean_nrmse:.4f} -> {new.test.mean_nrmse:.4f}")
-        results = sorted([r for r in results if r not in pair] + longer, key=rank_key)
+        return sorted([r for r in results if r not in pair] + longer, key=rank_key)
+
+    results = with_runoff(refit_all(chosen))
+    widened = 0
+    if widen and chosen and _unexplained(results, current_test):
+        done = {sc.candidate.label for sc in chosen}
+        rest = [sc for sc in screens if sc.candidate.label not in done and math.isfinite(sc.predicted)]
+        if rest:
+            if progress:
+                progress(f"no refitted candidate explains the error: refitting the {len(rest)} the screen ranked lower ...")
+            before = [r.label for r in _nested_pair(results) or ()]
+            more = refit_all(rest)
+            widened = len(rest)
+            merged = sorted(results + more, key=rank_key)
+            after = [r.label for r in _nested_pair(merged) or ()]
+            results = merged if after == before else with_runoff(merged)
     text, missing = verdict(results, current_test)
     return Ranking(
         results=tuple(results),
