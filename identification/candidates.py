@@ -790,13 +790,23 @@ def _simplest_alike(best: CandidateResult, effects: Sequence[CandidateResult]) -
     return best
 
 
-def verdict(results: Sequence[CandidateResult], current_test: Scores) -> tuple[str, CandidateResult | None]:
-    """The plain-language answer and the missing effect (None when there is none), see module doc."""
+def verdict(
+    results: Sequence[CandidateResult], current_test: Scores, *, negligible_as_parameters: bool = False
+) -> tuple[str, CandidateResult | None]:
+    """The plain-language answer and the missing effect (None when there is none), see module doc.
+
+    The best effect must beat the parameters-only refit; with ``negligible_as_parameters`` also
+    every refit whose effect came out negligible, which is a parameters-only refit along another
+    path (:data:`NEGLIGIBLE`). evaluate_candidates asks for that when it widened the refits to
+    every screened candidate: among a dozen refits one effect beats the single parameters-only
+    refit by chance (seen: seed 31 after both hidden effects were found, armature on theta1 "removed
+    42%" of the test excess, 4.23 noise variances against a negligible theta2 offset's 3.42)."""
     ranked = sorted(results, key=rank_key)
     params_only = next((r for r in ranked if r.candidate.effect == PARAMETERS_ONLY), None)
     tried = [r for r in ranked if r.candidate.effect != PARAMETERS_ONLY]
     effects = [r for r in tried if not negligible(r)]
-    reference = min([current_test] + ([params_only.test] if params_only else []), key=lambda s: s.typical)
+    alike = [r.test for r in tried if negligible(r)] if negligible_as_parameters else []
+    reference = min([current_test] + ([params_only.test] if params_only else []) + alike, key=lambda s: s.typical)
     if current_test.excess < MIN_EXCESS:
         return (
             f"No missing effect: the residual is at the noise floor (test MSE {1 + current_test.excess:.2f}x "
@@ -1196,7 +1206,7 @@ def evaluate_candidates(
             merged = sorted(results + more, key=rank_key)
             after = [r.label for r in _nested_pair(merged) or ()]
             results = merged if after == before else with_runoff(merged)
-    text, missing = verdict(results, current_test)
+    text, missing = verdict(results, current_test, negligible_as_parameters=widened > 0)
     return Ranking(
         results=tuple(results),
         screens=tuple(screens),
