@@ -476,3 +476,28 @@ def test_when_no_chosen_candidate_explains_the_error_the_others_are_refitted(tmp
     assert rk.widened == 2 and len(rk.results) == 3
     assert rk.missing is not None and rk.missing.label == "dry_friction@theta2", rk.verdict
     assert rk.missing.value == pytest.approx(effect_value(truth, "dry_friction", joint="theta2"), rel=0.15)
+
+
+def test_a_widened_verdict_must_beat_the_negligible_refits_too():
+    """Seed 31's final round, after both hidden effects were found (figures from the slow test): among
+    a dozen widened refits armature on theta1 beat the parameters-only refit (test typical 4.23
+    against 7.0 from 7.6), but a theta2 offset refitted to a negligible size, a parameters-only refit
+    along another path, reached 3.42. Judged against the parameters-only refit alone it is a missing
+    effect; judged against the negligible refits too, as a widened ranking is, it is not."""
+    from identification.candidates import CandidateResult, Scores, verdict
+
+    def scores(typical: float) -> Scores:
+        return Scores(chi2=1.0, n=1000, mean_nrmse=0.05, nrmse={}, rss=1.0, typical=typical)
+
+    def result(effect: str, joint: str, value: float, test_typical: float) -> CandidateResult:
+        return CandidateResult(candidate=Candidate(effect, joint, ()), value=value, stderr=math.nan, parameters={},
+                               train=scores(test_typical), test=scores(test_typical), bic=0.0, xml="", seconds=0.0,
+                               message="")  # fmt: skip
+
+    results = [result("armature", "theta1", 2.89e-3, 4.23), result("sensor_offset", "theta2", -1.4e-4, 3.42),
+               result(PARAMETERS_ONLY, "", 0.0, 7.0)]  # fmt: skip
+    current = scores(7.6)
+    _, missing = verdict(results, current)
+    assert missing is not None and missing.candidate.effect == "armature"  # the failure widening had met
+    text, missing = verdict(results, current, negligible_as_parameters=True)
+    assert missing is None and text.startswith("No missing effect"), text
