@@ -839,7 +839,7 @@ def verdict(
                "and does not fit clearly better." if best is not effects[0] else "."),
             best,
         )
-    if params_only is not None and params_only.test.excess < current_test.excess * (1.0 - MIN_EXCESS_DROP):
+    if _parameters_explain(params_only, current_test):
         return (
             "No missing effect: the parameters were off (refitting them without any effect does as well as "
             f"any effect: test NRMSE {current_test.mean_nrmse:.4f} -> {params_only.test.mean_nrmse:.4f}).",
@@ -861,7 +861,13 @@ def _unexplained(results: Sequence[CandidateResult], current_test: Scores) -> bo
     if missing is not None or current_test.excess < MIN_EXCESS:
         return False
     params_only = next((r for r in results if r.candidate.effect == PARAMETERS_ONLY), None)
-    return not (params_only is not None and params_only.test.excess < current_test.excess * (1.0 - MIN_EXCESS_DROP))
+    return not _parameters_explain(params_only, current_test)
+
+
+def _parameters_explain(params_only: CandidateResult | None, current_test: Scores) -> bool:
+    """Whether the parameters-only refit removes a clear share (MIN_EXCESS_DROP) of the current
+    model's test error above the floor: the verdict "the parameters were off"."""
+    return params_only is not None and params_only.test.excess < current_test.excess * (1.0 - MIN_EXCESS_DROP)
 
 
 def _residual_vector(
@@ -1103,7 +1109,6 @@ def evaluate_candidates(
             progress(f"not refitting: {not_refitted}")
     xml = to_xml(spec)
     start_xml = to_xml(start) if start is not None and full else None
-    results: list[CandidateResult] = []
 
     def start_of(sc: Screen) -> float | None:
         """The screen's size if plausible, else its best probe; None (a grid start) if no probe
