@@ -1121,20 +1121,20 @@ def evaluate_candidates(
             return sc.value
         return sc.probe if sc.probe > 0 else None
 
-    def refit_all(chosen: list[Screen]) -> list[CandidateResult]:
-        """Refit ``chosen`` (in the pool if ``workers`` > 1), in completion order."""
+    def refit_all(picked: list[Screen]) -> list[CandidateResult]:
+        """Refit ``picked`` (in the pool if ``workers`` > 1), in completion order."""
         results: list[CandidateResult] = []
-        if progress and chosen:
-            progress(f"refitting {len(chosen)} candidates on {len(train)} train runs ...")
-        if workers > 1 and len(chosen) > 1:
+        if progress and picked:
+            progress(f"refitting {len(picked)} candidates on {len(train)} train runs ...")
+        if workers > 1 and len(picked) > 1:
             # a task per (candidate, start), the longer staged refits first: three candidates make six
             # tasks that two workers share evenly, where three whole refits left one worker idle
             per_candidate = [(s,) for s in STARTS] if full else [STARTS]
-            tasks = [(k, starts) for starts in per_candidate for k in range(len(chosen))]
+            tasks = [(k, starts) for starts in per_candidate for k in range(len(picked))]
             parts: dict[int, list[CandidateResult | str]] = {}
             with ProcessPoolExecutor(max_workers=workers) as pool:
                 futures = {
-                    pool.submit(_worker, (xml, chosen[k].candidate, train, test, floor, max_nfev, start_of(chosen[k]),
+                    pool.submit(_worker, (xml, picked[k].candidate, train, test, floor, max_nfev, start_of(picked[k]),
                                           full, start_xml, polish, starts)): k
                     for k, starts in tasks
                 }  # fmt: skip
@@ -1147,16 +1147,16 @@ def evaluate_candidates(
                         r = keep_better(parts[k]) if full else parts[k][0]
                     except ParameterError as err:  # no start gave a physical model: not a candidate
                         if progress:
-                            progress(f"  {chosen[k].candidate.label:<28} refit failed: {err}")
+                            progress(f"  {picked[k].candidate.label:<28} refit failed: {err}")
                         continue
                     results.append(r)
                     if progress:
                         progress(
-                            f"  [{len(results)}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
+                            f"  [{len(results)}/{len(picked)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
                             + (f"  [{r.message}]" if r.message else "")
                         )
         else:
-            for k, sc in enumerate(chosen, 1):
+            for k, sc in enumerate(picked, 1):
                 r = refit_candidate(
                     spec,
                     sc.candidate,
@@ -1173,7 +1173,7 @@ def evaluate_candidates(
                 results.append(r)
                 if progress:
                     progress(
-                        f"  [{k}/{len(chosen)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
+                        f"  [{k}/{len(picked)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
                     )
         return results
 
