@@ -619,6 +619,20 @@ def _nested_pair(results: Sequence[CandidateResult]) -> tuple[CandidateResult, C
     return None
 
 
+def _runoff_needed(pair: tuple[CandidateResult, CandidateResult]) -> bool:
+    """Whether a nested pair (:func:`_nested_pair`) needs the runoff: not when the simpler effect
+    already fits the train and the test runs at least as well as the general one. The general one
+    contains it, so it has not converged, and the verdict keeps the simpler unless the general one
+    fits train better and test clearly better (:data:`OCCAM`): polishing both further only matters
+    when the general one is the truth, which a converged fit shows by leading (seen on the demo
+    data, round 2: dry friction on theta2 train 1.75, test NRMSE 0.0290 against static friction's
+    6.75, 0.0423; after the 8 more iterations each 0.0289 against 0.0370, the same verdict, for
+    90 s of its 312)."""
+    a, b = pair
+    general, simpler = (a, b) if EFFECTS[a.candidate.effect].generalizes == b.candidate.effect else (b, a)
+    return not (simpler.train.typical <= general.train.typical and simpler.test.typical <= general.test.typical)
+
+
 def _continue_polish(args: tuple) -> CandidateResult:
     """A candidate's refit continued by ``max_nfev`` iterations of the polish stage, rescored."""
     import time
@@ -1053,9 +1067,9 @@ def evaluate_candidates(
     candidate on the train runs, score them on the test runs; best first.
 
     A model under test whose test error is already at the noise floor (excess below
-    :data:`MIN_EXCESS`) has that verdict whatever the refits find, so it is screened but not
+    :data:`MIN_EXCESS`) has that verdict whatever the refits find, so it is neither screened nor
     refitted unless ``refit_at_floor`` (the refits then only fill the ranking table; in the demo's
-    third round they took 281 s of its 793 s).
+    third round they took 281 s of its 793 s, the screen alone 35 s).
 
     The screen is one linearized step and can rank the missing effect low: from a model that
     absorbed it in other parameters, a probe of the true size can fit worse than none (seen on the
@@ -1089,24 +1103,25 @@ def evaluate_candidates(
     floor = noise_floor(experiments)
     current_train = score(train, _predict(spec, train, 2), floor)
     current_test = score(test, _predict(spec, test, 2), floor)
-    if progress:
-        progress(f"screening {len(cands)} candidates (one Gauss-Newton step each) ...")
-    # a full refit re-identifies every combination but the reference: so does each screen's step
-    refitted = tuple(p for p in IDENTIFIABLE if p != REFERENCE) if full else None
-    screens = screen_candidates(spec, cands, train, floor=floor, workers=workers, parameters=refitted)
-    if progress:
-        for sc in screens:
-            progress(
-                f"  screen {sc.candidate.label:<28} predicted typical train MSE/noise {sc.predicted:10.2f}"
-            )
-    chosen = to_refit(screens, refit_top)
     not_refitted = ""
+    screens: list[Screen] = []
     if current_test.excess < MIN_EXCESS and not refit_at_floor:
         not_refitted = (f"the model under test is at the noise floor (test MSE {1 + current_test.excess:.2f}x the "
-                        "sensor noise variance): no refit can show a missing effect")  # fmt: skip
-        chosen = []
+                        "sensor noise variance): no screen or refit can show a missing effect")  # fmt: skip
         if progress:
-            progress(f"not refitting: {not_refitted}")
+            progress(f"not screening or refitting: {not_refitted}")
+    else:
+        if progress:
+            progress(f"screening {len(cands)} candidates (one Gauss-Newton step each) ...")
+        # a full refit re-identifies every combination but the reference: so does each screen's step
+        refitted = tuple(p for p in IDENTIFIABLE if p != REFERENCE) if full else None
+        screens = screen_candidates(spec, cands, train, floor=floor, workers=workers, parameters=refitted)
+        if progress:
+            for sc in screens:
+                progress(
+                    f"  screen {sc.candidate.label:<28} predicted typical train MSE/noise {sc.predicted:10.2f}"
+                )
+    chosen = to_refit(screens, refit_top)
     xml = to_xml(spec)
     start_xml = to_xml(start) if start is not None and full else None
 
@@ -1178,10 +1193,16 @@ def evaluate_candidates(
         return results
 
     def with_runoff(results: list[CandidateResult]) -> list[CandidateResult]:
-        """``results`` best first, a nested pair (:func:`_nested_pair`) polished further first."""
+        """``results`` best first, a nested pair (:func:`_nested_pair`) polished further first if
+        it needs it (:func:`_runoff_needed`)."""
         results = sorted(results, key=rank_key)
         pair = _nested_pair(results)
         if not (pair and full):
+            return results
+        if not _runoff_needed(pair):
+            if progress:
+                progress(f"no runoff {pair[0].label} vs {pair[1].label}: the simpler one already fits train and "
+                         "test at least as well")  # fmt: skip
             return results
         if progress:
             progress(f"runoff {pair[0].label} vs {pair[1].label} (one contains the other): "

@@ -123,7 +123,8 @@ def run_demo(
 
     t = time.perf_counter()
     _say("[2/6] staged identification of the nominal model", since=t0)
-    ident = identify(load_spec(), experiments, quiet=True)
+    # only the fitted model is used: no fit tables, intervals from the last stage only (the same fit)
+    ident = identify(load_spec(), experiments, quiet=True, tables=False, stage_intervals=False)
     fitted = save_model(ident.spec, out / "fitted.xml")
     seconds["identify"] = time.perf_counter() - t
 

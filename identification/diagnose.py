@@ -185,7 +185,7 @@ def diagnose(
 
     Candidate refits re-run the staged identification from the combinations of ``start`` (None:
     ``spec``'s own) plus ``polish`` polish iterations (identification.candidates.refit_candidate);
-    a model at the noise floor is screened, not refitted, unless ``refit_at_floor``; with ``widen``,
+    a model at the noise floor is neither screened nor refitted unless ``refit_at_floor``; with ``widen``,
     when no refitted candidate explains the error every other screened one is refitted too
     (identification.candidates.evaluate_candidates).
     """
@@ -357,8 +357,8 @@ def summary_lines(d: Diagnosis) -> list[str]:
         refit = {r.label for r in d.ranking.results}
         rest = [s for s in d.ranking.screens if s.candidate.label not in refit]
         if d.ranking.not_refitted:
-            lines.append(f"  none refitted: {d.ranking.not_refitted} (--refit-at-floor refits anyway); screened, "
-                         "best first: " + ", ".join(s.candidate.label for s in d.ranking.screens))  # fmt: skip
+            lines.append(f"  none screened or refitted: {d.ranking.not_refitted} (--refit-at-floor screens and "
+                         "refits anyway)")  # fmt: skip
         elif d.ranking.widened:
             lines.append(f"  no candidate the screen chose explained the error: the other {d.ranking.widened} "
                          "were refitted too (--no-widen stops at the screen's choice)")  # fmt: skip
@@ -589,16 +589,17 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                 heading="Which physical effect is missing",
                 verdict=rk.verdict,
                 text=[
-                    "Every candidate was screened (one linearized least-squares step from the model under test), and the "
-                    "best were refitted: the effect added to a copy of the model and every combination re-identified with "
-                    "it on the train runs (the staged identification from the start values, and a polish of the model "
-                    "under test; the one that fits train better is kept), then scored on the test runs. Noise floor (from third differences of the data): "
+                    ("" if rk.not_refitted else
+                     "Every candidate was screened (one linearized least-squares step from the model under test), and the "
+                     "best were refitted: the effect added to a copy of the model and every combination re-identified with "
+                     "it on the train runs (the staged identification from the start values, and a polish of the model "
+                     "under test; the one that fits train better is kept), then scored on the test runs. ")
+                    + "Noise floor (from third differences of the data): "
                     + ", ".join(f"{j} {1000 * s:.2f} mrad" for j, s in rk.floor.items())
                     + ". 'test MSE/noise' is the typical test mean squared error in units of the noise variance (the "
                     "geometric mean over test signals, each run from its estimated initial state; 1 = at the floor)."
                 ]
-                + ([f"None was refitted: {rk.not_refitted}. Screened, best first: "
-                    + ", ".join(sc.candidate.label for sc in rk.screens) + "."] if rk.not_refitted else [])
+                + ([f"None was screened or refitted: {rk.not_refitted}."] if rk.not_refitted else [])
                 + ([f"No candidate the screen chose explained the error, so the other {rk.widened} were refitted "
                     "too before the verdict."] if rk.widened else []),
                 tables=[
@@ -636,8 +637,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="when no refitted candidate explains the error, say so instead of refitting the "
                         "candidates the screen ranked lower")  # fmt: skip
     parser.add_argument("--refit-at-floor", action="store_true",
-                        help="refit the top candidates even when the model is at the noise floor (the verdict "
-                        "is then fixed; the refits only fill the ranking table)")  # fmt: skip
+                        help="screen and refit the candidates even when the model is at the noise floor (the "
+                        "verdict is then fixed; the refits only fill the ranking table)")  # fmt: skip
     parser.add_argument("--sparse", action="store_true", help="also run the sparse (SINDy-style) regression")
     parser.add_argument(
         "--start",

@@ -440,6 +440,8 @@ def _stderr_printer(iteration: int, cost: float) -> None:
 
 _LAMBDA0 = 1e-8  # initial Marquardt damping, relative to diag(J^T J): start at Gauss-Newton
 _MAX_REJECTS = 12  # rejected trial steps in a row before giving up
+_RHO_MIN = 1e-4  # a trial is accepted when it achieves more than this share of its predicted decrease
+_TRIAL_CHUNKS = 6  # a trial's runs are simulated in up to this many chunks, stopping once it is rejected
 
 
 def fit(
@@ -556,24 +558,60 @@ def fit(
         return ((e.y[:, c] - y_hat[:, c]) * wcols[i]).ravel()
 
     best = {"cost": math.inf, "x": x0.copy()}
-    last: dict[str, object] = {"x": None}
+    last: dict[str, object] = {"x": None, "run_cost": np.zeros(len(experiments))}
     counters = {"nfev": 0, "njev": 0}
 
-    def evaluate(x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], list[mujoco.MjModel] | None]:
+    def run_residual(i: int, y_hat: np.ndarray) -> np.ndarray:
+        r = residual_of(i, y_hat)
+        return np.where(np.isfinite(r), r, _PENALTY)
+
+    def simulated(models: list[mujoco.MjModel], init: list, bound: float) -> list[np.ndarray] | None:
+        """Predictions of every run, or None once the runs simulated so far (in chunks, the ones the
+        last full evaluation fitted worst first) cost more than ``bound``: each residual adds a
+        square, so the whole cost can only be higher."""
+        n = len(experiments)
+        if not math.isfinite(bound):
+            return sim.run([_Row(i, models[i], tuple(init[i])) for i in range(n)])
+        order = np.argsort(-np.asarray(last["run_cost"]), kind="stable")
+        chunk = max(sim.nthread, -(-n // _TRIAL_CHUNKS))
+        preds: list[np.ndarray] = [None] * n  # type: ignore[list-item]
+        total = 0.0
+        for lo in range(0, n, chunk):
+            idx = [int(i) for i in order[lo : lo + chunk]]
+            for i, y in zip(idx, sim.run([_Row(i, models[i], tuple(init[i])) for i in idx]), strict=True):
+                preds[i] = y
+                ri = run_residual(i, y)
+                total += 0.5 * float(ri @ ri)
+            if lo + chunk < n and total > bound:
+                return None
+        return preds
+
+    def evaluate(
+        x: np.ndarray, bound: float = math.inf
+    ) -> tuple[np.ndarray, list[np.ndarray], list[mujoco.MjModel] | None] | None:
+        """Residuals, predictions and models at ``x``; None (and nothing kept) when the cost of a
+        trial exceeds ``bound`` before every run is simulated."""
         models = models_at(x[:npar])
         init = initial_at(x)
+        counters["nfev"] += 1
         if models is None:
             preds = [np.full_like(e.y, np.nan) for e in experiments]
         else:
-            preds = sim.run([_Row(i, models[i], tuple(init[i])) for i in range(len(experiments))])
-        r = np.concatenate([residual_of(i, p) for i, p in enumerate(preds)])
-        counters["nfev"] += 1
-        r = np.where(np.isfinite(r), r, _PENALTY)
+            preds = simulated(models, init, bound)
+            if preds is None:
+                return None
+        parts = [run_residual(i, p) for i, p in enumerate(preds)]
+        r = np.concatenate(parts)
         cost = 0.5 * float(r @ r)
         if cost < best["cost"]:
             best["cost"], best["x"] = cost, x.copy()
-        last.update(x=x.copy(), r=r, preds=preds, models=models, init=init)
+        last.update(x=x.copy(), r=r, preds=preds, models=models, init=init,
+                    run_cost=np.array([0.5 * float(p @ p) for p in parts]))  # fmt: skip
         return r, preds, models
+
+    def trial(x: np.ndarray, bound: float) -> np.ndarray | None:
+        out = evaluate(x, bound)
+        return None if out is None else out[0]
 
     def jac(x: np.ndarray) -> np.ndarray:
         if last["x"] is None or not np.array_equal(last["x"], x):
@@ -630,7 +668,7 @@ def fit(
     J_last: np.ndarray | None = None  # Jacobian valid at the returned point (converged) or None
     try:
         x, J_last, message = _levenberg_marquardt(
-            x, lambda z: evaluate(z)[0], jac, lower, upper, scale, max_iter=max_nfev, ftol=ftol, xtol=xtol
+            x, trial, jac, lower, upper, scale, max_iter=max_nfev, ftol=ftol, xtol=xtol
         )
     except KeyboardInterrupt:
         interrupted = True
@@ -686,7 +724,7 @@ def fit(
 
 def _levenberg_marquardt(
     x: np.ndarray,
-    fun: Callable[[np.ndarray], np.ndarray],
+    fun: Callable[[np.ndarray, float], np.ndarray | None],
     jac: Callable[[np.ndarray], np.ndarray],
     lower: np.ndarray,
     upper: np.ndarray,
@@ -703,8 +741,15 @@ def _levenberg_marquardt(
     tall J would cost several times more. A trial point is projected onto the bounds and accepted
     when it lowers the cost; lambda follows Nielsen's rule. A trial whose model diverges (MuJoCo
     warns about the unstable simulation) gets the penalty residual and is rejected.
+
+    ``fun(x, bound)`` gives the residuals at x, or None when their cost is sure to exceed
+    ``bound``, the cost a trial must stay below to be accepted: a trial the solver will reject is
+    not simulated to the end, and one whose predicted change is no decrease not at all. Neither
+    changes which steps are taken.
     """
-    r = fun(x)
+    r = fun(x, math.inf)
+    if r is None:
+        raise RuntimeError("fit: the start point was not evaluated")
     cost = 0.5 * float(r @ r)
     lam, nu = _LAMBDA0, 2.0
     if max_iter < 1 or x.size == 0:
@@ -728,10 +773,12 @@ def _levenberg_marquardt(
             x_new = np.clip(x + dz * scale, lower, upper)
             dz = (x_new - x) / scale
             predicted = -float(g @ dz + 0.5 * dz @ A @ dz)
-            r_new = fun(x_new)
-            cost_new = 0.5 * float(r_new @ r_new)
+            # accepted iff rho > _RHO_MIN: a trial found to cost more than this bound is rejected
+            bound = (cost - _RHO_MIN * predicted) * (1.0 + 1e-9)
+            r_new = fun(x_new, bound) if predicted > 0 else None
+            cost_new = 0.5 * float(r_new @ r_new) if r_new is not None else math.inf
             rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
-            if rho > 1e-4 and cost_new < cost:
+            if rho > _RHO_MIN and cost_new < cost:
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
                 accepted = True

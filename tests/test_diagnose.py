@@ -271,6 +271,18 @@ def test_the_simpler_of_two_nested_effects_wins_unless_the_general_fits_clearly_
     assert found.candidate.effect == "static_friction"
 
 
+def test_a_nested_pair_gets_the_runoff_only_when_the_general_effect_fits_train_or_test_better():
+    from identification.candidates import _runoff_needed
+
+    # the demo's round 2 (typical train MSE/noise; test from its NRMSE): Coulomb ahead on both
+    dry = _result("dry_friction", train=1.75, test=4.0, value=5.1e-4)
+    static = _result("static_friction", train=6.75, test=9.0, value=9.5e-4)
+    assert not _runoff_needed((dry, static)) and not _runoff_needed((static, dry))
+    # LuGre ahead on either: only converged fits can tell them apart
+    assert _runoff_needed((dry, _result("static_friction", train=1.5, test=9.0, value=9.5e-4)))
+    assert _runoff_needed((_result("static_friction", train=6.75, test=3.0, value=9.5e-4), dry))
+
+
 def test_an_effect_refitted_to_a_negligible_size_is_not_reported():
     from identification.candidates import Scores, verdict
 
@@ -434,27 +446,29 @@ def test_a_screen_moving_every_refitted_combination_sees_an_effect_the_model_abs
     assert wide[0].predicted < 0.5 * wide[1].predicted  # it leaves half the runner-up's error, or less
 
 
-def test_a_model_at_the_noise_floor_is_screened_not_refitted(tmp_path):
+def test_a_model_at_the_noise_floor_is_neither_screened_nor_refitted(tmp_path):
     """The true plant on clean free swings is at the noise floor, and that verdict does not depend
-    on the refits (identification.candidates.verdict checks the model under test first): the
-    candidates are screened and none refitted, unless asked; asked, the verdict is the same."""
+    on the screen or the refits (identification.candidates.verdict checks the model under test
+    first): no candidate is screened or refitted, unless asked; asked, the verdict is the same."""
     exps, _, model = _lab(tmp_path, {}, seed=1)
     swings = [e for e in exps if e.kind == "free_swing"][:6]
     cands = [Candidate("dry_friction", "theta2", ("b2",)), Candidate(PARAMETERS_ONLY, "", ("b2",))]
     kw = dict(candidates=cands, max_nfev=1, polish=1, start=load_spec(), workers=1, progress=False)
     rk = evaluate_candidates(model, swings, **kw)
     assert rk.current_test.excess < 2.0  # the premise: the truth is at the floor (MIN_EXCESS)
-    assert rk.results == () and len(rk.screens) == 2 and "noise floor" in rk.not_refitted
+    assert rk.results == () and rk.screens == () and "noise floor" in rk.not_refitted
     assert rk.missing is None and rk.verdict.startswith("No missing effect: the residual is at the noise floor")
     asked = evaluate_candidates(model, swings, refit_at_floor=True, **kw)
-    assert len(asked.results) == 2 and asked.not_refitted == "" and asked.verdict == rk.verdict
-    d = diagnose(model, swings, progress=False)  # the whole library screened, nothing refitted
-    assert d.ranking is not None and d.ranking.results == ()
+    assert len(asked.results) == 2 and len(asked.screens) == 2 and asked.not_refitted == ""
+    assert asked.verdict == rk.verdict
+    d = diagnose(model, swings, progress=False)  # the whole library: nothing screened or refitted
+    assert d.ranking is not None and d.ranking.results == () and d.ranking.screens == ()
     text = "\n".join(summary_lines(d))
-    assert "none refitted" in text and "--refit-at-floor" in text
+    assert "none screened or refitted" in text and "--refit-at-floor" in text
     assert as_dict(d)["ranking"]["not_refitted"] == d.ranking.not_refitted
     (section,) = [s for s in report_sections(d, tmp_path) if s.heading == "Which physical effect is missing"]
-    assert section.images == [] and any("None was refitted" in t for t in section.text)
+    assert section.images == [] and any("None was screened or refitted" in t for t in section.text)
+    assert not any("Every candidate was screened" in t for t in section.text)
 
 
 def test_when_no_chosen_candidate_explains_the_error_the_others_are_refitted(tmp_path):
