@@ -296,7 +296,7 @@ class _Simulator:
         self._datas: dict[tuple, list[mujoco.MjData]] = {}
         self._controls: dict[tuple, np.ndarray] = {}
 
-    def _group_key(self, row: _Row) -> tuple:
+    def group_key(self, row: _Row) -> tuple:
         exp = self.experiments[row.exp]
         m = row.model
         # the state size too: an actuator delay's history buffer grows by one sample when the delay
@@ -321,7 +321,7 @@ class _Simulator:
         out: list[np.ndarray | None] = [None] * len(rows)
         groups: dict[tuple, list[int]] = {}
         for k, row in enumerate(rows):
-            groups.setdefault(self._group_key(row), []).append(k)
+            groups.setdefault(self.group_key(row), []).append(k)
         for key, members in groups.items():
             for k, y in zip(members, self._run_group([rows[k] for k in members], key), strict=True):
                 out[k] = y
@@ -568,21 +568,30 @@ def fit(
     def simulated(models: list[mujoco.MjModel], init: list, bound: float) -> list[np.ndarray] | None:
         """Predictions of every run, or None once the runs simulated so far (in chunks, the ones the
         last full evaluation fitted worst first) cost more than ``bound``: each residual adds a
-        square, so the whole cost can only be higher."""
-        n = len(experiments)
+        square, so the whole cost can only be higher. On one thread a chunk is a sixth of the runs;
+        on more, the runs of one model structure, which one rollout call shares among the threads
+        as it would without a bound."""
+        rows = [_Row(i, models[i], tuple(init[i])) for i in range(len(experiments))]
         if not math.isfinite(bound):
-            return sim.run([_Row(i, models[i], tuple(init[i])) for i in range(n)])
-        order = np.argsort(-np.asarray(last["run_cost"]), kind="stable")
-        chunk = max(sim.nthread, -(-n // _TRIAL_CHUNKS))
-        preds: list[np.ndarray] = [None] * n  # type: ignore[list-item]
+            return sim.run(rows)
+        cost = np.asarray(last["run_cost"])
+        if sim.nthread > 1:
+            groups: dict[tuple, list[int]] = {}
+            for i, row in enumerate(rows):
+                groups.setdefault(sim.group_key(row), []).append(i)
+            chunks = sorted(groups.values(), key=lambda g: -float(cost[g].sum()))
+        else:
+            order = np.argsort(-cost, kind="stable").tolist()
+            size = -(-len(rows) // _TRIAL_CHUNKS)
+            chunks = [order[lo : lo + size] for lo in range(0, len(rows), size)]
+        preds: list[np.ndarray] = [None] * len(rows)  # type: ignore[list-item]
         total = 0.0
-        for lo in range(0, n, chunk):
-            idx = [int(i) for i in order[lo : lo + chunk]]
-            for i, y in zip(idx, sim.run([_Row(i, models[i], tuple(init[i])) for i in idx]), strict=True):
+        for k, idx in enumerate(chunks):
+            for i, y in zip(idx, sim.run([rows[i] for i in idx]), strict=True):
                 preds[i] = y
                 ri = run_residual(i, y)
                 total += 0.5 * float(ri @ ri)
-            if lo + chunk < n and total > bound:
+            if k + 1 < len(chunks) and total > bound:
                 return None
         return preds
 

@@ -201,3 +201,30 @@ def test_a_delay_fit_crosses_whole_timesteps():
                          apply=lambda s, v: add_effect(s, "delay", v, joint="motor"))  # fmt: skip
     result = fit(start, [run], [delay], max_nfev=20, nthread=1)
     assert effect_value(result.spec, "delay", joint="motor") == pytest.approx(0.02, rel=1e-3)
+
+
+def test_a_rejected_trial_stops_simulating_without_changing_the_steps_taken(monkeypatch):
+    """A trial whose cost passes the acceptance bound on the runs simulated so far is rejected
+    there: every run adds a square, so the rest cannot bring it back. The fit must take exactly
+    the steps it takes when every trial is simulated to the end, on fewer simulated steps."""
+    import identification.fitting as fitting
+    from twin.model import load_spec
+
+    spec = load_spec()
+    truth = spec.copy()
+    _set_b2(truth, TRUTH_FACTOR * _b2(spec))
+    starts = [(a, 0.0) for a in np.linspace(-2.5, 2.5, 6)]
+    experiments = _swings(truth, starts, seed=5)
+    far = 5.0 * _b2(spec)  # from here several Gauss-Newton steps overshoot: 18 evaluations, 10 Jacobians
+
+    def run():
+        return fit(spec, experiments, [_b2_parameter(far)], estimate_initial=True, max_nfev=12, nthread=1,
+                   uncertainties=False)  # fmt: skip
+
+    cut = run()
+    monkeypatch.setattr(fitting, "_TRIAL_CHUNKS", 1)  # one chunk: every trial simulated to the end
+    whole = run()
+    assert cut.message.startswith("converged") and cut.nfev > cut.njev + 1  # trials were rejected
+    assert cut.values == whole.values and cut.cost == whole.cost and cut.njev == whole.njev
+    assert all(np.array_equal(a, b) for a, b in zip(cut.predictions, whole.predictions, strict=True))
+    assert cut.steps < whole.steps, (cut.steps, whole.steps)
