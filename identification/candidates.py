@@ -619,21 +619,25 @@ def _nested_pair(results: Sequence[CandidateResult]) -> tuple[CandidateResult, C
     return None
 
 
-def _runoff_needed(pair: tuple[CandidateResult, CandidateResult]) -> bool:
-    """Whether a nested pair (:func:`_nested_pair`) needs the runoff: not when the simpler effect
-    already fits the train and the test runs at least as well as the general one. The general one
-    contains it, so it has not converged, and the verdict keeps the simpler unless the general one
-    fits train better and test clearly better (:data:`OCCAM`): polishing both further only matters
-    when the general one is the truth, which a converged fit shows by leading (seen on the demo
-    data, round 2: dry friction on theta2 train 1.75, test NRMSE 0.0290 against static friction's
-    6.75, 0.0423; after the 8 more iterations each 0.0289 against 0.0370, the same verdict, for
-    90 s of its 312)."""
+def _runoff(pair: tuple[CandidateResult, CandidateResult]) -> tuple[CandidateResult, ...]:
+    """The refits of a nested pair (:func:`_nested_pair`) to polish further: both, unless the
+    simpler effect already fits the train and the test runs at least as well as the general one,
+    then the simpler one alone. The general one contains it, so it has not converged, and the
+    verdict keeps the simpler unless the general one fits train better and test clearly better
+    (:data:`OCCAM`): polishing the general one further only matters when it is the truth, which a
+    converged fit shows by leading (seen on the demo data, round 2: dry friction on theta2 train
+    1.75, test NRMSE 0.0290 against static friction's 6.75, 0.0423; after 8 more iterations each
+    0.0289 against 0.0370, the same verdict). The simpler one is still polished: it is the model
+    the next round starts from, and one left 8 iterations short made a final round "find" a
+    quadratic drag of 1.4 standard errors from zero (seed 31, dry friction + backlash)."""
     a, b = pair
     general, simpler = (a, b) if EFFECTS[a.candidate.effect].generalizes == b.candidate.effect else (b, a)
-    return not (simpler.train.typical <= general.train.typical and simpler.test.typical <= general.test.typical)
+    if simpler.train.typical <= general.train.typical and simpler.test.typical <= general.test.typical:
+        return (simpler,)
+    return pair
 
 
-def _continue_polish(args: tuple) -> CandidateResult:
+def _continue_polish(args: tuple, nthread: int = 1) -> CandidateResult:
     """A candidate's refit continued by ``max_nfev`` iterations of the polish stage, rescored."""
     import time
 
@@ -645,10 +649,10 @@ def _continue_polish(args: tuple) -> CandidateResult:
     spec = mujoco.MjSpec.from_string(result.xml)
     try:
         res = identify(spec, _open_loop(train), initialize=False, groups=("polish",), mirror=False,
-                       max_nfev=max_nfev, nthread=1, quiet=True, tables=False)  # fmt: skip
+                       max_nfev=max_nfev, nthread=nthread, quiet=True, tables=False)  # fmt: skip
     except ParameterError:
         return result
-    return _from_identify(res, c, train, test, floor=floor, nthread=1,
+    return _from_identify(res, c, train, test, floor=floor, nthread=nthread,
                           seconds=result.seconds + time.perf_counter() - t0)  # fmt: skip
 
 
@@ -1193,30 +1197,29 @@ def evaluate_candidates(
         return results
 
     def with_runoff(results: list[CandidateResult]) -> list[CandidateResult]:
-        """``results`` best first, a nested pair (:func:`_nested_pair`) polished further first if
-        it needs it (:func:`_runoff_needed`)."""
+        """``results`` best first, a nested pair (:func:`_nested_pair`) polished further first
+        (both, or the simpler alone when it leads on train and test: :func:`_runoff`)."""
         results = sorted(results, key=rank_key)
         pair = _nested_pair(results)
         if not (pair and full):
             return results
-        if not _runoff_needed(pair):
-            if progress:
-                progress(f"no runoff {pair[0].label} vs {pair[1].label}: the simpler one already fits train and "
-                         "test at least as well")  # fmt: skip
-            return results
-        if progress:
+        polish = _runoff(pair)
+        if progress and len(polish) == 1:
+            progress(f"{polish[0].label} fits train and test at least as well as the effect containing it: "
+                     f"{max_nfev} more polish iterations for it alone ...")  # fmt: skip
+        elif progress:
             progress(f"runoff {pair[0].label} vs {pair[1].label} (one contains the other): "
                      f"{max_nfev} more polish iterations each ...")  # fmt: skip
-        args = [(r, train, test, floor, max_nfev) for r in pair]
-        if workers > 1:
+        args = [(r, train, test, floor, max_nfev) for r in polish]
+        if workers > 1 and len(polish) > 1:
             with ProcessPoolExecutor(max_workers=2) as pool:
                 longer = list(pool.map(_continue_polish, args))
-        else:
-            longer = [_continue_polish(a) for a in args]
-        for old, new in zip(pair, longer, strict=True):
+        else:  # one refit on both threads (the same result as on one)
+            longer = [_continue_polish(a, nthread=2) for a in args]
+        for old, new in zip(polish, longer, strict=True):
             if progress:
                 progress(f"  {new.label:<28} test NRMSE {old.test.mean_nrmse:.4f} -> {new.test.mean_nrmse:.4f}")
-        return sorted([r for r in results if r not in pair] + longer, key=rank_key)
+        return sorted([r for r in results if r not in polish] + longer, key=rank_key)
 
     results = with_runoff(refit_all(chosen))
     widened = 0

@@ -271,16 +271,18 @@ def test_the_simpler_of_two_nested_effects_wins_unless_the_general_fits_clearly_
     assert found.candidate.effect == "static_friction"
 
 
-def test_a_nested_pair_gets_the_runoff_only_when_the_general_effect_fits_train_or_test_better():
-    from identification.candidates import _runoff_needed
+def test_a_nested_pair_runs_off_unless_the_simpler_effect_fits_train_and_test_at_least_as_well():
+    from identification.candidates import _runoff
 
     # the demo's round 2 (typical train MSE/noise; test from its NRMSE): Coulomb ahead on both
     dry = _result("dry_friction", train=1.75, test=4.0, value=5.1e-4)
     static = _result("static_friction", train=6.75, test=9.0, value=9.5e-4)
-    assert not _runoff_needed((dry, static)) and not _runoff_needed((static, dry))
+    assert _runoff((dry, static)) == (dry,) and _runoff((static, dry)) == (dry,)
     # LuGre ahead on either: only converged fits can tell them apart
-    assert _runoff_needed((dry, _result("static_friction", train=1.5, test=9.0, value=9.5e-4)))
-    assert _runoff_needed((_result("static_friction", train=6.75, test=3.0, value=9.5e-4), dry))
+    ahead_on_train = _result("static_friction", train=1.5, test=9.0, value=9.5e-4)
+    assert _runoff((dry, ahead_on_train)) == (dry, ahead_on_train)
+    ahead_on_test = _result("static_friction", train=6.75, test=3.0, value=9.5e-4)
+    assert _runoff((ahead_on_test, dry)) == (ahead_on_test, dry)
 
 
 def test_an_effect_refitted_to_a_negligible_size_is_not_reported():
