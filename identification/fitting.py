@@ -440,6 +440,7 @@ def _stderr_printer(iteration: int, cost: float) -> None:
 
 _LAMBDA0 = 1e-8  # initial Marquardt damping, relative to diag(J^T J): start at Gauss-Newton
 _MAX_REJECTS = 12  # rejected trial steps in a row before giving up
+_MAX_REJECTS_UPDATED = 2  # ... on a Broyden-updated Jacobian, before computing the true one
 _RHO_MIN = 1e-4  # a trial is accepted when it achieves more than this share of its predicted decrease
 _TRIAL_CHUNKS = 6  # a trial's runs are simulated in up to this many chunks, stopping once it is rejected
 
@@ -459,6 +460,7 @@ def fit(
     progress: ProgressFn | bool | None = None,
     nthread: int = 2,
     uncertainties: bool = True,
+    jacobian_every: int = 3,
 ) -> FitResult:
     """Least-squares fit of ``parameters`` (and initial states) to the experiments' measured angles.
 
@@ -482,6 +484,14 @@ def fit(
 
     ``uncertainties=False`` leaves standard errors, intervals and correlations NaN (the Jacobian at
     the end point they need costs one more iteration when the solver stopped on its budget).
+
+    ``jacobian_every=k`` > 1 computes the finite-difference Jacobian on every k-th iteration only
+    and updates it in between by Schubert's sparse Broyden rule, run by run: each run's block of
+    rows (its own initial-state columns and the parameters that reach its model) takes the rank-one
+    correction that makes it reproduce that run's residual change over the step, so the block
+    structure and the exact zeros stay. A step that fails on an updated Jacobian recomputes it by
+    finite differences before the solver gives up. The updated iterations cost one simulation of
+    the runs instead of one per variable.
 
     Ctrl-C during the fit stops it and returns the best point evaluated so far with
     ``interrupted=True`` (uncertainties NaN). ``spec`` itself is not modified.
@@ -520,6 +530,8 @@ def fit(
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     if offsets[-1] <= nvar:
         raise ValueError(f"fit: {offsets[-1]} residuals cannot determine {nvar} unknowns")
+    if jacobian_every < 1:
+        raise ParameterError(f"fit: jacobian_every = {jacobian_every!r} must be >= 1")
 
     def spec_at(theta: np.ndarray) -> mujoco.MjSpec:
         s = spec.copy()
@@ -662,6 +674,9 @@ def fit(
             rows.append(_Row(v.exp, base_models[v.exp], tuple(pert)))  # type: ignore[index]
             tags.append((npar + k, v.exp))
         preds = sim.run(rows) if rows else []
+        reach.clear()
+        for j, i in tags:
+            reach.setdefault(i, []).append(j)
         for (j, i), p in zip(tags, preds, strict=True):
             sl = slice(offsets[i], offsets[i + 1])
             col = (residual_of(i, p) - r0[sl]) / steps[j]  # type: ignore[index]
@@ -671,13 +686,20 @@ def fit(
             progress(counters["njev"], 0.5 * float(r0 @ r0))  # type: ignore[operator]
         return J
 
+    reach: dict[int, list[int]] = {}  # experiment -> the variables its residuals depend on (last Jacobian)
+
+    def broyden(J: np.ndarray, dz: np.ndarray, r_old: np.ndarray, r_new: np.ndarray) -> np.ndarray:
+        blocks = [(slice(offsets[i], offsets[i + 1]), np.array(cols)) for i, cols in reach.items()]
+        return _sparse_broyden(J, dz, r_new - r_old, blocks)
+
     interrupted = False
     message = ""
     x = np.clip(x0, lower, upper)
     J_last: np.ndarray | None = None  # Jacobian valid at the returned point (converged) or None
     try:
         x, J_last, message = _levenberg_marquardt(
-            x, trial, jac, lower, upper, scale, max_iter=max_nfev, ftol=ftol, xtol=xtol
+            x, trial, jac, lower, upper, scale, max_iter=max_nfev, ftol=ftol, xtol=xtol,
+            update=broyden if jacobian_every > 1 else None, jacobian_every=jacobian_every,
         )
     except KeyboardInterrupt:
         interrupted = True
@@ -731,6 +753,24 @@ def fit(
     )
 
 
+def _sparse_broyden(
+    J: np.ndarray, dz: np.ndarray, dr: np.ndarray, blocks: Sequence[tuple[slice, np.ndarray]]
+) -> np.ndarray:
+    """Schubert's sparse Broyden update: a copy of J (n, p) in which each block of rows (a slice,
+    and the column indices it depends on) takes the least change that makes J[rows, cols] dz[cols]
+    equal dr[rows], the observed residual change over the step dz (p,). Columns outside a block's
+    list keep their exact zeros; a block whose columns did not move is left as it was."""
+    J = J.copy()
+    for rows, cols in blocks:
+        s = dz[cols]
+        ss = float(s @ s)
+        if ss <= 0.0:
+            continue
+        block = J[rows][:, cols]
+        J[rows, cols] = block + np.outer(dr[rows] - block @ s, s / ss)
+    return J
+
+
 def _levenberg_marquardt(
     x: np.ndarray,
     fun: Callable[[np.ndarray, float], np.ndarray | None],
@@ -742,6 +782,8 @@ def _levenberg_marquardt(
     max_iter: int,
     ftol: float,
     xtol: float,
+    update: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+    jacobian_every: int = 1,
 ) -> tuple[np.ndarray, np.ndarray | None, str]:
     """Bounded Levenberg-Marquardt on z = x / scale; returns (x, J at x if converged else None, message).
 
@@ -755,6 +797,13 @@ def _levenberg_marquardt(
     ``bound``, the cost a trial must stay below to be accepted: a trial the solver will reject is
     not simulated to the end, and one whose predicted change is no decrease not at all. Neither
     changes which steps are taken.
+
+    With ``update`` (J_scaled, dz, r_old, r_new) -> J_scaled, ``jac`` is called on every
+    ``jacobian_every``-th iteration only and ``update`` carries J over the accepted steps in
+    between; an iteration on an updated J that finds no acceptable step in two trials, or meets
+    the gradient test, recomputes J by ``jac`` first (and goes on from the damping it began with), and one whose step meets the ftol or xtol test makes the
+    next iteration use ``jac``'s J: only steps on a true J stop the fit. The returned J is always
+    one from ``jac``.
     """
     r = fun(x, math.inf)
     if r is None:
@@ -763,44 +812,61 @@ def _levenberg_marquardt(
     lam, nu = _LAMBDA0, 2.0
     if max_iter < 1 or x.size == 0:
         return x, None, "no iterations"
+    J: np.ndarray | None = None
+    exact = False  # J is jac's at x (not an update)
+    since = 0  # updated iterations since the last jac
     for _ in range(max_iter):
-        J = jac(x) * scale
-        A = J.T @ J
-        g = J.T @ r
-        d = np.diag(A).copy()
-        d = np.maximum(d, 1e-12 * max(float(d.max()), 1e-300))
-        if float(np.max(np.abs(g) / np.sqrt(d))) <= 1e-12 * math.sqrt(max(2 * cost, 1e-300)):
-            return x, J / scale, "converged: gradient"
-        accepted = False
-        for _reject in range(_MAX_REJECTS):
-            try:
-                dz = np.linalg.solve(A + lam * np.diag(d), -g)
-            except np.linalg.LinAlgError:
-                lam *= nu
-                nu *= 2
-                continue
-            x_new = np.clip(x + dz * scale, lower, upper)
-            dz = (x_new - x) / scale
-            predicted = -float(g @ dz + 0.5 * dz @ A @ dz)
-            # accepted iff rho > _RHO_MIN: a trial found to cost more than this bound is rejected
-            bound = (cost - _RHO_MIN * predicted) * (1.0 + 1e-9)
-            r_new = fun(x_new, bound) if predicted > 0 else None
-            cost_new = 0.5 * float(r_new @ r_new) if r_new is not None else math.inf
-            rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
-            if rho > _RHO_MIN and cost_new < cost:
-                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu = 2.0
-                accepted = True
+        if J is None:
+            J, exact, since = jac(x) * scale, True, 0
+        lam0 = lam
+        while True:
+            A = J.T @ J
+            g = J.T @ r
+            d = np.diag(A).copy()
+            d = np.maximum(d, 1e-12 * max(float(d.max()), 1e-300))
+            converged = float(np.max(np.abs(g) / np.sqrt(d))) <= 1e-12 * math.sqrt(max(2 * cost, 1e-300))
+            accepted = False
+            if not converged:
+                for _reject in range(_MAX_REJECTS if exact else _MAX_REJECTS_UPDATED):
+                    try:
+                        dz = np.linalg.solve(A + lam * np.diag(d), -g)
+                    except np.linalg.LinAlgError:
+                        lam *= nu
+                        nu *= 2
+                        continue
+                    x_new = np.clip(x + dz * scale, lower, upper)
+                    dz = (x_new - x) / scale
+                    predicted = -float(g @ dz + 0.5 * dz @ A @ dz)
+                    # accepted iff rho > _RHO_MIN: a trial found to cost more than this bound is rejected
+                    bound = (cost - _RHO_MIN * predicted) * (1.0 + 1e-9)
+                    r_new = fun(x_new, bound) if predicted > 0 else None
+                    cost_new = 0.5 * float(r_new @ r_new) if r_new is not None else math.inf
+                    rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
+                    if rho > _RHO_MIN and cost_new < cost:
+                        lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                        nu = 2.0
+                        accepted = True
+                        break
+                    lam *= nu
+                    nu *= 2.0
+            if accepted or exact:
                 break
-            lam *= nu
-            nu *= 2.0
+            # the updated J failed: the true one decides, from the damping the iteration began with
+            J, exact, since = jac(x) * scale, True, 0
+            lam, nu = lam0, 2.0
+        if converged:
+            return x, J / scale, "converged: gradient"
         if not accepted:
             return x, J / scale, "converged: no step lowers the cost"
         small_f = cost - cost_new <= ftol * cost_new
         small_x = float(np.linalg.norm(dz)) <= xtol * (float(np.linalg.norm(x / scale)) + xtol)
+        if (small_f or small_x) and exact:
+            return x_new, J / scale, "converged: " + ("cost change below ftol" if small_f else "step below xtol")
+        if update is not None and since + 1 < jacobian_every and not (small_f or small_x):
+            J, exact, since = update(J, dz, r, r_new), False, since + 1  # type: ignore[arg-type]
+        else:
+            J = None  # a small step on an updated J is no sign of convergence: the true J decides
         x, r, cost = x_new, r_new, cost_new
-        if small_f or small_x:
-            return x, J / scale, "converged: " + ("cost change below ftol" if small_f else "step below xtol")
     return x, None, "maximum number of iterations reached"
 
 

@@ -228,3 +228,51 @@ def test_a_rejected_trial_stops_simulating_without_changing_the_steps_taken(monk
     assert cut.values == whole.values and cut.cost == whole.cost and cut.njev == whole.njev
     assert all(np.array_equal(a, b) for a, b in zip(cut.predictions, whole.predictions, strict=True))
     assert cut.steps < whole.steps, (cut.steps, whole.steps)
+
+
+def test_the_sparse_broyden_update_meets_each_block_secant_and_keeps_the_zeros():
+    """Schubert's update: each block of rows reproduces its own residual change over the step,
+    columns a block does not depend on stay exactly zero, and a block the step did not move is
+    untouched."""
+    from identification.fitting import _sparse_broyden
+
+    rng = np.random.default_rng(3)
+    J = np.zeros((7, 4))
+    J[0:4, [0, 1]] = rng.standard_normal((4, 2))  # run 0: parameter 0 and its initial state 1
+    J[4:7, [0, 2]] = rng.standard_normal((3, 2))  # run 1: parameter 0 and its initial state 2
+    blocks = [(slice(0, 4), np.array([0, 1])), (slice(4, 7), np.array([0, 2])), (slice(7, 7), np.array([3]))]
+    dz = np.array([0.3, -0.2, 0.5, 0.0])
+    dr = rng.standard_normal(7)
+    new = _sparse_broyden(J, dz, dr, blocks)
+    assert np.allclose(new[0:4] @ dz, dr[0:4], rtol=0, atol=1e-14)
+    assert np.allclose(new[4:7] @ dz, dr[4:7], rtol=0, atol=1e-14)
+    assert np.all(new[0:4, [2, 3]] == 0) and np.all(new[4:7, [1, 3]] == 0)
+    still = _sparse_broyden(J, np.array([0.0, 0.0, 0.7, 0.0]), dr, blocks[:1])
+    assert np.array_equal(still, J)  # run 0's columns did not move: nothing to learn about them
+    # least change: the correction is rank one along the step, orthogonal steps see no change
+    ortho = np.array([0.2, 0.3])  # orthogonal to dz[[0, 1]] = (0.3, -0.2)
+    assert np.allclose(new[0:4][:, [0, 1]] @ ortho, J[0:4][:, [0, 1]] @ ortho, atol=1e-14)
+
+
+def test_broyden_updates_reach_the_same_minimum_on_fewer_simulated_steps():
+    """The same fit with the finite-difference Jacobian on every third iteration only: the
+    minimizer of the same cost, so the estimate must agree far inside its standard error (a
+    hundredth of it: both stop on ftol = 1e-8 of a cost whose curvature the stderr gives), from a
+    start where several iterations are needed; each updated iteration costs one simulation of the
+    runs instead of one per variable, so the whole fit simulates fewer steps."""
+    from twin.model import load_spec
+
+    spec = load_spec()
+    truth = spec.copy()
+    _set_b2(truth, TRUTH_FACTOR * _b2(spec))
+    starts = [(a, 0.0) for a in np.linspace(-2.5, 2.5, 6)]
+    experiments = _swings(truth, starts, seed=5)
+    far = 5.0 * _b2(spec)
+    every, third = (fit(spec, experiments, [_b2_parameter(far)], estimate_initial=True, max_nfev=30, nthread=1,
+                        jacobian_every=k) for k in (1, 3))  # fmt: skip
+    assert every.message.startswith("converged") and third.message.startswith("converged"), third.message
+    assert abs(third.values["b2"] - every.values["b2"]) < 0.01 * every.stderr["b2"]
+    assert third.cost == pytest.approx(every.cost, rel=1e-6)
+    assert third.njev < every.njev and third.steps < every.steps, (third.steps, every.steps)
+    with pytest.raises(ParameterError, match="jacobian_every"):
+        fit(spec, experiments, [_b2_parameter(far)], jacobian_every=0)
