@@ -6,8 +6,8 @@ Times are CPU seconds of this process (time.process_time), the minimum over ``--
 other jobs on the machine disturb them less than wall time; the load average is printed with them.
 Real-time factor = simulated seconds / CPU seconds. The per-tick breakdown times each part on its
 own: physics alone (two RK4 mj_step per 5 ms tick), the loop with u = 0 and no logging, then the
-LQR controller, then logging; the logging share is split into message formatting, /tf, message
-packing and chunk compression + write.
+LQR controller, then logging; the logging share is split into the tick() calls (by difference),
+the formatting of the messages and their records, and chunk compression + CRC + write.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 
 from twin.cmd_control import disturbance_figures, summarize
 from twin.controllers import SEED_OBSERVER_SPEED, make_controller
-from twin.logging import LoopLogger, _Frames, _Mcap
+from twin.logging import LoopLogger, _Mcap
 from twin.loop import InputStep, TorqueImpulse, run_loop
 from twin.model import Twin
 from twin.replay import replay_log
@@ -52,11 +52,10 @@ def _per_call(fn: Callable[[int], object], n: int = 20000) -> float:
 
 
 def _logging_parts(twin: Twin, path: Path, duration: float) -> dict[str, float]:
-    """CPU us per tick spent in the batched parts of LoopLogger (timers wrap the once-per-chunk calls)."""
-    spent = {"formatting JSON + packing records": 0.0, "/tf poses + JSON": 0.0,
-             "chunk compression + index + write": 0.0}
-    wrapped = ((LoopLogger, "_write_pending", "formatting JSON + packing records"),
-               (_Frames, "batch", "/tf poses + JSON"), (_Mcap, "end_chunk", "chunk compression + index + write"))
+    """CPU us per tick spent in the once-per-chunk parts of LoopLogger (timers wrap those calls)."""
+    spent = {"formatting + records": 0.0, "chunk compression + CRC + write": 0.0}
+    wrapped = ((LoopLogger, "_write_pending", "formatting + records"),
+               (_Mcap, "_write_chunk", "chunk compression + CRC + write"))
     originals = []
     for cls, attr, label in wrapped:
         original = getattr(cls, attr)
@@ -76,8 +75,7 @@ def _logging_parts(twin: Twin, path: Path, duration: float) -> dict[str, float]:
         for cls, attr, original in originals:
             setattr(cls, attr, original)
     n_ticks = round(duration / 0.005) + 1
-    # batch() and end_chunk() run inside _write_pending
-    spent["formatting JSON + packing records"] -= spent["/tf poses + JSON"] + spent["chunk compression + index + write"]
+    spent["formatting + records"] -= spent["chunk compression + CRC + write"]  # _write_chunk runs inside
     return {k: v * 1e6 / n_ticks for k, v in spent.items()}
 
 
@@ -91,15 +89,17 @@ def speed(twin: Twin, duration: float, repeat: int) -> None:
         for _ in range(n_ticks - 1):
             mujoco.mj_step(model, data, 2)
 
+    # designed once, outside the timings (run_loop resets them): the LQR design (~0.2 s) is no part
+    # of the per-tick cost, and inside it would be ~15 us a tick of a 60 s run's un-logged loop time
+    zero, lqr = make_controller("none"), make_controller("lqr")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
         configs = {
             "physics": physics,
-            "zero": lambda: run_loop(twin, make_controller("none"), x0=X0_UP, duration=duration),
-            "lqr": lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration),
-            "log": lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration,
-                                    logger=LoopLogger(path)),
-            "log_notf": lambda: run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration,
+            "zero": lambda: run_loop(twin, zero, x0=X0_UP, duration=duration),
+            "lqr": lambda: run_loop(twin, lqr, x0=X0_UP, duration=duration),
+            "log": lambda: run_loop(twin, lqr, x0=X0_UP, duration=duration, logger=LoopLogger(path)),
+            "log_notf": lambda: run_loop(twin, lqr, x0=X0_UP, duration=duration,
                                          logger=LoopLogger(path, tf_rate=1e-6)),
         }
         best = dict.fromkeys(configs, math.inf)
@@ -107,7 +107,7 @@ def speed(twin: Twin, duration: float, repeat: int) -> None:
             for name, fn in configs.items():
                 best[name] = min(best[name], _cpu(fn, 1))
         t_phys, t_zero, t_lqr, t_log, t_log_notf = (best[k] for k in configs)
-        run_loop(twin, make_controller("lqr"), x0=X0_UP, duration=duration, logger=LoopLogger(path))
+        run_loop(twin, lqr, x0=X0_UP, duration=duration, logger=LoopLogger(path))
         size = os.path.getsize(path)
         t_open = _cpu(lambda: replay_log(path, mode="open"), 1)
         t_closed = _cpu(lambda: replay_log(path, mode="closed"), 1)
@@ -123,12 +123,11 @@ def speed(twin: Twin, duration: float, repeat: int) -> None:
           f"(controller {(t_lqr - t_zero) * per:.1f} us) -> real-time factor {duration / t_lqr:.0f}x")
     print(f"  loop, LQR, full MCAP logging:             {t_log * per:6.1f} us/tick "
           f"(logging {(t_log - t_lqr) * per:.1f} us) -> real-time factor {duration / t_log:.0f}x (target >= 100x)")
-    print(f"  logging overhead: {100 * (t_log / t_lqr - 1):.0f}% (target <= 20%); without /tf "
+    print(f"  logging overhead: {100 * (t_log / t_lqr - 1):.0f}% of the un-logged loop (target <= 20%); without /tf "
           f"{100 * (t_log_notf / t_lqr - 1):.0f}%")
     log_us = (t_log - t_lqr) * per
-    print(f"  logging per tick: {log_us:.1f} us = tick() collecting the numbers "
-          f"{log_us - sum(parts.values()):.1f} us (by difference) + "
-          + " + ".join(f"{name} {us:.1f} us" for name, us in parts.items()))
+    print(f"  logging per tick: {log_us:.1f} us = tick() calls {log_us - sum(parts.values()):.1f} us (by difference)"
+          " + " + " + ".join(f"{name} {us:.1f} us" for name, us in parts.items()))
     print(f"  file size: {size / 1e6 * 60 / duration:.2f} MB per simulated minute")
     print(f"  replay of a {duration:.0f} s log (CPU s, read included): open loop {t_open:.2f} s, "
           f"closed loop {t_closed:.2f} s")

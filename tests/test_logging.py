@@ -233,3 +233,98 @@ def test_internals_that_are_not_numbers_still_log(tmp_path: Path) -> None:
     np.testing.assert_array_equal(k, np.arange(1, 102))
     phase = log.field("controller", "phase")
     assert np.all(phase[:29] == 1.5) and np.all(np.isnan(phase[29:]))
+
+
+
+def test_messages_hold_exactly_the_logged_values(tmp_path: Path) -> None:
+    """Each message, in file order, is its tick's values in the schema's layout; each due /tf follows its tick.
+
+    The controller's internals change their keys and order and its estimate comes and goes
+    within chunks, the sensors are realistic and the run ends inside a chunk, so every message
+    variant and a partial last chunk are written.
+    """
+
+    class Changing:
+        name = "changing"
+
+        def __init__(self) -> None:
+            self.inner = make_controller("lqr")
+            self.k = 0
+
+        def reset(self) -> None:
+            self.inner.reset()
+            self.k = 0
+
+        def step(self, t: float, y: np.ndarray) -> float:
+            self.k += 1
+            return self.inner.step(t, y)
+
+        @property
+        def estimate(self) -> np.ndarray | None:
+            return self.inner.estimate if self.k % 37 < 20 else None
+
+        def internals(self) -> dict[str, object]:
+            raw = self.inner.internals()["u_unsaturated"]
+            return [{"u_unsaturated": raw, "k": self.k}, {"k": self.k, "u_unsaturated": raw}, {}][self.k // 45 % 3]
+
+        def settings(self) -> dict[str, object]:
+            return {}
+
+    class Recording(LoopLogger):
+        """Keeps a copy of what each tick() is given."""
+
+        def __init__(self, path: Path) -> None:
+            super().__init__(path)
+            self.calls: list[dict[str, object]] = []
+
+        def tick(self, **kw: object) -> None:  # type: ignore[override]
+            self.calls.append({**kw, "internals": dict(kw["internals"])})  # type: ignore[call-overload]
+            super().tick(**kw)  # type: ignore[arg-type]
+
+    def pairs(value: object) -> object:
+        """``value`` as json.loads(..., object_pairs_hook=list) returns its JSON: objects as (key, value) lists
+        (so the order counts), NaN as null."""
+        if isinstance(value, dict):
+            return [(k, pairs(v)) for k, v in value.items()]
+        if isinstance(value, list):
+            return [pairs(v) for v in value]
+        return None if isinstance(value, float) and math.isnan(value) else value
+
+    twin = Twin.from_file()
+    path = tmp_path / "exact.mcap"
+    logger = Recording(path)
+    run_loop(twin, Changing(), x0=np.array([0, 0, 0.1, 0, 0.0]), duration=0.62, sensor="realistic",
+             logger=logger, disturbances=(TorqueImpulse(0.1, 1e-4),))
+    fields = ("dtheta1", "dtheta2", "theta1", "theta2", "T")
+    frames = _Frames(twin.model)
+    expected = []
+    for call in logger.calls:
+        x, v, y, e = call["x"], call["v"], call["y"], call["estimate"]
+        tick = {"t": call["t"], "state": dict(zip(fields, x, strict=True)),
+                "sensors": {"v_theta1": v[0], "v_theta2": v[1], "theta1": y[0], "theta2": y[1]},
+                "control": {"u": call["u"], "u_applied": call["u_applied"], "torque": x[4],
+                            "tau_disturbance": call["tau"]}}
+        if e is not None:
+            tick["estimate"] = dict(zip(fields, e, strict=True))
+        if call["internals"]:
+            tick["controller"] = call["internals"]
+        t_ns = round(call["t"] * 1e9)
+        expected.append(("/rotpend/tick", t_ns, pairs(tick)))
+        if call["k"] % 4 == 0:
+            sec, nsec = divmod(t_ns, 1_000_000_000)
+            transforms = [
+                {"timestamp": {"sec": sec, "nsec": nsec}, "parent_frame_id": parent, "child_frame_id": child,
+                 "translation": dict(zip("xyz", pos, strict=True)),
+                 "rotation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}
+                for parent, child, (pos, q) in zip(("world", "link1"), ("link1", "link2"),
+                                                   frames.poses((x[2], x[3])), strict=True)]
+            expected.append(("/tf", t_ns, pairs({"transforms": transforms})))
+    with path.open("rb") as fh:
+        got = [(c.topic, m.log_time, m.publish_time, m.sequence, json.loads(m.data, object_pairs_hook=list))
+               for _s, c, m in make_reader(fh, validate_crcs=True).iter_messages(log_time_order=False)]
+    assert len(logger.calls) == 125 and len(got) == 125 + 32
+    variants = {tuple(k for k, _v in message) for topic, _t, message in expected if topic == "/rotpend/tick"}  # type: ignore[attr-defined]
+    assert len(variants) == 4  # with and without estimate and controller
+    for (topic, t_ns, message), (got_topic, log_time, publish_time, sequence, data) in zip(expected, got, strict=True):
+        assert (got_topic, log_time, publish_time, sequence) == (topic, t_ns, t_ns, 0)
+        assert data == message  # the same numbers bit for bit, the same groups and fields in the same order

@@ -27,7 +27,6 @@ reads a truncated file with mcap's StreamReader (every complete record) and warn
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 import os
@@ -50,7 +49,6 @@ from mcap.records import (
     Attachment,
     AttachmentIndex,
     Channel,
-    Chunk,
     ChunkIndex,
     DataEnd,
     Footer,
@@ -69,16 +67,22 @@ from twin.errors import LogError
 CHUNK_SIZE = 256 * 1024  # bytes; chunks are normally closed by CHUNK_SPAN first (~35 KB)
 CHUNK_SPAN = 0.25  # s of log time per chunk at most: what a SIGKILL may lose
 TF_RATE = 50.0  # Hz of /tf messages
-COMPRESSION_LEVEL = 1  # zstd; -1 halves the compression time for a 1.5x larger file
+COMPRESSION_LEVEL = 1  # zstd; -1 is ~10% faster (our chunks, measured) for a 1.6x larger file
 TF_TOPIC = "/tf"
 MAGIC = b"\x89MCAP0\r\n"
 _OP_MESSAGE = int(Opcode.MESSAGE)
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
 _OP_MESSAGE_INDEX = int(Opcode.MESSAGE_INDEX)
 _INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, byte length of the entries
+# Chunk record up to its compression string: opcode, record length, message start and end time,
+# uncompressed size and CRC, byte length of the compression name (then the name, the records' length, records)
+_CHUNK_HEAD = struct.Struct("<BQQQQII")
 STATE_FIELDS = ("dtheta1", "dtheta2", "theta1", "theta2", "T")
+SENSOR_FIELDS = ("v_theta1", "v_theta2", "theta1", "theta2")
+CONTROL_FIELDS = ("u", "u_applied", "torque", "tau_disturbance")
 FRAME_SCHEMA = "foxglove.FrameTransforms"
 _NUMPY = orjson.OPT_SERIALIZE_NUMPY
+_dumps = orjson.dumps
 REQUIRED_GROUPS = ("state", "control")
 _LINKS = ("link1", "link2")
 
@@ -153,7 +157,6 @@ class _Frames:
 
     def __init__(self, model: mujoco.MjModel) -> None:
         self.parents = ["world", *_LINKS[:-1]]
-        self._template: bytes | None = None
         self._links: list[tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = []
         self.ok = True
         for name in _LINKS:
@@ -167,6 +170,17 @@ class _Frames:
             qa = np.zeros(4)
             mujoco.mju_mulQuat(qa, q, np.array([0.0, *model.jnt_axis[jid]]))
             self._links.append((tuple(model.body_pos[bid].tolist()), tuple(q.tolist()), tuple(qa.tolist())))
+        # what message() refills: the timestamp (shared by both transforms) and the rotations; the
+        # translations are constant
+        self._stamp = {"sec": 0, "nsec": 0}
+        self._rotations = tuple({"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0} for _ in _LINKS)
+        self._message = {"transforms": [
+            {"timestamp": self._stamp, "parent_frame_id": parent, "child_frame_id": name,
+             "translation": {"x": pos[0], "y": pos[1], "z": pos[2]}, "rotation": rotation}
+            for name, parent, (pos, _q, _qa), rotation in zip(_LINKS, self.parents, self._links, self._rotations,
+                                                               strict=True)]}
+        # q_body and q_axis of each link in message order x, y, z, w, flat, for message()
+        self._factors = tuple(v for _pos, q, qa in self._links for quat in (q, qa) for v in (*quat[1:], quat[0]))
 
     def poses(self, theta: tuple[float, float]) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
         """(translation xyz, quaternion wxyz) of each link in its parent for hinge angles ``theta`` (rad).
@@ -180,37 +194,23 @@ class _Frames:
             out.append((pos, (c * q[0] + s * qa[0], c * q[1] + s * qa[1], c * q[2] + s * qa[2], c * q[3] + s * qa[3])))
         return out
 
-    def _message_template(self) -> bytes:
-        if self._template is None:
-            parts = []
-            for name, parent, (pos, _q) in zip(_LINKS, self.parents, self.poses((0.0, 0.0)), strict=True):
-                translation = orjson.dumps({"x": pos[0], "y": pos[1], "z": pos[2]})
-                parts.append(b'{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":"' + parent.encode()
-                             + b'","child_frame_id":"' + name.encode() + b'","translation":' + translation
-                             + b',"rotation":{"x":%s,"y":%s,"z":%s,"w":%s}}')
-            self._template = b'{"transforms":[' + b",".join(parts) + b"]}"
-        return self._template
-
     def json(self, theta: tuple[float, float], t_ns: int) -> bytes:
         """The FrameTransforms message at log time t_ns for hinge angles ``theta``."""
-        return self.batch([t_ns], [theta])[0]
+        return self.message(theta[0], theta[1], t_ns)
 
-    def batch(self, t_ns: Sequence[int], theta: Sequence[tuple[float, float]]) -> list[bytes]:
-        """FrameTransforms messages for many ticks, the numbers of all of them in one orjson call."""
-        template = self._message_template()
-        (_p1, q1, a1), (_p2, q2, a2) = self._links
-        cos, sin = math.cos, math.sin
-        rows = []
-        for th1, th2 in theta:
-            c1, s1, c2, s2 = cos(0.5 * th1), sin(0.5 * th1), cos(0.5 * th2), sin(0.5 * th2)
-            rows.append((c1 * q1[1] + s1 * a1[1], c1 * q1[2] + s1 * a1[2], c1 * q1[3] + s1 * a1[3], c1 * q1[0] + s1 * a1[0],
-                         c2 * q2[1] + s2 * a2[1], c2 * q2[2] + s2 * a2[2], c2 * q2[3] + s2 * a2[3], c2 * q2[0] + s2 * a2[0]))
-        out = []
-        for t, row in zip(t_ns, orjson.dumps(rows)[2:-2].split(b"],["), strict=True):
-            sec, nsec = divmod(t, 1_000_000_000)
-            r = row.split(b",")
-            out.append(template % (sec, nsec, r[0], r[1], r[2], r[3], sec, nsec, r[4], r[5], r[6], r[7]))
-        return out
+    def message(self, theta1: float, theta2: float, t_ns: int) -> bytes:
+        """The FrameTransforms message at log time t_ns: the rotations of :meth:`poses`, one orjson call.
+
+        The message is the same few dicts refilled, so it costs its numbers, not its structure.
+        """
+        qx, qy, qz, qw, ax, ay, az, aw, px, py, pz, pw, bx, by, bz, bw = self._factors
+        stamp, (r1, r2) = self._stamp, self._rotations
+        stamp["sec"], stamp["nsec"] = divmod(t_ns, 1_000_000_000)
+        c, s = math.cos(0.5 * theta1), math.sin(0.5 * theta1)
+        r1["x"], r1["y"], r1["z"], r1["w"] = c * qx + s * ax, c * qy + s * ay, c * qz + s * az, c * qw + s * aw
+        c, s = math.cos(0.5 * theta2), math.sin(0.5 * theta2)
+        r2["x"], r2["y"], r2["z"], r2["w"] = c * px + s * bx, c * py + s * by, c * pz + s * bz, c * pw + s * bw
+        return _dumps(self._message)
 
 
 def _model_text(source: str | os.PathLike[str] | None) -> str:
@@ -223,9 +223,10 @@ class _Mcap:
     """A lean MCAP writer (the format of the ``mcap`` package, which reads it) for our two channels.
 
     The ``mcap`` Writer spends ~10 us per ``add_message`` (a record object, a BytesIO with seeks,
-    statistics) and buffers a 1 MiB chunk in memory; here a message is one ``struct.pack`` onto a
-    bytearray. Chunks are closed every ``chunk_span`` s of log time or ``chunk_size`` bytes and
-    written straight to an unbuffered file, so a SIGKILLed run loses at most the open chunk.
+    statistics) and buffers a 1 MiB chunk in memory; here a message record is one ``struct.pack``
+    for its header, and a chunk's records are joined once. Chunks are closed every ``chunk_span`` s
+    of log time or ``chunk_size`` bytes (:meth:`add`), or handed over whole (:meth:`write_chunk`),
+    and written straight to an unbuffered file, so a SIGKILLed run loses at most the open chunk.
     Non-message records (header, schemas, channels, metadata, attachments, indexes, summary) use
     the ``mcap.records`` classes, and the summary section is the one ``mcap.writer.Writer.finish``
     writes (schemas, channels, statistics, chunk/attachment/metadata indexes, summary offsets).
@@ -241,8 +242,9 @@ class _Mcap:
         self._span_ns = round(chunk_span * 1e9)
         self._compressor = zstandard.ZstdCompressor(level=COMPRESSION_LEVEL) if COMPRESSION_LEVEL is not None else None
         self._compression = "zstd" if self._compressor is not None else ""
-        self._chunk = bytearray()
-        self._index: dict[int, list[int]] = {}
+        self._parts: list[bytes] = []  # the open chunk: message record header, data, header, data, ...
+        self._size = 0  # its byte length
+        self._index: dict[int, list[int]] = {}  # its message index: channel id -> log time, offset, ...
         self._chunk_start = self._chunk_end = 0
         self._chunk_indexes: list[ChunkIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
@@ -276,69 +278,66 @@ class _Mcap:
         return offset
 
     def add(self, channel_id: int, t_ns: int, data: bytes) -> None:
-        """Append a message (log time = publish time = t_ns) to the open chunk."""
-        chunk = self._chunk
-        if not chunk:
+        """Append a message (log time = publish time = t_ns) to the open chunk; close it if due."""
+        parts = self._parts
+        if not parts:
             self._chunk_start = t_ns
-        index = self._index.get(channel_id)
-        if index is None:
-            index = self._index[channel_id] = []
-        index.append(t_ns)
-        index.append(len(chunk))
-        chunk += _MESSAGE_HEAD.pack(_OP_MESSAGE, 22 + len(data), channel_id, 0, t_ns, t_ns)
-        chunk += data
+        entries = self._index.get(channel_id)
+        if entries is None:
+            entries = self._index[channel_id] = []
+        offset = self._size
+        entries.append(t_ns)
+        entries.append(offset)
+        size = len(data)
+        parts.append(_MESSAGE_HEAD.pack(_OP_MESSAGE, 22 + size, channel_id, 0, t_ns, t_ns))
+        parts.append(data)
+        self._size = offset + _MESSAGE_HEAD.size + size
         self._chunk_end = t_ns
-        if len(chunk) >= self.chunk_size or t_ns - self._chunk_start >= self._span_ns:
+        if self._size >= self.chunk_size or t_ns - self._chunk_start >= self._span_ns:
             self.end_chunk()
-
-    def add_batch(self, messages: Sequence[tuple[int, int, bytes]]) -> None:
-        """Append (channel id, t_ns, data) messages to the open chunk, then close it."""
-        chunk, index, pack = self._chunk, self._index, _MESSAGE_HEAD.pack
-        if not chunk and messages:
-            self._chunk_start = messages[0][1]
-        for channel_id, t_ns, data in messages:
-            entries = index.get(channel_id)
-            if entries is None:
-                entries = index[channel_id] = []
-            entries += (t_ns, len(chunk))
-            chunk += pack(_OP_MESSAGE, 22 + len(data), channel_id, 0, t_ns, t_ns)
-            chunk += data
-        if messages:
-            self._chunk_end = max(self._chunk_end, max(t for _c, t, _d in messages))
-        self.end_chunk()
 
     def end_chunk(self) -> None:
         """Compress and write the open chunk and its message indexes."""
-        raw = self._chunk
-        if not raw:
+        if not self._parts:
             return
-        compressed = self._compressor.compress(raw) if self._compressor is not None else bytes(raw)
-        chunk = Chunk(compression=self._compression, data=compressed, message_start_time=self._chunk_start,
-                      message_end_time=self._chunk_end, uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw))
-        builder = RecordBuilder()
-        chunk.write(builder)
-        chunk_length = builder.count
+        raw, index = b"".join(self._parts), self._index
+        self._parts, self._size, self._index = [], 0, {}
+        self._write_chunk(raw, self._chunk_start, self._chunk_end, index)
+
+    def write_chunk(self, raw: bytes, start: int, end: int, index: Mapping[int, list[int]]) -> None:
+        """Write message records packed by the caller as one chunk, after closing any open chunk.
+
+        ``raw``: the records (:data:`_MESSAGE_HEAD` + data each); start, end: their first and last
+        log time (ns); ``index``: per channel id, the flat (log time, offset in ``raw``) pairs.
+        """
+        self.end_chunk()
+        self._write_chunk(raw, start, end, index)
+
+    def _write_chunk(self, raw: bytes, start: int, end: int, index: Mapping[int, list[int]]) -> None:
+        """Compress ``raw`` (message records spanning log times start..end ns) and write it as a Chunk record,
+        followed by one MessageIndex record per channel (``index``: flat log time, offset pairs), in one write."""
+        compressed = self._compressor.compress(raw) if self._compressor is not None else raw
+        compression = self._compression.encode()
+        chunk_length = _CHUNK_HEAD.size + len(compression) + 8 + len(compressed)
+        records = [_CHUNK_HEAD.pack(Opcode.CHUNK, chunk_length - 9, start, end, len(raw), zlib.crc32(raw),
+                                    len(compression)), compression, struct.pack("<Q", len(compressed)), compressed]
         offsets: dict[int, int] = {}
-        indexes = [builder.end()]
         position = self._offset + chunk_length
-        for channel_id, flat in self._index.items():
+        for channel_id, entries in index.items():
             offsets[channel_id] = position
-            entries = np.array(flat, dtype="<u8").tobytes()  # (log time, offset in the chunk) pairs
-            indexes.append(_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + len(entries), channel_id, len(entries)))
-            indexes.append(entries)
-            position += _INDEX_HEAD.size + len(entries)
-            self._counts[channel_id] = self._counts.get(channel_id, 0) + len(flat) // 2
-        index_length = position - self._offset - chunk_length
+            flat = struct.pack(f"<{len(entries)}Q", *entries)
+            records.append(_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + len(flat), channel_id, len(flat)))
+            records.append(flat)
+            position += _INDEX_HEAD.size + len(flat)
+            self._counts[channel_id] = self._counts.get(channel_id, 0) + len(entries) // 2
         self._chunk_indexes.append(ChunkIndex(
-            message_start_time=self._chunk_start, message_end_time=self._chunk_end,
-            chunk_start_offset=self._offset, chunk_length=chunk_length, message_index_offsets=offsets,
-            message_index_length=index_length, compression=self._compression, compressed_size=len(compressed),
-            uncompressed_size=len(raw)))
-        self._first = self._chunk_start if self._first is None else min(self._first, self._chunk_start)
-        self._last = self._chunk_end if self._last is None else max(self._last, self._chunk_end)
-        self._write(b"".join(indexes))
-        self._chunk = bytearray()
-        self._index = {}
+            message_start_time=start, message_end_time=end, chunk_start_offset=self._offset,
+            chunk_length=chunk_length, message_index_offsets=offsets,
+            message_index_length=position - self._offset - chunk_length, compression=self._compression,
+            compressed_size=len(compressed), uncompressed_size=len(raw)))
+        self._first = start if self._first is None else min(self._first, start)
+        self._last = end if self._last is None else max(self._last, end)
+        self._write(b"".join(records))
 
     def add_metadata(self, name: str, values: Mapping[str, str]) -> None:
         self.end_chunk()
@@ -399,21 +398,27 @@ class _Mcap:
             self._fh.close()
 
 
-def _tick_template(has_estimate: bool, internals: tuple[str, ...]) -> bytes:
-    """The tick message with a ``%s`` for each number, in the order :meth:`LoopLogger.tick` lists them.
+_Tick = tuple[float, tuple[float, ...], tuple[float, ...], tuple[float, ...], float, float, float,
+              tuple[float, ...] | None, dict[str, float]]  # t, x, v, y, u, u_applied, tau, estimate, internals
 
-    Formatting one list with orjson and splitting it is ~1.5 us cheaper than a nested dict per tick.
+
+class _TickGroups:
+    """The dicts of a /rotpend/tick message, made once and refilled for every tick (:meth:`LoopLogger._write_pending`).
+
+    ``plain`` and the ``with_*`` messages share the group dicts and differ only in the optional
+    ``estimate`` and ``controller`` groups, so every message has its groups in the schema's order.
     """
-    def group(name: str, fields: tuple[str, ...]) -> bytes:
-        return b'"' + name.encode() + b'":{' + b",".join(orjson.dumps(f) + b":%s" for f in fields) + b"}"
 
-    parts = [b'"t":%s', group("state", STATE_FIELDS), group("sensors", ("v_theta1", "v_theta2", "theta1", "theta2")),
-             group("control", ("u", "u_applied", "torque", "tau_disturbance"))]
-    if has_estimate:
-        parts.append(group("estimate", STATE_FIELDS))
-    if internals:
-        parts.append(group("controller", internals))
-    return b"{" + b",".join(parts) + b"}"
+    def __init__(self) -> None:
+        self.state: dict[str, object] = dict.fromkeys(STATE_FIELDS)
+        self.sensors: dict[str, object] = dict.fromkeys(SENSOR_FIELDS)
+        self.control: dict[str, object] = dict.fromkeys(CONTROL_FIELDS)
+        self.estimate: dict[str, object] = dict.fromkeys(STATE_FIELDS)
+        self.plain: dict[str, object] = {"t": 0.0, "state": self.state, "sensors": self.sensors,
+                                         "control": self.control}
+        self.with_estimate = self.plain | {"estimate": self.estimate}
+        self.with_controller = self.plain | {"controller": {}}
+        self.with_both = self.with_estimate | {"controller": {}}
 
 
 class LoopLogger:
@@ -422,6 +427,11 @@ class LoopLogger:
     The file is written in place (not via a temporary) so that a killed run leaves a readable log.
     ``tf_rate`` (Hz) decimates the Foxglove transforms: a 3D view needs no more than 50 frames a
     second, and at 200 Hz they would cost as much as the tick messages.
+
+    :meth:`tick` keeps the tick's values; every ``chunk_span`` s of ticks (``chunk_size`` is not
+    checked), :meth:`_write_pending` formats them (the same group dicts refilled, one
+    ``orjson.dumps`` per message: no dict building, no text assembly in Python) with their /tf
+    and writes them as one chunk.
     """
 
     def __init__(self, path: str | os.PathLike[str], *, chunk_size: int = CHUNK_SIZE, chunk_span: float = CHUNK_SPAN,
@@ -436,12 +446,11 @@ class LoopLogger:
         self.tf_rate = tf_rate
         self._mcap: _Mcap | None = None
         self._frames: _Frames | None = None
+        self._tf_ok = False
         self._tf_every = 1
-        self._keys: tuple[bool, tuple[str, ...]] | None = None
-        self._template = b""
-        self._fields = 0
-        self._pending: list[list[float]] = []
-        self._pending_tf: list[tuple[int, float, float]] = []
+        self._groups = _TickGroups()
+        self._pending: list[_Tick] = []  # the ticks of the open chunk
+        self._pending_tf: list[int] = []  # indexes in _pending of the ticks that get a /tf
         self._batch = 1
         self.ticks = 0
 
@@ -449,6 +458,7 @@ class LoopLogger:
         self._mcap = _Mcap(self.path, chunk_size=self.chunk_size, chunk_span=self.chunk_span)
         model = twin.model  # type: ignore[attr-defined]
         self._frames = _Frames(model)
+        self._tf_ok = self._frames.ok
         h = float(run.get("h", 0.005))  # type: ignore[arg-type]
         self._tf_every = max(1, round(1.0 / (self.tf_rate * h)))
         self._batch = max(1, round(self.chunk_span / h))
@@ -475,50 +485,81 @@ class LoopLogger:
         u_applied: float, tau: float, estimate: Sequence[float] | None, internals: Mapping[str, float],
         data: object = None,
     ) -> None:
-        """One tick: x (5,) true state, v (2,) V (NaN: ideal sensor), y (2,) rad, estimate (5,) or None."""
-        m = self._mcap
-        if m is None:
+        """One tick: x (5,) true state, v (2,) V (NaN: ideal sensor), y (2,) rad, estimate (5,) or None.
+
+        The values are kept (tuples of the sequences, a copy of ``internals``, so later changes to
+        the arguments do not reach the log) and written with the rest of the chunk.
+        """
+        if self._mcap is None:
             raise LogError(f"{self.path}: LoopLogger.start() was not called")
-        keys = (estimate is not None, tuple(internals))
-        if keys != self._keys:
-            self._write_pending()
-            self._keys, self._template = keys, _tick_template(*keys)
-            self._fields = self._template.count(b"%s")
-        row = [t, *x, v[0], v[1], y[0], y[1], u, u_applied, x[4], tau]
-        if estimate is not None:
-            row += estimate
-        if internals:
-            row += internals.values()
-        self._pending.append(row)
-        if k % self._tf_every == 0 and self._frames.ok:  # type: ignore[union-attr]
-            self._pending_tf.append((len(self._pending) - 1, x[2], x[3]))
+        pending = self._pending
+        pending.append((t, tuple(x), tuple(v), tuple(y), u, u_applied, tau,
+                        None if estimate is None else tuple(estimate), dict(internals)))
+        if self._tf_ok and k % self._tf_every == 0:
+            self._pending_tf.append(len(pending) - 1)
         self.ticks = k + 1
-        if len(self._pending) >= self._batch:
+        if len(pending) >= self._batch:
             self._write_pending()
 
     def _write_pending(self) -> None:
-        """Format the pending ticks (one orjson call for all) and add them, each followed by its /tf."""
+        """Write the pending ticks as one chunk, each followed by its /tf if due.
+
+        One loop over the chunk formats each tick (the same dicts refilled, one ``orjson.dumps``),
+        packs its record header and notes its index entry. (Doing this in each tick() call instead
+        measured a little slower in the closed loop, and the per-message ``_Mcap.add`` calls cost more.)
+        """
         pending, tf = self._pending, self._pending_tf
         if not pending:
             return
-        self._pending, self._pending_tf = [], []
         m = self._mcap
         assert m is not None
-        times = [round(row[0] * 1e9) for row in pending]
-        frames = self._frames.batch([times[i] for i, _a, _b in tf], [(a, b) for _i, a, b in tf]) if tf else []  # type: ignore[union-attr]
-        tf_at = {i: frame for (i, _a, _b), frame in zip(tf, frames, strict=True)}
-        template, fields, tick_id, tf_id = self._template, self._fields, self._tick_id, self._tf_id
-        n = len(pending)
-        values = orjson.dumps(list(itertools.chain.from_iterable(pending)), option=_NUMPY)[1:-1].split(b",")
-        if len(values) == n * fields:
-            # the whole batch in one %-format; newlines never occur in the JSON text, so they split it
-            texts = ((template + b"\n") * n % tuple(values)).split(b"\n")[:n]
-        else:  # an internal that is not a plain number: format tick by tick
-            texts = [template % tuple(orjson.dumps(v, option=_NUMPY) for v in row) for row in pending]
-        messages = list(zip(itertools.repeat(tick_id), times, texts))
-        for i, frame in sorted(tf_at.items(), reverse=True):  # each /tf right after its tick
-            messages.insert(i + 1, (tf_id, times[i], frame))
-        m.add_batch(messages)
+        self._pending, self._pending_tf = [], []
+        g = self._groups
+        state, sensors, control, est = g.state, g.sensors, g.control, g.estimate
+        plain, with_estimate, with_controller, with_both = g.plain, g.with_estimate, g.with_controller, g.with_both
+        dumps, option, pack, op, head = _dumps, _NUMPY, _MESSAGE_HEAD.pack, _OP_MESSAGE, _MESSAGE_HEAD.size
+        tick_id, tf_id, frame = self._tick_id, self._tf_id, self._frames.message  # type: ignore[union-attr]
+        tf_due = iter(tf)
+        next_tf = next(tf_due, -1)
+        parts: list[bytes] = []
+        ticks: list[int] = []  # the /rotpend/tick index: log time, offset, ...
+        frames: list[int] = []  # the /tf index
+        add, note = parts.append, ticks.append
+        offset = 0
+        for i, (t, x, v, y, u, u_applied, tau, estimate, internals) in enumerate(pending):
+            # the fields of STATE_FIELDS, SENSOR_FIELDS, CONTROL_FIELDS spelled out: one dict store each
+            state["dtheta1"], state["dtheta2"], state["theta1"], state["theta2"], state["T"] = x
+            sensors["v_theta1"], sensors["v_theta2"] = v
+            sensors["theta1"], sensors["theta2"] = y
+            control["u"], control["u_applied"], control["torque"], control["tau_disturbance"] = u, u_applied, x[4], tau
+            if estimate is not None:
+                est["dtheta1"], est["dtheta2"], est["theta1"], est["theta2"], est["T"] = estimate
+            if internals:
+                message = with_both if estimate is not None else with_controller
+                message["controller"] = internals
+            else:
+                message = with_estimate if estimate is not None else plain
+            message["t"] = t
+            text = dumps(message, option=option)
+            t_ns = round(t * 1e9)
+            note(t_ns)
+            note(offset)
+            size = len(text)
+            add(pack(op, 22 + size, tick_id, 0, t_ns, t_ns))
+            add(text)
+            offset += head + size
+            if i == next_tf:
+                text = frame(x[2], x[3], t_ns)
+                frames.append(t_ns)
+                frames.append(offset)
+                size = len(text)
+                add(pack(op, 22 + size, tf_id, 0, t_ns, t_ns))
+                add(text)
+                offset += head + size
+                next_tf = next(tf_due, -1)
+        index = {tick_id: ticks, tf_id: frames} if frames else {tick_id: ticks}
+        times = ticks[0::2]
+        m.write_chunk(b"".join(parts), min(times), max(times), index)
 
     def close(self, *, status: str = "ok") -> None:
         if self._mcap is None:
