@@ -429,6 +429,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out}: exists and is not a folder")
     _say(f"rotpend demo: writing to {args.out} (default ./rotpend-demo)")
     r = run_demo(args.out, seed=args.seed)
     if args.json:

@@ -21,6 +21,17 @@ def test_arguments_and_defaults():
         assert name in EFFECTS
 
 
+def test_an_out_that_is_a_file_is_refused_before_any_work(tmp_path, capsys):
+    from twin import cli
+
+    out = tmp_path / "taken"
+    out.write_text("keep me")
+    assert cli.main(["demo", "--out", str(out)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--out" in err[0] and "not a folder" in err[0]
+    assert out.read_text() == "keep me"
+
+
 @pytest.mark.slow
 def test_demo_finds_both_suspects_and_the_error_falls(tmp_path):
     r = demo.run_demo(tmp_path / "demo", seed=0)
