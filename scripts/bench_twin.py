@@ -3,7 +3,8 @@
 Prints, for one open-loop chirp run from down-down (default 20 s of simulated time, 5 ms samples):
 - twin.simulate (mujoco.rollout, one MjData so one thread, plus the named-state read-back):
   real-time factor and microseconds per physics step;
-- mujoco.rollout alone (no read-back);
+- mujoco.rollout alone (no read-back), with MuJoCo's profiler off (as everywhere in the project,
+  twin/profiler.py) and with the Python bindings' default profiler clock on, timed interleaved;
 - a Python loop of mj_step (ctrl set once per 5 ms sample);
 - twin.analytic.simulate (DOP853, rtol 1e-11, the cross-check's reference) on the same run.
 Each figure is the best of --repeat runs (wall clock, time.perf_counter). Run:
@@ -30,6 +31,7 @@ from mujoco import rollout
 from twin import analytic
 from twin.model import Twin, load_spec
 from twin.parameters import read_identifiable
+from twin.profiler import disable_profiler, enable_profiler, profiler_enabled
 from twin.signals import chirp, time_grid
 from twin.simulate import simulate, substeps
 
@@ -84,7 +86,12 @@ def main(argv: list[str] | None = None) -> int:
     initial = twin.initial_state_vector(data)[None]
     control = np.repeat(u[:-1], n_sub).reshape(1, -1, 1)
     rollout.rollout(model, data, initial, control)
-    t_rollout = _best(lambda: rollout.rollout(model, data, initial, control), args.repeat)
+    t_rollout = t_profiled = math.inf
+    for _ in range(args.repeat):
+        t_rollout = min(t_rollout, _best(lambda: rollout.rollout(model, data, initial, control), 1))
+        enable_profiler()
+        t_profiled = min(t_profiled, _best(lambda: rollout.rollout(model, data, initial, control), 1))
+        disable_profiler()
 
     aid = twin.actuator_id
 
@@ -115,8 +122,11 @@ def main(argv: list[str] | None = None) -> int:
           f"({nsteps} physics steps, {n_sub} per 5 ms sample); best of {args.repeat}")
     print(line("twin.simulate (rollout + named read-back)", t_twin, sim_time, nsteps))
     print(line("mujoco.rollout alone", t_rollout, sim_time, nsteps))
+    print(line("mujoco.rollout, bindings' profiler clock on", t_profiled, sim_time, nsteps))
     print(line("Python loop of mj_step", t_loop, sim_time, nsteps))
     print(line(f"analytic.simulate (DOP853 rtol 1e-11, {sim_analytic:g} s)", t_analytic, sim_analytic, None))
+    if profiler_enabled() is not False:
+        print("MuJoCo's profiler could not be switched off here (twin/profiler.py): every figure pays for it")
     rtf = sim_time / t_twin
     verdict = "meets" if rtf >= TARGET_RTF else "MISSES"
     print(f"twin real-time factor {rtf:.0f}x {verdict} the target of {TARGET_RTF:.0f}x")

@@ -16,6 +16,11 @@ import mujoco
 import numpy as np
 
 from twin.errors import ModelError
+from twin.profiler import disable_profiler
+
+# Every simulation in the project loads its model through this module; the profiler's clock costs a
+# third of each physics step and nothing here reads mjData.timer (twin/profiler.py).
+disable_profiler()
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "model" / "rotpend.xml"
 
