@@ -45,7 +45,7 @@ def profiler_enabled() -> bool | None:
 def disable_profiler() -> bool:
     """Set ``mjcb_time`` to NULL for this process (every thread); returns whether it is now off.
 
-    ``mjData.timer`` then reads zero, as in C MuJoCo by default. A Python callable installed later
+    ``mjData.timer`` durations then read zero, as in C MuJoCo by default. A Python callable installed later
     with ``mujoco.set_mjcb_time`` switches the profiler back on.
     """
     callback = _time_callback()
