@@ -728,12 +728,11 @@ class Screen:
 
 @dataclass(frozen=True)
 class Ranking:
-    """Refitted candidates best first, every candidate's screen, the current model's scores, the
-    noise floor, and the verdict."""
+    """Refitted candidates best first, every candidate's screen, the current model's test scores,
+    the noise floor, and the verdict."""
 
     results: tuple[CandidateResult, ...]
     screens: tuple[Screen, ...]
-    current_train: Scores
     current_test: Scores
     floor: dict[str, float]
     verdict: str
@@ -1105,7 +1104,6 @@ def evaluate_candidates(
         progress = None
     cands = list(candidates) if candidates is not None else candidates_for(spec, effects=effects)
     floor = noise_floor(experiments)
-    current_train = score(train, _predict(spec, train, 2), floor)
     current_test = score(test, _predict(spec, test, 2), floor)
     not_refitted = ""
     screens: list[Screen] = []
@@ -1239,7 +1237,6 @@ def evaluate_candidates(
     return Ranking(
         results=tuple(results),
         screens=tuple(screens),
-        current_train=current_train,
         current_test=current_test,
         floor=floor,
         verdict=text,

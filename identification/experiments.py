@@ -27,6 +27,12 @@ from twin.effects import command_effects, reading_effects
 from twin.errors import ModelError
 from twin.model import BACKLASH_SUFFIX, compile_spec, fix_joints
 
+# An experiment's simulation reads states, never sensordata, and the rig is one kinematic tree (one
+# constraint island at most): sensor evaluation and island discovery are skipped. The trajectories
+# are bitwise the same (tests/test_effects.py, every library effect); a step with backlash
+# and dry friction costs ~10% less.
+_UNUSED_STAGES = int(mujoco.mjtDisableBit.mjDSBL_SENSOR | mujoco.mjtDisableBit.mjDSBL_ISLAND)
+
 KINDS = ("free_swing", "step", "chirp", "sine", "sine_ramp", "waveform", "closed_loop", "other")
 SPLITS = ("train", "test")
 
@@ -128,10 +134,13 @@ def addresses(model: mujoco.MjModel, exp: Experiment) -> Addresses:
 
 
 def compile_for(spec: mujoco.MjSpec, exp: Experiment) -> mujoco.MjModel:
-    """Compile ``spec`` with the experiment's held joints removed (exact, see fix_joints)."""
+    """Compile ``spec`` with the experiment's held joints removed (exact, see fix_joints), for
+    simulating it: sensors and island discovery are switched off (:data:`_UNUSED_STAGES`)."""
     if exp.fixed:
         spec = fix_joints(spec, exp.fixed)
-    return compile_spec(spec, source=exp.source or exp.name)
+    model = compile_spec(spec, source=exp.source or exp.name)
+    model.opt.disableflags |= _UNUSED_STAGES
+    return model
 
 
 def predict(

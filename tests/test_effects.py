@@ -131,3 +131,34 @@ def test_backlash_shows_a_dead_time_at_reversal():
     # 2 gap before it pushes again, so the reading ends up leading by the gap: hysteresis of 2 gap
     assert np.abs(diff[150:200] + 0.05).max() < 0.01
     assert np.abs(diff[-100:] - 0.05).max() < 0.01
+
+
+def _chirp_and_swing() -> list[Experiment]:
+    """A driven run through both directions and a free swing with link 1 held, 2 s each."""
+    t = np.arange(400) * 0.005
+    u = 0.4 * np.sin(2 * math.pi * (0.5 + 1.5 * t) * t)
+    chirp = Experiment("c", "chirp", t, u[:, None], np.tile([-math.pi + 0.2, 0.3], (len(t), 1)))
+    swing = Experiment("s", "free_swing", t, np.zeros((len(t), 1)), np.tile([-math.pi, 1.0], (len(t), 1)),
+                       fixed={"theta1": -math.pi})  # fmt: skip
+    return [chirp, swing]
+
+
+@pytest.mark.parametrize("name", sorted(EFFECTS))
+def test_experiment_models_skip_unused_stages_without_changing_a_bit(name):
+    """compile_for switches off sensors and island discovery (the simulation reads states only,
+    one tree is one island): with every effect, on every joint it goes on, the trajectories are
+    bitwise those of the model with both on."""
+    for joint in EFFECTS[name].joints:
+        spec = load_spec()
+        add_effect(spec, name, SIZES[name], joint=joint)
+        if name != "dry_friction":  # a second constraint beside the effect's own
+            add_effect(spec, "dry_friction", SIZES["dry_friction"], joint="theta2")
+        for exp in _chirp_and_swing():
+            fast = compile_for(spec, exp)
+            assert fast.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_SENSOR
+            assert fast.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_ISLAND
+            full = compile_for(spec, exp)
+            full.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_SENSOR | mujoco.mjtDisableBit.mjDSBL_ISLAND)
+            y_fast, y_full = predict(fast, [exp])[0], predict(full, [exp])[0]
+            assert np.all(np.isfinite(y_fast))
+            np.testing.assert_array_equal(y_fast, y_full, err_msg=f"{name}@{joint}, {exp.kind}")
