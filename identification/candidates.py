@@ -521,7 +521,8 @@ def refit_candidate(
 
         def polished(start_spec: mujoco.MjSpec, iterations: int):
             return identify(start_spec, fit_runs, initialize=False, groups=("polish",), mirror=False,
-                            max_nfev=iterations, nthread=nthread, quiet=True, tables=False)  # fmt: skip
+                            max_nfev=iterations, nthread=nthread, quiet=True, tables=False,
+                            fresh_intervals=False)  # fmt: skip
 
         here = spec.copy()  # the second start: the model under test (with the effect added)
         if effect:
@@ -534,7 +535,8 @@ def refit_candidate(
                 groups = ("swing", "step", "free", "polish") if polish else ("swing", "step", "free")
                 tries.append((STARTS[0], identify(base, fit_runs, initialize=False, groups=groups, mirror=False,
                                                   max_nfev=max_nfev, polish_nfev=polish, nthread=nthread, quiet=True,
-                                                  tables=False, stage_intervals=False)))  # fmt: skip
+                                                  tables=False, stage_intervals=False,
+                                                  fresh_intervals=False)))  # fmt: skip
             except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
                 notes.append(f"{STARTS[0]} failed ({err})")
         if STARTS[1] in starts:
@@ -649,7 +651,8 @@ def _continue_polish(args: tuple, nthread: int = 1) -> CandidateResult:
     spec = mujoco.MjSpec.from_string(result.xml)
     try:
         res = identify(spec, _open_loop(train), initialize=False, groups=("polish",), mirror=False,
-                       max_nfev=max_nfev, nthread=nthread, quiet=True, tables=False)  # fmt: skip
+                       max_nfev=max_nfev, nthread=nthread, quiet=True, tables=False,
+                       fresh_intervals=False)  # fmt: skip
     except ParameterError:
         return result
     return _from_identify(res, c, train, test, floor=floor, nthread=nthread,

@@ -461,6 +461,7 @@ def fit(
     nthread: int = 2,
     uncertainties: bool = True,
     jacobian_every: int = 3,
+    fresh_jacobian: bool = True,
 ) -> FitResult:
     """Least-squares fit of ``parameters`` (and initial states) to the experiments' measured angles.
 
@@ -484,6 +485,10 @@ def fit(
 
     ``uncertainties=False`` leaves standard errors, intervals and correlations NaN (the Jacobian at
     the end point they need costs one more iteration when the solver stopped on its budget).
+    ``fresh_jacobian=False`` takes them from the last finite-difference Jacobian the solver
+    computed instead (at most ``jacobian_every`` - 1 accepted steps before the end point, with the
+    residuals at the end point), for fits whose uncertainties are only reported, not acted on:
+    no extra simulation.
 
     ``jacobian_every=k`` > 1 computes the finite-difference Jacobian on every k-th iteration only
     and updates it in between by Schubert's sparse Broyden rule, run by run: each run's block of
@@ -696,10 +701,17 @@ def fit(
     message = ""
     x = np.clip(x0, lower, upper)
     J_last: np.ndarray | None = None  # Jacobian valid at the returned point (converged) or None
+    computed: list[np.ndarray] = []  # the last finite-difference Jacobian (fresh_jacobian=False)
+
+    def jac_kept(x: np.ndarray) -> np.ndarray:
+        J = jac(x)
+        computed[:] = [J]
+        return J
+
     try:
         x, J_last, message = _levenberg_marquardt(
-            x, trial, jac, lower, upper, scale, max_iter=max_nfev, ftol=ftol, xtol=xtol,
-            update=broyden if jacobian_every > 1 else None, jacobian_every=jacobian_every,
+            x, trial, jac if fresh_jacobian else jac_kept, lower, upper, scale, max_iter=max_nfev, ftol=ftol,
+            xtol=xtol, update=broyden if jacobian_every > 1 else None, jacobian_every=jacobian_every,
         )
     except KeyboardInterrupt:
         interrupted = True
@@ -716,7 +728,7 @@ def fit(
     correlation = np.full((npar, npar), nan)
     if uncertainties and not interrupted and npar:
         if J_last is None:
-            J_last = jac(x_best)
+            J_last = computed[0] if computed else jac(x_best)
         Js = J_last * scale  # in units of each variable's scale: J^T J is then well conditioned
         _, half = calculate_intervals([r], Js)
         half = half * scale

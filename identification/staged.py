@@ -526,6 +526,7 @@ def identify(
     tables: bool = True,
     polish_nfev: int | None = None,
     stage_intervals: bool = True,
+    fresh_intervals: bool = True,
 ) -> IdentifyResult:
     """Staged identification of ``spec``'s nine combinations from the dataset's train runs.
 
@@ -543,7 +544,9 @@ def identify(
     the lag mirror; ``tables=False`` skips the fit tables (and the fit of the test runs' initial
     states they need); ``polish_nfev`` bounds the polish's iterations (default ``max_nfev``);
     ``stage_intervals=False`` computes uncertainties in the last stage only (a candidate refit
-    reads its effect's from there; the others would cost a Jacobian each).
+    reads its effect's from there; the others would cost a Jacobian each); ``fresh_intervals=False``
+    takes them from the last Jacobian the solver computed, not a fresh one at the end point
+    (identification.fitting.fit ``fresh_jacobian``).
 
     Stage 3 first fits the first ``_HORIZON`` s of each unconstrained run, then the whole runs
     from there: a swing-up is chaotic, and from start values a few percent off the whole run's
@@ -639,7 +642,7 @@ def identify(
                      max_nfev=((max_nfev if polish_nfev is None else polish_nfev) if group == "polish"
                                else max_nfev if not polished else min(max_nfev, _START_ITERATIONS)), ftol=_FTOL,
                      progress=not quiet, nthread=nthread,
-                     uncertainties=stage_intervals or title == plan[-1][0])  # fmt: skip
+                     uncertainties=stage_intervals or title == plan[-1][0], fresh_jacobian=fresh_intervals)  # fmt: skip
         steps += result.steps
         physics += result.physics_seconds
         current = result.spec

@@ -276,3 +276,28 @@ def test_broyden_updates_reach_the_same_minimum_on_fewer_simulated_steps():
     assert third.njev < every.njev and third.steps < every.steps, (third.steps, every.steps)
     with pytest.raises(ParameterError, match="jacobian_every"):
         fit(spec, experiments, [_b2_parameter(far)], jacobian_every=0)
+
+
+def test_uncertainties_from_the_last_jacobian_cost_no_simulation_and_match_a_fresh_one():
+    """A fit stopped on its iteration budget needs one more Jacobian for its uncertainties;
+    ``fresh_jacobian=False`` takes the last one the solver computed instead. Same steps, same
+    values; the standard error is close to the fresh one (the Jacobian is taken at most two
+    steps before the end, near the minimum), and no run is simulated for it."""
+    from twin.model import load_spec
+
+    spec = load_spec()
+    truth = spec.copy()
+    _set_b2(truth, TRUTH_FACTOR * _b2(spec))
+    starts = [(a, 0.0) for a in np.linspace(-2.5, 2.5, 4)]
+    experiments = _swings(truth, starts, seed=7)
+
+    def run(fresh: bool):
+        return fit(spec, experiments, [_b2_parameter(2.0 * _b2(spec))], estimate_initial=True, max_nfev=4,
+                   nthread=1, fresh_jacobian=fresh)  # fmt: skip
+
+    fresh, last = run(True), run(False)
+    assert fresh.message == "maximum number of iterations reached"  # the budget stopped it
+    assert last.values == fresh.values and last.cost == fresh.cost
+    assert last.njev == fresh.njev - 1 and last.steps < fresh.steps
+    assert math.isfinite(last.stderr["b2"]) and last.stderr["b2"] > 0
+    assert last.stderr["b2"] == pytest.approx(fresh.stderr["b2"], rel=0.1)
