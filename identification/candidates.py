@@ -431,6 +431,7 @@ def start_combinations(spec: mujoco.MjSpec, start: mujoco.MjSpec | None) -> mujo
 
 
 STARTS = ("staged refit from the start values", "polish from the model under test")
+REUSED = "the staged refit reused from the refit that made the model under test"
 
 
 def _kept_note(how: str, typical: float, other: float | None) -> str:
@@ -448,7 +449,8 @@ def keep_better(tries: Sequence[CandidateResult | str]) -> CandidateResult:
         raise ParameterError("; ".join(failed))
     best = min(done, key=lambda r: r.train.typical)
     others = [r.train.typical for r in done if r is not best]
-    notes = [*failed, _kept_note(best.start, best.train.typical, others[0] if others else None)]
+    notes = [*failed, *(REUSED for r in done if r.message == REUSED),
+             _kept_note(best.start, best.train.typical, others[0] if others else None)]  # fmt: skip
     return replace(best, seconds=sum(r.seconds for r in done), message="; ".join(notes))
 
 
@@ -692,13 +694,13 @@ def _from_identify(res, candidate: Candidate, train: Sequence[Experiment], test:
                    train_pred=train_pred if train_pred is not None else _train_predictions(res, train, nthread))  # fmt: skip
 
 
-def _worker(args: tuple) -> CandidateResult | str:
-    """One refit in a pool process (one simulation thread); a start that fails gives its note."""
+def _worker(args: tuple, nthread: int = 1) -> CandidateResult | str:
+    """One refit (in a pool process: one simulation thread); a start that fails gives its note."""
     xml, candidate, train, test, floor, max_nfev, value, full, start_xml, polish, starts = args
     spec = mujoco.MjSpec.from_string(xml)
     start = mujoco.MjSpec.from_string(start_xml) if start_xml is not None else None
     try:
-        return refit_candidate(spec, candidate, train, test, floor=floor, max_nfev=max_nfev, nthread=1,
+        return refit_candidate(spec, candidate, train, test, floor=floor, max_nfev=max_nfev, nthread=nthread,
                                start_value=value, full=full, start=start, polish=polish, starts=starts)  # fmt: skip
     except ParameterError as err:
         if not full:
@@ -740,6 +742,9 @@ class Ranking:
     floor: dict[str, float]
     verdict: str
     missing: CandidateResult | None
+    # each refitted candidate's refit from STARTS[0] by label, kept or not (for the next round's
+    # evaluate_candidates ``staged_parameters_only``)
+    staged: dict[str, CandidateResult] = field(default_factory=dict, repr=False)
     seconds: float = 0.0
     not_refitted: str = ""  # why no candidate was refitted, if none was on purpose
     widened: int = 0  # candidates refitted beyond the screen's choice because none explained the error
@@ -1067,6 +1072,7 @@ def evaluate_candidates(
     polish: int = 4,
     refit_at_floor: bool = False,
     widen: bool = True,
+    staged_parameters_only: CandidateResult | None = None,
 ) -> Ranking:
     """Screen every candidate (:func:`screen_candidates`), refit the ``refit_top`` best effects (and
     the simpler effect each general one contains, for :data:`OCCAM`) and the parameters-only
@@ -1083,6 +1089,13 @@ def evaluate_candidates(
     than the parameters alone). So with ``widen``, when no refitted candidate explains the error
     (:func:`_unexplained`), every other screened candidate is refitted before the verdict says the
     library has nothing; this costs time only then.
+
+    ``staged_parameters_only``: the staged refit from the start values of the model under test's
+    own structure, if one was made on these train runs from the same ``start`` (the previous
+    round's :attr:`Ranking.staged` of the effect that made the model under test: the same stages
+    on the same parameters, the effect's size starting elsewhere). The parameters-only candidate
+    takes it as its staged refit instead of repeating it, and gets its polish from the model under
+    test as always.
 
     ``full`` refits are staged re-identifications from the combinations of ``start`` followed by
     ``polish`` iterations of the polish stage (see :func:`refit_candidate`): the missing effect's
@@ -1141,60 +1154,66 @@ def evaluate_candidates(
             return sc.value
         return sc.probe if sc.probe > 0 else None
 
+    staged: dict[str, CandidateResult] = {}  # each refitted candidate's staged refit from the start values
+
+    def reused(sc: Screen) -> CandidateResult | None:
+        """``staged_parameters_only`` as the parameters-only candidate's staged refit, if given."""
+        if not (full and staged_parameters_only is not None and sc.candidate.effect == PARAMETERS_ONLY):
+            return None
+        r = staged_parameters_only
+        return replace(r, candidate=replace(r.candidate, effect=PARAMETERS_ONLY, joint=""), value=0.0,
+                       stderr=math.nan, parameters=dict(r.parameters), seconds=0.0, start=STARTS[0],
+                       message=REUSED)  # fmt: skip
+
     def refit_all(picked: list[Screen]) -> list[CandidateResult]:
         """Refit ``picked`` (in the pool if ``workers`` > 1), in completion order."""
         results: list[CandidateResult] = []
         if progress and picked:
             progress(f"refitting {len(picked)} candidates on {len(train)} train runs ...")
-        if workers > 1 and len(picked) > 1:
-            # a task per (candidate, start), the longer staged refits first: three candidates make six
-            # tasks that two workers share evenly, where three whole refits left one worker idle
-            per_candidate = [(s,) for s in STARTS] if full else [STARTS]
-            tasks = [(k, starts) for starts in per_candidate for k in range(len(picked))]
-            parts: dict[int, list[CandidateResult | str]] = {}
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                futures = {
-                    pool.submit(_worker, (xml, picked[k].candidate, train, test, floor, max_nfev, start_of(picked[k]),
-                                          full, start_xml, polish, starts)): k
-                    for k, starts in tasks
-                }  # fmt: skip
-                for fut in as_completed(futures):
-                    k = futures[fut]
-                    parts.setdefault(k, []).append(fut.result())
-                    if len(parts[k]) < len(per_candidate):
-                        continue
-                    try:
-                        r = keep_better(parts[k]) if full else parts[k][0]
-                    except ParameterError as err:  # no start gave a physical model: not a candidate
-                        if progress:
-                            progress(f"  {picked[k].candidate.label:<28} refit failed: {err}")
-                        continue
-                    results.append(r)
-                    if progress:
-                        progress(
-                            f"  [{len(results)}/{len(picked)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
-                            + (f"  [{r.message}]" if r.message else "")
-                        )
-        else:
-            for k, sc in enumerate(picked, 1):
-                r = refit_candidate(
-                    spec,
-                    sc.candidate,
-                    train,
-                    test,
-                    floor=floor,
-                    max_nfev=max_nfev,
-                    nthread=2,
-                    start_value=start_of(sc),
-                    full=full,
-                    start=start if full else None,
-                    polish=polish,
-                )
-                results.append(r)
+        # a task per (candidate, start), the longer staged refits first: three candidates make six
+        # tasks that two workers share evenly, where three whole refits left one worker idle
+        per_candidate = [(s,) for s in STARTS] if full else [STARTS]
+        parts: dict[int, list[CandidateResult | str]] = {}
+        tasks = []
+        for starts in per_candidate:
+            for k in range(len(picked)):
+                given = reused(picked[k]) if starts == (STARTS[0],) else None
+                if given is not None:
+                    parts.setdefault(k, []).append(given)
+                else:
+                    tasks.append((k, starts))
+
+        def done(k: int, part: CandidateResult | str) -> None:
+            parts.setdefault(k, []).append(part)
+            if isinstance(part, CandidateResult) and part.start == STARTS[0]:
+                staged[picked[k].candidate.label] = part
+            if len(parts[k]) < len(per_candidate):
+                return
+            try:
+                r = keep_better(parts[k]) if full else parts[k][0]
+            except ParameterError as err:  # no start gave a physical model: not a candidate
                 if progress:
-                    progress(
-                        f"  [{k}/{len(picked)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
-                    )
+                    progress(f"  {picked[k].candidate.label:<28} refit failed: {err}")
+                return
+            results.append(r)
+            if progress:
+                progress(
+                    f"  [{len(results)}/{len(picked)}] {r.label:<28} test NRMSE {r.test.mean_nrmse:.4f}  ({r.seconds:.1f} s)"
+                    + (f"  [{r.message}]" if r.message else "")
+                )
+
+        def args(k: int, starts: tuple[str, ...]) -> tuple:
+            return (xml, picked[k].candidate, train, test, floor, max_nfev, start_of(picked[k]), full, start_xml,
+                    polish, starts)  # fmt: skip
+
+        if workers > 1 and len(tasks) > 1:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                futures = {pool.submit(_worker, args(k, starts)): k for k, starts in tasks}
+                for fut in as_completed(futures):
+                    done(futures[fut], fut.result())
+        else:  # here, on two simulation threads (the same results as on one)
+            for k, starts in tasks:
+                done(k, _worker(args(k, starts), nthread=2))
         return results
 
     def with_runoff(results: list[CandidateResult]) -> list[CandidateResult]:
@@ -1244,6 +1263,7 @@ def evaluate_candidates(
         floor=floor,
         verdict=text,
         missing=missing,
+        staged=staged,
         seconds=time.perf_counter() - t0,
         not_refitted=not_refitted,
         widened=widened,

@@ -146,10 +146,11 @@ def run_demo(
     ]
     current = first
     model_path = fitted
+    staged = None  # the staged refit that made this round's model structure (the last round's)
     for k in range(1, rounds + 1):
         _say(f"[4/6] diagnose, round {k}", since=t0)
         d = diagnose(spec, experiments, model_name=model_path.name, refit_top=refit_top, workers=workers,
-                     max_nfev=max_nfev, start=load_spec())  # fmt: skip
+                     max_nfev=max_nfev, start=load_spec(), staged_parameters_only=staged)  # fmt: skip
         sections.extend(report_sections(d, out, prefix=f"round{k}"))
         rk = d.ranking
         if rk is None or rk.missing is None:
@@ -172,6 +173,7 @@ def run_demo(
             _say(f"      {d.verdict}" if refit is None else f"      {d.verdict.rstrip('.')}; the refitted parameters are kept.")
             break
         best = rk.missing
+        staged = rk.staged.get(best.label)
         import mujoco
 
         new = mujoco.MjSpec.from_string(best.xml)

@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from identification import residuals as res
-from identification.candidates import PARAMETERS_ONLY, Ranking, evaluate_candidates
+from identification.candidates import PARAMETERS_ONLY, CandidateResult, Ranking, evaluate_candidates
 from identification.compare import Comparison, compare
 from identification.experiments import Experiment
 from twin.effects import EFFECTS
@@ -180,14 +180,16 @@ def diagnose(
     polish: int = 4,
     refit_at_floor: bool = False,
     widen: bool = True,
+    staged_parameters_only: CandidateResult | None = None,
 ) -> Diagnosis:
     """Where the model fails, the residual tests and (with ``candidates``) the ranking of effects.
 
     Candidate refits re-run the staged identification from the combinations of ``start`` (None:
     ``spec``'s own) plus ``polish`` polish iterations (identification.candidates.refit_candidate);
     a model at the noise floor is neither screened nor refitted unless ``refit_at_floor``; with ``widen``,
-    when no refitted candidate explains the error every other screened one is refitted too
-    (identification.candidates.evaluate_candidates).
+    when no refitted candidate explains the error every other screened one is refitted too;
+    ``staged_parameters_only`` (a CandidateResult) saves the parameters-only candidate's staged
+    refit when it was made before (identification.candidates.evaluate_candidates).
     """
     experiments = tuple(experiments)
     comp = compare(spec, experiments, model_name=model_name, initial="rest")
@@ -251,7 +253,7 @@ def diagnose(
         ranking = evaluate_candidates(
             spec, experiments, effects=effects, refit_top=refit_top, workers=workers, progress=progress,
             max_nfev=max_nfev, start=start, polish=polish, refit_at_floor=refit_at_floor,
-            widen=widen,
+            widen=widen, staged_parameters_only=staged_parameters_only,
         )  # fmt: skip
     sp = ()
     if sparse:

@@ -416,6 +416,43 @@ def test_the_pool_refits_each_candidate_from_both_starts(tmp_path):
     assert rk.missing.value == pytest.approx(effect_value(truth, "dry_friction", joint="theta2"), rel=0.15)
 
 
+def test_the_next_round_reuses_the_staged_refit_that_made_its_model(tmp_path, monkeypatch):
+    """Round 1 refits dry friction from both starts and keeps each candidate's staged refit; round 2
+    on the model that refit made gets it as its parameters-only staged refit (the same stages on
+    the same parameters) and runs only the polish from the model under test."""
+    import mujoco
+
+    import identification.candidates as candidates
+    from identification.candidates import STARTS
+
+    exps, _, model = _lab(tmp_path, {"dry_friction": 5e-4}, seed=1)
+    swings = [e for e in exps if e.kind == "free_swing"][:6]
+    cands = [Candidate("dry_friction", "theta2", ("b2",)), Candidate(PARAMETERS_ONLY, "", ("b2",))]
+    first = evaluate_candidates(model, swings, candidates=cands, max_nfev=2, polish=1, start=load_spec(),
+                                workers=1, progress=False)  # fmt: skip
+    assert set(first.staged) == {"dry_friction@theta2", PARAMETERS_ONLY}
+    assert all(r.start == STARTS[0] for r in first.staged.values())
+    made = first.staged["dry_friction@theta2"]
+    ran = []
+    worker = candidates._worker
+
+    def counted(args, nthread=1):
+        ran.append((args[1].label, args[-1]))
+        return worker(args, nthread=nthread)
+
+    monkeypatch.setattr(candidates, "_worker", counted)
+    found = mujoco.MjSpec.from_string(first.result("dry_friction@theta2").xml)
+    second = evaluate_candidates(found, swings, candidates=[Candidate(PARAMETERS_ONLY, "", ("b2",))], max_nfev=2,
+                                 polish=1, start=load_spec(), workers=1, progress=False, refit_at_floor=True,
+                                 staged_parameters_only=made)  # fmt: skip
+    assert ran == [(PARAMETERS_ONLY, (STARTS[1],))]  # the polish only
+    params = second.result(PARAMETERS_ONLY)
+    kept_staged = params.start == STARTS[0]
+    assert (params.train.typical == made.train.typical) == kept_staged
+    assert params.train.typical <= made.train.typical and params.value == 0.0
+    assert "reused" in params.message
+
+
 def test_a_screen_moving_every_refitted_combination_sees_an_effect_the_model_absorbed(tmp_path):
     """Seed 31 with a 20 ms motor delay and a theta1 sensor offset hidden: round 1 found the offset,
     and its refit took up the delay in the rotor inertia (P1 7x) and tau_e (12.3 ms) (the model here:
