@@ -1095,7 +1095,8 @@ def evaluate_candidates(
     round's :attr:`Ranking.staged` of the effect that made the model under test: the same stages
     on the same parameters, the effect's size starting elsewhere). The parameters-only candidate
     takes it as its staged refit instead of repeating it, and gets its polish from the model under
-    test as always.
+    test as always. Only with a ``start``: without one the staged refit starts from the model under
+    test's own combinations, which are not the ones the round before started from.
 
     ``full`` refits are staged re-identifications from the combinations of ``start`` followed by
     ``polish`` iterations of the polish stage (see :func:`refit_candidate`): the missing effect's
@@ -1158,7 +1159,8 @@ def evaluate_candidates(
 
     def reused(sc: Screen) -> CandidateResult | None:
         """``staged_parameters_only`` as the parameters-only candidate's staged refit, if given."""
-        if not (full and staged_parameters_only is not None and sc.candidate.effect == PARAMETERS_ONLY):
+        if not (full and start is not None and staged_parameters_only is not None
+                and sc.candidate.effect == PARAMETERS_ONLY):  # fmt: skip
             return None
         r = staged_parameters_only
         return replace(r, candidate=replace(r.candidate, effect=PARAMETERS_ONLY, joint=""), value=0.0,

@@ -187,21 +187,19 @@ def test_two_hidden_effects_are_found_one_after_the_other(tmp_path, first, secon
     exps, truth, model = _lab(tmp_path, effects, seed=31, joints=joints)
     found = []
     spec = model
-    staged = None  # as the demo does: each round reuses the staged refit that made its model
     for _ in range(2):
-        rk = evaluate_candidates(spec, exps, refit_top=3, progress=False, staged_parameters_only=staged)
+        rk = evaluate_candidates(spec, exps, refit_top=3, progress=False)
         assert rk.missing is not None, rk.verdict
         found.append((rk.missing.candidate.effect, rk.missing.candidate.joint))
         import mujoco
 
         spec = mujoco.MjSpec.from_string(rk.missing.xml)
-        staged = rk.staged.get(rk.missing.label)
     assert set(found) == {(first[0], first[1]), (second[0], second[1])}
     for name, joint, _ in (first, second):
         assert effect_value(spec, name, joint=joint) == pytest.approx(
             effect_value(truth, name, joint=joint), rel=0.15
         )
-    rk = evaluate_candidates(spec, exps, refit_top=2, progress=False, staged_parameters_only=staged)
+    rk = evaluate_candidates(spec, exps, refit_top=2, progress=False)
     assert rk.missing is None, rk.verdict
 
 
