@@ -53,8 +53,8 @@ def _per_call(fn: Callable[[int], object], n: int = 20000) -> float:
 
 def _logging_parts(twin: Twin, path: Path, duration: float) -> dict[str, float]:
     """CPU us per tick spent in the once-per-chunk parts of LoopLogger (timers wrap those calls)."""
-    spent = {"formatting + records": 0.0, "chunk compression + CRC + write": 0.0}
-    wrapped = ((LoopLogger, "_write_pending", "formatting + records"),
+    spent = {"packing the records": 0.0, "chunk compression + CRC + write": 0.0}
+    wrapped = ((LoopLogger, "write", "packing the records"),
                (_Mcap, "_write_chunk", "chunk compression + CRC + write"))
     originals = []
     for cls, attr, label in wrapped:
@@ -75,7 +75,7 @@ def _logging_parts(twin: Twin, path: Path, duration: float) -> dict[str, float]:
         for cls, attr, original in originals:
             setattr(cls, attr, original)
     n_ticks = round(duration / 0.005) + 1
-    spent["formatting + records"] -= spent["chunk compression + CRC + write"]  # _write_chunk runs inside
+    spent["packing the records"] -= spent["chunk compression + CRC + write"]  # _write_chunk runs inside write
     return {k: v * 1e6 / n_ticks for k, v in spent.items()}
 
 
@@ -126,7 +126,8 @@ def speed(twin: Twin, duration: float, repeat: int) -> None:
     print(f"  logging overhead: {100 * (t_log / t_lqr - 1):.0f}% of the un-logged loop (target <= 20%); without /tf "
           f"{100 * (t_log_notf / t_lqr - 1):.0f}%")
     log_us = (t_log - t_lqr) * per
-    print(f"  logging per tick: {log_us:.1f} us = tick() calls {log_us - sum(parts.values()):.1f} us (by difference)"
+    print(f"  logging per tick: {log_us:.1f} us = start, close and the loop's hand-over "
+          f"{log_us - sum(parts.values()):.1f} us (by difference)"
           " + " + " + ".join(f"{name} {us:.1f} us" for name, us in parts.items()))
     print(f"  file size: {size / 1e6 * 60 / duration:.2f} MB per simulated minute")
     print(f"  replay of a {duration:.0f} s log (CPU s, read included): open loop {t_open:.2f} s, "

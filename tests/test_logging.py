@@ -17,6 +17,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
+from mcap_ros1.decoder import DecoderFactory
 
 from twin.controllers import make_controller
 from twin.errors import LogError
@@ -59,17 +60,20 @@ def test_log_is_self_describing_and_foxglove_ready(logged: tuple[Path, object]) 
         records = list(StreamReader(fh, validate_crcs=True).records)
         assert sum(isinstance(r, Message) for r in records) == summary_count(path)
     with path.open("rb") as fh:
-        reader = make_reader(fh, validate_crcs=True)
+        reader = make_reader(fh, validate_crcs=True, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
         schemas = {s.name: s.encoding for s in summary.schemas.values()}
-        assert schemas["foxglove.FrameTransforms"] == "jsonschema"
-        tf = [json.loads(m.data) for _s, c, m in reader.iter_messages(topics=["/tf"])]
+        assert schemas == {"tf2_msgs/TFMessage": "ros1msg", "rotpend/Tick": "ros1msg"}
+        encodings = {c.topic: c.message_encoding for c in summary.channels.values()}
+        assert encodings == {"/tf": "ros1", "/rotpend/tick": "ros1"}
+        tf = [m.decoded_message for m in reader.iter_decoded_messages(topics=["/tf"])]
     assert len(tf) == (len(result.t) + 3) // 4  # 50 Hz: every 4th 5 ms tick
-    frames = [(x["parent_frame_id"], x["child_frame_id"]) for x in tf[0]["transforms"]]
+    frames = [(x.header.frame_id, x.child_frame_id) for x in tf[0].transforms]
     assert frames == [("world", "link1"), ("link1", "link2")]
+    assert tf[1].transforms[0].header.stamp.to_nsec() == 20_000_000  # the tick's time
     # link2 sits l1 = 0.0897 m along link 1 whatever the angles
-    last = tf[-1]["transforms"][1]["translation"]
-    assert np.hypot(last["x"], last["z"]) == pytest.approx(0.0897, abs=1e-9)
+    last = tf[-1].transforms[1].transform.translation
+    assert np.hypot(last.x, last.z) == pytest.approx(0.0897, abs=1e-9)
 
 
 def summary_count(path: Path) -> int:
@@ -200,8 +204,20 @@ def test_tf_from_angles_matches_mujoco_kinematics() -> None:
         mujoco.mju_rotVecQuat(rel_pos, data.xpos[ids[1]] - data.xpos[ids[0]], inv)
         np.testing.assert_allclose(q2, rel, atol=1e-15)
         np.testing.assert_allclose(p2, rel_pos, atol=1e-15)
-        message = json.loads(frames.json(theta, 5_000_000))["transforms"][1]["rotation"]
-        assert [message[a] for a in "wxyz"] == list(q2)  # exact: the JSON round-trips
+        rotation = tf_message(frames.message(*theta, 5_000_000)).transforms[1].transform.rotation
+        assert [getattr(rotation, a) for a in "wxyz"] == list(q2)  # exact: float64 on the wire
+
+
+def tf_message(data: bytes) -> object:
+    """A /tf message decoded by mcap's ROS 1 decoder from the schema the log carries."""
+    from mcap.records import Schema
+
+    from twin.logging import _FRAME_SCHEMA, FRAME_SCHEMA
+
+    decode = DecoderFactory().decoder_for("ros1", Schema(id=1, name=FRAME_SCHEMA, encoding="ros1msg",
+                                                          data=_FRAME_SCHEMA.encode()))
+    assert decode is not None
+    return decode(data)
 
 
 def test_internals_that_are_not_numbers_still_log(tmp_path: Path) -> None:
@@ -271,15 +287,20 @@ def test_messages_hold_exactly_the_logged_values(tmp_path: Path) -> None:
             return {}
 
     class Recording(LoopLogger):
-        """Keeps a copy of what each tick() is given."""
+        """Keeps a copy of each tick the loop hands to write()."""
 
         def __init__(self, path: Path) -> None:
             super().__init__(path)
             self.calls: list[dict[str, object]] = []
 
-        def tick(self, **kw: object) -> None:  # type: ignore[override]
-            self.calls.append({**kw, "internals": dict(kw["internals"])})  # type: ignore[call-overload]
-            super().tick(**kw)  # type: ignore[arg-type]
+        def write(self, **kw: object) -> None:  # type: ignore[override]
+            for k in range(kw["start"], kw["stop"]):  # type: ignore[call-overload]
+                y1, y2, v1, v2 = kw["y"][k]  # type: ignore[index]
+                u, applied = kw["u"][k]  # type: ignore[index]
+                self.calls.append({"k": k, "t": kw["t"][k], "x": kw["x"][k], "v": (v1, v2), "y": (y1, y2),  # type: ignore[index]
+                                   "u": u, "u_applied": applied, "tau": kw["tau"][k], "estimate": kw["estimate"][k],  # type: ignore[index]
+                                   "internals": dict(kw["internals"][k])})  # type: ignore[index]
+            super().write(**kw)  # type: ignore[arg-type]
 
     def pairs(value: object) -> object:
         """``value`` as json.loads(..., object_pairs_hook=list) returns its JSON: objects as (key, value) lists
@@ -313,18 +334,68 @@ def test_messages_hold_exactly_the_logged_values(tmp_path: Path) -> None:
         if call["k"] % 4 == 0:
             sec, nsec = divmod(t_ns, 1_000_000_000)
             transforms = [
-                {"timestamp": {"sec": sec, "nsec": nsec}, "parent_frame_id": parent, "child_frame_id": child,
-                 "translation": dict(zip("xyz", pos, strict=True)),
-                 "rotation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}
+                {"header": {"seq": 0, "stamp": (sec, nsec), "frame_id": parent}, "child_frame_id": child,
+                 "transform": {"translation": dict(zip("xyz", pos, strict=True)),
+                               "rotation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}}
                 for parent, child, (pos, q) in zip(("world", "link1"), ("link1", "link2"),
                                                    frames.poses((x[2], x[3])), strict=True)]
             expected.append(("/tf", t_ns, pairs({"transforms": transforms})))
+    ros1 = DecoderFactory()  # mcap's own ROS 1 decoder (genpy classes made from our schema): not our reader
+    got = []
     with path.open("rb") as fh:
-        got = [(c.topic, m.log_time, m.publish_time, m.sequence, json.loads(m.data, object_pairs_hook=list))
-               for _s, c, m in make_reader(fh, validate_crcs=True).iter_messages(log_time_order=False)]
+        for schema, c, m in make_reader(fh, validate_crcs=True).iter_messages(log_time_order=False):
+            decode = ros1.decoder_for(c.message_encoding, schema)
+            assert decode is not None
+            got.append((c.topic, m.log_time, m.publish_time, m.sequence, ros_pairs(decode(m.data))))
     assert len(logger.calls) == 125 and len(got) == 125 + 32
     variants = {tuple(k for k, _v in message) for topic, _t, message in expected if topic == "/rotpend/tick"}  # type: ignore[attr-defined]
     assert len(variants) == 4  # with and without estimate and controller
+    with path.open("rb") as fh:
+        tick_channels = [c for c in make_reader(fh).get_summary().channels.values() if c.topic == "/rotpend/tick"]
+    layouts = {(call["estimate"] is not None, tuple(call["internals"])) for call in logger.calls}
+    assert len(tick_channels) == len(layouts) == 6  # one per layout: estimate or not x three internals key lists
     for (topic, t_ns, message), (got_topic, log_time, publish_time, sequence, data) in zip(expected, got, strict=True):
         assert (got_topic, log_time, publish_time, sequence) == (topic, t_ns, t_ns, 0)
         assert data == message  # the same numbers bit for bit, the same groups and fields in the same order
+
+
+def ros_pairs(message: object) -> object:
+    """A decoded ROS 1 message as (field, value) lists in its definition's order, NaN as None, a time
+    as (sec, nsec)."""
+    if hasattr(message, "to_nsec"):
+        return (message.secs, message.nsecs)
+    if hasattr(message, "__slots__"):
+        return [(name, ros_pairs(getattr(message, name))) for name in message.__slots__]
+    if isinstance(message, list):
+        return [ros_pairs(v) for v in message]
+    return None if isinstance(message, float) and math.isnan(message) else message
+
+
+def test_internal_names_that_ros_cannot_take_are_renamed_once() -> None:
+    from twin.logging import _field_names
+
+    assert _field_names(("u_unsaturated", "e", "x.y", "2nd", "x_y", "_i")) == (
+        "u_unsaturated", "e", "x_y", "x2nd", "x_y_2", "x_i")
+
+
+def test_logs_written_as_json_by_earlier_versions_still_read(tmp_path: Path) -> None:
+    """Logs from before the binary tick messages (JSON, schema rotpend.Tick) read as they did."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "old.mcap"
+    ticks = [{"t": 0.005 * k, "state": {"dtheta1": 0.1 * k, "dtheta2": 0.0, "theta1": 1.0, "theta2": -1.0, "T": 0.0},
+              "control": {"u": 0.5, "u_applied": 0.5, "torque": 0.0, "tau_disturbance": 0.0}} for k in range(5)]
+    ticks[2]["controller"] = {"e": 3.0}
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema(name="rotpend.Tick", encoding="jsonschema", data=b"{}")
+        cid = w.register_channel(topic="/rotpend/tick", message_encoding="json", schema_id=sid)
+        for tick in ticks:
+            t_ns = round(tick["t"] * 1e9)
+            w.add_message(cid, log_time=t_ns, publish_time=t_ns, data=json.dumps(tick).encode())
+        w.finish()
+    log = read_log(path)
+    np.testing.assert_array_equal(log.field("state", "dtheta1"), [0.1 * k for k in range(5)])
+    np.testing.assert_array_equal(log.field("controller", "e"), [3.0])
+    assert log.field("controller", "t")[0] == 0.01

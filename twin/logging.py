@@ -1,18 +1,21 @@
 """MCAP logs of twin runs: crash-safe writer, Foxglove 3D transforms, self-describing metadata, reader.
 
-Two channels, JSON messages with ``jsonschema`` schemas, log time = t in ns from the start:
+Two topics, ROS 1 messages (``ros1`` message encoding, ``ros1msg`` schemas; Foxglove and the
+``mcap`` tools read them without ROS), log time = t in ns from the start:
 
-* ``/rotpend/tick`` (schema ``rotpend.Tick``), one message per 5 ms tick, with groups
-  ``t`` (s); ``state`` (true dtheta1, dtheta2 rad/s, theta1, theta2 rad, T N m);
-  ``sensors`` (v_theta1, v_theta2 V, null for ideal sensors; calibrated theta1, theta2 rad);
+* ``/rotpend/tick`` (schema ``rotpend/Tick``), one message per 5 ms tick: float64 ``t`` (s) and
+  groups ``state`` (true dtheta1, dtheta2 rad/s, theta1, theta2 rad, T N m);
+  ``sensors`` (v_theta1, v_theta2 V, NaN for ideal sensors; calibrated theta1, theta2 rad);
   ``control`` (u: saturated controller command, u_applied: motor input incl. disturbance,
   torque N m, tau_disturbance N m); ``estimate`` (observer x_hat, same fields as state);
   ``controller`` (the controller's ``internals()``). In Foxglove: plot ``/rotpend/tick.state.theta1``.
-* ``/tf`` (``foxglove.FrameTransforms``): world -> link1 -> link2 at 50 Hz (every 4th tick; the
+  All fields are float64, so a message is its values packed little-endian (one ``struct.pack``,
+  bit for bit what was logged); each set of groups and internals keys is a channel of its own
+  (:class:`_TickLayout`).
+* ``/tf`` (``tf2_msgs/TFMessage``): world -> link1 -> link2 at 50 Hz (every 4th tick; the
   3D panel needs no more), computed from the two angles.
 
-Numbers are written by ``orjson`` (shortest round-trip text, NaN as null), so a log reads back
-bit for bit; Python's own float formatting costs ~1 us per number, orjson ~0.1 us.
+Logs written before session 12 hold JSON tick messages (schema ``rotpend.Tick``); they read as before.
 
 Metadata ``rotpend.run`` holds the run settings, the controller name and settings, the model's
 source and the initial full physics state (JSON); metadata ``rotpend.status`` is written on a clean
@@ -30,6 +33,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import struct
 import warnings
 import zlib
@@ -39,7 +43,6 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-import orjson
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
@@ -67,7 +70,7 @@ from twin.errors import LogError
 CHUNK_SIZE = 256 * 1024  # bytes; chunks are normally closed by CHUNK_SPAN first (~35 KB)
 CHUNK_SPAN = 0.25  # s of log time per chunk at most: what a SIGKILL may lose
 TF_RATE = 50.0  # Hz of /tf messages
-COMPRESSION_LEVEL = 1  # zstd; -1 is ~10% faster (our chunks, measured) for a 1.6x larger file
+COMPRESSION_LEVEL = -1  # zstd; on our chunks half the time of level 1 for a 3% larger file (measured)
 TF_TOPIC = "/tf"
 MAGIC = b"\x89MCAP0\r\n"
 _OP_MESSAGE = int(Opcode.MESSAGE)
@@ -80,9 +83,7 @@ _CHUNK_HEAD = struct.Struct("<BQQQQII")
 STATE_FIELDS = ("dtheta1", "dtheta2", "theta1", "theta2", "T")
 SENSOR_FIELDS = ("v_theta1", "v_theta2", "theta1", "theta2")
 CONTROL_FIELDS = ("u", "u_applied", "torque", "tau_disturbance")
-FRAME_SCHEMA = "foxglove.FrameTransforms"
-_NUMPY = orjson.OPT_SERIALIZE_NUMPY
-_dumps = orjson.dumps
+FRAME_SCHEMA = "tf2_msgs/TFMessage"
 REQUIRED_GROUPS = ("state", "control")
 _LINKS = ("link1", "link2")
 
@@ -96,57 +97,162 @@ _STATE_PROPS = {
     "theta1": "link 1 angle from up, rad", "theta2": "link 2 angle relative to link 1, rad",
     "T": "motor torque, N m",
 }
+_SENSOR_PROPS = {
+    "v_theta1": "raw sensor voltage, V (NaN: ideal sensor)", "v_theta2": "raw sensor voltage, V",
+    "theta1": "calibrated unwrapped angle, rad", "theta2": "calibrated unwrapped angle, rad",
+}
+_CONTROL_PROPS = {
+    "u": "controller command after saturation, normalized",
+    "u_applied": "motor input incl. input disturbance, normalized",
+    "torque": "motor torque, N m", "tau_disturbance": "applied disturbance torque, N m",
+}
+GROUPS = ("state", "sensors", "control", "estimate", "controller")
+TICK_SCHEMA = "rotpend/Tick"
+_JSON_TICK_SCHEMA = "rotpend.Tick"  # logs written before session 12: JSON messages, read as before
+_GROUP_TYPES = {"state": "rotpend/State", "sensors": "rotpend/Sensors", "control": "rotpend/Control",
+                "estimate": "rotpend/State", "controller": "rotpend/Controller"}
+_GROUP_NOTES = {"state": "true state (never seen by the controller)", "sensors": "what the sensors read",
+                "control": "command, motor input, torques", "estimate": "observer estimate",
+                "controller": "the controller's internals()"}
+_ROS1_SEPARATOR = "=" * 80
+_ROS1_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 
 
-def _group(props: Mapping[str, str], *, extra: bool = False) -> dict[str, object]:
-    out: dict[str, object] = {
-        "type": "object",
-        "properties": {name: {"type": ["number", "null"], "description": d} for name, d in props.items()},
-    }
-    if extra:
-        out["additionalProperties"] = {"type": ["number", "null"]}
+def _field_names(keys: Sequence[str]) -> tuple[str, ...]:
+    """ROS 1 field names for a controller's internals keys: a key that is a valid name (a letter,
+    then letters, digits, _) as it is, any other with its other characters as ``_`` and an ``x``
+    before a leading non-letter; a clash gets ``_2``, ``_3``, ..."""
+    out: list[str] = []
+    for key in keys:
+        name = key if _ROS1_NAME.fullmatch(key) else re.sub(r"[^A-Za-z0-9_]", "_", key)
+        if not _ROS1_NAME.match(name):
+            name = "x" + name
+        base, n = name, 2
+        while name in out:
+            name, n = f"{base}_{n}", n + 1
+        out.append(name)
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class _TickLayout:
+    """The fields of one kind of ``/rotpend/tick`` message, all float64, in message order.
+
+    A tick message is ROS 1 serialized (message encoding ``ros1``, schema ``rotpend/Tick`` in
+    ``ros1msg``): with float64 fields only, that is the values packed little-endian, one
+    ``struct.pack`` per message. The groups a message has (``sensors``; ``estimate`` and
+    ``controller`` when the controller gives them, with its internals' keys) fix its layout;
+    each layout is a schema and a channel of its own on the topic, so a controller whose
+    internals change keys mid-run still logs every tick whole.
+    """
+
+    sensors: bool
+    estimate: bool
+    controller: tuple[str, ...]
+
+    @property
+    def groups(self) -> dict[str, tuple[str, ...]]:
+        """group -> its field names, in message order (``t`` comes first, outside the groups)."""
+        out = {"state": STATE_FIELDS}
+        if self.sensors:
+            out["sensors"] = SENSOR_FIELDS
+        out["control"] = CONTROL_FIELDS
+        if self.estimate:
+            out["estimate"] = STATE_FIELDS
+        if self.controller:
+            out["controller"] = _field_names(self.controller)
+        return out
+
+    @property
+    def size(self) -> int:
+        """Number of float64 values in a message."""
+        return 1 + sum(len(names) for names in self.groups.values())
+
+    def schema(self) -> bytes:
+        """The ``ros1msg`` text: the message definition, then those of its group types."""
+        groups = self.groups
+        lines = ["# one 5 ms control-loop tick of the rotpend twin", "float64 t  # time since start, s"]
+        lines += [f"{_GROUP_TYPES[g]} {g}  # {_GROUP_NOTES[g]}" for g in groups]
+        notes = {"state": _STATE_PROPS, "sensors": _SENSOR_PROPS, "control": _CONTROL_PROPS}
+        done: set[str] = set()
+        for group, names in groups.items():
+            kind = _GROUP_TYPES[group]
+            if kind in done:
+                continue
+            done.add(kind)
+            props = notes.get(group, {})
+            lines += [_ROS1_SEPARATOR, f"MSG: {kind}"]
+            lines += [f"float64 {n}" + (f"  # {props[n]}" if n in props else "") for n in names]
+        return ("\n".join(lines) + "\n").encode()
+
+
+def _parse_layout(text: str) -> list[tuple[str, str]] | None:
+    """(group, field) of each float64 of a ``rotpend/Tick`` definition as :meth:`_TickLayout.schema`
+    writes it, in message order (``("", "t")`` first); None for any other definition."""
+
+    def members(section: str) -> list[tuple[str, str]]:
+        out = []
+        for line in section.splitlines():
+            line = line.split("#", 1)[0].strip()
+            if line:
+                kind, _, name = line.partition(" ")
+                out.append((kind, name.strip()))
+        return out
+
+    sections = text.split("\n" + _ROS1_SEPARATOR + "\n")
+    types: dict[str, list[str]] = {}
+    for section in sections[1:]:
+        head, _, body = section.partition("\n")
+        fields = members(body)
+        if not head.startswith("MSG: ") or any(kind != "float64" for kind, _ in fields):
+            return None
+        types[head[5:].strip()] = [name for _, name in fields]
+    top = members(sections[0])
+    if not top or top[0] != ("float64", "t"):
+        return None
+    out = [("", "t")]
+    for kind, group in top[1:]:
+        if group not in GROUPS or kind not in types:
+            return None
+        out += [(group, name) for name in types[kind]]
     return out
 
 
-GROUPS = ("state", "sensors", "control", "estimate", "controller")
-_TICK_SCHEMA = {
-    "title": "rotpend.Tick",
-    "description": "one 5 ms control-loop tick of the rotpend twin",
-    "type": "object",
-    "properties": {
-        "t": {"type": "number", "description": "time since start, s"},
-        "state": _group(_STATE_PROPS) | {"description": "true state (never seen by the controller)"},
-        "sensors": _group({
-            "v_theta1": "raw sensor voltage, V (null: ideal sensor)", "v_theta2": "raw sensor voltage, V",
-            "theta1": "calibrated unwrapped angle, rad", "theta2": "calibrated unwrapped angle, rad"}),
-        "control": _group({
-            "u": "controller command after saturation, normalized",
-            "u_applied": "motor input incl. input disturbance, normalized",
-            "torque": "motor torque, N m", "tau_disturbance": "applied disturbance torque, N m"}),
-        "estimate": _group(_STATE_PROPS) | {"description": "observer estimate, if the controller has one"},
-        "controller": _group({}, extra=True) | {"description": "the controller's internals()"},
-    },
-    "required": ["t", "state", "control"],
-}
-_FRAME_SCHEMA = {
-    "title": FRAME_SCHEMA, "type": "object",
-    "properties": {"transforms": {"type": "array", "items": {
-        "type": "object",
-        "properties": {
-            "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
-            "parent_frame_id": {"type": "string"}, "child_frame_id": {"type": "string"},
-            "translation": {"type": "object", "properties": {a: {"type": "number"} for a in "xyz"}},
-            "rotation": {"type": "object", "properties": {a: {"type": "number"} for a in "xyzw"}},
-        }}}},
-}
+_FRAME_SCHEMA = """\
+# tf2_msgs/TFMessage: world -> link1 -> link2 of the rotpend twin
+geometry_msgs/TransformStamped[] transforms
+================================================================================
+MSG: geometry_msgs/TransformStamped
+std_msgs/Header header
+string child_frame_id
+geometry_msgs/Transform transform
+================================================================================
+MSG: std_msgs/Header
+uint32 seq
+time stamp
+string frame_id
+================================================================================
+MSG: geometry_msgs/Transform
+geometry_msgs/Vector3 translation
+geometry_msgs/Quaternion rotation
+================================================================================
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z
+================================================================================
+MSG: geometry_msgs/Quaternion
+float64 x
+float64 y
+float64 z
+float64 w
+"""
 TICK_TOPIC = "/rotpend/tick"
-_SCHEMAS: dict[str, bytes] = {"rotpend.Tick": json.dumps(_TICK_SCHEMA).encode(),
-                              FRAME_SCHEMA: json.dumps(_FRAME_SCHEMA).encode()}
-_TOPICS = {TICK_TOPIC: "rotpend.Tick", TF_TOPIC: FRAME_SCHEMA}
+
 
 
 class _Frames:
-    """Foxglove transforms world -> link1 -> link2 computed from the two hinge angles.
+    """The /tf transforms world -> link1 -> link2 computed from the two hinge angles.
 
     Each link body's pose in its parent is its fixed offset (``body_pos``, ``body_quat``) followed
     by the rotation of its hinge about the hinge axis by the joint angle, so the transform needs
@@ -170,16 +276,12 @@ class _Frames:
             qa = np.zeros(4)
             mujoco.mju_mulQuat(qa, q, np.array([0.0, *model.jnt_axis[jid]]))
             self._links.append((tuple(model.body_pos[bid].tolist()), tuple(q.tolist()), tuple(qa.tolist())))
-        # what message() refills: the timestamp (shared by both transforms) and the rotations; the
-        # translations are constant
-        self._stamp = {"sec": 0, "nsec": 0}
-        self._rotations = tuple({"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0} for _ in _LINKS)
-        self._message = {"transforms": [
-            {"timestamp": self._stamp, "parent_frame_id": parent, "child_frame_id": name,
-             "translation": {"x": pos[0], "y": pos[1], "z": pos[2]}, "rotation": rotation}
-            for name, parent, (pos, _q, _qa), rotation in zip(_LINKS, self.parents, self._links, self._rotations,
-                                                               strict=True)]}
-        # q_body and q_axis of each link in message order x, y, z, w, flat, for message()
+        # message(): one struct.pack of the ROS 1 TFMessage, all but the stamp and rotations constant
+        names = [(parent.encode(), name.encode()) for parent, name in zip(self.parents, _LINKS, strict=True)]
+        self._struct = struct.Struct("<I" + "".join(f"IIII{len(p)}sI{len(c)}s7d" for p, c in names))
+        self._names = [(len(p), p, len(c), c) for p, c in names]
+        self._positions = [pos for pos, _q, _qa in self._links]
+        # q_body and q_axis of each link in message order x, y, z, w, flat
         self._factors = tuple(v for _pos, q, qa in self._links for quat in (q, qa) for v in (*quat[1:], quat[0]))
 
     def poses(self, theta: tuple[float, float]) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
@@ -194,23 +296,19 @@ class _Frames:
             out.append((pos, (c * q[0] + s * qa[0], c * q[1] + s * qa[1], c * q[2] + s * qa[2], c * q[3] + s * qa[3])))
         return out
 
-    def json(self, theta: tuple[float, float], t_ns: int) -> bytes:
-        """The FrameTransforms message at log time t_ns for hinge angles ``theta``."""
-        return self.message(theta[0], theta[1], t_ns)
-
     def message(self, theta1: float, theta2: float, t_ns: int) -> bytes:
-        """The FrameTransforms message at log time t_ns: the rotations of :meth:`poses`, one orjson call.
-
-        The message is the same few dicts refilled, so it costs its numbers, not its structure.
-        """
+        """The ROS 1 ``tf2_msgs/TFMessage`` at log time t_ns (stamp t_ns) for hinge angles theta1, theta2 (rad):
+        the rotations of :meth:`poses`, one ``struct.pack``."""
         qx, qy, qz, qw, ax, ay, az, aw, px, py, pz, pw, bx, by, bz, bw = self._factors
-        stamp, (r1, r2) = self._stamp, self._rotations
-        stamp["sec"], stamp["nsec"] = divmod(t_ns, 1_000_000_000)
+        sec, nsec = divmod(t_ns, 1_000_000_000)
+        (n1, p1, m1, c1), (n2, p2, m2, c2) = self._names
+        (x1, y1, z1), (x2, y2, z2) = self._positions
         c, s = math.cos(0.5 * theta1), math.sin(0.5 * theta1)
-        r1["x"], r1["y"], r1["z"], r1["w"] = c * qx + s * ax, c * qy + s * ay, c * qz + s * az, c * qw + s * aw
-        c, s = math.cos(0.5 * theta2), math.sin(0.5 * theta2)
-        r2["x"], r2["y"], r2["z"], r2["w"] = c * px + s * bx, c * py + s * by, c * pz + s * bz, c * pw + s * bw
-        return _dumps(self._message)
+        d, e = math.cos(0.5 * theta2), math.sin(0.5 * theta2)
+        return self._struct.pack(
+            2, 0, sec, nsec, n1, p1, m1, c1, x1, y1, z1, c * qx + s * ax, c * qy + s * ay, c * qz + s * az,
+            c * qw + s * aw, 0, sec, nsec, n2, p2, m2, c2, x2, y2, z2, d * px + e * bx, d * py + e * by,
+            d * pz + e * bz, d * pw + e * bw)
 
 
 def _model_text(source: str | os.PathLike[str] | None) -> str:
@@ -220,7 +318,7 @@ def _model_text(source: str | os.PathLike[str] | None) -> str:
 
 
 class _Mcap:
-    """A lean MCAP writer (the format of the ``mcap`` package, which reads it) for our two channels.
+    """A lean MCAP writer (the format of the ``mcap`` package, which reads it) for our channels.
 
     The ``mcap`` Writer spends ~10 us per ``add_message`` (a record object, a BytesIO with seeks,
     statistics) and buffers a 1 MiB chunk in memory; here a message record is one ``struct.pack``
@@ -254,14 +352,24 @@ class _Mcap:
         self.closed = False
         self._write(MAGIC)
         self._record(Header(profile="", library="rotpend"))
-        self.schemas = [Schema(id=i + 1, name=name, encoding="jsonschema", data=data)
-                        for i, (name, data) in enumerate(_SCHEMAS.items())]
-        schema_ids = {s.name: s.id for s in self.schemas}
-        self.channels = [Channel(id=i + 1, topic=topic, message_encoding="json", schema_id=schema_ids[schema],
-                                 metadata={}) for i, (topic, schema) in enumerate(_TOPICS.items())]
-        self.channel_ids = {c.topic: c.id for c in self.channels}
-        for record in (*self.schemas, *self.channels):
-            self._record(record)
+        self.schemas: list[Schema] = []
+        self.channels: list[Channel] = []
+        self.tf_channel = self.add_channel(TF_TOPIC, FRAME_SCHEMA, "ros1msg", _FRAME_SCHEMA.encode(), "ros1")
+
+    def add_channel(self, topic: str, schema: str, schema_encoding: str, data: bytes, message_encoding: str) -> int:
+        """Write a schema and a channel on it now (before any chunk that uses them); returns the channel id."""
+        record = Schema(id=len(self.schemas) + 1, name=schema, encoding=schema_encoding, data=data)
+        channel = Channel(id=len(self.channels) + 1, topic=topic, message_encoding=message_encoding,
+                          schema_id=record.id, metadata={})
+        self.schemas.append(record)
+        self.channels.append(channel)
+        self._record(record)
+        self._record(channel)
+        return channel.id
+
+    def tick_channel(self, layout: _TickLayout) -> int:
+        """A channel for /rotpend/tick messages of ``layout``."""
+        return self.add_channel(TICK_TOPIC, TICK_SCHEMA, "ros1msg", layout.schema(), "ros1")
 
     def _write(self, data: bytes | bytearray) -> None:
         view = memoryview(data)
@@ -398,40 +506,29 @@ class _Mcap:
             self._fh.close()
 
 
-_Tick = tuple[float, tuple[float, ...], tuple[float, ...], tuple[float, ...], float, float, float,
-              tuple[float, ...] | None, dict[str, float]]  # t, x, v, y, u, u_applied, tau, estimate, internals
-
-
-class _TickGroups:
-    """The dicts of a /rotpend/tick message, made once and refilled for every tick (:meth:`LoopLogger._write_pending`).
-
-    ``plain`` and the ``with_*`` messages share the group dicts and differ only in the optional
-    ``estimate`` and ``controller`` groups, so every message has its groups in the schema's order.
-    """
-
-    def __init__(self) -> None:
-        self.state: dict[str, object] = dict.fromkeys(STATE_FIELDS)
-        self.sensors: dict[str, object] = dict.fromkeys(SENSOR_FIELDS)
-        self.control: dict[str, object] = dict.fromkeys(CONTROL_FIELDS)
-        self.estimate: dict[str, object] = dict.fromkeys(STATE_FIELDS)
-        self.plain: dict[str, object] = {"t": 0.0, "state": self.state, "sensors": self.sensors,
-                                         "control": self.control}
-        self.with_estimate = self.plain | {"estimate": self.estimate}
-        self.with_controller = self.plain | {"controller": {}}
-        self.with_both = self.with_estimate | {"controller": {}}
+def _numbers(values: Sequence[object]) -> list[float]:
+    """``values`` as floats, NaN for anything that is not a number (a plug-in's odd internals)."""
+    out = []
+    for v in values:
+        try:
+            out.append(float(v))  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            out.append(math.nan)
+    return out
 
 
 class LoopLogger:
     """Logs a :func:`twin.loop.run_loop` run to MCAP: one /rotpend/tick message per 5 ms tick, /tf at 50 Hz.
 
     The file is written in place (not via a temporary) so that a killed run leaves a readable log.
-    ``tf_rate`` (Hz) decimates the Foxglove transforms: a 3D view needs no more than 50 frames a
-    second, and at 200 Hz they would cost as much as the tick messages.
+    ``tf_rate`` (Hz) decimates the transforms: a 3D view needs no more than 50 frames a second,
+    and at 200 Hz they would cost as much as the tick messages.
 
-    :meth:`tick` keeps the tick's values; every ``chunk_span`` s of ticks (``chunk_size`` is not
-    checked), :meth:`_write_pending` formats them (the same group dicts refilled, one
-    ``orjson.dumps`` per message: no dict building, no text assembly in Python) with their /tf
-    and writes them as one chunk.
+    The loop keeps every tick's values for its result anyway; every :attr:`batch` ticks
+    (``chunk_span`` s; ``chunk_size`` is not checked) it hands the new ones to :meth:`write`,
+    which packs each tick's message record (header and values, one ``struct.pack``, see
+    :class:`_TickLayout`) and its /tf if due, and writes them as one chunk. Nothing is done per
+    tick, so logging costs the packing and the compression, not a call per tick.
     """
 
     def __init__(self, path: str | os.PathLike[str], *, chunk_size: int = CHUNK_SIZE, chunk_span: float = CHUNK_SPAN,
@@ -446,24 +543,22 @@ class LoopLogger:
         self.tf_rate = tf_rate
         self._mcap: _Mcap | None = None
         self._frames: _Frames | None = None
-        self._tf_ok = False
         self._tf_every = 1
-        self._groups = _TickGroups()
-        self._pending: list[_Tick] = []  # the ticks of the open chunk
-        self._pending_tf: list[int] = []  # indexes in _pending of the ticks that get a /tf
-        self._batch = 1
+        self._tf_id = 0
+        self.batch = 1  # ticks per chunk, set by start()
+        # (has estimate, internals keys) -> (channel id, record Struct, record content length)
+        self._layouts: dict[tuple[bool, tuple[str, ...]], tuple[int, struct.Struct, int]] = {}
         self.ticks = 0
 
     def start(self, *, twin: object, controller: object, initial_state: np.ndarray, run: Mapping[str, object]) -> None:
         self._mcap = _Mcap(self.path, chunk_size=self.chunk_size, chunk_span=self.chunk_span)
         model = twin.model  # type: ignore[attr-defined]
-        self._frames = _Frames(model)
-        self._tf_ok = self._frames.ok
+        frames = _Frames(model)
+        self._frames = frames if frames.ok else None
         h = float(run.get("h", 0.005))  # type: ignore[arg-type]
         self._tf_every = max(1, round(1.0 / (self.tf_rate * h)))
-        self._batch = max(1, round(self.chunk_span / h))
-        self._tick_id = self._mcap.channel_ids[TICK_TOPIC]
-        self._tf_id = self._mcap.channel_ids[TF_TOPIC]
+        self.batch = max(1, round(self.chunk_span / h))
+        self._tf_id = self._mcap.tf_channel
         settings = controller.settings() if hasattr(controller, "settings") else {}
         meta = {
             "controller": str(getattr(controller, "name", type(controller).__name__)),
@@ -480,91 +575,77 @@ class LoopLogger:
         if text:
             self._mcap.add_attachment("model.xml", "application/xml", text.encode())
 
-    def tick(
-        self, *, k: int, t: float, x: Sequence[float], v: Sequence[float], y: Sequence[float], u: float,
-        u_applied: float, tau: float, estimate: Sequence[float] | None, internals: Mapping[str, float],
-        data: object = None,
+    def _layout(self, key: tuple[bool, tuple[str, ...]]) -> tuple[int, struct.Struct, int]:
+        """Channel, record Struct and record content length of layout ``key``; its schema and channel
+        are written the first time."""
+        found = self._layouts.get(key)
+        if found is None:
+            assert self._mcap is not None
+            layout = _TickLayout(sensors=True, estimate=key[0], controller=key[1])
+            found = (self._mcap.tick_channel(layout), struct.Struct(f"<BQHIQQ{layout.size}d"), 22 + 8 * layout.size)
+            self._layouts[key] = found
+        return found
+
+    def write(
+        self, *, t: Sequence[float], x: Sequence[Sequence[float]], y: Sequence[Sequence[float]],
+        u: Sequence[Sequence[float]], tau: Sequence[float], estimate: Sequence[Sequence[float] | None],
+        internals: Sequence[Mapping[str, float]], start: int, stop: int,
     ) -> None:
-        """One tick: x (5,) true state, v (2,) V (NaN: ideal sensor), y (2,) rad, estimate (5,) or None.
+        """Write ticks ``start`` .. ``stop`` - 1 of the loop's records as one chunk.
 
-        The values are kept (tuples of the sequences, a copy of ``internals``, so later changes to
-        the arguments do not reach the log) and written with the rest of the chunk.
+        Per tick k: t[k] s; x[k] the true state (5); y[k] = (theta1, theta2 rad, v_theta1, v_theta2
+        V; NaN: ideal sensor); u[k] = (u, u_applied); tau[k] N m; estimate[k] (5) or None;
+        internals[k] the controller's dict (an internal that is not a number is logged as NaN).
         """
-        if self._mcap is None:
-            raise LogError(f"{self.path}: LoopLogger.start() was not called")
-        pending = self._pending
-        pending.append((t, tuple(x), tuple(v), tuple(y), u, u_applied, tau,
-                        None if estimate is None else tuple(estimate), dict(internals)))
-        if self._tf_ok and k % self._tf_every == 0:
-            self._pending_tf.append(len(pending) - 1)
-        self.ticks = k + 1
-        if len(pending) >= self._batch:
-            self._write_pending()
-
-    def _write_pending(self) -> None:
-        """Write the pending ticks as one chunk, each followed by its /tf if due.
-
-        One loop over the chunk formats each tick (the same dicts refilled, one ``orjson.dumps``),
-        packs its record header and notes its index entry. (Doing this in each tick() call instead
-        measured a little slower in the closed loop, and the per-message ``_Mcap.add`` calls cost more.)
-        """
-        pending, tf = self._pending, self._pending_tf
-        if not pending:
-            return
         m = self._mcap
-        assert m is not None
-        self._pending, self._pending_tf = [], []
-        g = self._groups
-        state, sensors, control, est = g.state, g.sensors, g.control, g.estimate
-        plain, with_estimate, with_controller, with_both = g.plain, g.with_estimate, g.with_controller, g.with_both
-        dumps, option, pack, op, head = _dumps, _NUMPY, _MESSAGE_HEAD.pack, _OP_MESSAGE, _MESSAGE_HEAD.size
-        tick_id, tf_id, frame = self._tick_id, self._tf_id, self._frames.message  # type: ignore[union-attr]
-        tf_due = iter(tf)
-        next_tf = next(tf_due, -1)
+        if m is None:
+            raise LogError(f"{self.path}: LoopLogger.start() was not called")
+        if stop <= start:
+            return
+        frame, tf_every, tf_id = (self._frames.message if self._frames else None), self._tf_every, self._tf_id
+        head, op = _MESSAGE_HEAD.pack, _OP_MESSAGE
         parts: list[bytes] = []
-        ticks: list[int] = []  # the /rotpend/tick index: log time, offset, ...
-        frames: list[int] = []  # the /tf index
-        add, note = parts.append, ticks.append
+        add = parts.append
+        index: dict[int, list[int]] = {}
         offset = 0
-        for i, (t, x, v, y, u, u_applied, tau, estimate, internals) in enumerate(pending):
-            # the fields of STATE_FIELDS, SENSOR_FIELDS, CONTROL_FIELDS spelled out: one dict store each
-            state["dtheta1"], state["dtheta2"], state["theta1"], state["theta2"], state["T"] = x
-            sensors["v_theta1"], sensors["v_theta2"] = v
-            sensors["theta1"], sensors["theta2"] = y
-            control["u"], control["u_applied"], control["torque"], control["tau_disturbance"] = u, u_applied, x[4], tau
-            if estimate is not None:
-                est["dtheta1"], est["dtheta2"], est["theta1"], est["theta2"], est["T"] = estimate
-            if internals:
-                message = with_both if estimate is not None else with_controller
-                message["controller"] = internals
-            else:
-                message = with_estimate if estimate is not None else plain
-            message["t"] = t
-            text = dumps(message, option=option)
-            t_ns = round(t * 1e9)
-            note(t_ns)
-            note(offset)
-            size = len(text)
-            add(pack(op, 22 + size, tick_id, 0, t_ns, t_ns))
-            add(text)
-            offset += head + size
-            if i == next_tf:
-                text = frame(x[2], x[3], t_ns)
+        key: tuple[bool, tuple[str, ...]] | None = None
+        channel, pack, length, entries = 0, _MESSAGE_HEAD.pack, 0, []
+        for k, tk, xk, (y1, y2, v1, v2), (uk, ak), dk, ek, ik in zip(
+                range(start, stop), t[start:stop], x[start:stop], y[start:stop], u[start:stop], tau[start:stop],
+                estimate[start:stop], internals[start:stop], strict=True):
+            this = (ek is not None, tuple(ik))
+            if this != key:
+                key = this
+                channel, record, length = self._layout(key)
+                pack = record.pack
+                entries = index.setdefault(channel, [])
+            t_ns = round(tk * 1e9)
+            try:
+                data = pack(op, length, channel, 0, t_ns, t_ns, tk, *xk, v1, v2, y1, y2, uk, ak, xk[4], dk,
+                            *(ek or ()), *ik.values())
+            except struct.error:
+                values = _numbers((tk, *xk, v1, v2, y1, y2, uk, ak, xk[4], dk, *(ek or ()), *ik.values()))
+                data = pack(op, length, channel, 0, t_ns, t_ns, *values)
+            entries.append(t_ns)
+            entries.append(offset)
+            add(data)
+            offset += len(data)
+            if frame is not None and k % tf_every == 0:
+                text = frame(xk[2], xk[3], t_ns)
+                frames = index.get(tf_id)
+                if frames is None:
+                    frames = index[tf_id] = []
                 frames.append(t_ns)
                 frames.append(offset)
-                size = len(text)
-                add(pack(op, 22 + size, tf_id, 0, t_ns, t_ns))
+                add(head(op, 22 + len(text), tf_id, 0, t_ns, t_ns))
                 add(text)
-                offset += head + size
-                next_tf = next(tf_due, -1)
-        index = {tick_id: ticks, tf_id: frames} if frames else {tick_id: ticks}
-        times = ticks[0::2]
-        m.write_chunk(b"".join(parts), min(times), max(times), index)
+                offset += _MESSAGE_HEAD.size + len(text)
+        m.write_chunk(b"".join(parts), round(t[start] * 1e9), round(t[stop - 1] * 1e9), index)
+        self.ticks = stop
 
     def close(self, *, status: str = "ok") -> None:
         if self._mcap is None:
             return
-        self._write_pending()
         self._mcap.add_metadata("rotpend.status", {"status": status, "ticks": str(self.ticks)})
         self._mcap.close()
         self._mcap = None
@@ -598,14 +679,14 @@ def write_trajectory_mcap(path: str | os.PathLike[str], trajectory: object, *, m
         m.add_metadata("rotpend.run", meta)
         m.add_attachment("model.xml", "application/xml", _model_text(source).encode())
         frames = _Frames(twin.model)
-        tick_id, tf_id = m.channel_ids[TICK_TOPIC], m.channel_ids[TF_TOPIC]
+        layout = _TickLayout(sensors=False, estimate=False, controller=())
+        tick_id, tf_id = m.tick_channel(layout), m.tf_channel
+        pack = struct.Struct(f"<{layout.size}d").pack
         for k, (tk, xk, uk) in enumerate(zip(t_arr.tolist(), x_arr.tolist(), u_arr.tolist(), strict=True)):
             t_ns = round(tk * 1e9)
-            m.add(tick_id, t_ns, orjson.dumps({
-                "t": tk, "state": dict(zip(STATE_FIELDS, xk, strict=True)),
-                "control": {"u": uk, "u_applied": uk, "torque": xk[4], "tau_disturbance": 0.0}}))
+            m.add(tick_id, t_ns, pack(tk, *xk, uk, uk, xk[4], 0.0))
             if k % tf_every == 0 and frames.ok:
-                m.add(tf_id, t_ns, frames.json((xk[2], xk[3]), t_ns))
+                m.add(tf_id, t_ns, frames.message(xk[2], xk[3], t_ns))
         m.add_metadata("rotpend.status", {"status": "ok", "ticks": str(len(t_arr))})
     finally:
         m.close()
@@ -658,28 +739,14 @@ class LogData:
         return np.column_stack([self.field("state", n) for n in STATE_FIELDS])
 
 
-def _decode(path: Path, schemas: dict[int, Schema], channels: dict[int, Channel], messages: list[Message]
-            ) -> dict[str, dict[str, np.ndarray]]:
-    """Columns of the tick messages: per group, its ``t`` and one (N_group,) array per field (NaN: null/absent)."""
+def _decode_json(path: Path, messages: Sequence[Message]) -> dict[str, dict[str, np.ndarray]]:
+    """Columns of JSON tick messages (``rotpend.Tick``, the logs written before session 12)."""
     rows: dict[str, list[tuple[float, dict[str, object]]]] = {group: [] for group in GROUPS}
-    checked: set[int] = set()
     for msg in messages:
-        channel = channels.get(msg.channel_id)
-        if channel is None:
-            raise LogError(f"{path}: message on unknown channel id {msg.channel_id}")
-        if channel.topic != TICK_TOPIC:
-            continue
-        if channel.id not in checked:
-            schema = schemas.get(channel.schema_id)
-            if schema is None or schema.name != _TOPICS[TICK_TOPIC] or channel.message_encoding != "json":
-                got = schema.name if schema is not None else "none"
-                raise LogError(f"{path}: channel {TICK_TOPIC!r} has unknown schema {got!r} "
-                               f"(encoding {channel.message_encoding!r}); expected {_TOPICS[TICK_TOPIC]!r}/json")
-            checked.add(channel.id)
         try:
-            item = orjson.loads(msg.data)
+            item = json.loads(msg.data)
             t = float(item["t"])
-        except (orjson.JSONDecodeError, ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError):
             raise LogError(f"{path}: corrupt message on {TICK_TOPIC!r} at log time {msg.log_time} ns") from None
         for group in GROUPS:
             values = item.get(group)
@@ -699,6 +766,69 @@ def _decode(path: Path, schemas: dict[int, Schema], channels: dict[int, Channel]
             except (TypeError, ValueError):
                 raise LogError(f"{path}: {TICK_TOPIC!r} field {group}.{name} is not a number") from None
         out[group] = columns
+    return out
+
+
+def _decode_ros1(path: Path, fields: Sequence[tuple[str, str]], messages: Sequence[Message]
+                 ) -> dict[str, dict[str, np.ndarray]]:
+    """Columns of ROS 1 tick messages of one layout (``fields`` from :func:`_parse_layout`)."""
+    size = 8 * len(fields)
+    for msg in messages:
+        if len(msg.data) != size:
+            raise LogError(f"{path}: corrupt message on {TICK_TOPIC!r} at log time {msg.log_time} ns "
+                           f"({len(msg.data)} bytes, its schema says {size})")
+    table = np.frombuffer(b"".join(m.data for m in messages), dtype="<f8").reshape(len(messages), len(fields))
+    t = table[:, 0].copy()
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for j, (group, name) in enumerate(fields):
+        if group:
+            out.setdefault(group, {"t": t})[name] = table[:, j].copy()
+    return out
+
+
+def _decode(path: Path, schemas: dict[int, Schema], channels: dict[int, Channel], messages: list[Message]
+            ) -> dict[str, dict[str, np.ndarray]]:
+    """Columns of the tick messages: per group, its ``t`` and one (N_group,) array per field (NaN: absent).
+
+    Each channel on the tick topic is decoded by its schema (a layout of its own, see
+    :class:`_TickLayout`; or JSON in older logs); a group in several channels is merged in time order.
+    """
+    by_channel: dict[int, list[Message]] = {}
+    for msg in messages:
+        channel = channels.get(msg.channel_id)
+        if channel is None:
+            raise LogError(f"{path}: message on unknown channel id {msg.channel_id}")
+        if channel.topic == TICK_TOPIC:
+            by_channel.setdefault(channel.id, []).append(msg)
+    parts: dict[str, list[dict[str, np.ndarray]]] = {group: [] for group in GROUPS}
+    for channel_id, items in by_channel.items():
+        channel = channels[channel_id]
+        schema = schemas.get(channel.schema_id)
+        fields = None
+        if schema is not None and schema.name == TICK_SCHEMA and schema.encoding == "ros1msg" \
+                and channel.message_encoding == "ros1":
+            fields = _parse_layout(bytes(schema.data).decode(errors="replace"))
+            if fields is None:
+                raise LogError(f"{path}: channel {TICK_TOPIC!r} has a {TICK_SCHEMA!r} schema that is not "
+                               "float64 fields in groups (not written by rotpend)")
+            columns = _decode_ros1(path, fields, items)
+        elif schema is not None and schema.name == _JSON_TICK_SCHEMA and channel.message_encoding == "json":
+            columns = _decode_json(path, items)
+        else:
+            got = schema.name if schema is not None else "none"
+            raise LogError(f"{path}: channel {TICK_TOPIC!r} has unknown schema {got!r} (encoding "
+                           f"{channel.message_encoding!r}); expected {TICK_SCHEMA!r}/ros1 or {_JSON_TICK_SCHEMA!r}/json")
+        for group, cols in columns.items():
+            parts[group].append(cols)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for group, pieces in parts.items():
+        if len(pieces) == 1:
+            out[group] = pieces[0]
+        elif pieces:
+            order = np.argsort(np.concatenate([p["t"] for p in pieces]), kind="stable")
+            names = dict.fromkeys(name for p in pieces for name in p)
+            out[group] = {name: np.concatenate([p.get(name, np.full(len(p["t"]), np.nan)) for p in pieces])[order]
+                          for name in names}
     return out
 
 

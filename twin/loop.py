@@ -280,7 +280,8 @@ def run_loop(
     ``sensor`` is "ideal" or "realistic"; ``seed`` seeds the sensor noise (the only randomness, so a
     run is reproducible). ``sensor_initial`` (2,) rad is the pose the unwrapper assumes at start
     (default: the true start angles, i.e. the rig is switched on at a known pose). ``logger`` is a
-    :class:`twin.logging.LoopLogger` (or anything with its ``start``/``tick``/``close``) or None.
+    :class:`twin.logging.LoopLogger` (or anything with its ``start``, ``batch``, ``write`` and
+    ``close``) or None; every ``batch`` ticks it is handed the new ones.
     Raises ControllerError (with ``.result``, the ticks so far) if the controller fails.
     """
     if not (math.isfinite(duration) and duration > 0):
@@ -321,7 +322,6 @@ def run_loop(
     us: list[tuple[float, float]] = []
     est: list[list[float] | None] = []
     inner: list[dict[str, float]] = []
-    tick = logger.tick if logger is not None else None  # type: ignore[attr-defined]
 
     if logger is not None:
         logger.start(  # type: ignore[attr-defined]
@@ -334,6 +334,14 @@ def run_loop(
                 "sensor_initial": start_angles.tolist(),
             },
         )
+    # the logger writes every `batch` ticks from the lists above: nothing per tick
+    batch = int(logger.batch) if logger is not None else n_ticks + 1  # type: ignore[attr-defined]
+    written = 0
+
+    def write(stop: int) -> None:
+        logger.write(t=times, x=xs, y=ys, u=us, tau=taus, estimate=est, internals=inner,  # type: ignore[union-attr]
+                     start=written, stop=stop)
+
     error: ControllerError | None = None
     forced = False
     last = n_ticks - 1
@@ -370,14 +378,15 @@ def run_loop(
             us.append((u, applied))
             est.append(e)
             inner.append(values)
-            if tick is not None:
-                tick(k=k, t=tk, x=x, v=(v1, v2), y=(y1, y2), u=u, u_applied=applied, tau=taus[k],
-                     estimate=e, internals=values, data=data)
+            if k + 1 - written == batch:
+                write(k + 1)
+                written = k + 1
             if k < last:
                 mj_step(model, data, n_sub)
     finally:
         if logger is not None:
             done = len(xs)
+            write(done)
             logger.close(status="ok" if error is None and done == n_ticks else f"stopped: {error}")  # type: ignore[attr-defined]
     result = _result(t, xs, ys, us, taus, est if has_estimate else None, inner)
     if error is not None:
