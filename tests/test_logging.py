@@ -399,3 +399,32 @@ def test_logs_written_as_json_by_earlier_versions_still_read(tmp_path: Path) -> 
     np.testing.assert_array_equal(log.field("state", "dtheta1"), [0.1 * k for k in range(5)])
     np.testing.assert_array_equal(log.field("controller", "e"), [3.0])
     assert log.field("controller", "t")[0] == 0.01
+
+
+def test_a_controller_that_reuses_its_internals_dict_logs_each_tick(tmp_path: Path) -> None:
+    """The loop keeps a copy of each tick's internals: a plug-in that hands out one dict and keeps
+    changing it gets every tick's value in the log and the result, not the last one."""
+
+    class Reusing:
+        name = "reusing"
+
+        def __init__(self) -> None:
+            self.values = {"k": 0.0}
+
+        def reset(self) -> None:
+            self.values["k"] = 0.0
+
+        def step(self, t: float, y: np.ndarray) -> float:
+            self.values["k"] += 1.0
+            return 0.0
+
+        def internals(self) -> dict[str, float]:
+            return self.values
+
+        def settings(self) -> dict[str, object]:
+            return {}
+
+    path = tmp_path / "reuse.mcap"
+    result = run_loop(Twin.from_file(), Reusing(), x0=np.zeros(5), duration=0.5, logger=LoopLogger(path))
+    np.testing.assert_array_equal(result.internals["k"], np.arange(1, 102))
+    np.testing.assert_array_equal(read_log(path).field("controller", "k"), np.arange(1, 102))

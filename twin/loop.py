@@ -370,7 +370,7 @@ def run_loop(
                 qfrc[:] = 0.0
                 forced = False
             ctrl[aid] = float(command_effects(model, ACTUATOR, applied)) if command_fx else applied
-            values = internals_of()
+            values = dict(internals_of())  # a copy: a plug-in may hand out one dict it keeps changing
             e = controller.estimate if has_estimate else None  # type: ignore[attr-defined]
             e = e.tolist() if e is not None else None
             xs.append(x)
