@@ -79,6 +79,35 @@ def _logging_parts(twin: Twin, path: Path, duration: float) -> dict[str, float]:
     return {k: v * 1e6 / n_ticks for k, v in spent.items()}
 
 
+def _logger_alone(twin: Twin, path: Path, duration: float, repeat: int) -> float:
+    """CPU us per tick of LoopLogger fed one LQR run's recorded ticks in the loop's batches, min of ``repeat``:
+    no physics in between, so less noisy than the in-loop difference."""
+    lqr = make_controller("lqr")
+    kept: dict[str, object] = {}
+
+    class Keeping(LoopLogger):
+        def start(self, **kw: object) -> None:  # type: ignore[override]
+            kept["start"] = kw
+            super().start(**kw)  # type: ignore[arg-type]
+
+        def write(self, **kw: object) -> None:  # type: ignore[override]
+            kept["lists"] = {k: v for k, v in kw.items() if k not in ("start", "stop")}
+            super().write(**kw)  # type: ignore[arg-type]
+
+    run_loop(twin, lqr, x0=X0_UP, duration=duration, logger=Keeping(path))
+    lists = kept["lists"]
+    n = len(lists["x"])  # type: ignore[index]
+
+    def feed() -> None:
+        logger = LoopLogger(path)
+        logger.start(**kept["start"])  # type: ignore[arg-type]
+        for k0 in range(0, n, logger.batch):
+            logger.write(**lists, start=k0, stop=min(n, k0 + logger.batch))  # type: ignore[arg-type]
+        logger.close()
+
+    return _cpu(feed, repeat) * 1e6 / n
+
+
 def speed(twin: Twin, duration: float, repeat: int) -> None:
     n_ticks = round(duration / 0.005) + 1
     model = twin.model
@@ -113,6 +142,7 @@ def speed(twin: Twin, duration: float, repeat: int) -> None:
         t_closed = _cpu(lambda: replay_log(path, mode="closed"), 1)
 
         parts = _logging_parts(twin, Path(tmp) / "parts.mcap", duration)
+        alone = _logger_alone(twin, Path(tmp) / "alone.mcap", duration, repeat)
     per = 1e6 / n_ticks
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; CPU time, min of {repeat} runs, "
           f"{duration:.0f} s simulated = {n_ticks} ticks")
@@ -129,6 +159,7 @@ def speed(twin: Twin, duration: float, repeat: int) -> None:
     print(f"  logging per tick: {log_us:.1f} us = start, close and the loop's hand-over "
           f"{log_us - sum(parts.values()):.1f} us (by difference)"
           " + " + " + ".join(f"{name} {us:.1f} us" for name, us in parts.items()))
+    print(f"  the logger alone, fed the recorded ticks of one run in its batches: {alone:.1f} us/tick")
     print(f"  file size: {size / 1e6 * 60 / duration:.2f} MB per simulated minute")
     print(f"  replay of a {duration:.0f} s log (CPU s, read included): open loop {t_open:.2f} s, "
           f"closed loop {t_closed:.2f} s")
