@@ -6,6 +6,7 @@ import json
 import math
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -428,3 +429,28 @@ def test_a_controller_that_reuses_its_internals_dict_logs_each_tick(tmp_path: Pa
     result = run_loop(Twin.from_file(), Reusing(), x0=np.zeros(5), duration=0.5, logger=LoopLogger(path))
     np.testing.assert_array_equal(result.internals["k"], np.arange(1, 102))
     np.testing.assert_array_equal(read_log(path).field("controller", "k"), np.arange(1, 102))
+
+
+@pytest.mark.parametrize(
+    ("definition", "data", "error"),
+    [
+        (b"int32 t\n", struct.pack("<i", 0), "not float64 fields in groups"),
+        (b"float64 t\nrotpend/State state\n" + b"=" * 80 + b"\nMSG: rotpend/State\nfloat64 theta1\n",
+         struct.pack("<3d", 0.0, 1.0, 2.0), r"corrupt message .* \(24 bytes, its schema says 16\)"),
+    ],
+    ids=["foreign definition", "message of the wrong size"],
+)
+def test_binary_ticks_that_do_not_fit_their_schema_are_rejected(tmp_path: Path, definition: bytes, data: bytes,
+                                                                error: str) -> None:
+    from mcap.writer import Writer
+
+    path = tmp_path / "odd.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema(name="rotpend/Tick", encoding="ros1msg", data=definition)
+        cid = w.register_channel(topic="/rotpend/tick", message_encoding="ros1", schema_id=sid)
+        w.add_message(cid, log_time=0, publish_time=0, data=data)
+        w.finish()
+    with pytest.raises(LogError, match=error):
+        read_log(path)

@@ -250,7 +250,6 @@ float64 w
 TICK_TOPIC = "/rotpend/tick"
 
 
-
 class _Frames:
     """The /tf transforms world -> link1 -> link2 computed from the two hinge angles.
 
