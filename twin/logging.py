@@ -803,7 +803,6 @@ def _decode(path: Path, schemas: dict[int, Schema], channels: dict[int, Channel]
     for channel_id, items in by_channel.items():
         channel = channels[channel_id]
         schema = schemas.get(channel.schema_id)
-        fields = None
         if schema is not None and schema.name == TICK_SCHEMA and schema.encoding == "ros1msg" \
                 and channel.message_encoding == "ros1":
             fields = _parse_layout(bytes(schema.data).decode(errors="replace"))
