@@ -121,6 +121,8 @@ def test_unstable_model_is_flagged_and_its_simulation_stopped():
     assert np.max(np.abs(arx_poles(model))) == pytest.approx(1.1, abs=1e-8)
     sim = simulate_arx(model, u, y[:2], bound=1e3)
     assert sim.diverged_at is not None
+    # the pole at 1.1 grows y from O(1) past the bound 1e3 in about ln(1e3) / ln(1.1) = 72 of the 400 samples
+    assert sim.diverged_at < len(u) // 2
     assert np.all(np.isnan(sim.y[sim.diverged_at :]))
 
 

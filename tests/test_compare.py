@@ -82,6 +82,7 @@ def test_plots_and_report_are_self_contained(tmp_path):
     comp = cmp.compare(spec, data)
     images = plot_comparison(comp, tmp_path)
     images += plot_before_after(comp, comp, tmp_path)
+    assert len(images) == 2 * len(data)  # one comparison and one before/after plot per experiment
     assert all(p.stat().st_size > 1000 for p in images)
     page = write_report(
         tmp_path / "r.html", title="t", sections=[cmp.comparison_section(comp, images=images)]

@@ -18,6 +18,10 @@ def report():
 
 
 def test_shipped_model_passes(report):
+    # three instantaneous errors, the step differencing, three per equilibrium (modal, R(hA) map,
+    # stability and ranks), one per trajectory run, the chirp's convergence order
+    runs = cc.trajectory_runs()
+    assert len(report.checks) == 3 + 1 + 3 * len(cc.EQUILIBRIA) + len(runs) + 1
     failed = [c.name for c in report.checks if c.passed is not True]
     assert failed == []
     assert report.unmodelled == ()
@@ -31,6 +35,7 @@ def test_instantaneous_error_near_machine_precision(report):
 
 
 def test_mujoco_linearization_is_rk4_of_the_analytic_one(report):
+    assert [r.name for r in report.equilibria] == list(cc.EQUILIBRIA)
     for row in report.equilibria:
         assert row.rk4_map_error < cc.FD_TOL
         assert row.modal_passed
@@ -45,7 +50,7 @@ def test_mujoco_linearization_is_rk4_of_the_analytic_one(report):
 
 
 def test_trajectories_and_convergence(report):
-    assert len(report.trajectories) >= 4
+    assert len(report.trajectories) == len(cc.trajectory_runs())
     assert all(t["duration_s"] >= 2.0 for t in report.trajectories)
     errors = [c["max_angle_error_rad"] for c in report.convergence]
     assert [c["timestep_s"] for c in report.convergence] == list(cc.CONVERGENCE_STEPS)
@@ -87,6 +92,7 @@ def test_unmodelled_effects_are_flagged_and_skipped(tmp_path, edit, effect):
     path = save_model(spec, tmp_path / "variant.xml")
     result = cc.crosscheck(path)
     assert any(effect in e for e in result.unmodelled)
+    assert len(result.checks) == 3  # one skipped check per part: instantaneous, linearization, trajectories
     assert all(c.passed is None for c in result.checks)
     assert all(effect in c.note for c in result.checks)
     assert "NOTE" in cc.format_report(result)
@@ -129,6 +135,8 @@ def test_a_first_order_integrator_fails_the_trajectory_checks(tmp_path):
     spec.option.timestep = 0.001
     result = cc.crosscheck(save_model(spec, tmp_path / "implicit.xml"))
     assert not result.passed
-    assert all(c.passed is False for c in result.checks if c.name.startswith("trajectory"))
+    trajectories = [c for c in result.checks if c.name.startswith("trajectory")]
+    assert len(trajectories) == len(cc.trajectory_runs())
+    assert all(c.passed is False for c in trajectories)
     fast = min(result.equilibria[0].eig_mujoco, key=lambda v: v.real).real
     assert fast == pytest.approx(-398, abs=1)

@@ -17,6 +17,7 @@ def test_arguments_and_defaults():
     args = parser.parse_args([])
     assert args.out == Path("rotpend-demo") and args.seed == 0
     assert "./rotpend-demo" in parser.format_help()
+    assert set(demo.HIDDEN) == {"dry_friction", "backlash"}  # the seed's suspects
     for name in demo.HIDDEN:
         assert name in EFFECTS
 
@@ -45,6 +46,7 @@ def test_demo_finds_both_suspects_and_the_error_falls(tmp_path):
     assert first > 5 * last
     sizes = {n: v for n, _, v in r.found}
     relative = {n: (mine, true) for n, _, _, mine, true in r.relative}
+    assert r.hidden == demo.HIDDEN
     for name, hidden in r.hidden.items():
         if name in relative:  # a torque: angle data fix it relative to its combination (km is a prior)
             mine, true = relative[name]

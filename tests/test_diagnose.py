@@ -42,6 +42,7 @@ def _lab(tmp_path, effects, *, seed, joints=None):
 def test_noise_floor_matches_the_lab_sensor(tmp_path):
     exps, _, _ = _lab(tmp_path, {}, seed=3)
     floor = noise_floor(exps)
+    assert set(floor) == {"theta1", "theta2"}
     # 12-bit ADC over 2 pi (lsb 1.53e-3 rad, lsb^2/12) plus 1 mV noise (1.28e-3 rad): 1.35e-3 rad
     lsb = 2 * math.pi / 4096
     expected = math.hypot(lsb / math.sqrt(12), 0.001 * 2 * math.pi / 4.9)
@@ -302,6 +303,7 @@ def test_start_combinations_count_the_rotor_once_in_a_model_with_a_gap(start):
 
     from identification.candidates import start_combinations
     from identification.diagnose import start_spec
+    from identification.fitting import IDENTIFIABLE
     from identification.staged import gap_closed
     from twin.parameters import read_identifiable, read_parameters, write_parameters
 
@@ -313,6 +315,7 @@ def test_start_combinations_count_the_rotor_once_in_a_model_with_a_gap(start):
     out = start_combinations(spec, start_spec(start, spec))
     want = read_identifiable(load_spec()).as_dict()
     got = read_identifiable(gap_closed(out)).as_dict()
+    assert list(want) == list(got) == list(IDENTIFIABLE)
     for name, value in want.items():
         assert got[name] == pytest.approx(value, rel=1e-9), name
     assert effect_value(out, "backlash", joint="theta1") == pytest.approx(0.03)

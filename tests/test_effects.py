@@ -148,6 +148,7 @@ def test_experiment_models_skip_unused_stages_without_changing_a_bit(name):
     """compile_for switches off sensors and island discovery (the simulation reads states only,
     one tree is one island): with every effect, on every joint it goes on, the trajectories are
     bitwise those of the model with both on."""
+    compared = 0
     for joint in EFFECTS[name].joints:
         spec = load_spec()
         add_effect(spec, name, SIZES[name], joint=joint)
@@ -162,3 +163,5 @@ def test_experiment_models_skip_unused_stages_without_changing_a_bit(name):
             y_fast, y_full = predict(fast, [exp])[0], predict(full, [exp])[0]
             assert np.all(np.isfinite(y_fast))
             np.testing.assert_array_equal(y_fast, y_full, err_msg=f"{name}@{joint}, {exp.kind}")
+            compared += 1
+    assert compared == 2 * len(EFFECTS[name].joints) >= 2  # both runs on every joint, at least one joint

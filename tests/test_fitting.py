@@ -226,6 +226,7 @@ def test_a_rejected_trial_stops_simulating_without_changing_the_steps_taken(monk
     whole = run()
     assert cut.message.startswith("converged") and cut.nfev > cut.njev + 1  # trials were rejected
     assert cut.values == whole.values and cut.cost == whole.cost and cut.njev == whole.njev
+    assert len(cut.predictions) == len(whole.predictions) == len(experiments)
     assert all(np.array_equal(a, b) for a, b in zip(cut.predictions, whole.predictions, strict=True))
     assert cut.steps < whole.steps, (cut.steps, whole.steps)
 

@@ -144,6 +144,7 @@ def test_recovers_the_identifiable_combinations_within_2_percent(virtual_lab, fi
     got, want = _scale_free(fitted.identifiable.as_dict()), _scale_free(truth)
     polish = fitted.stages[-1].fit
     km = fitted.identifiable.km
+    assert set(want) == {"P1", "P2", "P3", "g1", "g2", "b1", "b2", "tau_e"}
     for name, value in want.items():
         assert got[name] == pytest.approx(value, rel=0.02), name
         lo, hi = polish.intervals[name]
@@ -184,6 +185,7 @@ def test_table9_start_reaches_the_same_optimum(virtual_lab, fitted):
     spec = load_spec()
     other = identify(spec, exps, start=start_parameters("table9", spec), quiet=True)
     a, b = fitted.identifiable.as_dict(), other.identifiable.as_dict()
+    assert list(a) == list(b) and len(a) == 9  # the nine identifiable combinations
     for name in a:
         assert b[name] == pytest.approx(a[name], rel=2e-3), name
 

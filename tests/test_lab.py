@@ -19,6 +19,7 @@ def clean(tmp_path_factory):
 def test_deterministic_and_truth_beside(clean, tmp_path):
     again = lab.make_lab_dataset(tmp_path / "data", seed=3)
     files = sorted(p.name for p in clean.iterdir())
+    assert len(files) == len(lab._plan()) + 2  # a CSV per planned run, the closed-loop run, dataset.toml
     assert files == sorted(p.name for p in again.iterdir())
     for name in files:
         assert (clean / name).read_bytes() == (again / name).read_bytes()
@@ -38,9 +39,9 @@ def test_clean_data_on_its_truth_is_at_the_noise_floor(clean):
     chain = lab._sensing(spec.compile(), "theta1")
     # voltage noise over the gain, plus ADC quantization (lsb^2 / 12), in rad
     floor = np.hypot(chain.noise, chain.lsb / np.sqrt(12)) / chain.gamma1
-    for exp in ds.experiments:
-        if exp.kind == "closed_loop":
-            continue
+    open_loop = [e for e in ds.experiments if e.kind != "closed_loop"]
+    assert sorted(e.name for e in open_loop) == sorted(plan)
+    for exp in open_loop:
         y = predict(compile_for(spec, exp), [exp], initial=[plan[exp.name]])[0]
         free = [i for i, n in enumerate(exp.outputs) if n not in exp.fixed]
         rms = np.sqrt(np.mean((exp.y - y)[:, free] ** 2, axis=0))

@@ -249,6 +249,7 @@ def test_internals_that_are_not_numbers_still_log(tmp_path: Path) -> None:
     k = log.field("controller", "k")
     np.testing.assert_array_equal(k, np.arange(1, 102))
     phase = log.field("controller", "phase")
+    assert len(phase) == len(k)
     assert np.all(phase[:29] == 1.5) and np.all(np.isnan(phase[29:]))
 
 

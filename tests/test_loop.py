@@ -67,6 +67,7 @@ def test_disturbances_act(twin: Twin) -> None:
     assert np.max(np.abs(kick.theta[:, 1])) > 0.05
     assert kick.tau.sum() * 0.005 == pytest.approx(0.002)
     step = run_loop(twin, make_controller("none"), x0=x0, duration=1.0, disturbances=(InputStep(0.5, 0.1),))
+    assert np.count_nonzero(step.t >= 0.5) == 101  # the ticks from 0.5 s to 1 s
     assert np.all(step.u_applied[step.t >= 0.5] == 0.1) and np.all(step.u == 0)
     assert parse_disturbance("impulse:1:0.002") == TorqueImpulse(1.0, 0.002)
     with pytest.raises(ValueError, match="disturbance"):
@@ -98,6 +99,7 @@ def test_realistic_sensors_match_the_sensor_module(twin: Twin) -> None:
     for chain, start in zip(chains, x0[2:4], strict=True):
         g0, g1 = calibrate_chain(chain, rng=rng)
         unwrappers.append(Unwrapper(g0, g1, vmax=chain.vmax, initial=float(start)))
+    assert len(result.theta) == 201  # 1 s of 5 ms ticks, both ends
     for k, theta in enumerate(result.theta):
         v = [float(voltage(c, np.array([q]), rng=rng)[0]) for c, q in zip(chains, theta, strict=True)]
         assert result.v[k].tolist() == v

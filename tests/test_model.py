@@ -53,6 +53,7 @@ def test_model_without_the_named_elements(tmp_path):
 def test_keyframes_are_the_equilibria():
     twin = Twin.from_file()
     data = mujoco.MjData(twin.model)
+    assert twin.model.nkey == len(EQUILIBRIA) == 4  # up-up, up-down, down-up, down-down
     for name, angles in EQUILIBRIA.items():
         mujoco.mj_resetDataKeyframe(twin.model, data, twin.model.key(name).id)
         mujoco.mj_forward(twin.model, data)
@@ -88,6 +89,7 @@ def test_state_read_back_from_rollout_matches_mj_forward():
     traj = simulate(twin, np.array([0.5, -1.0, -2.5, 0.3, 3.0]), u)
     data = mujoco.MjData(twin.model)
     twin.set_state(data, traj.x[0], u=u[0])
+    assert len(u) == len(traj.x) == 101  # 0.5 s of 5 ms samples, both ends
     for k in range(len(u) - 1):
         data.ctrl[twin.actuator_id] = u[k]
         for _ in range(2):
