@@ -364,43 +364,72 @@ def test_the_refit_from_the_start_that_fits_train_better_is_kept():
         keep_better(["staged failed", "polish failed"])
 
 
-def test_screens_too_close_to_tell_apart_are_refitted_too():
-    from identification.candidates import Screen, to_refit
+def test_screens_too_close_to_tell_apart_are_refitted_too(tmp_path):
+    """Free swings with dry friction hidden on theta2, each candidate screened with its own
+    interacting parameters: dry friction and quadratic drag (two dissipations on theta2, each with a
+    b2 step) both remove almost all of the error, so the one-step screen cannot tell them apart and
+    both are refitted; armature and the sensor effects gain a small share and are not."""
+    from identification.candidates import CLOSE_GAIN, EXTRA_REFITS, screen_candidates, to_refit
 
-    def sc(effect, joint, predicted, current=87.6):
-        return Screen(Candidate(effect, joint, ()), 0.0, predicted, 0.0, current)
+    exps, _, model = _lab(tmp_path, {"dry_friction": 5e-4}, seed=1)
+    swings = [e for e in exps if e.kind == "free_swing"][:6]
+    train = [e for e in swings if e.split == "train"]
+    labels = ("dry_friction@theta2", "quadratic_drag@theta2", "armature@theta2", "sensor_offset@theta2",
+              "sensor_deadzone@theta2", PARAMETERS_ONLY)  # fmt: skip
+    cands = [c for c in candidates_for(model) if c.label in labels]
+    screens = screen_candidates(model, cands, train, floor=noise_floor(swings))
+    assert sorted(s.candidate.label for s in screens) == sorted(labels)
+    effects = [s for s in screens if s.candidate.effect != PARAMETERS_ONLY]
+    best = effects[0]
+    assert best.candidate.label == "dry_friction@theta2" and best.predicted < 0.01 * best.current
+    close = {s.candidate.label for s in effects[1:] if s.gain >= CLOSE_GAIN * best.gain}
+    assert close == {"quadratic_drag@theta2"} and len(close) <= EXTRA_REFITS
+    assert [s.candidate.label for s in to_refit(screens, 1)] == [
+        "dry_friction@theta2", "quadratic_drag@theta2", PARAMETERS_ONLY]  # fmt: skip
+    # asked for the top two, the close one is among them and nothing far is added
+    assert [s.candidate.label for s in to_refit(screens, 2)] == [
+        "dry_friction@theta2", "quadratic_drag@theta2", PARAMETERS_ONLY]  # fmt: skip
 
-    # seed 31, round 2 of two hidden effects: the missing dry friction screened fourth
-    screens = [sc("armature", "theta2", 77.3), sc("sensor_offset", "theta2", 78.8), sc("quadratic_drag", "theta2", 80.0),
-               sc("dry_friction", "theta2", 80.1), sc("static_friction", "theta2", 80.1),
-               sc("deadband", "motor", 82.9), sc(PARAMETERS_ONLY, "", 90.5)]  # fmt: skip
-    labels = [s.candidate.label for s in to_refit(screens, 3)]
-    assert labels == ["armature@theta2", "sensor_offset@theta2", "quadratic_drag@theta2", "dry_friction@theta2",
-                      "static_friction@theta2", PARAMETERS_ONLY]  # fmt: skip
-    # a screen that separates them: the best gains 30, the fourth 5 -> only the top three
-    screens = [sc("armature", "theta2", 57.6), *screens[1:]]
-    labels = [s.candidate.label for s in to_refit(screens, 3)]
-    assert labels == ["armature@theta2", "sensor_offset@theta2", "quadratic_drag@theta2", PARAMETERS_ONLY]
 
-
-def test_when_every_screen_moves_the_same_parameters_gains_count_from_their_own_step():
-    """The demo's round 1 with every combination in each screen step: the parameters alone reach
-    463.8 from 701.0; backlash and delay gain 120 and 93 beyond that, the next three 9-10. Counted
-    from the current model (238-357) all five would be "too close to tell apart" and refitted."""
+def test_when_every_screen_moves_the_same_parameters_gains_count_from_their_own_step(tmp_path):
+    """Free swings with dry friction hidden on theta2, screened from a model whose b2 is 3x off: the
+    parameters' own step (every combination but the reference, as a full refit moves them) removes
+    most of the error, so what an effect gains beyond it tells the effects apart. Counted from the
+    current model every gain holds that shared step and the screen cannot separate them."""
     from dataclasses import replace as dc_replace
 
-    from identification.candidates import Screen, to_refit
+    from identification.candidates import CLOSE_GAIN, EXTRA_REFITS, REFERENCE, screen_candidates, to_refit
+    from identification.fitting import IDENTIFIABLE
+    from twin.parameters import read_parameters, write_parameters
 
-    def sc(effect, joint, predicted):
-        return Screen(Candidate(effect, joint, ()), 0.0, predicted, 0.0, 701.0, 463.8)
-
-    screens = [sc("backlash", "theta1", 343.7), sc("delay", "motor", 371.2), sc("static_friction", "theta2", 453.8),
-               sc("sensor_offset", "theta1", 454.9), sc("armature", "theta1", 455.2), sc(PARAMETERS_ONLY, "", 463.8)]  # fmt: skip
-    assert screens[2].gain == pytest.approx(10.0)
-    assert [s.candidate.label for s in to_refit(screens, 2)] == ["backlash@theta1", "delay@motor", PARAMETERS_ONLY]
-    narrow = [dc_replace(s, baseline=math.nan) for s in screens]  # gains from the current model
-    assert [s.candidate.label for s in to_refit(narrow, 2)] == [
-        "backlash@theta1", "delay@motor", "static_friction@theta2", "sensor_offset@theta1", PARAMETERS_ONLY]  # fmt: skip
+    exps, _, model = _lab(tmp_path, {"dry_friction": 1.5e-3}, seed=1)
+    params = read_parameters(model)
+    write_parameters(model, dc_replace(params, b2=3.0 * params.b2))
+    swings = [e for e in exps if e.kind == "free_swing"][:6]
+    train = [e for e in swings if e.split == "train"]
+    labels = ("dry_friction@theta2", "quadratic_drag@theta2", "armature@theta2", "sensor_offset@theta2",
+              PARAMETERS_ONLY)  # fmt: skip
+    cands = [c for c in candidates_for(model) if c.label in labels]
+    assert sorted(c.label for c in cands) == sorted(labels)
+    every = tuple(p for p in IDENTIFIABLE if p != REFERENCE)
+    screens = screen_candidates(model, cands, train, floor=noise_floor(swings), parameters=every)
+    assert sorted(s.candidate.label for s in screens) == sorted(labels)
+    (own,) = [s for s in screens if s.candidate.effect == PARAMETERS_ONLY]
+    assert all(s.baseline == own.predicted and s.current == own.current for s in screens)
+    assert own.predicted < 0.1 * own.current  # the premise: the step fixes most of the 3x b2 error
+    assert own.gain == 0.0
+    effects = [s for s in screens if s.candidate.effect != PARAMETERS_ONLY]
+    best, rest = effects[0], effects[1:]
+    assert best.candidate.label == "dry_friction@theta2" and best.gain > 0
+    assert all(s.gain < CLOSE_GAIN * best.gain for s in rest)  # beyond the shared step it stands alone
+    assert [s.candidate.label for s in to_refit(screens, 1)] == ["dry_friction@theta2", PARAMETERS_ONLY]
+    # the same predictions with gains counted from the current model: each holds the parameters' step,
+    # every one is within CLOSE_GAIN of the best, and the next EXTRA_REFITS are refitted as well
+    narrow = [dc_replace(s, baseline=math.nan) for s in screens]
+    from_current = [s.gain for s in narrow if s.candidate.effect != PARAMETERS_ONLY]
+    assert from_current[0] == max(from_current) and min(from_current) >= CLOSE_GAIN * from_current[0]
+    chosen = [s.candidate.label for s in to_refit(narrow, 1)]
+    assert chosen == [s.candidate.label for s in effects[: 1 + EXTRA_REFITS]] + [PARAMETERS_ONLY]
 
 
 def test_the_pool_refits_each_candidate_from_both_starts(tmp_path):
