@@ -261,7 +261,7 @@ def test_the_simpler_of_two_nested_effects_wins_unless_the_general_fits_clearly_
     from identification.candidates import OCCAM, Scores, verdict
 
     current = Scores(chi2=601e3, n=1000, mean_nrmse=0.1, nrmse={}, typical=601.0)
-    # the demo's runoff: LuGre better on test, worse on train -> plain Coulomb friction
+    # LuGre better on test but worse on train -> plain Coulomb friction
     text, found = verdict([_result("static_friction", train=47.2, test=9.6, value=9.5e-4),
                            _result("dry_friction", train=38.4, test=25.6, value=5.1e-4)], current)  # fmt: skip
     assert found.candidate.effect == "dry_friction" and "preferred to static_friction" in text
@@ -275,7 +275,7 @@ def test_the_simpler_of_two_nested_effects_wins_unless_the_general_fits_clearly_
 def test_a_nested_pair_runs_off_unless_the_simpler_effect_fits_train_and_test_at_least_as_well():
     from identification.candidates import _runoff
 
-    # the demo's round 2 (typical train MSE/noise; test from its NRMSE): Coulomb ahead on both
+    # Coulomb ahead on train and on test (typical MSE/noise): it alone is polished further
     dry = _result("dry_friction", train=1.75, test=4.0, value=5.1e-4)
     static = _result("static_friction", train=6.75, test=9.0, value=9.5e-4)
     assert _runoff((dry, static)) == (dry,) and _runoff((static, dry)) == (dry,)
@@ -486,12 +486,12 @@ def test_the_next_round_reuses_the_staged_refit_that_made_its_model(tmp_path, mo
 
 
 def test_a_screen_moving_every_refitted_combination_sees_an_effect_the_model_absorbed(tmp_path):
-    """Seed 31 with a 20 ms motor delay and a theta1 sensor offset hidden: round 1 found the offset,
-    and its refit took up the delay in the rotor inertia (P1 7x) and tau_e (12.3 ms) (the model here:
-    the combinations and offset that refit reached). Screened with
-    only its interacting parameters (tau_e, km) the delay predicted 47.6 of 50.8 noise variances,
-    tenth of all 15, and was not refitted (39.4 since a probe may also skip the parameters' step); with every combination the full refit fits moving in each screen
-    step, the step can undo the bias and the delay screens first (4.5 against armature on theta1's 9.0)."""
+    """Seed 31 with a 20 ms motor delay and a theta1 sensor offset hidden, and a model under test
+    that has the offset and combinations that took up the delay (rotor inertia P1 7x, tau_e
+    12.3 ms: what a refit with the offset and without the delay reaches on these runs). Screened
+    with only its interacting parameters (tau_e, km) the delay gains little, since the bias sits in
+    P1; with every combination a full refit moves in each screen step, the step can undo the bias
+    and the delay screens first, leaving half the runner-up's error or less."""
     from dataclasses import replace as dc_replace
 
     from identification.candidates import REFERENCE, _open_loop, screen_candidates
@@ -513,7 +513,7 @@ def test_a_screen_moving_every_refitted_combination_sees_an_effect_the_model_abs
     wide = screen_candidates(model, cands, train, floor=floor, parameters=every)
     delay = {sc.candidate.label: sc for sc in narrow}["delay@motor"]
     assert wide[0].candidate.label == "delay@motor"
-    assert wide[0].predicted < 0.25 * delay.predicted  # 4.5 against 39.4 with tau_e and km alone
+    assert wide[0].predicted < 0.25 * delay.predicted
     assert wide[0].predicted < 0.5 * wide[1].predicted  # it leaves half the runner-up's error, or less
 
 
@@ -543,9 +543,8 @@ def test_a_model_at_the_noise_floor_is_neither_screened_nor_refitted(tmp_path):
 
 
 def test_when_no_chosen_candidate_explains_the_error_the_others_are_refitted(tmp_path):
-    """The screen is one linearized step and can rank the missing effect low (the demo's round 2
-    once put dry friction on theta2 12th of 15, from a model that had absorbed it in its other
-    parameters). Made to choose no effect here (refit_top=0: the parameters only), the refits explain
+    """The screen is one linearized step and can rank the missing effect low (from a model that
+    absorbed it in its other parameters, a probe of the true size can fit worse than none). Made to choose no effect here (refit_top=0: the parameters only), the refits explain
     nothing, so before its verdict the ranking refits the candidates it had screened out and finds
     the hidden dry friction; without widening it says no candidate was tried."""
     exps, truth, model = _lab(tmp_path, {"dry_friction": 1.5e-3}, seed=1)
@@ -564,11 +563,11 @@ def test_when_no_chosen_candidate_explains_the_error_the_others_are_refitted(tmp
 
 
 def test_a_widened_verdict_must_beat_the_negligible_refits_too():
-    """Seed 31's final round, after both hidden effects were found (figures from the slow test): among
-    a dozen widened refits armature on theta1 beat the parameters-only refit (test typical 4.23
-    against 7.0 from 7.6), but a theta2 offset refitted to a negligible size, a parameters-only refit
-    along another path, reached 3.42. Judged against the parameters-only refit alone it is a missing
-    effect; judged against the negligible refits too, as a widened ranking is, it is not."""
+    """A widened ranking with no effect missing: armature on theta1 beats the parameters-only refit
+    (test typical 4.23 against 7.0, from 7.6), but a theta2 offset refitted to a negligible size, a
+    parameters-only refit along another path, reaches 3.42. Judged against the parameters-only
+    refit alone it is a missing effect; judged against the negligible refits too, as a widened
+    ranking is, it is not."""
     from identification.candidates import CandidateResult, Scores, verdict
 
     def scores(typical: float) -> Scores:
@@ -583,6 +582,6 @@ def test_a_widened_verdict_must_beat_the_negligible_refits_too():
                result(PARAMETERS_ONLY, "", 0.0, 7.0)]  # fmt: skip
     current = scores(7.6)
     _, missing = verdict(results, current)
-    assert missing is not None and missing.candidate.effect == "armature"  # the failure widening had met
+    assert missing is not None and missing.candidate.effect == "armature"  # the parameters-only refit alone
     text, missing = verdict(results, current, negligible_as_parameters=True)
     assert missing is None and text.startswith("No missing effect"), text
