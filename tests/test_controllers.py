@@ -100,9 +100,9 @@ def test_unknown_controller_and_setting() -> None:
 
 
 def test_observer_placement_with_a_near_double_pole_at_zero() -> None:
-    # The parameters the demo fitted with dry friction (seed 0, round 2): link 1's inertia halved
-    # makes the fast mode -960 rad/s, the observer's complex pair lands at |z| ~ 1e-5 and YT's
-    # robustness iteration no longer converges (control.place warned: an error under this suite).
+    # Combinations a refit with dry friction reaches on the demo's data (seed 0): link 1's inertia
+    # halved makes the fast mode -960 rad/s, the observer's complex pair lands at |z| ~ 1e-5, where
+    # YT's robustness iteration does not converge (control.place warns: an error under this suite).
     params = replace(
         read_identifiable(load_spec()),
         P1=0.006092, P2=0.0006183, P3=0.0006268, g1=0.1451, g2=0.07003, b1=5.2397, b2=4.289e-5, tau_e=0.008142,

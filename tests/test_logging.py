@@ -380,11 +380,11 @@ def test_internal_names_that_ros_cannot_take_are_renamed_once() -> None:
         "u_unsaturated", "e", "x_y", "x2nd", "x_y_2", "x_i")
 
 
-def test_logs_written_as_json_by_earlier_versions_still_read(tmp_path: Path) -> None:
-    """Logs from before the binary tick messages (JSON, schema rotpend.Tick) read as they did."""
+def test_logs_with_json_tick_messages_are_read(tmp_path: Path) -> None:
+    """Logs whose ticks are JSON messages (schema rotpend.Tick, encoding json) read like binary ones."""
     from mcap.writer import Writer
 
-    path = tmp_path / "old.mcap"
+    path = tmp_path / "json.mcap"
     ticks = [{"t": 0.005 * k, "state": {"dtheta1": 0.1 * k, "dtheta2": 0.0, "theta1": 1.0, "theta2": -1.0, "T": 0.0},
               "control": {"u": 0.5, "u_applied": 0.5, "torque": 0.0, "tau_disturbance": 0.0}} for k in range(5)]
     ticks[2]["controller"] = {"e": 3.0}
