@@ -103,6 +103,7 @@ def test_reported_95_percent_interval_covers_the_truth(damping_fit):
 
 def test_fit_estimates_each_swing_initial_state(damping_fit):
     result, *_, starts = damping_fit
+    assert len(result.initial) == len(starts) == 3  # one estimate per swing
     for init, (angle, velocity) in zip(result.initial, starts, strict=True):
         a, v = init["theta2"]
         # sd of these estimates ~1e-4 rad and ~2e-3 rad/s (derived in the velocity test below)
