@@ -42,6 +42,7 @@ def _lab(tmp_path, effects, *, seed, joints=None):
 def test_noise_floor_matches_the_lab_sensor(tmp_path):
     exps, _, _ = _lab(tmp_path, {}, seed=3)
     floor = noise_floor(exps)
+    assert set(floor) == {"theta1", "theta2"}
     # 12-bit ADC over 2 pi (lsb 1.53e-3 rad, lsb^2/12) plus 1 mV noise (1.28e-3 rad): 1.35e-3 rad
     lsb = 2 * math.pi / 4096
     expected = math.hypot(lsb / math.sqrt(12), 0.001 * 2 * math.pi / 4.9)
@@ -260,7 +261,7 @@ def test_the_simpler_of_two_nested_effects_wins_unless_the_general_fits_clearly_
     from identification.candidates import OCCAM, Scores, verdict
 
     current = Scores(chi2=601e3, n=1000, mean_nrmse=0.1, nrmse={}, typical=601.0)
-    # the demo's runoff: LuGre better on test, worse on train -> plain Coulomb friction
+    # LuGre better on test but worse on train -> plain Coulomb friction
     text, found = verdict([_result("static_friction", train=47.2, test=9.6, value=9.5e-4),
                            _result("dry_friction", train=38.4, test=25.6, value=5.1e-4)], current)  # fmt: skip
     assert found.candidate.effect == "dry_friction" and "preferred to static_friction" in text
@@ -274,7 +275,7 @@ def test_the_simpler_of_two_nested_effects_wins_unless_the_general_fits_clearly_
 def test_a_nested_pair_runs_off_unless_the_simpler_effect_fits_train_and_test_at_least_as_well():
     from identification.candidates import _runoff
 
-    # the demo's round 2 (typical train MSE/noise; test from its NRMSE): Coulomb ahead on both
+    # Coulomb ahead on train and on test (typical MSE/noise): it alone is polished further
     dry = _result("dry_friction", train=1.75, test=4.0, value=5.1e-4)
     static = _result("static_friction", train=6.75, test=9.0, value=9.5e-4)
     assert _runoff((dry, static)) == (dry,) and _runoff((static, dry)) == (dry,)
@@ -302,6 +303,7 @@ def test_start_combinations_count_the_rotor_once_in_a_model_with_a_gap(start):
 
     from identification.candidates import start_combinations
     from identification.diagnose import start_spec
+    from identification.fitting import IDENTIFIABLE
     from identification.staged import gap_closed
     from twin.parameters import read_identifiable, read_parameters, write_parameters
 
@@ -313,6 +315,7 @@ def test_start_combinations_count_the_rotor_once_in_a_model_with_a_gap(start):
     out = start_combinations(spec, start_spec(start, spec))
     want = read_identifiable(load_spec()).as_dict()
     got = read_identifiable(gap_closed(out)).as_dict()
+    assert list(want) == list(got) == list(IDENTIFIABLE)
     for name, value in want.items():
         assert got[name] == pytest.approx(value, rel=1e-9), name
     assert effect_value(out, "backlash", joint="theta1") == pytest.approx(0.03)
@@ -361,43 +364,72 @@ def test_the_refit_from_the_start_that_fits_train_better_is_kept():
         keep_better(["staged failed", "polish failed"])
 
 
-def test_screens_too_close_to_tell_apart_are_refitted_too():
-    from identification.candidates import Screen, to_refit
+def test_screens_too_close_to_tell_apart_are_refitted_too(tmp_path):
+    """Free swings with dry friction hidden on theta2, each candidate screened with its own
+    interacting parameters: dry friction and quadratic drag (two dissipations on theta2, each with a
+    b2 step) both remove almost all of the error, so the one-step screen cannot tell them apart and
+    both are refitted; armature and the sensor effects gain a small share and are not."""
+    from identification.candidates import CLOSE_GAIN, EXTRA_REFITS, screen_candidates, to_refit
 
-    def sc(effect, joint, predicted, current=87.6):
-        return Screen(Candidate(effect, joint, ()), 0.0, predicted, 0.0, current)
+    exps, _, model = _lab(tmp_path, {"dry_friction": 5e-4}, seed=1)
+    swings = [e for e in exps if e.kind == "free_swing"][:6]
+    train = [e for e in swings if e.split == "train"]
+    labels = ("dry_friction@theta2", "quadratic_drag@theta2", "armature@theta2", "sensor_offset@theta2",
+              "sensor_deadzone@theta2", PARAMETERS_ONLY)  # fmt: skip
+    cands = [c for c in candidates_for(model) if c.label in labels]
+    screens = screen_candidates(model, cands, train, floor=noise_floor(swings))
+    assert sorted(s.candidate.label for s in screens) == sorted(labels)
+    effects = [s for s in screens if s.candidate.effect != PARAMETERS_ONLY]
+    best = effects[0]
+    assert best.candidate.label == "dry_friction@theta2" and best.predicted < 0.01 * best.current
+    close = {s.candidate.label for s in effects[1:] if s.gain >= CLOSE_GAIN * best.gain}
+    assert close == {"quadratic_drag@theta2"} and len(close) <= EXTRA_REFITS
+    assert [s.candidate.label for s in to_refit(screens, 1)] == [
+        "dry_friction@theta2", "quadratic_drag@theta2", PARAMETERS_ONLY]  # fmt: skip
+    # asked for the top two, the close one is among them and nothing far is added
+    assert [s.candidate.label for s in to_refit(screens, 2)] == [
+        "dry_friction@theta2", "quadratic_drag@theta2", PARAMETERS_ONLY]  # fmt: skip
 
-    # seed 31, round 2 of two hidden effects: the missing dry friction screened fourth
-    screens = [sc("armature", "theta2", 77.3), sc("sensor_offset", "theta2", 78.8), sc("quadratic_drag", "theta2", 80.0),
-               sc("dry_friction", "theta2", 80.1), sc("static_friction", "theta2", 80.1),
-               sc("deadband", "motor", 82.9), sc(PARAMETERS_ONLY, "", 90.5)]  # fmt: skip
-    labels = [s.candidate.label for s in to_refit(screens, 3)]
-    assert labels == ["armature@theta2", "sensor_offset@theta2", "quadratic_drag@theta2", "dry_friction@theta2",
-                      "static_friction@theta2", PARAMETERS_ONLY]  # fmt: skip
-    # a screen that separates them: the best gains 30, the fourth 5 -> only the top three
-    screens = [sc("armature", "theta2", 57.6), *screens[1:]]
-    labels = [s.candidate.label for s in to_refit(screens, 3)]
-    assert labels == ["armature@theta2", "sensor_offset@theta2", "quadratic_drag@theta2", PARAMETERS_ONLY]
 
-
-def test_when_every_screen_moves_the_same_parameters_gains_count_from_their_own_step():
-    """The demo's round 1 with every combination in each screen step: the parameters alone reach
-    463.8 from 701.0; backlash and delay gain 120 and 93 beyond that, the next three 9-10. Counted
-    from the current model (238-357) all five would be "too close to tell apart" and refitted."""
+def test_when_every_screen_moves_the_same_parameters_gains_count_from_their_own_step(tmp_path):
+    """Free swings with dry friction hidden on theta2, screened from a model whose b2 is 3x off: the
+    parameters' own step (every combination but the reference, as a full refit moves them) removes
+    most of the error, so what an effect gains beyond it tells the effects apart. Counted from the
+    current model every gain holds that shared step and the screen cannot separate them."""
     from dataclasses import replace as dc_replace
 
-    from identification.candidates import Screen, to_refit
+    from identification.candidates import CLOSE_GAIN, EXTRA_REFITS, REFERENCE, screen_candidates, to_refit
+    from identification.fitting import IDENTIFIABLE
+    from twin.parameters import read_parameters, write_parameters
 
-    def sc(effect, joint, predicted):
-        return Screen(Candidate(effect, joint, ()), 0.0, predicted, 0.0, 701.0, 463.8)
-
-    screens = [sc("backlash", "theta1", 343.7), sc("delay", "motor", 371.2), sc("static_friction", "theta2", 453.8),
-               sc("sensor_offset", "theta1", 454.9), sc("armature", "theta1", 455.2), sc(PARAMETERS_ONLY, "", 463.8)]  # fmt: skip
-    assert screens[2].gain == pytest.approx(10.0)
-    assert [s.candidate.label for s in to_refit(screens, 2)] == ["backlash@theta1", "delay@motor", PARAMETERS_ONLY]
-    narrow = [dc_replace(s, baseline=math.nan) for s in screens]  # gains from the current model
-    assert [s.candidate.label for s in to_refit(narrow, 2)] == [
-        "backlash@theta1", "delay@motor", "static_friction@theta2", "sensor_offset@theta1", PARAMETERS_ONLY]  # fmt: skip
+    exps, _, model = _lab(tmp_path, {"dry_friction": 1.5e-3}, seed=1)
+    params = read_parameters(model)
+    write_parameters(model, dc_replace(params, b2=3.0 * params.b2))
+    swings = [e for e in exps if e.kind == "free_swing"][:6]
+    train = [e for e in swings if e.split == "train"]
+    labels = ("dry_friction@theta2", "quadratic_drag@theta2", "armature@theta2", "sensor_offset@theta2",
+              PARAMETERS_ONLY)  # fmt: skip
+    cands = [c for c in candidates_for(model) if c.label in labels]
+    assert sorted(c.label for c in cands) == sorted(labels)
+    every = tuple(p for p in IDENTIFIABLE if p != REFERENCE)
+    screens = screen_candidates(model, cands, train, floor=noise_floor(swings), parameters=every)
+    assert sorted(s.candidate.label for s in screens) == sorted(labels)
+    (own,) = [s for s in screens if s.candidate.effect == PARAMETERS_ONLY]
+    assert all(s.baseline == own.predicted and s.current == own.current for s in screens)
+    assert own.predicted < 0.1 * own.current  # the premise: the step fixes most of the 3x b2 error
+    assert own.gain == 0.0
+    effects = [s for s in screens if s.candidate.effect != PARAMETERS_ONLY]
+    best, rest = effects[0], effects[1:]
+    assert best.candidate.label == "dry_friction@theta2" and best.gain > 0
+    assert all(s.gain < CLOSE_GAIN * best.gain for s in rest)  # beyond the shared step it stands alone
+    assert [s.candidate.label for s in to_refit(screens, 1)] == ["dry_friction@theta2", PARAMETERS_ONLY]
+    # the same predictions with gains counted from the current model: each holds the parameters' step,
+    # every one is within CLOSE_GAIN of the best, and the next EXTRA_REFITS are refitted as well
+    narrow = [dc_replace(s, baseline=math.nan) for s in screens]
+    from_current = [s.gain for s in narrow if s.candidate.effect != PARAMETERS_ONLY]
+    assert from_current[0] == max(from_current) and min(from_current) >= CLOSE_GAIN * from_current[0]
+    chosen = [s.candidate.label for s in to_refit(narrow, 1)]
+    assert chosen == [s.candidate.label for s in effects[: 1 + EXTRA_REFITS]] + [PARAMETERS_ONLY]
 
 
 def test_the_pool_refits_each_candidate_from_both_starts(tmp_path):
@@ -454,12 +486,12 @@ def test_the_next_round_reuses_the_staged_refit_that_made_its_model(tmp_path, mo
 
 
 def test_a_screen_moving_every_refitted_combination_sees_an_effect_the_model_absorbed(tmp_path):
-    """Seed 31 with a 20 ms motor delay and a theta1 sensor offset hidden: round 1 found the offset,
-    and its refit took up the delay in the rotor inertia (P1 7x) and tau_e (12.3 ms) (the model here:
-    the combinations and offset that refit reached). Screened with
-    only its interacting parameters (tau_e, km) the delay predicted 47.6 of 50.8 noise variances,
-    tenth of all 15, and was not refitted (39.4 since a probe may also skip the parameters' step); with every combination the full refit fits moving in each screen
-    step, the step can undo the bias and the delay screens first (4.5 against armature on theta1's 9.0)."""
+    """Seed 31 with a 20 ms motor delay and a theta1 sensor offset hidden, and a model under test
+    that has the offset and combinations that took up the delay (rotor inertia P1 7x, tau_e
+    12.3 ms: what a refit with the offset and without the delay reaches on these runs). Screened
+    with only its interacting parameters (tau_e, km) the delay gains little, since the bias sits in
+    P1; with every combination a full refit moves in each screen step, the step can undo the bias
+    and the delay screens first, leaving half the runner-up's error or less."""
     from dataclasses import replace as dc_replace
 
     from identification.candidates import REFERENCE, _open_loop, screen_candidates
@@ -481,7 +513,7 @@ def test_a_screen_moving_every_refitted_combination_sees_an_effect_the_model_abs
     wide = screen_candidates(model, cands, train, floor=floor, parameters=every)
     delay = {sc.candidate.label: sc for sc in narrow}["delay@motor"]
     assert wide[0].candidate.label == "delay@motor"
-    assert wide[0].predicted < 0.25 * delay.predicted  # 4.5 against 39.4 with tau_e and km alone
+    assert wide[0].predicted < 0.25 * delay.predicted
     assert wide[0].predicted < 0.5 * wide[1].predicted  # it leaves half the runner-up's error, or less
 
 
@@ -511,9 +543,8 @@ def test_a_model_at_the_noise_floor_is_neither_screened_nor_refitted(tmp_path):
 
 
 def test_when_no_chosen_candidate_explains_the_error_the_others_are_refitted(tmp_path):
-    """The screen is one linearized step and can rank the missing effect low (the demo's round 2
-    once put dry friction on theta2 12th of 15, from a model that had absorbed it in its other
-    parameters). Made to choose no effect here (refit_top=0: the parameters only), the refits explain
+    """The screen is one linearized step and can rank the missing effect low (from a model that
+    absorbed it in its other parameters, a probe of the true size can fit worse than none). Made to choose no effect here (refit_top=0: the parameters only), the refits explain
     nothing, so before its verdict the ranking refits the candidates it had screened out and finds
     the hidden dry friction; without widening it says no candidate was tried."""
     exps, truth, model = _lab(tmp_path, {"dry_friction": 1.5e-3}, seed=1)
@@ -532,11 +563,11 @@ def test_when_no_chosen_candidate_explains_the_error_the_others_are_refitted(tmp
 
 
 def test_a_widened_verdict_must_beat_the_negligible_refits_too():
-    """Seed 31's final round, after both hidden effects were found (figures from the slow test): among
-    a dozen widened refits armature on theta1 beat the parameters-only refit (test typical 4.23
-    against 7.0 from 7.6), but a theta2 offset refitted to a negligible size, a parameters-only refit
-    along another path, reached 3.42. Judged against the parameters-only refit alone it is a missing
-    effect; judged against the negligible refits too, as a widened ranking is, it is not."""
+    """A widened ranking with no effect missing: armature on theta1 beats the parameters-only refit
+    (test typical 4.23 against 7.0, from 7.6), but a theta2 offset refitted to a negligible size, a
+    parameters-only refit along another path, reaches 3.42. Judged against the parameters-only
+    refit alone it is a missing effect; judged against the negligible refits too, as a widened
+    ranking is, it is not."""
     from identification.candidates import CandidateResult, Scores, verdict
 
     def scores(typical: float) -> Scores:
@@ -551,6 +582,6 @@ def test_a_widened_verdict_must_beat_the_negligible_refits_too():
                result(PARAMETERS_ONLY, "", 0.0, 7.0)]  # fmt: skip
     current = scores(7.6)
     _, missing = verdict(results, current)
-    assert missing is not None and missing.candidate.effect == "armature"  # the failure widening had met
+    assert missing is not None and missing.candidate.effect == "armature"  # the parameters-only refit alone
     text, missing = verdict(results, current, negligible_as_parameters=True)
     assert missing is None and text.startswith("No missing effect"), text

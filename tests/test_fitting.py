@@ -103,6 +103,7 @@ def test_reported_95_percent_interval_covers_the_truth(damping_fit):
 
 def test_fit_estimates_each_swing_initial_state(damping_fit):
     result, *_, starts = damping_fit
+    assert len(result.initial) == len(starts) == 3  # one estimate per swing
     for init, (angle, velocity) in zip(result.initial, starts, strict=True):
         a, v = init["theta2"]
         # sd of these estimates ~1e-4 rad and ~2e-3 rad/s (derived in the velocity test below)
@@ -226,6 +227,7 @@ def test_a_rejected_trial_stops_simulating_without_changing_the_steps_taken(monk
     whole = run()
     assert cut.message.startswith("converged") and cut.nfev > cut.njev + 1  # trials were rejected
     assert cut.values == whole.values and cut.cost == whole.cost and cut.njev == whole.njev
+    assert len(cut.predictions) == len(whole.predictions) == len(experiments)
     assert all(np.array_equal(a, b) for a, b in zip(cut.predictions, whole.predictions, strict=True))
     assert cut.steps < whole.steps, (cut.steps, whole.steps)
 
