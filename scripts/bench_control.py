@@ -108,7 +108,8 @@ def _logger_alone(twin: Twin, path: Path, duration: float, repeat: int) -> float
     return _cpu(feed, repeat) * 1e6 / n
 
 
-def speed(twin: Twin, duration: float, repeat: int) -> None:
+def speed_timings(twin: Twin, duration: float, repeat: int) -> dict[str, float]:
+    """CPU seconds of each loop variant (min of ``repeat`` interleaved runs), log size, replay, logging parts."""
     n_ticks = round(duration / 0.005) + 1
     model = twin.model
     data = mujoco.MjData(model)
@@ -135,17 +136,23 @@ def speed(twin: Twin, duration: float, repeat: int) -> None:
         for _ in range(repeat):  # interleaved, so that every figure sees the same mix of machine load
             for name, fn in configs.items():
                 best[name] = min(best[name], _cpu(fn, 1))
-        t_phys, t_zero, t_lqr, t_log, t_log_notf = (best[k] for k in configs)
         run_loop(twin, lqr, x0=X0_UP, duration=duration, logger=LoopLogger(path))
-        size = os.path.getsize(path)
-        t_open = _cpu(lambda: replay_log(path, mode="open"), 1)
-        t_closed = _cpu(lambda: replay_log(path, mode="closed"), 1)
+        best["size"] = os.path.getsize(path)
+        best["open"] = _cpu(lambda: replay_log(path, mode="open"), 1)
+        best["closed"] = _cpu(lambda: replay_log(path, mode="closed"), 1)
+        best["parts"] = _logging_parts(twin, Path(tmp) / "parts.mcap", duration)  # type: ignore[assignment]
+        best["alone"] = _logger_alone(twin, Path(tmp) / "alone.mcap", duration, repeat)
+    best["duration"], best["n_ticks"], best["repeat"] = duration, n_ticks, repeat
+    return best
 
-        parts = _logging_parts(twin, Path(tmp) / "parts.mcap", duration)
-        alone = _logger_alone(twin, Path(tmp) / "alone.mcap", duration, repeat)
+
+def print_speed(b: dict[str, float]) -> None:
+    duration, n_ticks, repeat = b["duration"], b["n_ticks"], b["repeat"]
+    t_phys, t_zero, t_lqr, t_log, t_log_notf = (b[k] for k in ("physics", "zero", "lqr", "log", "log_notf"))
+    parts: dict[str, float] = b["parts"]  # type: ignore[assignment]
     per = 1e6 / n_ticks
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; CPU time, min of {repeat} runs, "
-          f"{duration:.0f} s simulated = {n_ticks} ticks")
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; CPU time, min of {repeat:.0f} runs, "
+          f"{duration:.0f} s simulated = {n_ticks:.0f} ticks")
     print(f"  physics alone (2 x RK4 mj_step per tick): {t_phys * per:6.1f} us/tick -> at most {duration / t_phys:.0f}x")
     print(f"  loop, u = 0, no logging:                  {t_zero * per:6.1f} us/tick "
           f"(loop body {(t_zero - t_phys) * per:.1f} us)")
@@ -159,33 +166,80 @@ def speed(twin: Twin, duration: float, repeat: int) -> None:
     print(f"  logging per tick: {log_us:.1f} us = start, close and the loop's hand-over "
           f"{log_us - sum(parts.values()):.1f} us (by difference)"
           " + " + " + ".join(f"{name} {us:.1f} us" for name, us in parts.items()))
-    print(f"  the logger alone, fed the recorded ticks of one run in its batches: {alone:.1f} us/tick")
-    print(f"  file size: {size / 1e6 * 60 / duration:.2f} MB per simulated minute")
-    print(f"  replay of a {duration:.0f} s log (CPU s, read included): open loop {t_open:.2f} s, "
-          f"closed loop {t_closed:.2f} s")
+    print(f"  the logger alone, fed the recorded ticks of one run in its batches: {b['alone']:.1f} us/tick")
+    print(f"  file size: {b['size'] / 1e6 * 60 / duration:.2f} MB per simulated minute")
+    print(f"  replay of a {duration:.0f} s log (CPU s, read included): open loop {b['open']:.2f} s, "
+          f"closed loop {b['closed']:.2f} s")
 
 
-def control_table(twin: Twin) -> None:
+def speed(twin: Twin, duration: float, repeat: int) -> None:
+    print_speed(speed_timings(twin, duration, repeat))
+
+
+def speed_rows(b: dict[str, float], command: str) -> list[dict[str, str]]:
+    """Table rows (figure, command, value, target) of the speed figures."""
+    duration, per = b["duration"], 1e6 / b["n_ticks"]
+    t_lqr, t_log = b["lqr"], b["log"]
+    alone_share = 100 * b["alone"] / (t_lqr * per)
+
+    def row(figure: str, value: str, target: str = "") -> dict[str, str]:
+        return {"figure": figure, "command": command, "value": value, "target": target}
+
+    return [
+        row(f"closed-loop LQR, full MCAP logging, one core, {duration:g} s", f"{duration / t_log:.0f}x real time "
+            f"({t_log * per:.1f} us/tick)", ">= 100x"),
+        row("closed-loop LQR, no logging", f"{duration / t_lqr:.0f}x real time ({t_lqr * per:.1f} us/tick)"),
+        row("logging overhead in the loop (difference of minima)", f"{100 * (t_log / t_lqr - 1):.0f}%", "<= 20%"),
+        row("the logger alone, fed one run's recorded ticks", f"{b['alone']:.1f} us/tick = {alone_share:.0f}% "
+            "of the un-logged loop", "<= 20%"),
+        row("log size", f"{b['size'] / 1e6 * 60 / duration:.2f} MB per simulated minute"),
+        row(f"replay of a {duration:g} s log, CPU", f"open loop {b['open']:.2f} s, closed loop {b['closed']:.2f} s"),
+    ]
+
+
+def control_figures(twin: Twin) -> list[dict[str, str]]:
+    """LQR settling and disturbance rejection at down-down (seed Table 5's measures) as table rows."""
+    command = "python scripts/bench_control.py"
+    rows = []
     for speed_, label in ((3.0, "observer 3x faster (default)"), (SEED_OBSERVER_SPEED, "seed's eig/8 (8x slower)")):
         r = run_loop(twin, make_controller("lqr", observer_speed=speed_), x0=X0_UP, duration=5)
         s = summarize(r, "up_up")
-        print(f"LQR from 0.1 rad, {label}: settled (|theta| < 0.01) at {s['settled_within_0.01_rad_at_s']} s, "
-              f"final error {s['final_error_rad']:.2e} rad, peak |u| {s['peak_abs_u']:.3f}")
+        settled = s["settled_within_0.01_rad_at_s"]
+        at = f"at {settled} s" if settled is not None and math.isfinite(settled) else "never"
+        rows.append({"figure": f"LQR from 0.1 rad, {label}", "command": command,
+                     "value": f"|theta| < 0.01 rad {at}, final error "
+                              f"{s['final_error_rad']:.2e} rad, peak |u| {s['peak_abs_u']:.3f}",
+                     "target": "settles" if speed_ == 3.0 else ""})
     x0 = np.array([0, 0, -math.pi, 0, 0.0])
-    cases = (("impulse 2e-4 N m s on link 2", (TorqueImpulse(0.5, 2e-4),)),
-             ("step 0.002 on the motor input", (InputStep(0.5, 0.002),)))
+    cases = (("2e-4 N m s tap on link 2", (TorqueImpulse(0.5, 2e-4),)),
+             ("0.002 step on the motor input", (InputStep(0.5, 0.002),)))
+    seed = "; ".join(f"{j} {o}% / {st}%" for j, (o, st) in SEED_TABLE5.items())
     for label, dist in cases:
-        print(f"down-down, {label} at t = 0.5 s (seed Table 5: theta1 0% / 5.7%, theta2 2.39% / 8.4%):")
         for name in ("pid", "cascade"):
             fig = disturbance_figures(twin, name, disturbances=dist, duration=20.0, x0=x0)
             r = run_loop(twin, make_controller(name), x0=x0, duration=20.0, disturbances=dist)
-            cells = []
-            for joint, row in fig.items():
-                seed_os, seed_st = SEED_TABLE5[joint]
-                cells.append(f"{joint} overshoot {row['overshoot_pct']:5.1f}% (seed {seed_os}), settling "
-                             f"{row['settling_pct']:5.1f}% of {row['uncontrolled_settling_s']:.0f} s (seed {seed_st})")
-            print(f"  {name:8s} peak |u| {np.max(np.abs(r.u)):.3f}, saturated {100 * np.mean(np.abs(r.u) >= 1):.0f}%: "
-                  + "; ".join(cells))
+            cells = "; ".join(f"{joint} {row['overshoot_pct']:.1f}% / {row['settling_pct']:.1f}%"
+                              for joint, row in fig.items())
+            rows.append({"figure": f"{name} at down-down, {label}: overshoot / 2% settling time as % of "
+                                   "the uncontrolled one",
+                         "command": command,
+                         "value": f"{cells}; peak |u| {np.max(np.abs(r.u)):.3f}",
+                         "target": f"(seed Table 5, a push by hand: {seed})"})
+    return rows
+
+
+def control_table(twin: Twin) -> None:
+    for row in control_figures(twin):
+        print(f"{row['figure']}: {row['value']} {row['target']}")
+
+
+def measure(*, quick: bool = False) -> list[dict[str, str]]:
+    """This benchmark's figures as table rows; ``quick``: a 5 s run, one repeat, no control table."""
+    duration, repeat = (5.0, 1) if quick else (60.0, 3)
+    twin = Twin.from_file()
+    command = "python scripts/bench_control.py" + (" --duration 5 --repeat 1 --quick" if quick else "")
+    rows = speed_rows(speed_timings(twin, duration, repeat), command)
+    return rows if quick else rows + control_figures(twin)
 
 
 def main() -> int:

@@ -1,9 +1,11 @@
 """Wall time of ``rotpend diagnose`` (all candidates) on the default virtual-lab dataset, and of ``rotpend demo``.
 
-Usage: python scripts/bench_diagnose.py [--skip-demo] [--seed N]
+Usage: python scripts/bench_diagnose.py [--skip-demo] [--seed N] [--quick]
 
 Prints the machine (cores, load), the dataset size, the diagnose time split into its stages, the
-verdict, and the demo's time and before/after table (the README's headline).
+verdict, and the demo's time and before/after table (the README's quickstart output).
+``--quick`` is a smoke run: diagnose screens and refits backlash alone, one refit iteration a
+stage, and the demo runs one round.
 """
 
 from __future__ import annotations
@@ -16,11 +18,8 @@ import time
 from pathlib import Path
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--skip-demo", action="store_true")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+def run_diagnose(*, seed: int = 0, quick: bool = False) -> dict[str, object]:
+    """Diagnose the true plant of the demo's data with both hidden effects set to zero (``--start twin``)."""
     from identification import demo
     from identification.dataset import load_dataset
     from identification.diagnose import diagnose
@@ -28,33 +27,78 @@ def main() -> int:
     from twin.effects import add_effect, effects_present
     from twin.model import load_spec
 
-    print(f"cores {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory() as tmp:
-        data = make_lab_dataset(Path(tmp) / "data", effects=demo.HIDDEN, seed=args.seed)
+        data = make_lab_dataset(Path(tmp) / "data", effects=demo.HIDDEN, seed=seed)
         experiments = list(load_dataset(data).experiments)
         _, truth_xml = truth_paths(data)
         model = load_spec(truth_xml)
         for name, joint, _ in effects_present(model):
             add_effect(model, name, 0.0, joint=joint)
-        samples = sum(len(e.t) for e in experiments)
-        print(f"dataset: {len(experiments)} runs, {samples} samples ({samples * 0.005:.0f} s of data)")
+        options = {"effects": ["backlash"], "refit_top": 1, "max_nfev": 1} if quick else {}
         t0 = time.perf_counter()
-        d = diagnose(model, experiments, progress=False, start=load_spec())  # as the CLI: --start twin
+        d = diagnose(model, experiments, progress=False, start=load_spec(), **options)  # as the CLI: --start twin
         wall = time.perf_counter() - t0
-        rk = d.ranking
-        print(
-            f"diagnose (all {len(rk.screens)} candidates screened, {len(rk.results)} refitted, 2 workers): "
-            f"{wall:.1f} s wall, of which candidates {rk.seconds:.1f} s"
-        )
-        print(f"  verdict: {d.verdict}")
-    if args.skip_demo:
-        return 0
+    return {"diagnosis": d, "wall": wall, "runs": len(experiments),
+            "samples": sum(len(e.t) for e in experiments)}
+
+
+def run_demo(*, seed: int = 0, quick: bool = False) -> dict[str, object]:
+    """``rotpend demo`` into a temporary folder; ``quick``: one round, two refit iterations a stage."""
+    from identification import demo
+
+    options = {"rounds": 1, "max_nfev": 2} if quick else {}
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        r = demo.run_demo(Path(tmp) / "demo", seed=args.seed)
+        r = demo.run_demo(Path(tmp) / "demo", seed=seed, **options)
         wall = time.perf_counter() - t0
-        print(f"demo: {wall:.1f} s wall (" + ", ".join(f"{k} {v:.0f} s" for k, v in r.seconds.items()) + ")")
-        print(demo.format_summary(r))
+        summary = demo.format_summary(r)
+    return {"result": r, "wall": wall, "summary": summary}
+
+
+def measure_diagnose(*, quick: bool = False) -> list[dict[str, str]]:
+    """The diagnose figure as a table row."""
+    r = run_diagnose(quick=quick)
+    rk = r["diagnosis"].ranking
+    return [{"figure": f"diagnose on the demo's data from the true plant without its effects ({r['runs']} runs, "
+                       f"{len(rk.screens)} candidates screened, {len(rk.results)} refitted, 2 workers)",
+             "command": "python scripts/bench_diagnose.py --skip-demo" + (" --quick" if quick else ""),
+             "value": f"{r['wall']:.1f} s wall", "target": ""}]
+
+
+def measure_demo(*, quick: bool = False) -> list[dict[str, str]]:
+    """The demo's end-to-end time and its final test NRMSE as table rows."""
+    r = run_demo(quick=quick)
+    res = r["result"]
+    steps = [s for s in res.steps if s.model is not None]
+    command = "python scripts/bench_diagnose.py" + (" --quick" if quick else "")
+    split = ", ".join(f"{k} {v:.0f} s" for k, v in res.seconds.items())
+    rows = [{"figure": "rotpend demo, end to end" + (" (one round)" if quick else ""), "command": command,
+             "value": f"{r['wall']:.0f} s wall ({split})", "target": "< 5 min" if not quick else ""}]
+    if steps:
+        rows.append({"figure": "demo: mean test NRMSE, identified model -> final model", "command": command,
+                     "value": f"{steps[0].before:.4f} -> {steps[-1].after:.4f}", "target": ""})
+    return rows
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--skip-demo", action="store_true")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true", help="a smoke run (see above)")
+    args = parser.parse_args()
+    print(f"cores {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}")
+    r = run_diagnose(seed=args.seed, quick=args.quick)
+    print(f"dataset: {r['runs']} runs, {r['samples']} samples ({r['samples'] * 0.005:.0f} s of data)")
+    rk = r["diagnosis"].ranking
+    print(f"diagnose ({len(rk.screens)} candidates screened, {len(rk.results)} refitted, 2 workers): "
+          f"{r['wall']:.1f} s wall, of which candidates {rk.seconds:.1f} s")
+    print(f"  verdict: {r['diagnosis'].verdict}")
+    if args.skip_demo:
+        return 0
+    d = run_demo(seed=args.seed, quick=args.quick)
+    res = d["result"]
+    print(f"demo: {d['wall']:.1f} s wall (" + ", ".join(f"{k} {v:.0f} s" for k, v in res.seconds.items()) + ")")
+    print(d["summary"])
     return 0
 
 
