@@ -1,7 +1,7 @@
 <!--
   Rotational double pendulum (SC42045 lab rig): a motor drives link 1, link 2 swings freely on link 1.
 
-  Conventions (shared/NOTES.md): theta1 is link 1 from the upward vertical, theta2 is link 2 relative
+  Conventions (docs/twin.md): theta1 is link 1 from the upward vertical, theta2 is link 2 relative
   to link 1, theta = 0 is up. Both hinges turn about -y in the x-z plane, so the centre of mass of
   link 1 sits at (-c1 sin theta1, c1 cos theta1). State x = (dtheta1, dtheta2, theta1, theta2, T).
 
@@ -14,18 +14,17 @@
   <compiler angle="radian" autolimits="true" inertiafromgeom="false"/>
 
   <!--
-    Timestep and integrator from a convergence study against a DOP853 (rtol 1e-11) solution of the
-    analytic model, 3 s chirp from (theta1, theta2) = (-pi + 0.5, 0.3) (`rotpend crosscheck`):
-      RK4     2.5 ms: 1.3e-5 rad   1.25 ms: 5.5e-7   1 ms: 2.1e-7   0.5 ms: 1.1e-8  (4th order)
-      implicitfast 1 ms: 1.3e-2 rad (1st order)
-    RK4 at 2.5 ms (two steps per 5 ms control period) keeps the angle error 100x below one ADC
-    count (1.5e-3 rad) at ~250x real time; it maps the fast -489 rad/s mode to -464 rad/s
-    (|R(lambda h) - exp(lambda h)| = 0.018), which the 5 ms sampling cannot resolve anyway.
+    Timestep and integrator: RK4 at 2.5 ms, two steps per 5 ms control period. Chosen from a
+    convergence study against a DOP853 solution of the analytic model on a chirp run: RK4 is
+    fourth order and at 2.5 ms keeps the angle error far below one ADC count, where implicitfast is
+    first order; RK4's discrete map moves the fast mode (b1 over the link-1 inertia) by its own
+    amplification error, which the 5 ms sampling cannot resolve. `rotpend crosscheck` prints the
+    convergence table and the moved pole; docs/benchmarks.md has the measured speed.
     The motor uses dyntype "filter" so RK4 integrates its state to 4th order too ("filterexact"
     under RK4 lags the filter state by half a step, a first-order error).
   -->
   <!-- No geom collides (contype = conaffinity = 0): collision detection is switched off, which
-       saves ~20% of a step (the backlash gap is a joint limit, not a contact). -->
+       saves time on every step (the backlash gap is a joint limit, not a contact). -->
   <option timestep="0.0025" integrator="RK4" gravity="0 0 -9.81">
     <flag contact="disable"/>
   </option>
