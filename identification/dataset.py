@@ -39,8 +39,8 @@ Validation refuses, with a DatasetError naming the file and line (or the dataset
 unknown or missing fields, unknown kinds or splits, duplicate names, missing files or columns,
 non-numeric or non-finite values, non-increasing or irregular time, a period other than ``h``,
 commands outside the actuator's ctrlrange, joints or actuators the model lacks, and angles that
-look like degrees (a held angle beyond 2 pi, or a column spanning more than 4 pi). Nothing is
-dropped, resampled or clipped.
+look like degrees (a held angle beyond 2 pi; a column spanning more than 4 pi or stepping by more than
+a coarse sensor's count: :func:`_check_degrees`, :func:`_check_units`). Nothing is dropped, resampled or clipped.
 """
 
 from __future__ import annotations
@@ -71,7 +71,9 @@ DEFAULT_COLUMNS: Mapping[str, object] = {
 _EXPERIMENT_FIELDS = {"name", "file", "kind", "split", "fixed", "initial", "controller", "columns"}
 _COLUMN_FIELDS = {"time", "inputs", "outputs", "voltages"}
 _TIME_RTOL = 1e-6  # relative jitter of the sample period allowed (text rounding of t)
-_DEGREE_SPAN = 4 * math.pi  # rad: an angle column spanning more looks like degrees
+_DEGREE_SPAN = 4 * math.pi  # rad: an open-loop angle column spanning more looks like degrees
+_COARSEST_SENSOR = 2 * math.pi / 256  # rad: one count of a 256-count encoder (1.4 degrees)
+_UNIT_RATIO = math.sqrt(180 / math.pi)  # halfway, in log scale, between the same unit and degrees
 
 
 @dataclass(frozen=True)
@@ -434,6 +436,7 @@ def load_dataset(path: str | Path, *, model_spec: mujoco.MjSpec | None = None) -
         checked.append({**entry, "_fixed": fixed, "_initial": initial, "_columns": columns, "_line": start})
     _assign_splits(checked)
     experiments = tuple(_load_experiment(folder, entry, meta, h=h, ranges=ranges) for entry in checked)
+    _check_units(checked, experiments)
     return Dataset(experiments=experiments, path=folder, metadata=dict(meta))
 
 
@@ -510,14 +513,7 @@ def _load_experiment(
             start = initial.get(joint, fixed.get(joint, (values[0] - gamma0) / gamma1))
             values = angles_from_voltage(values, gamma0, gamma1, vmax=vmax, initial=start)
         else:
-            span = float(values.max() - values.min())
-            if span > _DEGREE_SPAN and entry["kind"] != "closed_loop":
-                # a controller that lost the pendulum may spin link 1 for many turns; open-loop runs of
-                # the rig do not turn 2 revolutions, but 720 degrees do
-                raise DatasetError(
-                    f"column {column!r} spans {span:.4g} (more than 4 pi): looks like degrees; angles are in rad",
-                    path=file,
-                )
+            _check_degrees(values, column=column, kind=str(entry["kind"]), path=file)
         y[:, k] = values
     return Experiment(
         name=str(entry["name"]),
@@ -532,6 +528,95 @@ def _load_experiment(
         source=str(file),
         controller=dict(entry["controller"]) if entry.get("controller") is not None else None,  # type: ignore[arg-type]
     )
+
+
+# -- degrees ----------------------------------------------------------------------------------------
+def resolution(values: np.ndarray) -> float | None:
+    """The step of a quantized angle column (its sensor's resolution), or None if it shows none.
+
+    A column is quantized when its samples revisit levels (at least one sample in ten repeats a
+    value already seen: the joint rests within one step, or swings back through it) and every gap
+    between its distinct values is a whole multiple of the smallest one; the smallest gap is then
+    the step. A noisy unquantized column, or a ramp that visits each value once, shows no step.
+    """
+    levels = np.unique(values)
+    if len(levels) < 4 or 10 * len(levels) > 9 * len(values):
+        return None
+    gaps = np.diff(levels)
+    gaps = gaps[gaps > 1e-9 * max(1.0, float(np.abs(levels).max()))]  # text rounding of equal levels
+    if gaps.size < 3:
+        return None
+    step = float(gaps.min())
+    multiples = gaps / step
+    if np.any(np.abs(multiples - np.round(multiples)) > 0.01):
+        return None
+    return step
+
+
+def _check_degrees(values: np.ndarray, *, column: str, kind: str, path: Path) -> None:
+    """Refuse an angle column that looks like degrees.
+
+    Two scales tell degrees from radians without knowing the motion:
+
+    - the span: open-loop runs of a pendulum do not turn two revolutions (4 pi rad), but 720
+      degrees is a modest swing. Closed-loop records are exempt: a controller that lost the
+      pendulum may spin link 1 for many turns.
+    - the sensor's step (:func:`resolution`), which does not depend on the amplitude of the run:
+      a stabilized record of a few degrees spans less than 4 pi in any unit, but a 4096-count
+      encoder read in degrees steps by 0.088 per count, coarser than a 256-count encoder's
+      2 pi / 256 = 0.0245 rad, the coarsest sensor an identification can use (a step of 1.4
+      degrees is as large as the whole motion of a stabilized record). Degrees of a sensor of up to
+      256 x 180 / pi ~ 14,700 counts per turn are caught here; finer ones by :func:`_check_units`,
+      against the dataset's other runs.
+
+    The speed or acceleration implied by the sample period is not used: it scales with the
+    amplitude, so a small record in degrees implies speeds a real rig reaches (a 3-degree LQR
+    record: ~70 rad/s), and its bound depends on each rig's motor and inertia.
+    """
+    span = float(values.max() - values.min())
+    if span > _DEGREE_SPAN and kind != "closed_loop":
+        raise DatasetError(
+            f"column {column!r} spans {span:.4g} (more than 4 pi): looks like degrees; angles are in rad",
+            path=path,
+        )
+    step = resolution(values)
+    if step is not None and step > _COARSEST_SENSOR:
+        raise DatasetError(
+            f"column {column!r} steps by {step:.4g} per sensor count (coarser than a 256-count encoder's "
+            f"{_COARSEST_SENSOR:.4g} rad): looks like degrees; angles are in rad",
+            path=path,
+        )
+
+
+def _check_units(entries: Sequence[Mapping[str, object]], experiments: Sequence[Experiment]) -> None:
+    """Refuse a run whose sensor step on a joint is more than sqrt(180/pi) ~ 7.6 times the median
+    step of the dataset's other runs on that joint: the runs of a rig share its sensors, and a
+    run read in degrees steps 180/pi = 57 times coarser (angle columns only; voltages are
+    calibrated to rad). Runs without a visible step (:func:`resolution`) are not compared."""
+    steps: dict[str, list[tuple[int, float]]] = {}
+    for i, (entry, exp) in enumerate(zip(entries, experiments, strict=True)):
+        cmap: _ColumnMap = entry["_columns"]  # type: ignore[assignment]
+        if cmap.voltages:
+            continue
+        for k, joint in enumerate(exp.outputs):
+            step = resolution(exp.y[:, k])
+            if step is not None:
+                steps.setdefault(joint, []).append((i, step))
+    for joint, found in steps.items():
+        for i, step in found:
+            others = [s for j, s in found if j != i]
+            if not others:
+                continue
+            typical = float(np.median(others))
+            if step > _UNIT_RATIO * typical:
+                exp = experiments[i]
+                column = next(c for c, j in entries[i]["_columns"].outputs if j == joint)  # type: ignore[attr-defined]
+                raise DatasetError(
+                    f"column {column!r} steps by {step:.4g} per sensor count, {step / typical:.3g} times "
+                    f"the {typical:.4g} rad of the dataset's other runs on {joint!r}: looks like degrees; "
+                    "angles are in rad",
+                    path=Path(exp.source),
+                )
 
 
 # -- writing ----------------------------------------------------------------------------------------

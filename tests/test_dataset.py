@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import mujoco
@@ -154,3 +155,49 @@ def test_a_closed_loop_record_may_spin_link_1_for_many_turns(tmp_path):
     write_dataset(tmp_path / "b", runs[1:])
     with pytest.raises(DatasetError, match="degrees"):
         load_dataset(tmp_path / "b")
+
+
+@pytest.fixture(scope="module")
+def lab_data(tmp_path_factory):
+    from identification.lab import make_lab_dataset
+
+    return make_lab_dataset(tmp_path_factory.mktemp("lab") / "data", seed=0)
+
+
+def test_every_virtual_lab_run_loads(lab_data):
+    experiments = load_dataset(lab_data).experiments
+    assert len(experiments) == 30
+    assert {e.kind for e in experiments} >= {"free_swing", "step", "chirp", "closed_loop"}
+
+
+def test_a_small_closed_loop_record_in_degrees_is_refused(lab_data, tmp_path):
+    """The lab's LQR record (a few degrees about up-up) spans less than 4 pi in degrees too; its
+    sensor step (0.088 per count of 2 pi / 4096 rad) gives the unit away."""
+    record = load_dataset(lab_data)["closed_loop_01"]
+    degrees = replace(record, y=np.degrees(record.y))
+    assert np.ptp(degrees.y) < 4 * math.pi
+    write_dataset(tmp_path / "rad", [record])
+    assert load_dataset(tmp_path / "rad")["closed_loop_01"].kind == "closed_loop"
+    write_dataset(tmp_path / "deg", [degrees])
+    with pytest.raises(DatasetError, match=r"closed_loop_01\.csv: column 'theta1' steps by 0\.08789.*degrees"):
+        load_dataset(tmp_path / "deg")
+
+
+def test_a_run_in_degrees_among_runs_in_rad_is_refused_by_its_step(tmp_path):
+    """A 16-bit encoder read in degrees steps by 0.0055, finer than any coarse-sensor bound; the
+    dataset's other runs, on the same sensor, step 57 times finer."""
+    q = 2 * math.pi / 2**16
+    t = np.arange(0, 4, 0.005)
+    runs = [
+        Experiment(f"s{i}", "sine", t, 0.2 * np.sin(t)[:, None],
+                   q * np.round(np.column_stack([-math.pi + 0.05 * np.sin((1 + i) * t), 0.03 * np.sin(3 * t)]) / q),
+                   split="train")
+        for i in range(4)
+    ]  # fmt: skip
+    write_dataset(tmp_path / "rad", runs)
+    assert len(load_dataset(tmp_path / "rad").experiments) == 4
+    runs[2] = replace(runs[2], y=np.degrees(runs[2].y))
+    assert np.ptp(runs[2].y[:, 1]) < 4 * math.pi
+    write_dataset(tmp_path / "deg", runs)
+    with pytest.raises(DatasetError, match=r"s2\.csv: column 'theta1' steps by .* 57\.3 times.*degrees"):
+        load_dataset(tmp_path / "deg")
