@@ -121,3 +121,20 @@ def test_cli_bad_input_is_one_line_error(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "warp_drive" in err[0]
+
+
+def test_cli_no_refit_says_what_it_does(tmp_path, capsys):
+    from identification.dataset import write_dataset
+    from twin.cli import main
+    from twin.parameters import save_model
+
+    write_dataset(tmp_path / "data", _swings(load_spec())[:2])
+    save_model(load_spec(), tmp_path / "m.xml")
+    out = tmp_path / "m2.xml"
+    code = main(["add-effect", "quadratic_drag", "--value", "1e-05", "--no-refit", "--model", str(tmp_path / "m.xml"),
+                 "--data", str(tmp_path / "data"), "--out", str(out)])  # fmt: skip
+    assert code == 0
+    err = capsys.readouterr().err
+    assert "refit" in err and "refitting" not in err
+    assert "quadratic_drag of size 1e-05 as given (no refit)" in err
+    assert effect_value(load_spec(out), "quadratic_drag", joint="theta2") == 1e-5
