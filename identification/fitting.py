@@ -32,7 +32,6 @@ Jacobian at the optimum (eigen-decomposition of J^T J, s^2 = r^T r / (n - p), St
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -434,10 +433,6 @@ def _init_vars(
     return out
 
 
-def _stderr_printer(iteration: int, cost: float) -> None:
-    print(f"  iteration {iteration:3d}  cost {cost:.6e}", file=sys.stderr, flush=True)
-
-
 _LAMBDA0 = 1e-8  # initial Marquardt damping, relative to diag(J^T J): start at Gauss-Newton
 _MAX_REJECTS = 12  # rejected trial steps in a row before giving up
 _MAX_REJECTS_UPDATED = 2  # ... on a Broyden-updated Jacobian, before computing the true one
@@ -480,8 +475,8 @@ def fit(
     moves the scaled variables by less than ``xtol`` times their norm. The finite-difference
     Jacobian simulates a perturbed parameter only on the experiments whose compiled model it
     changes (a parameter of link 2 on a free swing, not b2 on a motor step with link 2 held);
-    the other columns are exactly zero. ``progress``: True prints (iteration, cost) on stderr, a
-    callable receives them.
+    the other columns are exactly zero. ``progress``: a callable receives (iteration, cost) after
+    each iteration that took a step; True shows them on stderr (twin.progress.Progress).
 
     ``uncertainties=False`` leaves standard errors, intervals and correlations NaN (the Jacobian at
     the end point they need costs one more iteration when the solver stopped on its budget).
@@ -512,8 +507,12 @@ def fit(
     for name, w in weights.items():
         if not math.isfinite(w) or w < 0:
             raise ParameterError(f"fit: weight of {name} = {w!r} must be finite and >= 0")
+    bar = None
     if progress is True:
-        progress = _stderr_printer
+        from twin.progress import Progress
+
+        bar = Progress("fit", total=max_nfev)
+        progress = lambda _k, cost: bar.update(status=f"cost {cost:.4e}")  # noqa: E731
     elif progress is False:
         progress = None
     start_init = list(initial) if initial is not None else [None] * len(experiments)
@@ -687,8 +686,6 @@ def fit(
             col = (residual_of(i, p) - r0[sl]) / steps[j]  # type: ignore[index]
             J[sl, j] = np.where(np.isfinite(col), col, 0.0)
         counters["njev"] += 1
-        if progress is not None:
-            progress(counters["njev"], 0.5 * float(r0 @ r0))  # type: ignore[operator]
         return J
 
     reach: dict[int, list[int]] = {}  # experiment -> the variables its residuals depend on (last Jacobian)
@@ -712,10 +709,14 @@ def fit(
         x, J_last, message = _levenberg_marquardt(
             x, trial, jac if fresh_jacobian else jac_kept, lower, upper, scale, max_iter=max_nfev, ftol=ftol,
             xtol=xtol, update=broyden if jacobian_every > 1 else None, jacobian_every=jacobian_every,
+            on_iteration=progress,  # type: ignore[arg-type]
         )
     except KeyboardInterrupt:
         interrupted = True
         message = "interrupted: best point so far"
+    finally:
+        if bar is not None:
+            bar.close()
     x_best = best["x"] if interrupted else x  # the solver only accepts steps that lower the cost
     if not np.array_equal(last["x"], x_best):
         evaluate(x_best)
@@ -796,6 +797,7 @@ def _levenberg_marquardt(
     xtol: float,
     update: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
     jacobian_every: int = 1,
+    on_iteration: Callable[[int, float], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None, str]:
     """Bounded Levenberg-Marquardt on z = x / scale; returns (x, J at x if converged else None, message).
 
@@ -815,7 +817,7 @@ def _levenberg_marquardt(
     between; an iteration on an updated J that finds no acceptable step in two trials, or meets
     the gradient test, recomputes J by ``jac`` first (and goes on from the damping it began with), and one whose step meets the ftol or xtol test makes the
     next iteration use ``jac``'s J: only steps on a true J stop the fit. The returned J is always
-    one from ``jac``.
+    one from ``jac``. ``on_iteration(k, cost)`` is called after the k-th iteration that took a step.
     """
     r = fun(x, math.inf)
     if r is None:
@@ -827,7 +829,7 @@ def _levenberg_marquardt(
     J: np.ndarray | None = None
     exact = False  # J is jac's at x (not an update)
     since = 0  # updated iterations since the last jac
-    for _ in range(max_iter):
+    for iteration in range(1, max_iter + 1):
         if J is None:
             J, exact, since = jac(x) * scale, True, 0
         lam0 = lam
@@ -870,6 +872,8 @@ def _levenberg_marquardt(
             return x, J / scale, "converged: gradient"
         if not accepted:
             return x, J / scale, "converged: no step lowers the cost"
+        if on_iteration is not None:
+            on_iteration(iteration, cost_new)
         small_f = cost - cost_new <= ftol * cost_new
         small_x = float(np.linalg.norm(dz)) <= xtol * (float(np.linalg.norm(x / scale)) + xtol)
         if (small_f or small_x) and exact:

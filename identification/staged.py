@@ -72,6 +72,7 @@ from twin.effects import EFFECTS, add_effect, effects_present, size_scale
 from twin.errors import ParameterError
 from twin.model import load_spec
 from twin.parameters import IdentifiableParameters, PhysicalParameters, read_identifiable, read_parameters
+from twin.progress import Progress, say
 
 # The seed's parameter tables (SC42045 report): Table 4 "Estimated" and Table 9 "Theoretical".
 # Table 9's I1 = 0.074 kg m^2 is implausible for a 0.125 kg, 0.1 m link (NOTES erratum 4).
@@ -118,6 +119,7 @@ class IdentifyResult:
     steps: int
     physics_seconds: float = 0.0  # wall time inside mujoco.rollout
     effects: tuple[tuple[str, str, float], ...] = ()  # (effect, joint, fitted size) of the effects in the model
+    interrupted_at: str = ""  # where Ctrl-C stopped the identification ("" if it was not interrupted)
 
     def effect_interval(self, effect: str, joint: str) -> tuple[float, float] | None:
         """95% interval of an effect's fitted size (from the last stage that fitted it), or None."""
@@ -471,9 +473,10 @@ def _mirror_polish(spec: mujoco.MjSpec, runs: Sequence[Experiment], coords: Call
     _say(f"identify: polish from the mirror side (tau_e = {other.tau_e * 1e3:.3g} ms, "
          f"J/b1 = {_J(other) / other.b1 * 1e3:.3g} ms)", quiet)  # fmt: skip
     try:
-        result = fit(candidate, runs, coords(other, candidate), estimate_initial=True, estimate_initial_angles=True,
-                     initial=[known.get(e.name) for e in runs], max_nfev=max_nfev, ftol=_FTOL,
-                     progress=not quiet, nthread=nthread)  # fmt: skip
+        result, _ = _fit_with_bar("stage 4 polish from the mirror side", quiet, candidate, runs,
+                                  coords(other, candidate), estimate_initial=True, estimate_initial_angles=True,
+                                  initial=[known.get(e.name) for e in runs], max_nfev=max_nfev, ftol=_FTOL,
+                                  nthread=nthread)  # fmt: skip
     except ParameterError:
         return None
     return result
@@ -506,8 +509,17 @@ _TITLES = {
 
 
 def _say(message: str, quiet: bool) -> None:
-    if not quiet:
-        print(message, file=sys.stderr, flush=True)
+    say(message, quiet=quiet)
+
+
+def _fit_with_bar(title: str, quiet: bool, *args: object, max_nfev: int, **kw: object) -> tuple[FitResult, str]:
+    """:func:`fit` with a progress bar over its iterations; the second value says where Ctrl-C
+    stopped it ("" if it was not interrupted)."""
+    with Progress(f"identify {' '.join(title.split()[:2])}", total=max_nfev, quiet=quiet) as bar:
+        result = fit(*args, max_nfev=max_nfev, progress=lambda _k, cost: bar.update(status=f"cost {cost:.4e}"),
+                     **kw)  # type: ignore[arg-type]  # fmt: skip
+    where = f"{title}, after iteration {bar.count} of at most {max_nfev}" if result.interrupted else ""
+    return result, where
 
 
 def identify(
@@ -582,6 +594,7 @@ def identify(
     _say(f"identify: {origin} " + ", ".join(f"{k}={v:.4g}" for k, v in p.as_dict().items()), quiet)
     stages: list[StageResult] = []
     interrupted = False
+    interrupted_at = ""
     steps = 0
     physics = 0.0
 
@@ -623,10 +636,11 @@ def identify(
         if group == "free" and _HORIZON > 0:
             short = [_first_seconds(e, _HORIZON) for e in exps]
             _say(f"identify:   first the first {_HORIZON:g} s of each run", quiet)
-            pre = fit(current, short, coords(read_identifiable(current), current), estimate_initial=True,
-                      estimate_initial_angles=True, initial=[known.get(e.name) for e in exps],
-                      max_nfev=_START_ITERATIONS, ftol=_FTOL, progress=not quiet, nthread=nthread,
-                      uncertainties=False)  # fmt: skip
+            pre, interrupted_at = _fit_with_bar(f"{title}, its first {_HORIZON:g} s", quiet, current, short,
+                                                coords(read_identifiable(current), current), estimate_initial=True,
+                                                estimate_initial_angles=True, initial=[known.get(e.name) for e in exps],
+                                                max_nfev=_START_ITERATIONS, ftol=_FTOL, nthread=nthread,
+                                                uncertainties=False)  # fmt: skip
             steps += pre.steps
             physics += pre.physics_seconds
             current = pre.spec
@@ -637,12 +651,12 @@ def identify(
                 _say("identify: interrupted, keeping the best model so far", quiet)
                 break
         q = read_identifiable(current)
-        result = fit(current, exps, coords(q, current), estimate_initial=True, estimate_initial_angles=True,
-                     initial=[known.get(e.name) for e in exps],
-                     max_nfev=((max_nfev if polish_nfev is None else polish_nfev) if group == "polish"
-                               else max_nfev if not polished else min(max_nfev, _START_ITERATIONS)), ftol=_FTOL,
-                     progress=not quiet, nthread=nthread,
-                     uncertainties=stage_intervals or title == plan[-1][0], fresh_jacobian=fresh_intervals)  # fmt: skip
+        result, interrupted_at = _fit_with_bar(
+            title, quiet, current, exps, coords(q, current), estimate_initial=True, estimate_initial_angles=True,
+            initial=[known.get(e.name) for e in exps],
+            max_nfev=((max_nfev if polish_nfev is None else polish_nfev) if group == "polish"
+                      else max_nfev if not polished else min(max_nfev, _START_ITERATIONS)), ftol=_FTOL,
+            nthread=nthread, uncertainties=stage_intervals or title == plan[-1][0], fresh_jacobian=fresh_intervals)  # fmt: skip
         steps += result.steps
         physics += result.physics_seconds
         current = result.spec
@@ -670,6 +684,7 @@ def identify(
                 physics += mirror.physics_seconds
                 if mirror.interrupted:
                     interrupted = True
+                    interrupted_at = f"{title}, its restart from the mirror side (the better side is kept)"
                     break
                 _say(f"identify: polish cost {result.cost:.8g}, from the mirror side {mirror.cost:.8g}", quiet)
                 if not mirror.cost < result.cost:
@@ -702,6 +717,8 @@ def identify(
                 physics += ev.physics_seconds
                 interrupted = ev.interrupted
                 preds.update({e.name: y for e, y in zip(todo, ev.predictions, strict=True)})
+            if interrupted:
+                interrupted_at = "the fit tables, after every stage: the model is complete, the tables are not"
         if not interrupted:
             for g in ("swing", "step", "free"):
                 exps = [e for e in scored if _group(e) == g]
@@ -719,6 +736,7 @@ def identify(
         steps=steps,
         physics_seconds=physics,
         effects=tuple((n, j, float(v)) for n, j, v in effects_present(current)),
+        interrupted_at=interrupted_at,
     )
 
 
@@ -741,8 +759,13 @@ def annotated_xml(result: IdentifyResult, source: str) -> str:
     """The fitted MJCF with comments (MjSpec.to_xml drops them): values, units, intervals, origin."""
     xml = result.spec.to_xml()
     ph, idp = result.physical, result.identifiable
-    head = [f"Identified by rotpend identify from {source}.",
-            f"Combinations (95% interval; {result.reference} held at the model's value: the data fix all "
+    head = [f"Identified by rotpend identify from {source}."]
+    if result.interrupted:
+        head.append(f"INTERRUPTED (Ctrl-C) in {result.interrupted_at}.")
+        if result.interrupted_at.startswith("stage"):
+            head.append("This is the best model reached so far, not a finished identification: the stages after it "
+                        "did not run and its intervals were not computed.")  # fmt: skip
+    head += [f"Combinations (95% interval; {result.reference} held at the model's value: the data fix all "
             "nine only up to one common scale):"]  # fmt: skip
     for n, v in idp.as_dict().items():
         ci = _interval_of(result, n)
@@ -836,6 +859,7 @@ def result_dict(result: IdentifyResult) -> dict[str, object]:
         ],
         "tables": [t.as_dict() for t in result.tables],
         "interrupted": result.interrupted,
+        "interrupted_at": result.interrupted_at or None,
         "seconds": result.seconds,
         "simulated_steps": result.steps,
     }
@@ -849,8 +873,7 @@ def format_result(result: IdentifyResult) -> str:
                      f"residual sigma {f.sigma:.3g} rad"
                      + (f", {f.diverged} trial simulations diverged (rejected)" if f.diverged else ""))  # fmt: skip
         for n in f.names:
-            lo, hi = f.intervals[n]
-            lines.append(f"  {n:8s} {f.values[n]:12.6g}   95% [{lo:.6g}, {hi:.6g}]   start {f.start[n]:.6g}")
+            lines.append(f"  {n:8s} {f.values[n]:12.6g}   {_interval_text(f, n)}   start {f.start[n]:.6g}")
         for a, b, r in f.strong_correlations():
             lines.append(f"  strongly correlated: {a} ~ {b}  rho = {r:+.4f}")
     lines.append("Identified combinations:")
@@ -868,8 +891,15 @@ def format_result(result: IdentifyResult) -> str:
     for t in result.tables:
         lines.append(t.format())
     lines.append(f"identify: {result.seconds:.1f} s, {result.steps} simulated steps"
-                 + (" (interrupted)" if result.interrupted else ""))  # fmt: skip
+                 + (f" (interrupted in {result.interrupted_at})" if result.interrupted else ""))  # fmt: skip
     return "\n".join(lines)
+
+
+def _interval_text(f: FitResult, name: str) -> str:
+    lo, hi = f.intervals[name]
+    if math.isfinite(lo) and math.isfinite(hi):
+        return f"95% [{lo:.6g}, {hi:.6g}]"
+    return "95% not computed (fit interrupted)" if f.interrupted else "95% not computed for this stage"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -881,6 +911,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", default="km", help="combination held at the model's value (default km)")
     parser.add_argument("--no-polish", action="store_true", help="skip the joint polish of all combinations")
     parser.add_argument("--max-iterations", type=int, default=_MAX_NFEV, help="per stage (default %(default)s)")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")
 
 
 def _load(path: Path) -> list[Experiment]:
@@ -899,7 +930,7 @@ def run(args: argparse.Namespace) -> int:
     spec = load_spec(args.model)
     experiments = _load(args.data)
     result = identify(spec, experiments, start=start_parameters(args.start, spec), reference=args.reference,
-                      polish=not args.no_polish, max_nfev=args.max_iterations)  # fmt: skip
+                      polish=not args.no_polish, max_nfev=args.max_iterations, quiet=args.quiet)  # fmt: skip
     _write_atomic(args.out, annotated_xml(result, str(args.data)))
     if args.json:
         print(json.dumps(result_dict(result), indent=2))

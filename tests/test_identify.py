@@ -204,3 +204,32 @@ def test_cli_bad_input_is_a_one_line_error(tmp_path, capsys, argv, needle):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err, err
     assert not (tmp_path / "f.xml").exists()
+
+
+def test_an_interrupted_identify_says_so_in_the_model_and_prints_no_nan(tmp_path, capsys, monkeypatch):
+    """Ctrl-C after the second iteration of stage 1: the written MJCF's header names the stage and
+    the iteration, and the intervals that were not computed say so instead of printing nan."""
+    from identification.dataset import write_dataset
+    from twin.progress import Progress
+
+    tspec, _ = truth_spec()
+    exps, _ = synthetic_experiments(tspec, scale=0.25, seed=1)
+    write_dataset(tmp_path / "data", [e for e in exps if e.kind == "free_swing"])
+    update = Progress.update
+
+    def ctrl_c_after_two(self, n=1, status=""):
+        update(self, n, status)
+        if self.count == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(Progress, "update", ctrl_c_after_two)
+    out = tmp_path / "fitted.xml"
+    assert main(["identify", str(tmp_path / "data"), "--out", str(out), "--quiet"]) == 130
+    captured = capsys.readouterr()
+    assert "nan" not in captured.out.lower()
+    assert "95% not computed (fit interrupted)" in captured.out
+    header = out.read_text().split("-->")[0]
+    assert "INTERRUPTED (Ctrl-C) in stage 1 link 2: free swings" in header
+    assert "after iteration 2 of at most" in header
+    assert "not a finished identification" in header
+    load_spec(out)  # the best model so far still loads
