@@ -303,7 +303,7 @@ def load_inputs(data: str, model: str) -> tuple[mujoco.MjSpec, list[Experiment]]
     from twin.model import load_spec
 
     spec = load_spec(model)
-    dataset = load_dataset(data, model_spec=spec)
+    dataset = load_dataset(data)
     return spec, list(dataset.experiments)
 
 
