@@ -28,6 +28,7 @@ from identification.experiments import Experiment
 from twin.effects import EFFECTS, add_effect, effect_value
 from twin.errors import ModelError
 from twin.parameters import read_identifiable, save_model
+from twin.progress import say
 
 
 @dataclass(frozen=True)
@@ -168,6 +169,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="MJCF to write (the model with the effect)")
     parser.add_argument("--json", action="store_true", help="print the before/after table as JSON")
     parser.add_argument("--report", metavar="DIR", help="write before/after plots and an HTML page to DIR")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -184,7 +186,10 @@ def run(args: argparse.Namespace) -> int:
 
     spec, experiments = load_inputs(args.data, args.model)
     start = start_spec(args.start, spec)
-    print(f"adding {args.name} and refitting on the train runs ...", file=sys.stderr)
+    if args.no_refit:
+        say(f"adding {args.name} of size {args.value} as given (no refit) ...", quiet=args.quiet)
+    else:
+        say(f"adding {args.name} and refitting on the train runs ...", quiet=args.quiet)
     added = add_and_refit(spec, experiments, args.name, joint=args.joint, value=args.value,
                           refit=not args.no_refit, full=not args.quick, start=start, max_nfev=8)  # fmt: skip
     save_model(added.spec, out)

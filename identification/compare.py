@@ -289,6 +289,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", required=True, help="MJCF model to compare")
     parser.add_argument("--json", action="store_true", help="print the scores as JSON")
     parser.add_argument("--report", metavar="DIR", help="write plots and an HTML report to DIR")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress on stderr (compare prints none: accepted as by the other long commands)")  # fmt: skip
     parser.add_argument(
         "--initial",
         choices=("estimate", "rest"),
