@@ -38,7 +38,6 @@ Refits run in a process pool (2 workers, each simulating on one thread), progres
 from __future__ import annotations
 
 import math
-import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
@@ -53,6 +52,7 @@ from twin.effects import EFFECTS, add_effect, effect_value, effects_present
 from twin.errors import ModelError, ParameterError
 from twin.mjwarnings import collected_warnings
 from twin.parameters import read_identifiable, read_parameters, to_xml
+from twin.progress import Progress, say
 
 PARAMETERS_ONLY = "parameters_only"
 REFERENCE = "km"  # the combination a full refit holds (identification.staged.identify's default reference)
@@ -1112,11 +1112,9 @@ def evaluate_candidates(
     test = [e for e in runs if e.split == "test"]
     if not train or not test:
         raise ValueError("diagnose needs open-loop train and test runs (dataset split)")
+    bars = progress is True  # a bar over the refits on a terminal (twin.progress); lines otherwise
     if progress is True:
-
-        def progress(msg: str) -> None:
-            print(msg, file=sys.stderr, flush=True)
-
+        progress = say
     elif progress is False:
         progress = None
     cands = list(candidates) if candidates is not None else candidates_for(spec, effects=effects)
@@ -1185,7 +1183,17 @@ def evaluate_candidates(
                 else:
                     tasks.append((k, starts))
 
+        bar = Progress("diagnose refits", total=len(tasks), quiet=not bars, unit="refit")
+
         def done(k: int, part: CandidateResult | str) -> None:
+            collect(k, part)
+            if results:
+                lead = min(results, key=lambda c: c.test.mean_nrmse)
+                bar.update(status=f"best {lead.label.strip()} test NRMSE {lead.test.mean_nrmse:.4f}")
+            else:
+                bar.update()
+
+        def collect(k: int, part: CandidateResult | str) -> None:
             parts.setdefault(k, []).append(part)
             if isinstance(part, CandidateResult) and part.start == STARTS[0]:
                 staged[picked[k].candidate.label] = part
@@ -1208,14 +1216,15 @@ def evaluate_candidates(
             return (xml, picked[k].candidate, train, test, floor, max_nfev, start_of(picked[k]), full, start_xml,
                     polish, starts)  # fmt: skip
 
-        if workers > 1 and len(tasks) > 1:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                futures = {pool.submit(_worker, args(k, starts)): k for k, starts in tasks}
-                for fut in as_completed(futures):
-                    done(futures[fut], fut.result())
-        else:  # here, on two simulation threads (the same results as on one)
-            for k, starts in tasks:
-                done(k, _worker(args(k, starts), nthread=2))
+        with bar:
+            if workers > 1 and len(tasks) > 1:
+                with ProcessPoolExecutor(max_workers=workers) as pool:
+                    futures = {pool.submit(_worker, args(k, starts)): k for k, starts in tasks}
+                    for fut in as_completed(futures):
+                        done(futures[fut], fut.result())
+            else:  # here, on two simulation threads (the same results as on one)
+                for k, starts in tasks:
+                    done(k, _worker(args(k, starts), nthread=2))
         return results
 
     def with_runoff(results: list[CandidateResult]) -> list[CandidateResult]:

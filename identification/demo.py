@@ -23,13 +23,14 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from twin.progress import Progress, say
 
 DEFAULT_OUT = Path("rotpend-demo")
 PARAMETERS_OFF = "No missing effect: the parameters were off"  # identification.candidates.verdict
@@ -73,12 +74,12 @@ class DemoResult:
     relative: tuple[tuple[str, str, str, float, float], ...] = ()
 
 
-def _say(msg: str, *, since: float | None = None) -> None:
-    """A progress line on stderr; with ``since`` (a perf_counter time) it ends with the time elapsed."""
+def _say(msg: str, *, since: float | None = None, quiet: bool = False) -> None:
+    """A progress line on stderr (above any bar); with ``since`` (a perf_counter time) it ends with the time elapsed."""
     if since is not None:
         minutes, seconds = divmod(int(time.perf_counter() - since), 60)
         msg = f"{msg}  [{minutes}:{seconds:02d} elapsed]"
-    print(msg, file=sys.stderr, flush=True)
+    say(msg, quiet=quiet)
 
 
 def run_demo(
@@ -90,8 +91,10 @@ def run_demo(
     refit_top: int = 2,
     workers: int = 2,
     max_nfev: int = 8,
+    quiet: bool = False,
 ) -> DemoResult:
-    """Run the demo into folder ``out`` (created; files in it are overwritten). See module doc."""
+    """Run the demo into folder ``out`` (created; files in it are overwritten). See module doc.
+    Progress goes to stderr (a bar over the steps on a terminal) unless ``quiet``."""
     from identification import plots
     from identification.add_effect import AddedEffect
     from identification.candidates import PARAMETERS_ONLY
@@ -114,26 +117,34 @@ def run_demo(
     out.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
+    bar = Progress("demo", total=5 + rounds, quiet=quiet, unit="step")
+
+    def step(msg: str, status: str) -> None:
+        _say(msg, since=t0, quiet=quiet)
+        bar.update(0, status=status)
 
     data = out / "data"
-    _say(f"[1/6] virtual lab: hiding {', '.join(f'{k}={v:g}' for k, v in hidden.items())} -> {data}", since=t0)
+    step(f"[1/6] virtual lab: hiding {', '.join(f'{k}={v:g}' for k, v in hidden.items())} -> {data}", "lab")
     make_lab_dataset(data, effects=hidden, seed=seed)
     experiments = list(load_dataset(data).experiments)
     seconds["lab"] = time.perf_counter() - t0
+    bar.update()
 
     t = time.perf_counter()
-    _say("[2/6] staged identification of the nominal model", since=t0)
+    step("[2/6] staged identification of the nominal model", "identify")
     # only the fitted model is used: no fit tables, intervals from the last stage only (the same fit)
     ident = identify(load_spec(), experiments, quiet=True, tables=False, stage_intervals=False)
     fitted = save_model(ident.spec, out / "fitted.xml")
     seconds["identify"] = time.perf_counter() - t
+    bar.update()
 
     t = time.perf_counter()
-    _say("[3/6] compare the identified model with the data", since=t0)
+    step("[3/6] compare the identified model with the data", "compare")
     spec = load_spec(fitted)
     first = compare(spec, experiments, model_name="identified", initial="rest")
     comparisons = [first]
     seconds["compare"] = time.perf_counter() - t
+    bar.update()
 
     t = time.perf_counter()
     steps: list[Step] = []
@@ -148,9 +159,10 @@ def run_demo(
     model_path = fitted
     staged = None  # the staged refit that made this round's model structure (the last round's)
     for k in range(1, rounds + 1):
-        _say(f"[4/6] diagnose, round {k}", since=t0)
+        step(f"[4/6] diagnose, round {k}", f"diagnose round {k}")
         d = diagnose(spec, experiments, model_name=model_path.name, refit_top=refit_top, workers=workers,
-                     max_nfev=max_nfev, start=load_spec(), staged_parameters_only=staged)  # fmt: skip
+                     max_nfev=max_nfev, start=load_spec(), staged_parameters_only=staged, progress=not quiet)  # fmt: skip
+        bar.update()
         sections.extend(report_sections(d, out, prefix=f"round{k}"))
         rk = d.ranking
         if rk is None or rk.missing is None:
@@ -170,7 +182,9 @@ def run_demo(
                 steps.append(
                     Step(None, "", 0.0, current.mean_nrmse("test"), current.mean_nrmse("test"), d.verdict, None)
                 )
-            _say(f"      {d.verdict}" if refit is None else f"      {d.verdict.rstrip('.')}; the refitted parameters are kept.")
+            _say(f"      {d.verdict}" if refit is None else f"      {d.verdict.rstrip('.')}; the refitted parameters are kept.",
+                 quiet=quiet)  # fmt: skip
+            bar.update(rounds - k)  # the rounds not needed
             break
         best = rk.missing
         staged = rk.staged.get(best.label)
@@ -202,7 +216,8 @@ def run_demo(
         )
         _say(
             f"      added {best.label} = {best.value:.4g} {EFFECTS[best.candidate.effect].unit}: "
-            f"test NRMSE {current.mean_nrmse('test'):.4f} -> {after.mean_nrmse('test'):.4f}"
+            f"test NRMSE {current.mean_nrmse('test'):.4f} -> {after.mean_nrmse('test'):.4f}",
+            quiet=quiet,
         )
         sections.append(
             Section(
@@ -222,7 +237,7 @@ def run_demo(
     seconds["diagnose"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    _say("[5/6] LQR and PID on the final twin, MCAP logs, replay", since=t0)
+    step("[5/6] LQR and PID on the final twin, MCAP logs, replay", "control")
     final = model_path
     twin = Twin.from_spec(spec, source=final)
     control = {}
@@ -246,8 +261,9 @@ def run_demo(
         }
     replay = replay_log(out / "lqr.mcap", model=final, mode="closed").figures()
     seconds["control"] = time.perf_counter() - t
+    bar.update()
 
-    _say("[6/6] report", since=t0)
+    step("[6/6] report", "report")
     names = [(s.experiment, s.signal) for s in first.scores]
     table = tuple(
         (
@@ -317,6 +333,8 @@ def run_demo(
         subtitle=f"seed {seed}; dataset {data}; truth {truth.get('truth', {}).get('model', '')}",
     )
     seconds["total"] = time.perf_counter() - t0
+    bar.update()
+    bar.close()
     return DemoResult(
         out=out,
         dataset=data,
@@ -428,13 +446,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="virtual-lab seed (default 0)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out {args.out}: exists and is not a folder")
-    _say(f"rotpend demo: writing to {args.out} (default ./rotpend-demo)")
-    r = run_demo(args.out, seed=args.seed)
+    _say(f"rotpend demo: writing to {args.out} (default ./rotpend-demo)", quiet=args.quiet)
+    r = run_demo(args.out, seed=args.seed, quiet=args.quiet)
     if args.json:
         print(
             json.dumps(

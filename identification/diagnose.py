@@ -642,6 +642,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="screen and refit the candidates even when the model is at the noise floor (the "
                         "verdict is then fixed; the refits only fill the ranking table)")  # fmt: skip
     parser.add_argument("--sparse", action="store_true", help="also run the sparse (SINDy-style) regression")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")
     parser.add_argument(
         "--start",
         default="twin",
@@ -687,6 +688,7 @@ def run(args: argparse.Namespace) -> int:
         start=start_spec(args.start, spec),
         refit_at_floor=args.refit_at_floor,
         widen=not args.no_widen,
+        progress=not args.quiet,
     )
     if args.report:
         from identification.compare import comparison_section

@@ -17,6 +17,7 @@ Results and errors are not progress: commands print them whatever the mode.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from typing import TextIO
@@ -31,6 +32,13 @@ def is_terminal(stream: TextIO) -> bool:
         return bool(isatty and isatty())
     except ValueError:  # a closed stream
         return False
+
+
+def _columns(stream: TextIO) -> int:
+    try:
+        return os.get_terminal_size(stream.fileno()).columns
+    except (AttributeError, OSError, ValueError):  # no file descriptor (a test's stream) or no terminal
+        return 0
 
 
 def say(message: str, *, quiet: bool = False, stream: TextIO | None = None) -> None:
@@ -71,7 +79,9 @@ class Progress:
         if self.mode == "bar":
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, desc=desc, unit=unit, file=self._stream, leave=False, dynamic_ncols=True)
+            sized = _columns(self._stream) > 0  # a terminal that reports no size (0 x 0): 80 x 24
+            self._bar = tqdm(total=total, desc=desc, unit=unit, file=self._stream, leave=False,
+                             dynamic_ncols=sized, ncols=None if sized else 80, nrows=None if sized else 24)  # fmt: skip
 
     def note(self, message: str) -> None:
         """A line that stays (a stage begins, a candidate's result)."""
