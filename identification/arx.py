@@ -50,9 +50,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,6 +62,7 @@ from identification.dataset import Dataset
 from identification.experiments import Experiment
 from identification.metrics import fit_percent
 from twin.errors import DatasetError
+from twin.files import atomic_output
 
 DEFAULT_ORDERS = (2, 2, 1)
 SELECT_GRID = {"na": (1, 2, 3, 4), "nb": (1, 2, 3, 4), "nk": (1, 2)}
@@ -573,15 +572,9 @@ def plot_report(report: ArxReport, exp: Experiment, white_box: np.ndarray | None
     o = report.model.orders
     fig.suptitle(f"ARX({o.na},{o.nb},{o.nk}) on {report.experiment}: measured vs ARX vs white box (fit%)")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
     try:
-        fig.savefig(tmp, format="png", dpi=80)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=80)
     finally:
         plt.close(fig)
     return path

@@ -47,9 +47,7 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import re
-import tempfile
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -60,6 +58,7 @@ import numpy as np
 
 from identification.experiments import KINDS, SPLITS, Experiment
 from twin.errors import DatasetError
+from twin.files import atomic_write
 from twin.model import load_spec
 
 MANIFEST = "dataset.toml"
@@ -578,19 +577,6 @@ def toml_text(
             out.extend(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in row.items())
             out.append("")
     return "\n".join(out)
-
-
-def atomic_write(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _csv_text(exp: Experiment, columns: Sequence[str]) -> str:

@@ -50,7 +50,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from identification.dataset import atomic_write, toml_text, write_dataset
+from identification.dataset import toml_text, write_dataset
 from identification.experiments import (
     Experiment,
     apply_input_effects,
@@ -61,6 +61,7 @@ from identification.experiments import (
 from twin import signals
 from twin.effects import EFFECTS, add_effect, effects_present
 from twin.errors import ModelError
+from twin.files import atomic_write
 from twin.model import JOINTS, Twin, load_spec
 from twin.parameters import read_parameters, write_parameters
 from twin.sensors import SensorChain, Unwrapper, sensor_chain_from_model, voltage

@@ -42,10 +42,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import re
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -70,6 +68,7 @@ from identification.fitting import (
 from identification.tables import FitTable, fit_table
 from twin.effects import EFFECTS, add_effect, effects_present, size_scale
 from twin.errors import ParameterError
+from twin.files import atomic_write
 from twin.model import load_spec
 from twin.parameters import IdentifiableParameters, PhysicalParameters, read_identifiable, read_parameters
 
@@ -774,18 +773,6 @@ def annotated_xml(result: IdentifyResult, source: str) -> str:
     return "".join(out)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
@@ -900,7 +887,7 @@ def run(args: argparse.Namespace) -> int:
     experiments = _load(args.data)
     result = identify(spec, experiments, start=start_parameters(args.start, spec), reference=args.reference,
                       polish=not args.no_polish, max_nfev=args.max_iterations)  # fmt: skip
-    _write_atomic(args.out, annotated_xml(result, str(args.data)))
+    atomic_write(args.out, annotated_xml(result, str(args.data)))
     if args.json:
         print(json.dumps(result_dict(result), indent=2))
     else:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import sys
 from pathlib import Path
@@ -12,6 +13,7 @@ import mujoco
 import numpy as np
 
 from twin.errors import ModelError
+from twin.files import atomic_write
 from twin.model import EQUILIBRIA, Twin
 from twin.signals import SIGNALS, read_input_csv, time_grid
 from twin.simulate import Trajectory, simulate
@@ -77,13 +79,12 @@ def _command(args: argparse.Namespace) -> np.ndarray:
 
 def write_csv(path: Path, trajectory: Trajectory) -> None:
     """Write t,u,theta1,theta2 (the dataset convention), atomically."""
-    tmp = path.with_suffix(path.suffix + ".part")
-    with tmp.open("w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["t", "u", "theta1", "theta2"])
-        for t, u, (q1, q2) in zip(trajectory.t, trajectory.u, trajectory.y, strict=True):
-            writer.writerow([f"{t:.6f}", f"{u:.9g}", f"{q1:.12g}", f"{q2:.12g}"])
-    tmp.replace(path)
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(["t", "u", "theta1", "theta2"])
+    for t, u, (q1, q2) in zip(trajectory.t, trajectory.u, trajectory.y, strict=True):
+        writer.writerow([f"{t:.6f}", f"{u:.9g}", f"{q1:.12g}", f"{q2:.12g}"])
+    atomic_write(path, text.getvalue())
 
 
 def run(args: argparse.Namespace) -> int:

@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 from twin.errors import ModelError, ParameterError
+from twin.files import atomic_write
 from twin.model import ACTUATOR
 
 _POSITIVE = ("m1", "I1", "m2", "I2", "km", "tau_e", "l1", "l2", "P1", "P2")
@@ -247,10 +248,5 @@ def to_xml(spec: mujoco.MjSpec) -> str:
 
 
 def save_model(spec: mujoco.MjSpec, path: str | Path) -> Path:
-    """Write ``spec`` as exact MJCF to ``path`` atomically (temp file, then rename); returns the path."""
-    path = Path(path)
-    text = to_xml(spec)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
+    """Write ``spec`` as exact MJCF to ``path`` atomically; returns the path."""
+    return atomic_write(path, to_xml(spec))

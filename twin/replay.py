@@ -21,6 +21,7 @@ import numpy as np
 
 from twin.controllers import make_controller
 from twin.errors import LogError
+from twin.files import atomic_output
 from twin.logging import LogData, read_log
 from twin.loop import TorqueImpulse, parse_disturbance, run_loop
 from twin.model import Twin, load_spec
@@ -161,10 +162,11 @@ def plot(result: ReplayResult, path: Path) -> None:
         for ax in axes:
             ax.axvline(result.diverged_at, color="r", lw=0.8)
     fig.tight_layout()
-    tmp = path.with_name(path.stem + ".part" + path.suffix)
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, format=path.suffix.lstrip(".") or "png")
+    finally:
+        plt.close(fig)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
