@@ -32,3 +32,18 @@ class LogError(ValueError):
 
 class ControllerError(RuntimeError):
     """A controller that raised or returned a non-finite command during a run."""
+
+
+def one_line(message: object) -> str:
+    """A multi-line message (MuJoCo's, say) on one line, every part kept.
+
+    Lines are joined with "; ", or with a space after a line that ends in a colon, so
+    "XML parse error 8:\nError=... Line number=1" keeps its line number.
+    """
+    lines = [line.strip() for line in str(message).strip().splitlines() if line.strip()]
+    out = ""
+    for line in lines:
+        if out:
+            out += " " if out.endswith(":") else "; "
+        out += line
+    return out

@@ -15,7 +15,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from twin.errors import ModelError
+from twin.errors import ModelError, ParameterError, one_line
 from twin.profiler import disable_profiler
 
 # Every simulation in the project loads its model through this module; the profiler's clock costs a
@@ -37,17 +37,42 @@ BACKLASH_SUFFIX = "_backlash"
 
 
 def load_spec(path: str | Path | None = None) -> mujoco.MjSpec:
-    """Parse an MJCF into an editable MjSpec; a missing or invalid file raises ModelError."""
+    """Parse, compile and check an MJCF file into an editable MjSpec (None: the shipped model).
+
+    The loader of every command: a missing file, an MJCF that does not compile or one with a
+    physically impossible value (:func:`check_physical`) raises a one-line ModelError or
+    ParameterError naming the file.
+    """
     path = Path(path) if path is not None else DEFAULT_MODEL
     if not path.is_file():
         raise ModelError(f"{path}: model file not found")
     try:
         spec = mujoco.MjSpec.from_file(str(path))
-        spec.compile()
     except (ValueError, RuntimeError) as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise ModelError(f"{path}: invalid MJCF: {first}") from None
+        raise ModelError(f"{path}: invalid MJCF: {_mujoco_message(err)}") from None
+    return _checked(spec, path)
+
+
+def spec_from_string(xml: str, *, source: object) -> mujoco.MjSpec:
+    """:func:`load_spec` for MJCF text (a model stored in a log); ``source`` names it in errors."""
+    try:
+        spec = mujoco.MjSpec.from_string(xml)
+    except (ValueError, RuntimeError) as err:
+        raise ModelError(f"{source}: invalid MJCF: {_mujoco_message(err)}") from None
+    return _checked(spec, source)
+
+
+def _checked(spec: mujoco.MjSpec, source: object) -> mujoco.MjSpec:
+    try:
+        model = spec.compile()
+    except (ValueError, RuntimeError) as err:
+        raise ModelError(f"{source}: invalid MJCF: {_mujoco_message(err)}") from None
+    check_physical(model, source=source)
     return spec
+
+
+def _mujoco_message(err: BaseException) -> str:
+    return one_line(err) or type(err).__name__
 
 
 def compile_spec(spec: mujoco.MjSpec, *, source: object = "<spec>") -> mujoco.MjModel:
@@ -55,8 +80,81 @@ def compile_spec(spec: mujoco.MjSpec, *, source: object = "<spec>") -> mujoco.Mj
     try:
         return spec.compile()
     except (ValueError, RuntimeError) as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise ModelError(f"{source}: does not compile: {first}") from None
+        raise ModelError(f"{source}: does not compile: {_mujoco_message(err)}") from None
+
+
+def check_physical(model: mujoco.MjModel, *, source: object = "<model>") -> None:
+    """Refuse values no physical rig has, naming the element and value; any rig's names.
+
+    Impossible: a timestep <= 0; a negative mass or principal inertia; a negative viscous damping
+    coefficient (linear, quadratic or cubic: each one alone would feed energy in at some speed),
+    dry friction or armature on a joint, tendon or actuator; an actuator filter or muscle time
+    constant <= 0. Raises ParameterError listing every problem on one line.
+    """
+    problems = list(_impossible_values(model))
+    if problems:
+        raise ParameterError(f"{source}: " + "; ".join(problems))
+
+
+_DAMPING_TERMS = ("damping", "quadratic damping", "cubic damping")
+_TIME_CONSTANTS = {
+    int(mujoco.mjtDyn.mjDYN_FILTER): ("filter time constant",),
+    int(mujoco.mjtDyn.mjDYN_FILTEREXACT): ("filter time constant",),
+    int(mujoco.mjtDyn.mjDYN_MUSCLE): ("activation time constant", "deactivation time constant"),
+}
+
+
+def _element(model: mujoco.MjModel, kind: str, index: int) -> str:
+    obj = {"body": mujoco.mjtObj.mjOBJ_BODY, "joint": mujoco.mjtObj.mjOBJ_JOINT,
+           "tendon": mujoco.mjtObj.mjOBJ_TENDON, "actuator": mujoco.mjtObj.mjOBJ_ACTUATOR}[kind]  # fmt: skip
+    name = mujoco.mj_id2name(model, obj, index)
+    return f"{kind} {name!r}" if name else f"{kind} #{index}"
+
+
+def _negative(where: str, what: str, values: np.ndarray, unit: str = "") -> list[str]:
+    unit = f" {unit}" if unit else ""
+    return [f"{where}: {what} = {float(v)!r}{unit}: must be >= 0" for v in np.atleast_1d(values) if not float(v) >= 0]
+
+
+def _viscous(where: str, linear: float, poly: np.ndarray) -> list[str]:
+    out: list[str] = []
+    for term, value in zip(_DAMPING_TERMS, [linear, *np.atleast_1d(poly)], strict=False):
+        out += _negative(where, term, np.array([value]))
+    return out
+
+
+def _impossible_values(model: mujoco.MjModel) -> list[str]:
+    out: list[str] = []
+    if not float(model.opt.timestep) > 0:
+        out.append(f"option timestep = {float(model.opt.timestep)!r} s: must be > 0")
+    for b in range(1, model.nbody):
+        where = _element(model, "body", b)
+        out += _negative(where, "mass", model.body_mass[b], "kg")
+        out += _negative(where, "inertia", model.body_inertia[b], "kg m^2")
+    for d in range(model.nv):
+        where = _element(model, "joint", int(model.dof_jntid[d]))
+        out += _viscous(where, model.dof_damping[d], model.dof_dampingpoly[d])
+        out += _negative(where, "frictionloss", model.dof_frictionloss[d])
+        out += _negative(where, "armature", model.dof_armature[d])
+    for t in range(model.ntendon):
+        where = _element(model, "tendon", t)
+        out += _viscous(where, model.tendon_damping[t], model.tendon_dampingpoly[t])
+        out += _negative(where, "frictionloss", model.tendon_frictionloss[t])
+        out += _negative(where, "armature", model.tendon_armature[t])
+    for a in range(model.nu):
+        out += _actuator_problems(model, a)
+    return out
+
+
+def _actuator_problems(model: mujoco.MjModel, a: int) -> list[str]:
+    where = _element(model, "actuator", a)
+    out = _viscous(where, model.actuator_damping[a], model.actuator_dampingpoly[a])
+    out += _negative(where, "armature", model.actuator_armature[a])
+    for k, what in enumerate(_TIME_CONSTANTS.get(int(model.actuator_dyntype[a]), ())):
+        tau = float(model.actuator_dynprm[a, k])
+        if not tau > 0:
+            out.append(f"{where}: {what} = {tau!r} s: must be > 0")
+    return out
 
 
 def fix_joints(spec: mujoco.MjSpec, fixed: Mapping[str, float]) -> mujoco.MjSpec:

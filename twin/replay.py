@@ -20,11 +20,11 @@ import mujoco
 import numpy as np
 
 from twin.controllers import make_controller
-from twin.errors import LogError
+from twin.errors import LogError, ModelError
 from twin.files import atomic_output
 from twin.logging import LogData, read_log
 from twin.loop import TorqueImpulse, parse_disturbance, run_loop
-from twin.model import Twin, load_spec
+from twin.model import Twin, load_spec, spec_from_string
 from twin.simulate import substeps
 
 DIVERGED_RAD = 0.5
@@ -67,11 +67,12 @@ def _twin_for(log: LogData, model: Path | None) -> tuple[Twin, mujoco.MjSpec]:
     xml = log.model_xml
     if not xml:
         raise LogError(f"{log.path}: no model.xml attachment; pass --model")
+    source = f"{log.path}:model.xml"
     try:
-        spec = mujoco.MjSpec.from_string(xml)
-    except (ValueError, RuntimeError) as err:
-        raise LogError(f"{log.path}: stored model.xml does not load: {str(err).splitlines()[0]}") from None
-    return Twin.from_spec(spec, source=f"{log.path}:model.xml"), spec
+        spec = spec_from_string(xml, source=source)
+    except ModelError as err:
+        raise LogError(str(err)) from None
+    return Twin.from_spec(spec, source=source), spec
 
 
 def replay_open(log: LogData, twin: Twin) -> ReplayResult:
