@@ -40,7 +40,6 @@ from dataclasses import dataclass, field, replace
 import mujoco
 import numpy as np
 from mujoco import rollout
-from mujoco.sysid import calculate_intervals
 
 from identification.experiments import (
     Experiment,
@@ -730,6 +729,8 @@ def fit(
         if J_last is None:
             J_last = computed[0] if computed else jac(x_best)
         Js = J_last * scale  # in units of each variable's scale: J^T J is then well conditioned
+        from mujoco.sysid import calculate_intervals  # loads matplotlib and scipy.optimize
+
         _, half = calculate_intervals([r], Js)
         half = half * scale
         Sigma = np.linalg.pinv(Js.T @ Js) * sigma**2 * np.outer(scale, scale)

@@ -28,7 +28,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import nnls
 
 from identification.experiments import Experiment
 
@@ -585,6 +584,8 @@ def decay_envelope(t: np.ndarray, y: np.ndarray, *, centre: float, min_amp: floa
     if np.count_nonzero(ok) >= 3:
         exponent = float(np.polyfit(np.log(mid[ok]), np.log(rate[ok]), 1)[0])
     basis = np.vstack([np.ones_like(mid), mid, mid**2]).T
+    from scipy.optimize import nnls
+
     coef, _ = nnls(basis, rate)
     share = basis.mean(axis=0) * coef
     total = float(share.sum())

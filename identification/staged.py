@@ -51,7 +51,6 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-from scipy.signal import savgol_filter
 
 from identification.compare import simulate_experiments
 from identification.experiments import Experiment
@@ -286,6 +285,8 @@ def _derivatives(exp: Experiment, col: int) -> tuple[np.ndarray, np.ndarray, np.
     y = exp.y[:, col]
     if w < 5:
         raise ValueError(f"{exp.source or exp.name}: too short to differentiate")
+    from scipy.signal import savgol_filter
+
     d1 = savgol_filter(y, w, 3, deriv=1, delta=exp.h)
     d2 = savgol_filter(y, w, 3, deriv=2, delta=exp.h)
     sl = slice(w, len(y) - w)  # edges of the filter are one-sided

@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from twin.model import EQUILIBRIA
 from twin.parameters import IdentifiableParameters
@@ -94,6 +93,8 @@ def simulate(
     (DOP853) so the input discontinuities do not spoil the tolerance, and samples inside a stretch
     come from the same integration (``t_eval``), which makes free motion one solve.
     """
+    from scipy.integrate import solve_ivp
+
     t = np.asarray(t, dtype=float)
     u = np.asarray(u, dtype=float)
     out = np.empty((len(t), 5))

@@ -36,10 +36,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
-import control as ct
 import mujoco
 import numpy as np
-from scipy.signal import place_poles
 
 from twin.analytic import C_OUT, equilibrium_state, linearize
 from twin.errors import ControllerError
@@ -121,14 +119,27 @@ def design_lqr(
         raise ValueError(f"observer_speed = {observer_speed!r}: must be > 0")
     x_eq = equilibrium_state(equilibrium)
     A, B = linearize(params, x_eq)
-    sysd = ct.c2d(ct.ss(A, B, C_OUT, np.zeros((2, 1))), h, method="zoh")
-    Ad, Bd, C = np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C)
+    Ad, Bd, C = _zoh(A, B, h)
+    import control as ct
+
     K, _S, E = ct.dlqr(Ad, Bd, np.diag(Q), np.array([[R]]))
     poles = np.exp(observer_speed * np.log(E.astype(complex)))
     L = _place_observer(Ad, C, poles)
     return LQRDesign(
         Ad=Ad, Bd=Bd, C=C, K=np.asarray(K), L=L, E=np.asarray(E), observer_poles=poles, x_eq=x_eq, h=h
     )
+
+
+def _zoh(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(Ad, Bd, C) of the continuous (A, B, C_OUT) under a zero-order hold at period h (``control.c2d``).
+
+    python-control and scipy.signal load here, when a design runs, not when a command's options are
+    parsed (together they take over a second to import).
+    """
+    import control as ct
+
+    sysd = ct.c2d(ct.ss(A, B, C_OUT, np.zeros((2, 1))), h, method="zoh")
+    return np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C)
 
 
 _POLE_TOLERANCE = 1e-6  # on z, |z| <= 1: an observer time constant off by < 1e-6 h
@@ -143,6 +154,8 @@ def _place_observer(Ad: np.ndarray, C: np.ndarray, poles: np.ndarray) -> np.ndar
     exact regardless (error ~cond * eps ~ 1e-9), so the iteration runs its fixed count (``rtol=-1``,
     scipy's way to ask for no convergence test) and the achieved poles are checked here instead.
     """
+    from scipy.signal import place_poles
+
     result = place_poles(Ad.T, (C @ Ad).T, poles, method="YT", rtol=-1, maxiter=30)
     L = np.asarray(result.gain_matrix).T
     achieved = np.sort_complex(np.linalg.eigvals(Ad - L @ C @ Ad))
@@ -232,8 +245,7 @@ def closed_loop_poles(
     the cascade is kp = (-Kp1, Kp1 Kp2), kd = (-Kd1, Kp1 Kd2).
     """
     A, B = linearize(params, equilibrium_state(equilibrium))
-    sysd = ct.c2d(ct.ss(A, B, C_OUT, np.zeros((2, 1))), h, method="zoh")
-    Ad, Bd, C = np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C)
+    Ad, Bd, C = _zoh(A, B, h)
     return _closed_loop_eigs(Ad, Bd, C, np.asarray(kp, dtype=float), np.asarray(kd, dtype=float), N, h)
 
 
@@ -294,8 +306,7 @@ def design_cascade(
     A, B = linearize(params, equilibrium_state("down_down"))
     swing = float(np.max(np.abs(np.linalg.eigvals(A).imag)))
     Kp1 = inner_speed * swing * params.b1 / params.km
-    sysd = ct.c2d(ct.ss(A, B, C_OUT, np.zeros((2, 1))), h, method="zoh")
-    Ad, Bd, C = np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C)
+    Ad, Bd, C = _zoh(A, B, h)
     best: CascadeDesign | None = None
     for k2 in Kp2:
         for d2 in Kd2:

@@ -42,8 +42,6 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-import scipy.linalg
-from scipy.optimize import linear_sum_assignment
 
 from twin import analytic
 from twin.model import ACTUATOR, EQUILIBRIA, JOINTS, Twin, load_spec
@@ -323,6 +321,8 @@ def rk4_factor(z: np.ndarray) -> np.ndarray:
 def _match(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Order b to pair with a (least total distance)."""
     cost = np.abs(a[:, None] - b[None, :])
+    from scipy.optimize import linear_sum_assignment
+
     _, cols = linear_sum_assignment(cost)
     return b[cols]
 
@@ -355,6 +355,8 @@ def equilibrium_row(twin: Twin | None, p: IdentifiableParameters, name: str) -> 
     phi_mj = _augment(Ad, Bd)
     phi_mj[-1, -1] = 1.0
     modal = Vinv @ phi_mj @ V
+    import scipy.linalg
+
     phi_exact = scipy.linalg.expm(aug * h)
     exact = np.diag(Vinv @ phi_exact @ V)
     amp = np.abs(rk4_factor(lam * h) - exact)
