@@ -26,7 +26,7 @@ from identification.candidates import Candidate, _interacts, noise_floor, refit_
 from identification.compare import Comparison, compare, format_table
 from identification.experiments import Experiment
 from twin.effects import EFFECTS, add_effect, effect_value
-from twin.errors import ModelError
+from twin.errors import DatasetError, ModelError, OptionError
 from twin.parameters import read_identifiable, save_model
 
 
@@ -115,7 +115,7 @@ def add_and_refit(
         before = compare(spec, experiments, model_name="before", initial="rest", nthread=nthread)
     if not refit:
         if value is None:
-            raise ValueError("add-effect: --no-refit needs --value")
+            raise OptionError("add-effect: --no-refit needs --value")
         new = spec.copy()
         add_effect(new, name, value, joint=where)
         after = compare(new, experiments, model_name="after", initial="rest", nthread=nthread)
@@ -123,7 +123,7 @@ def add_and_refit(
     train = [e for e in experiments if e.split == "train"]
     test = [e for e in experiments if e.split == "test"] or train
     if not train:
-        raise ValueError("add-effect: the dataset has no train runs to refit on")
+        raise DatasetError("add-effect: the dataset has no train runs to refit on")
     available = set(read_identifiable(spec).as_dict())
     candidate = Candidate(name, where, _interacts(name, where, available))
     result = refit_candidate(
@@ -174,12 +174,12 @@ def run(args: argparse.Namespace) -> int:
     from identification.compare import load_inputs
 
     if args.name not in EFFECTS:
-        raise ValueError(f"unknown effect {args.name!r}: known are {', '.join(EFFECTS)}")
+        raise OptionError(f"unknown effect {args.name!r}: known are {', '.join(EFFECTS)}")
     if args.value is not None and not math.isfinite(args.value):
-        raise ValueError(f"--value {args.value}: must be finite")
+        raise OptionError(f"--value {args.value}: must be finite")
     out = Path(args.out)
     if not out.parent.is_dir():
-        raise ValueError(f"--out {out}: folder {out.parent} does not exist")
+        raise OptionError(f"--out {out}: folder {out.parent} does not exist")
     from identification.diagnose import start_spec
 
     spec, experiments = load_inputs(args.data, args.model)

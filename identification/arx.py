@@ -61,7 +61,7 @@ import numpy as np
 from identification.dataset import Dataset
 from identification.experiments import Experiment
 from identification.metrics import fit_percent
-from twin.errors import DatasetError
+from twin.errors import DatasetError, OptionError, ParameterError, show
 from twin.files import atomic_output
 
 DEFAULT_ORDERS = (2, 2, 1)
@@ -82,9 +82,9 @@ class ArxOrders:
         for name, low in (("na", 0), ("nb", 1), ("nk", 0)):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
-                raise ValueError(f"ARX order {name} = {value!r}: must be an integer")
+                raise ParameterError(f"ARX order {name} = {show(value)}: must be an integer")
             if value < low:
-                raise ValueError(f"ARX order {name} = {value}: must be >= {low}")
+                raise ParameterError(f"ARX order {name} = {value}: must be >= {low}")
 
     @property
     def start(self) -> int:
@@ -168,7 +168,7 @@ def estimate_arx(
     ncoef = orders.na * ny + orders.nb * nu
     rows = len(y) - start
     if rows <= ncoef:
-        raise ValueError(
+        raise DatasetError(
             f"ARX orders {orders.as_tuple()}: {rows} samples cannot determine {ncoef} coefficients per output"
         )
     phi = _regressors(u, y, orders, start)
@@ -601,7 +601,7 @@ def run(args: argparse.Namespace) -> int:
     from twin.model import DEFAULT_MODEL, load_spec
 
     if args.orders is not None and args.select:
-        raise ValueError("--orders and --select: give one or the other")
+        raise OptionError("--orders and --select: give one or the other")
     orders: ArxOrders | None
     if args.select:
         orders = None
@@ -610,9 +610,9 @@ def run(args: argparse.Namespace) -> int:
         try:
             orders = ArxOrders(*raw)
         except ValueError as err:
-            raise ValueError(f"--orders {' '.join(map(str, raw))}: {err}") from None
+            raise OptionError(f"--orders {' '.join(map(str, raw))}: {err}") from None
     if args.plot is not None and args.plot.suffix.lower() != ".png":
-        raise ValueError(f"--plot {args.plot}: expected a .png file name")
+        raise OptionError(f"--plot {args.plot}: expected a .png file name")
     spec = load_spec(args.model)
     dataset = load_dataset(args.data, model_spec=spec)
     exp = closed_loop_record(dataset, args.experiment)

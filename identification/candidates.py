@@ -50,7 +50,7 @@ from identification.compare import simulate_experiments
 from identification.experiments import Experiment
 from identification.fitting import IDENTIFIABLE, FitParameter, fit, identifiable_parameter
 from twin.effects import EFFECTS, add_effect, effect_value, effects_present
-from twin.errors import ModelError, ParameterError
+from twin.errors import DatasetError, ModelError, OptionError, ParameterError
 from twin.mjwarnings import collected_warnings
 from twin.parameters import read_identifiable, read_parameters, to_xml
 
@@ -497,7 +497,7 @@ def refit_candidate(
     params: list[FitParameter] = []
     unknown = [s for s in starts if s not in STARTS] if full else []
     if unknown or (full and not starts):
-        raise ValueError(f"refit starts {list(starts)!r}: choose from {', '.join(STARTS)}")
+        raise OptionError(f"refit starts {list(starts)!r}: choose from {', '.join(STARTS)}")
     searched = not full or STARTS[0] in starts or start_value is None  # the size search is for the start values
     if candidate.effect != PARAMETERS_ONLY:
         value0 = (
@@ -1111,7 +1111,7 @@ def evaluate_candidates(
     train = [e for e in runs if e.split == "train"]
     test = [e for e in runs if e.split == "test"]
     if not train or not test:
-        raise ValueError("diagnose needs open-loop train and test runs (dataset split)")
+        raise DatasetError("diagnose needs open-loop train and test runs (dataset split)")
     if progress is True:
 
         def progress(msg: str) -> None:

@@ -57,7 +57,7 @@ import mujoco
 import numpy as np
 
 from identification.experiments import KINDS, SPLITS, Experiment
-from twin.errors import DatasetError
+from twin.errors import DatasetError, one_line, show
 from twin.files import atomic_write
 from twin.model import load_spec
 
@@ -185,7 +185,7 @@ def _angle_table(raw: object, *, name: str, where: str, path: Path, line: int | 
     for joint, value in raw.items():
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise DatasetError(
-                f"{where}: {name}.{joint} = {value!r} must be a finite number (rad)", path=path, line=line
+                f"{where}: {name}.{joint} = {show(value)} must be a finite number (rad)", path=path, line=line
             )
         if abs(value) > 2 * math.pi:
             raise DatasetError(
@@ -256,7 +256,7 @@ def _read_mcap(path: Path) -> tuple[dict[str, np.ndarray], int | None]:
     try:
         t, u, theta1, theta2 = read_dataset_arrays(path)
     except (ValueError, OSError) as err:
-        raise DatasetError(f"cannot read MCAP log: {str(err).splitlines()[0] if str(err) else err!r}", path=path) from None
+        raise DatasetError(f"cannot read MCAP log: {one_line(err) or type(err).__name__}", path=path) from None
     if len(t) == 0:
         raise DatasetError("MCAP log has no t,u,theta1,theta2 samples", path=path)
     return {"t": t, "u": u, "theta1": theta1, "theta2": theta2}, None
@@ -276,7 +276,7 @@ def _check_time(t: np.ndarray, *, path: Path, first: int | None, h: float | None
     back = np.flatnonzero(dt <= 0)
     if back.size:
         raise DatasetError(
-            f"time is not increasing (t = {t[back[0] + 1]!r} after {t[back[0]]!r})",
+            f"time is not increasing (t = {show(t[back[0] + 1])} after {show(t[back[0]])})",
             path=path,
             line=_row_line(first, int(back[0]) + 1),
         )
@@ -320,7 +320,7 @@ def _calibration(meta: Mapping[str, object], joint: str, *, path: Path) -> tuple
             f"field dataset.calibration.{joint}.gamma = {gamma!r}: need [gamma0, gamma1 != 0]", path=path
         )
     if not isinstance(vmax, (int, float)) or not vmax > 0:
-        raise DatasetError(f"field dataset.calibration.{joint}.vmax = {vmax!r}: must be > 0 V", path=path)
+        raise DatasetError(f"field dataset.calibration.{joint}.vmax = {show(vmax)}: must be > 0 V", path=path)
     return float(gamma[0]), float(gamma[1]), float(vmax)
 
 
@@ -362,7 +362,7 @@ def load_dataset(path: str | Path, *, model_spec: mujoco.MjSpec | None = None) -
         raise DatasetError("[dataset] must be a table", path=manifest)
     h = meta.get("h")
     if h is not None and (isinstance(h, bool) or not isinstance(h, (int, float)) or not h > 0):
-        raise DatasetError(f"field dataset.h = {h!r}: must be a positive number (s)", path=manifest)
+        raise DatasetError(f"field dataset.h = {show(h)}: must be a positive number (s)", path=manifest)
     entries = doc.get("experiment")
     if not isinstance(entries, list) or not entries:
         raise DatasetError("no [[experiment]] tables", path=manifest)
@@ -542,7 +542,7 @@ def _toml_value(value: object) -> str:
     if isinstance(value, (float, np.floating)):
         value = float(value)
         if not math.isfinite(value):
-            raise ValueError(f"cannot write non-finite {value!r} to TOML")
+            raise ValueError(f"cannot write non-finite {show(value)} to TOML")
         return repr(value)
     if isinstance(value, str):
         escaped = value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")

@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.errors import OptionError
+
 DEFAULT_OUT = Path("rotpend-demo")
 PARAMETERS_OFF = "No missing effect: the parameters were off"  # identification.candidates.verdict
 HIDDEN = {"dry_friction": 5e-4, "backlash": 0.03}  # N m on theta2; rad on theta1 (their default joints)
@@ -432,7 +434,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.out.is_dir():
-        raise ValueError(f"--out {args.out}: exists and is not a folder")
+        raise OptionError(f"--out {args.out}: exists and is not a folder")
     _say(f"rotpend demo: writing to {args.out} (default ./rotpend-demo)")
     r = run_demo(args.out, seed=args.seed)
     if args.json:

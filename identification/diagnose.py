@@ -31,6 +31,7 @@ from identification.candidates import PARAMETERS_ONLY, CandidateResult, Ranking,
 from identification.compare import Comparison, compare
 from identification.experiments import Experiment
 from twin.effects import EFFECTS
+from twin.errors import OptionError
 
 
 @dataclass(frozen=True)
@@ -665,7 +666,7 @@ def start_spec(name: str, spec: mujoco.MjSpec) -> mujoco.MjSpec | None:
         write_parameters(out, start_parameters(name, spec))
         return out
     if not Path(name).is_file():
-        raise ValueError(f"--start {name!r}: not twin, model, {', '.join(START_TABLES)} or an MJCF file")
+        raise OptionError(f"--start {name!r}: not twin, model, {', '.join(START_TABLES)} or an MJCF file")
     return load_spec(name)
 
 
@@ -675,7 +676,7 @@ def run(args: argparse.Namespace) -> int:
     spec, experiments = load_inputs(args.data, args.model)
     effects = [e.strip() for e in args.effects.split(",")] if args.effects else None
     if args.refit_top < 1 or args.workers < 1:
-        raise ValueError("--refit-top and --workers must be >= 1")
+        raise OptionError("--refit-top and --workers must be >= 1")
     d = diagnose(
         spec,
         experiments,

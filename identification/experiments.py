@@ -24,7 +24,7 @@ import numpy as np
 from mujoco import rollout
 
 from twin.effects import command_effects, reading_effects
-from twin.errors import ModelError
+from twin.errors import DatasetError, ModelError
 from twin.model import BACKLASH_SUFFIX, compile_spec, fix_joints
 
 # An experiment's simulation reads states, never sensordata, and the rig is one kinematic tree (one
@@ -61,19 +61,19 @@ class Experiment:
     def __post_init__(self) -> None:
         where = self.source or self.name
         if self.kind not in KINDS:
-            raise ValueError(f"{where}: kind {self.kind!r} is not one of {', '.join(KINDS)}")
+            raise DatasetError(f"{where}: kind {self.kind!r} is not one of {', '.join(KINDS)}")
         if self.split not in SPLITS:
-            raise ValueError(f"{where}: split {self.split!r} is not one of {', '.join(SPLITS)}")
+            raise DatasetError(f"{where}: split {self.split!r} is not one of {', '.join(SPLITS)}")
         n = len(self.t)
         if n < 2:
-            raise ValueError(f"{where}: needs at least two samples")
+            raise DatasetError(f"{where}: needs at least two samples")
         if self.u.shape != (n, len(self.inputs)):
-            raise ValueError(f"{where}: u has shape {self.u.shape}, expected {(n, len(self.inputs))}")
+            raise DatasetError(f"{where}: u has shape {self.u.shape}, expected {(n, len(self.inputs))}")
         if self.y.shape != (n, len(self.outputs)):
-            raise ValueError(f"{where}: y has shape {self.y.shape}, expected {(n, len(self.outputs))}")
+            raise DatasetError(f"{where}: y has shape {self.y.shape}, expected {(n, len(self.outputs))}")
         dt = np.diff(self.t)
         if not np.allclose(dt, dt[0], rtol=1e-6, atol=1e-9) or dt[0] <= 0:
-            raise ValueError(f"{where}: time is not a regular increasing grid")
+            raise DatasetError(f"{where}: time is not a regular increasing grid")
 
     @property
     def h(self) -> float:

@@ -48,7 +48,7 @@ from identification.experiments import (
     apply_measurement_effects,
     compile_for,
 )
-from twin.errors import ModelError, ParameterError
+from twin.errors import DatasetError, ModelError, ParameterError, show
 from twin.mjwarnings import collected_warnings
 from twin.parameters import (
     IdentifiableParameters,
@@ -91,7 +91,7 @@ class FitParameter:
         for what in ("value", "lower", "upper", "scale"):
             v = getattr(self, what)
             if not isinstance(v, (int, float)) or math.isnan(v):
-                raise ParameterError(f"fit parameter {self.name}: {what} = {v!r} is not a number")
+                raise ParameterError(f"fit parameter {self.name}: {what} = {show(v)} is not a number")
         if not math.isfinite(self.value) or not math.isfinite(self.scale) or self.scale <= 0:
             raise ParameterError(f"fit parameter {self.name}: value and scale must be finite, scale > 0")
         if not self.lower < self.upper:
@@ -220,7 +220,7 @@ def identifiable_parameter(
         raise ParameterError(f"fit parameter {name!r}: not one of {', '.join(IDENTIFIABLE)}")
     value = float(value)
     if not math.isfinite(value) or value <= 0:
-        raise ParameterError(f"fit parameter {name} = {value!r}: start must be > 0")
+        raise ParameterError(f"fit parameter {name} = {show(value)}: start must be > 0")
     lo = lower if lower is not None else (0.0 if name in ("b1", "b2") else value / span)
     hi = upper if upper is not None else value * span
     return FitParameter(
@@ -503,14 +503,14 @@ def fit(
     experiments = tuple(experiments)
     parameters = tuple(parameters)
     if not experiments:
-        raise ValueError("fit: no experiments")
+        raise DatasetError("fit: no experiments")
     names = [p.name for p in parameters]
     if len(set(names)) != len(names):
         raise ParameterError(f"fit: duplicate parameter names in {names}")
     weights = dict(weights or {})
     for name, w in weights.items():
         if not math.isfinite(w) or w < 0:
-            raise ParameterError(f"fit: weight of {name} = {w!r} must be finite and >= 0")
+            raise ParameterError(f"fit: weight of {name} = {show(w)} must be finite and >= 0")
     if progress is True:
         progress = _stderr_printer
     elif progress is False:
@@ -533,9 +533,9 @@ def fit(
     sizes = [len(e.t) * len(fc) for e, fc in zip(experiments, free_cols, strict=True)]
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     if offsets[-1] <= nvar:
-        raise ValueError(f"fit: {offsets[-1]} residuals cannot determine {nvar} unknowns")
+        raise DatasetError(f"fit: {offsets[-1]} residuals cannot determine {nvar} unknowns")
     if jacobian_every < 1:
-        raise ParameterError(f"fit: jacobian_every = {jacobian_every!r} must be >= 1")
+        raise ParameterError(f"fit: jacobian_every = {show(jacobian_every)} must be >= 1")
 
     def spec_at(theta: np.ndarray) -> mujoco.MjSpec:
         s = spec.copy()

@@ -60,7 +60,7 @@ from identification.experiments import (
 )
 from twin import signals
 from twin.effects import EFFECTS, add_effect, effects_present
-from twin.errors import ModelError
+from twin.errors import ModelError, OptionError
 from twin.files import atomic_write
 from twin.model import JOINTS, Twin, load_spec
 from twin.parameters import read_parameters, write_parameters
@@ -393,7 +393,7 @@ def _pairs(items: list[str] | None, what: str) -> dict[str, str]:
     for item in items or []:
         name, sep, value = item.partition("=")
         if not sep or not name or not value:
-            raise ValueError(f"{what} {item!r}: expected NAME=VALUE")
+            raise OptionError(f"{what} {item!r}: expected NAME=VALUE")
         out[name.strip()] = value.strip()
     return out
 
@@ -423,7 +423,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             effects[name] = float(text)
         except ValueError:
-            raise ValueError(f"--effect {name}={text}: value must be a number") from None
+            raise OptionError(f"--effect {name}={text}: value must be a number") from None
     joints = _pairs(args.effect_joint, "--effect-joint")
     out = make_lab_dataset(args.out, effects=effects, effect_joints=joints, seed=args.seed, model=args.model,
                            progress=True)  # fmt: skip

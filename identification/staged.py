@@ -66,7 +66,7 @@ from identification.fitting import (
 )
 from identification.tables import FitTable, fit_table
 from twin.effects import EFFECTS, add_effect, effects_present, size_scale
-from twin.errors import ParameterError
+from twin.errors import DatasetError, OptionError, ParameterError
 from twin.files import atomic_write
 from twin.model import load_spec
 from twin.parameters import IdentifiableParameters, PhysicalParameters, read_identifiable, read_parameters
@@ -127,7 +127,7 @@ def start_parameters(name: str, spec: mujoco.MjSpec) -> PhysicalParameters:
     if name == "model":
         return read_parameters(spec)
     if name not in START_TABLES:
-        raise ValueError(f"--start {name!r}: not one of {', '.join(STARTS)}")
+        raise OptionError(f"--start {name!r}: not one of {', '.join(STARTS)}")
     return PhysicalParameters(**START_TABLES[name], g=read_parameters(spec).g)
 
 
@@ -284,7 +284,7 @@ def _derivatives(exp: Experiment, col: int) -> tuple[np.ndarray, np.ndarray, np.
     w = min(_SG_WINDOW, len(exp.t) - (1 - len(exp.t) % 2))
     y = exp.y[:, col]
     if w < 5:
-        raise ValueError(f"{exp.source or exp.name}: too short to differentiate")
+        raise DatasetError(f"{exp.source or exp.name}: too short to differentiate")
     from scipy.signal import savgol_filter
 
     d1 = savgol_filter(y, w, 3, deriv=1, delta=exp.h)
@@ -554,7 +554,7 @@ def identify(
     stage are where the later stages start theirs.
     """
     if reference not in IDENTIFIABLE:
-        raise ValueError(f"--reference {reference!r}: not one of {', '.join(IDENTIFIABLE)}")
+        raise OptionError(f"--reference {reference!r}: not one of {', '.join(IDENTIFIABLE)}")
     t_start = time.perf_counter()
     model_ident = read_identifiable(spec)
     prior = start if start is not None else read_parameters(spec)
@@ -562,7 +562,7 @@ def identify(
     train = [e for e in experiments if e.split == "train"]
     by_group = {g: [e for e in train if _group(e) == g] for g in ("swing", "step", "free")}
     if not any(by_group.values()):
-        raise ValueError("dataset: no train experiments to identify from (closed-loop records are not used)")
+        raise DatasetError("dataset: no train experiments to identify from (closed-loop records are not used)")
     origin = "start from the model"
     current = spec.copy()
     if initialize:
@@ -879,11 +879,11 @@ def _load(path: Path) -> list[Experiment]:
 
 def run(args: argparse.Namespace) -> int:
     if args.max_iterations < 1:
-        raise ValueError(f"--max-iterations {args.max_iterations}: must be >= 1")
+        raise OptionError(f"--max-iterations {args.max_iterations}: must be >= 1")
     if args.start not in STARTS:
-        raise ValueError(f"--start {args.start!r}: not one of {', '.join(STARTS)}")
+        raise OptionError(f"--start {args.start!r}: not one of {', '.join(STARTS)}")
     if args.out.suffix.lower() != ".xml":
-        raise ValueError(f"--out {args.out}: the fitted model must be an .xml file")
+        raise OptionError(f"--out {args.out}: the fitted model must be an .xml file")
     spec = load_spec(args.model)
     experiments = _load(args.data)
     result = identify(spec, experiments, start=start_parameters(args.start, spec), reference=args.reference,

@@ -1,7 +1,8 @@
 """The ``rotpend`` command line: one console entry point, one subcommand per job.
 
 Each subcommand lives in its own module exposing ``add_arguments(parser)`` and ``run(args) -> int``;
-this file only wires them up and turns domain errors into one-line messages with exit code 2.
+this file only wires them up and turns bad input (twin.errors.InputError, OSError) into one-line
+messages with exit code 2; any other exception is a bug and shows its traceback.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+
+from twin.errors import InputError, one_line
 
 # name -> (module, one-line help). Only the chosen command's module is imported (build_parser), so
 # `rotpend --help` does not load scipy, mujoco and matplotlib for eleven commands.
@@ -74,9 +77,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"rotpend {args.command}: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, OSError, RuntimeError) as err:
-        message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        print(f"rotpend {args.command}: error: {message}", file=sys.stderr)
+    except (InputError, OSError) as err:
+        print(f"rotpend {args.command}: error: {one_line(err) or type(err).__name__}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
 

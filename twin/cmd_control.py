@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from twin.controllers import CONTROLLERS, controller_equilibrium, make_controller
-from twin.errors import ControllerError
+from twin.errors import ControllerError, OptionError
 from twin.loop import SENSOR_MODES, Disturbance, LoopResult, parse_disturbance, run_loop
 from twin.model import DEFAULT_MODEL, EQUILIBRIA, Twin, load_spec
 
@@ -82,11 +82,11 @@ def _settings(pairs: list[str]) -> dict[str, object]:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep:
-            raise ValueError(f"--set {pair!r}: expected KEY=VALUE")
+            raise OptionError(f"--set {pair!r}: expected KEY=VALUE")
         try:
             out[key] = json.loads(value)
         except ValueError:
-            raise ValueError(f"--set {pair!r}: VALUE must be a number or a JSON list") from None
+            raise OptionError(f"--set {pair!r}: VALUE must be a number or a JSON list") from None
     return out
 
 
@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         theta = np.asarray(EQUILIBRIA[equilibrium]) + (np.array([0.1, 0.0]) if args.controller == "lqr" else 0.0)
     x0 = np.array([0.0, 0.0, theta[0], theta[1], 0.0])
     if args.log is not None and args.log.suffix.lower() != ".mcap":
-        raise ValueError(f"--log {args.log}: expected a .mcap file")
+        raise OptionError(f"--log {args.log}: expected a .mcap file")
     logger = LoopLogger(args.log) if args.log is not None else None
     try:
         result = run_loop(twin, controller, x0=x0, duration=args.duration, sensor=args.sensor,

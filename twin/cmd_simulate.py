@@ -12,7 +12,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from twin.errors import ModelError
+from twin.errors import ModelError, OptionError
 from twin.files import atomic_write
 from twin.model import EQUILIBRIA, Twin
 from twin.signals import SIGNALS, read_input_csv, time_grid
@@ -65,7 +65,7 @@ def _command(args: argparse.Namespace) -> np.ndarray:
     candidate = Path(args.input)
     if args.input not in SIGNALS:
         if candidate.suffix.lower() != ".csv":
-            raise ValueError(f"--input {args.input!r}: expected one of {', '.join(SIGNALS)} or a .csv file")
+            raise OptionError(f"--input {args.input!r}: expected one of {', '.join(SIGNALS)} or a .csv file")
         t, u = read_input_csv(candidate)
         return u
     t = time_grid(args.duration)
@@ -91,9 +91,9 @@ def run(args: argparse.Namespace) -> int:
     twin = Twin.from_file(args.model)
     suffix = args.out.suffix.lower()
     if suffix not in (".csv", ".mcap"):
-        raise ValueError(f"--out {args.out}: expected a .csv or .mcap file")
+        raise OptionError(f"--out {args.out}: expected a .csv or .mcap file")
     if not args.out.parent.exists():
-        raise ValueError(f"--out {args.out}: folder {args.out.parent} does not exist")
+        raise OptionError(f"--out {args.out}: folder {args.out.parent} does not exist")
     theta = _initial_angles(twin.model, args)
     u = _command(args)
     trajectory = simulate(twin, np.array([0.0, 0.0, theta[0], theta[1], 0.0]), u)

@@ -40,7 +40,7 @@ import mujoco
 import numpy as np
 
 from twin.analytic import C_OUT, equilibrium_state, linearize
-from twin.errors import ControllerError
+from twin.errors import ControllerError, ParameterError, show
 from twin.model import EQUILIBRIA, load_spec
 from twin.parameters import IdentifiableParameters, read_identifiable
 from twin.signals import SAMPLE_PERIOD
@@ -93,7 +93,7 @@ class LQRDesign:
         if self.K.shape != (1, 5) or self.L.shape != (5, 2) or self.Ad.shape != (5, 5):
             raise ValueError(f"LQR design shapes: K {self.K.shape}, L {self.L.shape}, Ad {self.Ad.shape}")
         if not (np.all(np.isfinite(self.K)) and np.all(np.isfinite(self.L))):
-            raise ValueError("LQR design: non-finite gains")
+            raise ControllerError("LQR design: non-finite gains")
 
 
 def design_lqr(
@@ -112,11 +112,11 @@ def design_lqr(
     controller; :data:`SEED_OBSERVER_SPEED` = 1/8 is what the seed's code did.
     """
     if len(Q) != 5 or min(Q) < 0:
-        raise ValueError(f"LQR Q = {Q!r}: need five non-negative weights")
+        raise ParameterError(f"LQR Q = {list(Q)}: need five non-negative weights")
     if not R > 0:
-        raise ValueError(f"LQR R = {R!r}: must be > 0")
+        raise ParameterError(f"LQR R = {show(R)}: must be > 0")
     if not observer_speed > 0:
-        raise ValueError(f"observer_speed = {observer_speed!r}: must be > 0")
+        raise ParameterError(f"observer_speed = {show(observer_speed)}: must be > 0")
     x_eq = equilibrium_state(equilibrium)
     A, B = linearize(params, x_eq)
     Ad, Bd, C = _zoh(A, B, h)
@@ -302,7 +302,7 @@ def design_cascade(
     smallest damping ratio of its modes.
     """
     if not inner_speed > 0:
-        raise ValueError(f"cascade inner_speed = {inner_speed!r}: must be > 0")
+        raise ParameterError(f"cascade inner_speed = {show(inner_speed)}: must be > 0")
     A, B = linearize(params, equilibrium_state("down_down"))
     swing = float(np.max(np.abs(np.linalg.eigvals(A).imag)))
     Kp1 = inner_speed * swing * params.b1 / params.km
@@ -357,9 +357,9 @@ class PIDController:
     ) -> None:
         for key, value in (("P", P), ("I", I), ("D", D), ("omega", omega), ("N", N), ("h", h)):
             if not math.isfinite(value):
-                raise ValueError(f"PID {key} = {value!r}: must be finite")
+                raise ParameterError(f"PID {key} = {show(value)}: must be finite")
         if N <= 0 or h <= 0:
-            raise ValueError(f"PID N = {N!r}, h = {h!r}: must be > 0")
+            raise ParameterError(f"PID N = {show(N)}, h = {show(h)}: must be > 0")
         self.P, self.I, self.D, self.omega, self.N, self.h = P, I, D, omega, N, h
         self._deriv = _FilteredDerivative(N, h)
         self.reset()
@@ -396,7 +396,7 @@ class CascadeController:
     ) -> None:
         for key, value in (("Kp1", Kp1), ("Kd1", Kd1), ("Kp2", Kp2), ("Kd2", Kd2), ("N", N), ("h", h)):
             if not math.isfinite(value):
-                raise ValueError(f"cascade {key} = {value!r}: must be finite")
+                raise ParameterError(f"cascade {key} = {show(value)}: must be finite")
         self.Kp1, self.Kd1, self.Kp2, self.Kd2, self.N, self.h = Kp1, Kd1, Kp2, Kd2, N, h
         self._d1 = _FilteredDerivative(N, h)
         self._d2 = _FilteredDerivative(N, h)
@@ -471,6 +471,22 @@ def controller_equilibrium(name: str) -> str:
     return CONTROLLERS[name].equilibrium
 
 
+def _numbers(name: str, settings: dict[str, object]) -> dict[str, float]:
+    """The settings as floats; a value that is not a number raises ControllerError naming it."""
+    out = {}
+    for key, value in settings.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ControllerError(f"controller {name!r}: setting {key} = {show(value)}: must be a number")
+        out[key] = float(value)
+    return out
+
+
+def _weights(value: object) -> tuple[float, ...]:
+    if not isinstance(value, (list, tuple)) or any(isinstance(q, bool) or not isinstance(q, (int, float)) for q in value):
+        raise ControllerError(f"controller 'lqr': setting Q = {show(value)}: must be a list of five numbers")
+    return tuple(float(q) for q in value)
+
+
 def make_controller(
     name: str, spec_or_model_path: mujoco.MjSpec | str | Path | None = None, **settings: object
 ) -> Controller:
@@ -488,9 +504,9 @@ def make_controller(
             f"allowed: {', '.join(CONTROLLERS[name].options) or 'none'}"
         )
     if name == "pid":
-        return PIDController(**{k: float(v) for k, v in settings.items()})  # type: ignore[arg-type]
+        return PIDController(**_numbers(name, settings))  # type: ignore[arg-type]
     if name == "cascade":
-        gains = {k: float(v) for k, v in settings.items()}  # type: ignore[arg-type]
+        gains = _numbers(name, settings)
         if not {"Kp1", "Kd1", "Kp2", "Kd2"} <= set(gains):
             spec = spec_or_model_path if isinstance(spec_or_model_path, mujoco.MjSpec) else load_spec(spec_or_model_path)
             design = _cached_cascade(read_identifiable(spec), gains.get("N", DERIVATIVE_FILTER),
@@ -504,10 +520,10 @@ def make_controller(
     equilibrium = str(settings.get("equilibrium", "up_up"))
     if equilibrium not in EQUILIBRIA:
         raise ControllerError(f"lqr equilibrium {equilibrium!r}: expected one of {', '.join(EQUILIBRIA)}")
-    Q = tuple(float(q) for q in settings.get("Q", SEED_Q))  # type: ignore[union-attr]
-    R = float(settings.get("R", SEED_R))  # type: ignore[arg-type]
-    observer_speed = float(settings.get("observer_speed", 3.0))  # type: ignore[arg-type]
-    h = float(settings.get("h", SAMPLE_PERIOD))  # type: ignore[arg-type]
+    Q = _weights(settings.get("Q", SEED_Q))
+    numbers = _numbers(name, {k: v for k, v in settings.items() if k in ("R", "observer_speed", "h")})
+    R, observer_speed = numbers.get("R", SEED_R), numbers.get("observer_speed", 3.0)
+    h = numbers.get("h", SAMPLE_PERIOD)
     try:
         design = design_lqr(params, equilibrium=equilibrium, Q=Q, R=R, h=h, observer_speed=observer_speed)
     except (ValueError, np.linalg.LinAlgError) as err:

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from twin.errors import ModelError
+from twin.errors import ModelError, show
 from twin.model import BACKLASH_SUFFIX
 
 _JOINT, _ACTUATOR, _SENSOR = "joint", "actuator", "sensor"
@@ -486,9 +486,9 @@ def add_effect(spec: mujoco.MjSpec, name: str, value: float, *, joint: str | Non
     where = joint or effect.default_joint
     value = float(value)
     if not math.isfinite(value):
-        raise ModelError(f"effect {name}: value {value!r} must be finite")
+        raise ModelError(f"effect {name}: value {show(value)} must be finite")
     if value < 0 and not effect.signed:
-        raise ModelError(f"effect {name}: value {value!r} must be >= 0 ({effect.unit})")
+        raise ModelError(f"effect {name}: value {show(value)} must be >= 0 ({effect.unit})")
     if effect.target == _SENSOR and where not in _joint_names(spec):
         raise ModelError(f"effect {name}: the model has no joint {where!r}")
     if name == "dry_friction":

@@ -1,17 +1,31 @@
-"""Domain errors. Each subclasses a builtin and says which file, field or value is wrong."""
+"""Domain errors. Each subclasses a builtin and says which file, field or value is wrong.
+
+All of them are :class:`InputError` s: bad input the command line reports in one line with exit
+code 2. Any other exception is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
+import numbers
 
-class ModelError(ValueError):
+
+class InputError(Exception):
+    """Base of the errors that mean the user's input (a file, an option, a parameter) is unusable."""
+
+
+class OptionError(InputError, ValueError):
+    """A command-line option with an impossible value or an inconsistent combination of options."""
+
+
+class ModelError(InputError, ValueError):
     """An MJCF file that is missing, does not compile, or lacks a required element."""
 
 
-class ParameterError(ValueError):
+class ParameterError(InputError, ValueError):
     """A physical parameter with an impossible value (name and value in the message)."""
 
 
-class DatasetError(ValueError):
+class DatasetError(InputError, ValueError):
     """A dataset file or field that cannot be used; the message names the file and line."""
 
     def __init__(self, message: str, *, path: object = None, line: int | None = None) -> None:
@@ -26,11 +40,11 @@ class DatasetError(ValueError):
         self.line = line
 
 
-class LogError(ValueError):
+class LogError(InputError, ValueError):
     """An MCAP log that is truncated, corrupt, or lacks required channels."""
 
 
-class ControllerError(RuntimeError):
+class ControllerError(InputError, RuntimeError):
     """A controller that raised or returned a non-finite command during a run."""
 
 
@@ -47,3 +61,20 @@ def one_line(message: object) -> str:
             out += " " if out.endswith(":") else "; "
         out += line
     return out
+
+
+def show(value: object) -> str:
+    """``value`` as an error message shows it: numbers plain (0.245, never np.float64(0.245)),
+    arrays and tuples as lists of plain numbers, anything else as its repr."""
+    if isinstance(value, (bool, str)) or value is None:
+        return repr(value)
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        return repr(float(value))
+    tolist = getattr(value, "tolist", None)
+    items = tolist() if callable(tolist) else value
+    if isinstance(items, (list, tuple)):
+        inner = ", ".join(show(v) for v in items)
+        return f"({inner})" if isinstance(items, tuple) else f"[{inner}]"
+    return repr(items)

@@ -27,7 +27,7 @@ import numpy as np
 
 from twin.controllers import Controller
 from twin.effects import command_effects, has_io_effects, reading_effects
-from twin.errors import ControllerError
+from twin.errors import ControllerError, OptionError, ParameterError, show
 from twin.model import ACTUATOR, BACKLASH_SUFFIX, JOINTS, Twin
 from twin.sensors import TWO_PI, SensorChain, Unwrapper, calibrate_chain, sensor_chain_from_model
 from twin.signals import SAMPLE_PERIOD
@@ -47,11 +47,11 @@ class TorqueImpulse:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t0) and self.t0 >= 0 and math.isfinite(self.impulse)):
-            raise ValueError(f"torque impulse t0={self.t0!r}, impulse={self.impulse!r}: need finite, t0 >= 0")
+            raise ParameterError(f"torque impulse t0={show(self.t0)}, impulse={show(self.impulse)}: need finite, t0 >= 0")
         if not self.width > 0:
-            raise ValueError(f"torque impulse width = {self.width!r}: must be > 0 s")
+            raise ParameterError(f"torque impulse width = {show(self.width)}: must be > 0 s")
         if self.joint not in JOINTS:
-            raise ValueError(f"torque impulse joint {self.joint!r}: expected one of {', '.join(JOINTS)}")
+            raise ParameterError(f"torque impulse joint {self.joint!r}: expected one of {', '.join(JOINTS)}")
 
     def torque(self, t: float) -> float:
         return self.impulse / self.width if self.t0 - 1e-12 <= t < self.t0 + self.width - 1e-12 else 0.0
@@ -69,7 +69,7 @@ class InputStep:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t0) and self.t0 >= 0 and math.isfinite(self.amplitude)):
-            raise ValueError(f"input step t0={self.t0!r}, amplitude={self.amplitude!r}: need finite, t0 >= 0")
+            raise ParameterError(f"input step t0={show(self.t0)}, amplitude={show(self.amplitude)}: need finite, t0 >= 0")
 
     def offset(self, t: float) -> float:
         return self.amplitude if t >= self.t0 - 1e-12 else 0.0
@@ -91,9 +91,9 @@ def parse_disturbance(text: str) -> Disturbance:
             return InputStep(float(parts[1]), float(parts[2]))
     except ValueError as err:
         if re.search(r"could not convert", str(err)):
-            raise ValueError(f"disturbance {text!r}: numbers expected, e.g. impulse:1.0:0.002 or step:1.0:0.1") from None
-        raise ValueError(f"disturbance {text!r}: {err}") from None
-    raise ValueError(f"disturbance {text!r}: expected impulse:T0:J[:JOINT] or step:T0:A")
+            raise OptionError(f"disturbance {text!r}: numbers expected, e.g. impulse:1.0:0.002 or step:1.0:0.1") from None
+        raise OptionError(f"disturbance {text!r}: {err}") from None
+    raise OptionError(f"disturbance {text!r}: expected impulse:T0:J[:JOINT] or step:T0:A")
 
 
 @dataclass(frozen=True)
@@ -139,7 +139,7 @@ class _Sensors:
 
     def __init__(self, twin: Twin, mode: str, rng: np.random.Generator, initial: np.ndarray) -> None:
         if mode not in SENSOR_MODES:
-            raise ValueError(f"sensor mode {mode!r}: expected one of {', '.join(SENSOR_MODES)}")
+            raise OptionError(f"sensor mode {mode!r}: expected one of {', '.join(SENSOR_MODES)}")
         self.mode = mode
         self.rng = rng
         self.chains: list[SensorChain] = []
@@ -285,10 +285,10 @@ def run_loop(
     Raises ControllerError (with ``.result``, the ticks so far) if the controller fails.
     """
     if not (math.isfinite(duration) and duration > 0):
-        raise ValueError(f"duration = {duration!r}: must be > 0 s")
+        raise ParameterError(f"duration = {show(duration)}: must be > 0 s")
     x0 = np.asarray(x0, dtype=float)
     if x0.shape != (5,) or not np.all(np.isfinite(x0)):
-        raise ValueError(f"initial state must be 5 finite numbers, got {x0!r}")
+        raise ParameterError(f"initial state must be 5 finite numbers, got {show(x0)}")
     n_sub = substeps(twin, h)
     n_ticks = round(duration / h) + 1
     model = twin.model

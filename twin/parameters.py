@@ -16,7 +16,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from twin.errors import ModelError, ParameterError
+from twin.errors import ModelError, ParameterError, show
 from twin.files import atomic_write
 from twin.model import ACTUATOR
 
@@ -28,11 +28,11 @@ def _check(obj: object) -> None:
     for f in fields(obj):  # type: ignore[arg-type]
         value = getattr(obj, f.name)
         if not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ParameterError(f"parameter {f.name} = {value!r}: must be a finite number")
+            raise ParameterError(f"parameter {f.name} = {show(value)}: must be a finite number")
         if f.name in _POSITIVE and value <= 0:
-            raise ParameterError(f"parameter {f.name} = {value!r}: must be > 0")
+            raise ParameterError(f"parameter {f.name} = {show(value)}: must be > 0")
         if f.name in _NONNEGATIVE and value < 0:
-            raise ParameterError(f"parameter {f.name} = {value!r}: must be >= 0")
+            raise ParameterError(f"parameter {f.name} = {show(value)}: must be >= 0")
 
 
 @dataclass(frozen=True)

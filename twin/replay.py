@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 
 from twin.controllers import make_controller
-from twin.errors import LogError, ModelError
+from twin.errors import LogError, ModelError, OptionError
 from twin.files import atomic_output
 from twin.logging import LogData, read_log
 from twin.loop import TorqueImpulse, parse_disturbance, run_loop
@@ -137,7 +137,7 @@ def replay_closed(log: LogData, twin: Twin, spec: mujoco.MjSpec) -> ReplayResult
 
 def replay_log(path: str | Path, *, model: Path | None = None, mode: str = "open") -> ReplayResult:
     if mode not in ("open", "closed"):
-        raise ValueError(f"--mode {mode!r}: expected open or closed")
+        raise OptionError(f"--mode {mode!r}: expected open or closed")
     log = read_log(path)
     twin, spec = _twin_for(log, model)
     return replay_open(log, twin) if mode == "open" else replay_closed(log, twin, spec)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from twin.errors import ModelError
+from twin.errors import ModelError, ParameterError, show
 
 TWO_PI = 2.0 * math.pi
 
@@ -49,26 +49,26 @@ class SensorChain:
         for name in ("gamma0", "gamma1", "vmax", "noise"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"sensor {name} = {value!r}: must be a finite number")
+                raise ParameterError(f"sensor {name} = {show(value)}: must be a finite number")
         if self.vmax <= 0:
-            raise ValueError(f"sensor vmax = {self.vmax!r}: must be > 0 V")
+            raise ParameterError(f"sensor vmax = {show(self.vmax)}: must be > 0 V")
         if self.gamma1 == 0:
-            raise ValueError("sensor gamma1 = 0: the voltage must change with the angle")
+            raise ParameterError("sensor gamma1 = 0: the voltage must change with the angle")
         if abs(self.gamma1) * TWO_PI > self.vmax * (1 + 1e-6):
-            raise ValueError(
-                f"sensor gamma1 = {self.gamma1!r} V/rad: one turn spans {abs(self.gamma1) * TWO_PI:.4g} V, "
+            raise ParameterError(
+                f"sensor gamma1 = {show(self.gamma1)} V/rad: one turn spans {abs(self.gamma1) * TWO_PI:.4g} V, "
                 f"more than vmax = {self.vmax} V"
             )
         if not 0 <= self.gamma0 < self.vmax:
-            raise ValueError(f"sensor gamma0 = {self.gamma0!r}: must be in [0, vmax = {self.vmax}) V")
+            raise ParameterError(f"sensor gamma0 = {show(self.gamma0)}: must be in [0, vmax = {self.vmax}) V")
         if self.noise < 0:
-            raise ValueError(f"sensor noise = {self.noise!r}: must be >= 0 V")
+            raise ParameterError(f"sensor noise = {show(self.noise)}: must be >= 0 V")
         if self.deadzone is not None:
             lo, hi = self.deadzone
             if not (0 <= lo < hi <= TWO_PI):
-                raise ValueError(f"sensor deadzone = {self.deadzone!r}: need 0 <= lo < hi <= 2 pi rad")
+                raise ParameterError(f"sensor deadzone = {show(self.deadzone)}: need 0 <= lo < hi <= 2 pi rad")
         if self.bits is not None and (not isinstance(self.bits, int) or not 1 <= self.bits <= 32):
-            raise ValueError(f"sensor bits = {self.bits!r}: must be an integer in 1..32 or None")
+            raise ParameterError(f"sensor bits = {show(self.bits)}: must be an integer in 1..32 or None")
 
     @property
     def lsb(self) -> float | None:
@@ -149,13 +149,13 @@ def calibrate(v_at_0: float, v_at_pi: float, *, vmax: float, direction: int = 1)
     falls) chooses it.
     """
     if direction not in (1, -1):
-        raise ValueError(f"calibration direction = {direction!r}: must be +1 or -1")
+        raise ParameterError(f"calibration direction = {show(direction)}: must be +1 or -1")
     for name, value in (("v_at_0", v_at_0), ("v_at_pi", v_at_pi)):
         if not math.isfinite(value) or not 0 <= value <= vmax:
-            raise ValueError(f"calibration reading {name} = {value!r}: must be in [0, {vmax}] V")
+            raise ParameterError(f"calibration reading {name} = {show(value)}: must be in [0, {vmax}] V")
     rise = (v_at_pi - v_at_0) % vmax if direction == 1 else -((v_at_0 - v_at_pi) % vmax)
     if rise == 0:
-        raise ValueError("calibration readings at 0 and pi are equal: the sensor does not respond")
+        raise ParameterError("calibration readings at 0 and pi are equal: the sensor does not respond")
     return float(v_at_0), float(rise / math.pi)
 
 
@@ -168,7 +168,7 @@ class Unwrapper:
 
     def __init__(self, gamma0: float, gamma1: float, *, vmax: float, initial: float) -> None:
         if gamma1 == 0 or not math.isfinite(gamma1):
-            raise ValueError(f"calibration gamma1 = {gamma1!r}: must be finite and non-zero")
+            raise ParameterError(f"calibration gamma1 = {show(gamma1)}: must be finite and non-zero")
         self.gamma0 = float(gamma0)
         self.gamma1 = float(gamma1)
         self.period = float(vmax) / abs(self.gamma1)
@@ -197,7 +197,7 @@ def angles_from_voltage(
     if v.size == 0:
         return v.copy()
     if gamma1 == 0 or not math.isfinite(gamma1):
-        raise ValueError(f"calibration gamma1 = {gamma1!r}: must be finite and non-zero")
+        raise ParameterError(f"calibration gamma1 = {show(gamma1)}: must be finite and non-zero")
     period = vmax / abs(gamma1)
     raw = (v - gamma0) / gamma1
     step = np.diff(raw, prepend=float(initial))

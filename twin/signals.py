@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.errors import DatasetError
+from twin.errors import DatasetError, ParameterError, show
 
 SAMPLE_PERIOD = 0.005  # s, the lab's h (seed 2.2)
 
@@ -15,7 +15,7 @@ SAMPLE_PERIOD = 0.005  # s, the lab's h (seed 2.2)
 def time_grid(duration: float, h: float = SAMPLE_PERIOD) -> np.ndarray:
     """t = 0, h, ..., duration (inclusive when it lands on the grid), shape (N,)."""
     if not np.isfinite(duration) or duration <= 0:
-        raise ValueError(f"duration = {duration!r}: must be > 0 s")
+        raise ParameterError(f"duration = {show(duration)}: must be > 0 s")
     return np.arange(round(duration / h) + 1) * h
 
 

@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout
 
+from twin.errors import ModelError
 from twin.model import Twin
 from twin.signals import SAMPLE_PERIOD
 
@@ -40,7 +41,7 @@ def substeps(twin: Twin, h: float = SAMPLE_PERIOD) -> int:
     """Physics steps per sample period; the timestep must divide h."""
     n = h / twin.model.opt.timestep
     if abs(n - round(n)) > 1e-9 or round(n) < 1:
-        raise ValueError(f"timestep {twin.model.opt.timestep} s does not divide the sample period {h} s")
+        raise ModelError(f"timestep {twin.model.opt.timestep} s does not divide the sample period {h} s")
     return round(n)
 
 
