@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.cli import random_seed
 from twin.errors import OptionError
 
 DEFAULT_OUT = Path("rotpend-demo")
@@ -428,7 +429,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", type=Path, default=DEFAULT_OUT, help="output folder (default: ./rotpend-demo)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="virtual-lab seed (default 0)")
+    parser.add_argument("--seed", type=random_seed, default=0, help="virtual-lab seed (default 0)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 

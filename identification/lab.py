@@ -59,6 +59,7 @@ from identification.experiments import (
     predict,
 )
 from twin import signals
+from twin.cli import random_seed
 from twin.effects import EFFECTS, add_effect, effects_present
 from twin.errors import ModelError, OptionError
 from twin.files import atomic_write
@@ -411,7 +412,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--effect-joint", action="append", metavar="NAME=JOINT", help="put effect NAME on JOINT (or actuator)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="plant and noise seed (default 0)")
+    parser.add_argument("--seed", type=random_seed, default=0, help="plant and noise seed (default 0)")
     parser.add_argument("--model", type=Path, default=None, help="nominal MJCF (default: the shipped twin)")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 

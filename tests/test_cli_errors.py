@@ -167,3 +167,22 @@ def test_show_and_one_line_format_for_a_message():
         "XML parse error 8: Error=XML_ERROR_PARSING_TEXT Line number=1"
     )
     assert one_line("Error: bad\nElement name 'link1', id 1, line 41") == "Error: bad; Element name 'link1', id 1, line 41"
+
+
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["control", "pid", "--seed", "-1"], "argument --seed: '-1': a seed must be an integer >= 0"),
+        (["lab", "--out", "lab", "--seed", "-3"], "argument --seed: '-3'"),
+        (["simulate", "--out", "o.csv", "--initial", "nan", "0"], "argument --initial: 'nan': must be a finite number"),
+        (["simulate", "--out", "o.csv", "--amplitude", "inf"], "argument --amplitude: 'inf'"),
+        (["control", "lqr", "--initial", "0", "nan"], "argument --initial: 'nan'"),
+    ],
+    ids=lambda v: " ".join(v[:2]) if isinstance(v, list) else None,
+)
+def test_impossible_option_values_are_argparse_errors(capsys, argv, named):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(argv)
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert named in err.strip().splitlines()[-1] and "Traceback" not in err

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 from collections.abc import Sequence
 
@@ -34,6 +35,22 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 EXIT_BAD_INPUT = 2
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite number (nan and inf are refused as argparse refuses any bad value)."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number")
+    return value
+
+
+def random_seed(text: str) -> int:
+    """argparse type: a random seed, an integer >= 0."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: a seed must be an integer >= 0")
+    return value
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:

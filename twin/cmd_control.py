@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.cli import finite_float, random_seed
 from twin.controllers import CONTROLLERS, controller_equilibrium, make_controller
 from twin.errors import ControllerError, OptionError
 from twin.loop import SENSOR_MODES, Disturbance, LoopResult, parse_disturbance, run_loop
@@ -94,12 +95,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("controller", help=f"one of {', '.join(CONTROLLERS)}")
     p.add_argument("--model", type=Path, default=None, help="MJCF file (default: model/rotpend.xml)")
     p.add_argument("--duration", type=float, default=5.0, help="seconds (default 5)")
-    p.add_argument("--initial", type=float, nargs=2, metavar=("THETA1", "THETA2"),
+    p.add_argument("--initial", type=finite_float, nargs=2, metavar=("THETA1", "THETA2"),
                    help="start angles, rad, at rest (default: equilibrium, +0.1 rad on theta1 for lqr)")
     p.add_argument("--disturbance", action="append", default=[], metavar="SPEC",
                    help="impulse:T0:J[:JOINT] (N m s, theta2 default) or step:T0:A (added to u); repeatable")
     p.add_argument("--sensor", choices=SENSOR_MODES, default="ideal", help="ideal (identity) or realistic chain")
-    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--seed", type=random_seed, default=0, help="sensor noise seed")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="controller setting, e.g. observer_speed=0.125, D=-0.4, Q=[10,20,200,110,10]")
     p.add_argument("--log", type=Path, default=None, help="write an MCAP log here")

@@ -12,6 +12,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from twin.cli import finite_float
 from twin.errors import ModelError, OptionError
 from twin.files import atomic_write
 from twin.model import EQUILIBRIA, Twin
@@ -27,30 +28,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     start.add_argument(
         "--initial",
-        type=float,
+        type=finite_float,
         nargs=2,
         metavar=("THETA1", "THETA2"),
         help="start at these angles (rad), at rest",
     )
     p.add_argument(
         "--offset",
-        type=float,
+        type=finite_float,
         nargs=2,
         default=(0.0, 0.0),
         metavar=("D1", "D2"),
         help="add to the start angles (rad)",
     )
     p.add_argument("--input", default="step", help=f"one of {', '.join(SIGNALS)}, or a CSV file with t,u")
-    p.add_argument("--amplitude", type=float, default=0.3, help="input amplitude (normalized command)")
-    p.add_argument("--frequency", type=float, default=1.0, help="sine / waveform frequency, chirp end (Hz)")
-    p.add_argument("--duration", type=float, default=5.0, help="seconds (ignored with a CSV input)")
+    p.add_argument("--amplitude", type=finite_float, default=0.3, help="input amplitude (normalized command)")
+    p.add_argument("--frequency", type=finite_float, default=1.0, help="sine / waveform frequency, chirp end (Hz)")
+    p.add_argument("--duration", type=finite_float, default=5.0, help="seconds (ignored with a CSV input)")
     p.add_argument("--out", type=Path, required=True, help="output file: .csv, or .mcap")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
 
 
 def _initial_angles(model: mujoco.MjModel, args: argparse.Namespace) -> np.ndarray:
     if args.initial is not None:
-        return np.asarray(args.initial, dtype=float) + np.asarray(args.offset)
+        return np.asarray(args.initial, dtype=finite_float) + np.asarray(args.offset)
     key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, args.keyframe)
     if key < 0:
         raise ModelError(f"model has no keyframe {args.keyframe!r}")
