@@ -51,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _initial_angles(model: mujoco.MjModel, args: argparse.Namespace) -> np.ndarray:
     if args.initial is not None:
-        return np.asarray(args.initial, dtype=finite_float) + np.asarray(args.offset)
+        return np.asarray(args.initial, dtype=float) + np.asarray(args.offset)
     key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, args.keyframe)
     if key < 0:
         raise ModelError(f"model has no keyframe {args.keyframe!r}")
