@@ -50,9 +50,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,7 +61,8 @@ import numpy as np
 from identification.dataset import Dataset
 from identification.experiments import Experiment
 from identification.metrics import fit_percent
-from twin.errors import DatasetError
+from twin.errors import DatasetError, OptionError, ParameterError, show
+from twin.files import atomic_output
 
 DEFAULT_ORDERS = (2, 2, 1)
 SELECT_GRID = {"na": (1, 2, 3, 4), "nb": (1, 2, 3, 4), "nk": (1, 2)}
@@ -83,9 +82,9 @@ class ArxOrders:
         for name, low in (("na", 0), ("nb", 1), ("nk", 0)):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool):
-                raise ValueError(f"ARX order {name} = {value!r}: must be an integer")
+                raise ParameterError(f"ARX order {name} = {show(value)}: must be an integer")
             if value < low:
-                raise ValueError(f"ARX order {name} = {value}: must be >= {low}")
+                raise ParameterError(f"ARX order {name} = {value}: must be >= {low}")
 
     @property
     def start(self) -> int:
@@ -169,7 +168,7 @@ def estimate_arx(
     ncoef = orders.na * ny + orders.nb * nu
     rows = len(y) - start
     if rows <= ncoef:
-        raise ValueError(
+        raise DatasetError(
             f"ARX orders {orders.as_tuple()}: {rows} samples cannot determine {ncoef} coefficients per output"
         )
     phi = _regressors(u, y, orders, start)
@@ -573,15 +572,9 @@ def plot_report(report: ArxReport, exp: Experiment, white_box: np.ndarray | None
     o = report.model.orders
     fig.suptitle(f"ARX({o.na},{o.nb},{o.nk}) on {report.experiment}: measured vs ARX vs white box (fit%)")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
     try:
-        fig.savefig(tmp, format="png", dpi=80)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=80)
     finally:
         plt.close(fig)
     return path
@@ -608,7 +601,7 @@ def run(args: argparse.Namespace) -> int:
     from twin.model import DEFAULT_MODEL, load_spec
 
     if args.orders is not None and args.select:
-        raise ValueError("--orders and --select: give one or the other")
+        raise OptionError("--orders and --select: give one or the other")
     orders: ArxOrders | None
     if args.select:
         orders = None
@@ -617,9 +610,9 @@ def run(args: argparse.Namespace) -> int:
         try:
             orders = ArxOrders(*raw)
         except ValueError as err:
-            raise ValueError(f"--orders {' '.join(map(str, raw))}: {err}") from None
+            raise OptionError(f"--orders {' '.join(map(str, raw))}: {err}") from None
     if args.plot is not None and args.plot.suffix.lower() != ".png":
-        raise ValueError(f"--plot {args.plot}: expected a .png file name")
+        raise OptionError(f"--plot {args.plot}: expected a .png file name")
     spec = load_spec(args.model)
     dataset = load_dataset(args.data, model_spec=spec)
     exp = closed_loop_record(dataset, args.experiment)

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.cli import random_seed
+from twin.errors import OptionError
 from twin.progress import Progress, say
 
 DEFAULT_OUT = Path("rotpend-demo")
@@ -444,14 +446,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", type=Path, default=DEFAULT_OUT, help="output folder (default: ./rotpend-demo)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="virtual-lab seed (default 0)")
+    parser.add_argument("--seed", type=random_seed, default=0, help="virtual-lab seed (default 0)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.out.exists() and not args.out.is_dir():
-        raise ValueError(f"--out {args.out}: exists and is not a folder")
+        raise OptionError(f"--out {args.out}: exists and is not a folder")
     _say(f"rotpend demo: writing to {args.out} (default ./rotpend-demo)", quiet=args.quiet)
     r = run_demo(args.out, seed=args.seed, quiet=args.quiet)
     if args.json:

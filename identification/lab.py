@@ -50,7 +50,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from identification.dataset import atomic_write, toml_text, write_dataset
+from identification.dataset import toml_text, write_dataset
 from identification.experiments import (
     Experiment,
     apply_input_effects,
@@ -59,8 +59,10 @@ from identification.experiments import (
     predict,
 )
 from twin import signals
+from twin.cli import random_seed
 from twin.effects import EFFECTS, add_effect, effects_present
-from twin.errors import ModelError
+from twin.errors import ModelError, OptionError
+from twin.files import atomic_write
 from twin.model import JOINTS, Twin, load_spec
 from twin.parameters import read_parameters, write_parameters
 from twin.sensors import SensorChain, Unwrapper, sensor_chain_from_model, voltage
@@ -392,7 +394,7 @@ def _pairs(items: list[str] | None, what: str) -> dict[str, str]:
     for item in items or []:
         name, sep, value = item.partition("=")
         if not sep or not name or not value:
-            raise ValueError(f"{what} {item!r}: expected NAME=VALUE")
+            raise OptionError(f"{what} {item!r}: expected NAME=VALUE")
         out[name.strip()] = value.strip()
     return out
 
@@ -410,7 +412,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--effect-joint", action="append", metavar="NAME=JOINT", help="put effect NAME on JOINT (or actuator)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="plant and noise seed (default 0)")
+    parser.add_argument("--seed", type=random_seed, default=0, help="plant and noise seed (default 0)")
     parser.add_argument("--model", type=Path, default=None, help="nominal MJCF (default: the shipped twin)")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
@@ -422,7 +424,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             effects[name] = float(text)
         except ValueError:
-            raise ValueError(f"--effect {name}={text}: value must be a number") from None
+            raise OptionError(f"--effect {name}={text}: value must be a number") from None
     joints = _pairs(args.effect_joint, "--effect-joint")
     out = make_lab_dataset(args.out, effects=effects, effect_joints=joints, seed=args.seed, model=args.model,
                            progress=True)  # fmt: skip

@@ -42,10 +42,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import re
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -53,7 +51,6 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-from scipy.signal import savgol_filter
 
 from identification.compare import simulate_experiments
 from identification.experiments import Experiment
@@ -69,7 +66,8 @@ from identification.fitting import (
 )
 from identification.tables import FitTable, fit_table
 from twin.effects import EFFECTS, add_effect, effects_present, size_scale
-from twin.errors import ParameterError
+from twin.errors import DatasetError, OptionError, ParameterError
+from twin.files import atomic_write
 from twin.model import load_spec
 from twin.parameters import IdentifiableParameters, PhysicalParameters, read_identifiable, read_parameters
 from twin.progress import Progress, say
@@ -131,7 +129,7 @@ def start_parameters(name: str, spec: mujoco.MjSpec) -> PhysicalParameters:
     if name == "model":
         return read_parameters(spec)
     if name not in START_TABLES:
-        raise ValueError(f"--start {name!r}: not one of {', '.join(STARTS)}")
+        raise OptionError(f"--start {name!r}: not one of {', '.join(STARTS)}")
     return PhysicalParameters(**START_TABLES[name], g=read_parameters(spec).g)
 
 
@@ -288,7 +286,9 @@ def _derivatives(exp: Experiment, col: int) -> tuple[np.ndarray, np.ndarray, np.
     w = min(_SG_WINDOW, len(exp.t) - (1 - len(exp.t) % 2))
     y = exp.y[:, col]
     if w < 5:
-        raise ValueError(f"{exp.source or exp.name}: too short to differentiate")
+        raise DatasetError(f"{exp.source or exp.name}: too short to differentiate")
+    from scipy.signal import savgol_filter
+
     d1 = savgol_filter(y, w, 3, deriv=1, delta=exp.h)
     d2 = savgol_filter(y, w, 3, deriv=2, delta=exp.h)
     sl = slice(w, len(y) - w)  # edges of the filter are one-sided
@@ -566,7 +566,7 @@ def identify(
     stage are where the later stages start theirs.
     """
     if reference not in IDENTIFIABLE:
-        raise ValueError(f"--reference {reference!r}: not one of {', '.join(IDENTIFIABLE)}")
+        raise OptionError(f"--reference {reference!r}: not one of {', '.join(IDENTIFIABLE)}")
     t_start = time.perf_counter()
     model_ident = read_identifiable(spec)
     prior = start if start is not None else read_parameters(spec)
@@ -574,7 +574,7 @@ def identify(
     train = [e for e in experiments if e.split == "train"]
     by_group = {g: [e for e in train if _group(e) == g] for g in ("swing", "step", "free")}
     if not any(by_group.values()):
-        raise ValueError("dataset: no train experiments to identify from (closed-loop records are not used)")
+        raise DatasetError("dataset: no train experiments to identify from (closed-loop records are not used)")
     origin = "start from the model"
     current = spec.copy()
     if initialize:
@@ -797,18 +797,6 @@ def annotated_xml(result: IdentifyResult, source: str) -> str:
     return "".join(out)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
@@ -922,16 +910,16 @@ def _load(path: Path) -> list[Experiment]:
 
 def run(args: argparse.Namespace) -> int:
     if args.max_iterations < 1:
-        raise ValueError(f"--max-iterations {args.max_iterations}: must be >= 1")
+        raise OptionError(f"--max-iterations {args.max_iterations}: must be >= 1")
     if args.start not in STARTS:
-        raise ValueError(f"--start {args.start!r}: not one of {', '.join(STARTS)}")
+        raise OptionError(f"--start {args.start!r}: not one of {', '.join(STARTS)}")
     if args.out.suffix.lower() != ".xml":
-        raise ValueError(f"--out {args.out}: the fitted model must be an .xml file")
+        raise OptionError(f"--out {args.out}: the fitted model must be an .xml file")
     spec = load_spec(args.model)
     experiments = _load(args.data)
     result = identify(spec, experiments, start=start_parameters(args.start, spec), reference=args.reference,
                       polish=not args.no_polish, max_nfev=args.max_iterations, quiet=args.quiet)  # fmt: skip
-    _write_atomic(args.out, annotated_xml(result, str(args.data)))
+    atomic_write(args.out, annotated_xml(result, str(args.data)))
     if args.json:
         print(json.dumps(result_dict(result), indent=2))
     else:

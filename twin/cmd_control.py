@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.cli import finite_float, random_seed
 from twin.controllers import CONTROLLERS, controller_equilibrium, make_controller
-from twin.errors import ControllerError
+from twin.errors import ControllerError, OptionError
 from twin.loop import SENSOR_MODES, Disturbance, LoopResult, parse_disturbance, run_loop
 from twin.model import DEFAULT_MODEL, EQUILIBRIA, Twin, load_spec
 
@@ -82,11 +83,11 @@ def _settings(pairs: list[str]) -> dict[str, object]:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep:
-            raise ValueError(f"--set {pair!r}: expected KEY=VALUE")
+            raise OptionError(f"--set {pair!r}: expected KEY=VALUE")
         try:
             out[key] = json.loads(value)
         except ValueError:
-            raise ValueError(f"--set {pair!r}: VALUE must be a number or a JSON list") from None
+            raise OptionError(f"--set {pair!r}: VALUE must be a number or a JSON list") from None
     return out
 
 
@@ -94,12 +95,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("controller", help=f"one of {', '.join(CONTROLLERS)}")
     p.add_argument("--model", type=Path, default=None, help="MJCF file (default: model/rotpend.xml)")
     p.add_argument("--duration", type=float, default=5.0, help="seconds (default 5)")
-    p.add_argument("--initial", type=float, nargs=2, metavar=("THETA1", "THETA2"),
+    p.add_argument("--initial", type=finite_float, nargs=2, metavar=("THETA1", "THETA2"),
                    help="start angles, rad, at rest (default: equilibrium, +0.1 rad on theta1 for lqr)")
     p.add_argument("--disturbance", action="append", default=[], metavar="SPEC",
                    help="impulse:T0:J[:JOINT] (N m s, theta2 default) or step:T0:A (added to u); repeatable")
     p.add_argument("--sensor", choices=SENSOR_MODES, default="ideal", help="ideal (identity) or realistic chain")
-    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--seed", type=random_seed, default=0, help="sensor noise seed")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="controller setting, e.g. observer_speed=0.125, D=-0.4, Q=[10,20,200,110,10]")
     p.add_argument("--log", type=Path, default=None, help="write an MCAP log here")
@@ -138,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
         theta = np.asarray(EQUILIBRIA[equilibrium]) + (np.array([0.1, 0.0]) if args.controller == "lqr" else 0.0)
     x0 = np.array([0.0, 0.0, theta[0], theta[1], 0.0])
     if args.log is not None and args.log.suffix.lower() != ".mcap":
-        raise ValueError(f"--log {args.log}: expected a .mcap file")
+        raise OptionError(f"--log {args.log}: expected a .mcap file")
     logger = LoopLogger(args.log) if args.log is not None else None
     try:
         result = run_loop(twin, controller, x0=x0, duration=args.duration, sensor=args.sensor,

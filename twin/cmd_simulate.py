@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import sys
 from pathlib import Path
@@ -11,7 +12,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from twin.errors import ModelError
+from twin.cli import finite_float
+from twin.errors import ModelError, OptionError
+from twin.files import atomic_write
 from twin.model import EQUILIBRIA, Twin
 from twin.signals import SIGNALS, read_input_csv, time_grid
 from twin.simulate import Trajectory, simulate
@@ -25,23 +28,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     start.add_argument(
         "--initial",
-        type=float,
+        type=finite_float,
         nargs=2,
         metavar=("THETA1", "THETA2"),
         help="start at these angles (rad), at rest",
     )
     p.add_argument(
         "--offset",
-        type=float,
+        type=finite_float,
         nargs=2,
         default=(0.0, 0.0),
         metavar=("D1", "D2"),
         help="add to the start angles (rad)",
     )
     p.add_argument("--input", default="step", help=f"one of {', '.join(SIGNALS)}, or a CSV file with t,u")
-    p.add_argument("--amplitude", type=float, default=0.3, help="input amplitude (normalized command)")
-    p.add_argument("--frequency", type=float, default=1.0, help="sine / waveform frequency, chirp end (Hz)")
-    p.add_argument("--duration", type=float, default=5.0, help="seconds (ignored with a CSV input)")
+    p.add_argument("--amplitude", type=finite_float, default=0.3, help="input amplitude (normalized command)")
+    p.add_argument("--frequency", type=finite_float, default=1.0, help="sine / waveform frequency, chirp end (Hz)")
+    p.add_argument("--duration", type=finite_float, default=5.0, help="seconds (ignored with a CSV input)")
     p.add_argument("--out", type=Path, required=True, help="output file: .csv, or .mcap")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
 
@@ -63,7 +66,7 @@ def _command(args: argparse.Namespace) -> np.ndarray:
     candidate = Path(args.input)
     if args.input not in SIGNALS:
         if candidate.suffix.lower() != ".csv":
-            raise ValueError(f"--input {args.input!r}: expected one of {', '.join(SIGNALS)} or a .csv file")
+            raise OptionError(f"--input {args.input!r}: expected one of {', '.join(SIGNALS)} or a .csv file")
         t, u = read_input_csv(candidate)
         return u
     t = time_grid(args.duration)
@@ -77,22 +80,21 @@ def _command(args: argparse.Namespace) -> np.ndarray:
 
 def write_csv(path: Path, trajectory: Trajectory) -> None:
     """Write t,u,theta1,theta2 (the dataset convention), atomically."""
-    tmp = path.with_suffix(path.suffix + ".part")
-    with tmp.open("w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["t", "u", "theta1", "theta2"])
-        for t, u, (q1, q2) in zip(trajectory.t, trajectory.u, trajectory.y, strict=True):
-            writer.writerow([f"{t:.6f}", f"{u:.9g}", f"{q1:.12g}", f"{q2:.12g}"])
-    tmp.replace(path)
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(["t", "u", "theta1", "theta2"])
+    for t, u, (q1, q2) in zip(trajectory.t, trajectory.u, trajectory.y, strict=True):
+        writer.writerow([f"{t:.6f}", f"{u:.9g}", f"{q1:.12g}", f"{q2:.12g}"])
+    atomic_write(path, text.getvalue())
 
 
 def run(args: argparse.Namespace) -> int:
     twin = Twin.from_file(args.model)
     suffix = args.out.suffix.lower()
     if suffix not in (".csv", ".mcap"):
-        raise ValueError(f"--out {args.out}: expected a .csv or .mcap file")
+        raise OptionError(f"--out {args.out}: expected a .csv or .mcap file")
     if not args.out.parent.exists():
-        raise ValueError(f"--out {args.out}: folder {args.out.parent} does not exist")
+        raise OptionError(f"--out {args.out}: folder {args.out.parent} does not exist")
     theta = _initial_angles(twin.model, args)
     u = _command(args)
     trajectory = simulate(twin, np.array([0.0, 0.0, theta[0], theta[1], 0.0]), u)

@@ -36,13 +36,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
-import control as ct
 import mujoco
 import numpy as np
-from scipy.signal import place_poles
 
 from twin.analytic import C_OUT, equilibrium_state, linearize
-from twin.errors import ControllerError
+from twin.errors import ControllerError, ParameterError, show
 from twin.model import EQUILIBRIA, load_spec
 from twin.parameters import IdentifiableParameters, read_identifiable
 from twin.signals import SAMPLE_PERIOD
@@ -95,7 +93,7 @@ class LQRDesign:
         if self.K.shape != (1, 5) or self.L.shape != (5, 2) or self.Ad.shape != (5, 5):
             raise ValueError(f"LQR design shapes: K {self.K.shape}, L {self.L.shape}, Ad {self.Ad.shape}")
         if not (np.all(np.isfinite(self.K)) and np.all(np.isfinite(self.L))):
-            raise ValueError("LQR design: non-finite gains")
+            raise ControllerError("LQR design: non-finite gains")
 
 
 def design_lqr(
@@ -114,21 +112,34 @@ def design_lqr(
     controller; :data:`SEED_OBSERVER_SPEED` = 1/8 is what the seed's code did.
     """
     if len(Q) != 5 or min(Q) < 0:
-        raise ValueError(f"LQR Q = {Q!r}: need five non-negative weights")
+        raise ParameterError(f"LQR Q = {list(Q)}: need five non-negative weights")
     if not R > 0:
-        raise ValueError(f"LQR R = {R!r}: must be > 0")
+        raise ParameterError(f"LQR R = {show(R)}: must be > 0")
     if not observer_speed > 0:
-        raise ValueError(f"observer_speed = {observer_speed!r}: must be > 0")
+        raise ParameterError(f"observer_speed = {show(observer_speed)}: must be > 0")
     x_eq = equilibrium_state(equilibrium)
     A, B = linearize(params, x_eq)
-    sysd = ct.c2d(ct.ss(A, B, C_OUT, np.zeros((2, 1))), h, method="zoh")
-    Ad, Bd, C = np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C)
+    Ad, Bd, C = _zoh(A, B, h)
+    import control as ct
+
     K, _S, E = ct.dlqr(Ad, Bd, np.diag(Q), np.array([[R]]))
     poles = np.exp(observer_speed * np.log(E.astype(complex)))
     L = _place_observer(Ad, C, poles)
     return LQRDesign(
         Ad=Ad, Bd=Bd, C=C, K=np.asarray(K), L=L, E=np.asarray(E), observer_poles=poles, x_eq=x_eq, h=h
     )
+
+
+def _zoh(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(Ad, Bd, C) of the continuous (A, B, C_OUT) under a zero-order hold at period h (``control.c2d``).
+
+    python-control and scipy.signal load here, when a design runs, not when a command's options are
+    parsed (together they take over a second to import).
+    """
+    import control as ct
+
+    sysd = ct.c2d(ct.ss(A, B, C_OUT, np.zeros((2, 1))), h, method="zoh")
+    return np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C)
 
 
 _POLE_TOLERANCE = 1e-6  # on z, |z| <= 1: an observer time constant off by < 1e-6 h
@@ -143,6 +154,8 @@ def _place_observer(Ad: np.ndarray, C: np.ndarray, poles: np.ndarray) -> np.ndar
     exact regardless (error ~cond * eps ~ 1e-9), so the iteration runs its fixed count (``rtol=-1``,
     scipy's way to ask for no convergence test) and the achieved poles are checked here instead.
     """
+    from scipy.signal import place_poles
+
     result = place_poles(Ad.T, (C @ Ad).T, poles, method="YT", rtol=-1, maxiter=30)
     L = np.asarray(result.gain_matrix).T
     achieved = np.sort_complex(np.linalg.eigvals(Ad - L @ C @ Ad))
@@ -232,8 +245,7 @@ def closed_loop_poles(
     the cascade is kp = (-Kp1, Kp1 Kp2), kd = (-Kd1, Kp1 Kd2).
     """
     A, B = linearize(params, equilibrium_state(equilibrium))
-    sysd = ct.c2d(ct.ss(A, B, C_OUT, np.zeros((2, 1))), h, method="zoh")
-    Ad, Bd, C = np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C)
+    Ad, Bd, C = _zoh(A, B, h)
     return _closed_loop_eigs(Ad, Bd, C, np.asarray(kp, dtype=float), np.asarray(kd, dtype=float), N, h)
 
 
@@ -290,12 +302,11 @@ def design_cascade(
     smallest damping ratio of its modes.
     """
     if not inner_speed > 0:
-        raise ValueError(f"cascade inner_speed = {inner_speed!r}: must be > 0")
+        raise ParameterError(f"cascade inner_speed = {show(inner_speed)}: must be > 0")
     A, B = linearize(params, equilibrium_state("down_down"))
     swing = float(np.max(np.abs(np.linalg.eigvals(A).imag)))
     Kp1 = inner_speed * swing * params.b1 / params.km
-    sysd = ct.c2d(ct.ss(A, B, C_OUT, np.zeros((2, 1))), h, method="zoh")
-    Ad, Bd, C = np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C)
+    Ad, Bd, C = _zoh(A, B, h)
     best: CascadeDesign | None = None
     for k2 in Kp2:
         for d2 in Kd2:
@@ -346,9 +357,9 @@ class PIDController:
     ) -> None:
         for key, value in (("P", P), ("I", I), ("D", D), ("omega", omega), ("N", N), ("h", h)):
             if not math.isfinite(value):
-                raise ValueError(f"PID {key} = {value!r}: must be finite")
+                raise ParameterError(f"PID {key} = {show(value)}: must be finite")
         if N <= 0 or h <= 0:
-            raise ValueError(f"PID N = {N!r}, h = {h!r}: must be > 0")
+            raise ParameterError(f"PID N = {show(N)}, h = {show(h)}: must be > 0")
         self.P, self.I, self.D, self.omega, self.N, self.h = P, I, D, omega, N, h
         self._deriv = _FilteredDerivative(N, h)
         self.reset()
@@ -385,7 +396,7 @@ class CascadeController:
     ) -> None:
         for key, value in (("Kp1", Kp1), ("Kd1", Kd1), ("Kp2", Kp2), ("Kd2", Kd2), ("N", N), ("h", h)):
             if not math.isfinite(value):
-                raise ValueError(f"cascade {key} = {value!r}: must be finite")
+                raise ParameterError(f"cascade {key} = {show(value)}: must be finite")
         self.Kp1, self.Kd1, self.Kp2, self.Kd2, self.N, self.h = Kp1, Kd1, Kp2, Kd2, N, h
         self._d1 = _FilteredDerivative(N, h)
         self._d2 = _FilteredDerivative(N, h)
@@ -460,6 +471,22 @@ def controller_equilibrium(name: str) -> str:
     return CONTROLLERS[name].equilibrium
 
 
+def _numbers(name: str, settings: dict[str, object]) -> dict[str, float]:
+    """The settings as floats; a value that is not a number raises ControllerError naming it."""
+    out = {}
+    for key, value in settings.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ControllerError(f"controller {name!r}: setting {key} = {show(value)}: must be a number")
+        out[key] = float(value)
+    return out
+
+
+def _weights(value: object) -> tuple[float, ...]:
+    if not isinstance(value, (list, tuple)) or any(isinstance(q, bool) or not isinstance(q, (int, float)) for q in value):
+        raise ControllerError(f"controller 'lqr': setting Q = {show(value)}: must be a list of five numbers")
+    return tuple(float(q) for q in value)
+
+
 def make_controller(
     name: str, spec_or_model_path: mujoco.MjSpec | str | Path | None = None, **settings: object
 ) -> Controller:
@@ -477,9 +504,9 @@ def make_controller(
             f"allowed: {', '.join(CONTROLLERS[name].options) or 'none'}"
         )
     if name == "pid":
-        return PIDController(**{k: float(v) for k, v in settings.items()})  # type: ignore[arg-type]
+        return PIDController(**_numbers(name, settings))  # type: ignore[arg-type]
     if name == "cascade":
-        gains = {k: float(v) for k, v in settings.items()}  # type: ignore[arg-type]
+        gains = _numbers(name, settings)
         if not {"Kp1", "Kd1", "Kp2", "Kd2"} <= set(gains):
             spec = spec_or_model_path if isinstance(spec_or_model_path, mujoco.MjSpec) else load_spec(spec_or_model_path)
             design = _cached_cascade(read_identifiable(spec), gains.get("N", DERIVATIVE_FILTER),
@@ -493,10 +520,10 @@ def make_controller(
     equilibrium = str(settings.get("equilibrium", "up_up"))
     if equilibrium not in EQUILIBRIA:
         raise ControllerError(f"lqr equilibrium {equilibrium!r}: expected one of {', '.join(EQUILIBRIA)}")
-    Q = tuple(float(q) for q in settings.get("Q", SEED_Q))  # type: ignore[union-attr]
-    R = float(settings.get("R", SEED_R))  # type: ignore[arg-type]
-    observer_speed = float(settings.get("observer_speed", 3.0))  # type: ignore[arg-type]
-    h = float(settings.get("h", SAMPLE_PERIOD))  # type: ignore[arg-type]
+    Q = _weights(settings.get("Q", SEED_Q))
+    numbers = _numbers(name, {k: v for k, v in settings.items() if k in ("R", "observer_speed", "h")})
+    R, observer_speed = numbers.get("R", SEED_R), numbers.get("observer_speed", 3.0)
+    h = numbers.get("h", SAMPLE_PERIOD)
     try:
         design = design_lqr(params, equilibrium=equilibrium, Q=Q, R=R, h=h, observer_speed=observer_speed)
     except (ValueError, np.linalg.LinAlgError) as err:

@@ -16,7 +16,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from twin.errors import ModelError, ParameterError
+from twin.errors import ModelError, ParameterError, show
+from twin.files import atomic_write
 from twin.model import ACTUATOR
 
 _POSITIVE = ("m1", "I1", "m2", "I2", "km", "tau_e", "l1", "l2", "P1", "P2")
@@ -27,11 +28,11 @@ def _check(obj: object) -> None:
     for f in fields(obj):  # type: ignore[arg-type]
         value = getattr(obj, f.name)
         if not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ParameterError(f"parameter {f.name} = {value!r}: must be a finite number")
+            raise ParameterError(f"parameter {f.name} = {show(value)}: must be a finite number")
         if f.name in _POSITIVE and value <= 0:
-            raise ParameterError(f"parameter {f.name} = {value!r}: must be > 0")
+            raise ParameterError(f"parameter {f.name} = {show(value)}: must be > 0")
         if f.name in _NONNEGATIVE and value < 0:
-            raise ParameterError(f"parameter {f.name} = {value!r}: must be >= 0")
+            raise ParameterError(f"parameter {f.name} = {show(value)}: must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -247,10 +248,5 @@ def to_xml(spec: mujoco.MjSpec) -> str:
 
 
 def save_model(spec: mujoco.MjSpec, path: str | Path) -> Path:
-    """Write ``spec`` as exact MJCF to ``path`` atomically (temp file, then rename); returns the path."""
-    path = Path(path)
-    text = to_xml(spec)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
+    """Write ``spec`` as exact MJCF to ``path`` atomically; returns the path."""
+    return atomic_write(path, to_xml(spec))

@@ -20,10 +20,11 @@ import mujoco
 import numpy as np
 
 from twin.controllers import make_controller
-from twin.errors import LogError
+from twin.errors import LogError, ModelError, OptionError
+from twin.files import atomic_output
 from twin.logging import LogData, read_log
 from twin.loop import TorqueImpulse, parse_disturbance, run_loop
-from twin.model import Twin, load_spec
+from twin.model import Twin, load_spec, spec_from_string
 from twin.simulate import substeps
 
 DIVERGED_RAD = 0.5
@@ -66,11 +67,12 @@ def _twin_for(log: LogData, model: Path | None) -> tuple[Twin, mujoco.MjSpec]:
     xml = log.model_xml
     if not xml:
         raise LogError(f"{log.path}: no model.xml attachment; pass --model")
+    source = f"{log.path}:model.xml"
     try:
-        spec = mujoco.MjSpec.from_string(xml)
-    except (ValueError, RuntimeError) as err:
-        raise LogError(f"{log.path}: stored model.xml does not load: {str(err).splitlines()[0]}") from None
-    return Twin.from_spec(spec, source=f"{log.path}:model.xml"), spec
+        spec = spec_from_string(xml, source=source)
+    except ModelError as err:
+        raise LogError(str(err)) from None
+    return Twin.from_spec(spec, source=source), spec
 
 
 def replay_open(log: LogData, twin: Twin) -> ReplayResult:
@@ -135,7 +137,7 @@ def replay_closed(log: LogData, twin: Twin, spec: mujoco.MjSpec) -> ReplayResult
 
 def replay_log(path: str | Path, *, model: Path | None = None, mode: str = "open") -> ReplayResult:
     if mode not in ("open", "closed"):
-        raise ValueError(f"--mode {mode!r}: expected open or closed")
+        raise OptionError(f"--mode {mode!r}: expected open or closed")
     log = read_log(path)
     twin, spec = _twin_for(log, model)
     return replay_open(log, twin) if mode == "open" else replay_closed(log, twin, spec)
@@ -161,10 +163,11 @@ def plot(result: ReplayResult, path: Path) -> None:
         for ax in axes:
             ax.axvline(result.diverged_at, color="r", lw=0.8)
     fig.tight_layout()
-    tmp = path.with_name(path.stem + ".part" + path.suffix)
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, format=path.suffix.lstrip(".") or "png")
+    finally:
+        plt.close(fig)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
