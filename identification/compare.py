@@ -62,6 +62,7 @@ class Comparison:
     predictions: tuple[np.ndarray, ...] = field(repr=False)
     scores: tuple[SignalScore, ...]
     notes: tuple[str, ...] = ()
+    initial: str = "given"  # how each run started: "rest", "estimate" (fitted to it) or "given"
 
     def __post_init__(self) -> None:
         if len(self.experiments) != len(self.predictions):
@@ -231,6 +232,7 @@ def compare(
     experiments = tuple(experiments)
     if not experiments:
         raise ValueError("compare: no experiments")
+    how = initial if isinstance(initial, str) else "given"
     if initial == "estimate":
         initial = estimate_initial_states(spec, experiments, nthread=nthread)
     elif initial == "rest":
@@ -248,6 +250,7 @@ def compare(
         predictions=tuple(preds),
         scores=tuple(score_predictions(experiments, preds)),
         notes=tuple(notes),
+        initial=how,
     )
 
 
@@ -333,9 +336,11 @@ def run(args: argparse.Namespace) -> int:
 def comparison_section(
     comparison: Comparison, *, images: Sequence[Path] = (), heading: str = "Model against data"
 ):
-    """A report section: the NRMSE / fit% table and the measured-vs-simulated plots."""
-    from identification.report import Section, Table
+    """A report section: the NRMSE / fit% table and the measured-vs-simulated plots, the NRMSE
+    named by how the runs started (identification.report.MEASURES)."""
+    from identification.report import MEASURES, Section, Table, nrmse_label
 
+    label = nrmse_label(comparison.initial)
     rows = [
         [s.experiment, s.kind, s.split, s.signal, f"{s.nrmse:.4f}", f"{s.fit_percent:.1f}"]
         for s in comparison.scores
@@ -345,11 +350,7 @@ def comparison_section(
         rows.append([f"mean {split}", "", split, "all", f"{m:.4f}", f"{100 * (1 - m):.1f}"])
     return Section(
         heading=heading,
-        text=[
-            f"Model {comparison.model}. NRMSE = ||y - ŷ|| / ||y - mean(y)|| (0 is perfect); "
-            "fit% = 100 (1 - NRMSE), as MATLAB compare prints it.",
-            *list(comparison.notes),
-        ],
-        tables=[Table(header=["experiment", "kind", "split", "signal", "NRMSE", "fit%"], rows=rows)],
+        text=[f"Model {comparison.model}. {label}: {MEASURES[label]}", *list(comparison.notes)],
+        tables=[Table(header=["experiment", "kind", "split", "signal", label, "fit%"], rows=rows)],
         images=list(images),
     )

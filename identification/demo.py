@@ -26,6 +26,7 @@ import math
 import sys
 import time
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,7 +40,10 @@ CONTROL_SECONDS = 5.0
 
 @dataclass(frozen=True)
 class Step:
-    """One round: the effect added (None: the diagnosis found none), its size, test NRMSE before/after."""
+    """One round: the effect added (None: the diagnosis found none), its size, and the mean NRMSE of
+    the model it leaves: ``before``/``after`` test and ``after_train`` train, each run from rest
+    (identification.report.TEST_FROM_REST); ``after_x0`` test, each run from an initial state fitted
+    to it, as the diagnosis scored that model (identification.report.TEST_X0_FITTED; NaN if none)."""
 
     effect: str | None
     joint: str
@@ -48,6 +52,8 @@ class Step:
     after: float
     verdict: str
     model: Path | None
+    after_train: float = math.nan
+    after_x0: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -96,10 +102,10 @@ def run_demo(
     from identification.add_effect import AddedEffect
     from identification.candidates import PARAMETERS_ONLY
     from identification.compare import compare, comparison_section
-    from identification.dataset import load_dataset
+    from identification.dataset import atomic_write, load_dataset
     from identification.diagnose import diagnose, report_sections
     from identification.lab import make_lab_dataset, truth_paths
-    from identification.report import Card, Section, Table, write_report
+    from identification.report import TEST_FROM_REST, TEST_X0_FITTED, Section, effect_place, write_report
     from identification.staged import identify
     from twin.controllers import make_controller
     from twin.effects import EFFECTS, effects_present
@@ -145,6 +151,7 @@ def run_demo(
         )
     ]
     current = first
+    first_x0 = math.nan  # the identified model's test NRMSE with x0 fitted, as round 1 scores it
     model_path = fitted
     staged = None  # the staged refit that made this round's model structure (the last round's)
     for k in range(1, rounds + 1):
@@ -153,6 +160,8 @@ def run_demo(
                      max_nfev=max_nfev, start=load_spec(), staged_parameters_only=staged)  # fmt: skip
         sections.extend(report_sections(d, out, prefix=f"round{k}"))
         rk = d.ranking
+        if k == 1 and rk is not None:
+            first_x0 = rk.current_test.mean_nrmse
         if rk is None or rk.missing is None:
             refit = None
             if rk is not None and d.verdict.startswith(PARAMETERS_OFF):
@@ -163,12 +172,13 @@ def run_demo(
                 after = compare(refit, experiments, model_name="parameters refitted", initial="rest")
                 model_path = save_model(refit, out / f"model_{k}_parameters.xml")
                 steps.append(Step(None, "", 0.0, current.mean_nrmse("test"), after.mean_nrmse("test"), d.verdict,
-                                  model_path))  # fmt: skip
+                                  model_path, after.mean_nrmse("train"), rk.result(PARAMETERS_ONLY).test.mean_nrmse))  # fmt: skip
                 spec, current = refit, after
                 comparisons.append(after)
             else:
                 steps.append(
-                    Step(None, "", 0.0, current.mean_nrmse("test"), current.mean_nrmse("test"), d.verdict, None)
+                    Step(None, "", 0.0, current.mean_nrmse("test"), current.mean_nrmse("test"), d.verdict, None,
+                         current.mean_nrmse("train"))
                 )
             _say(f"      {d.verdict}" if refit is None else f"      {d.verdict.rstrip('.')}; the refitted parameters are kept.")
             break
@@ -198,6 +208,8 @@ def run_demo(
                 after.mean_nrmse("test"),
                 d.verdict,
                 model_path,
+                after.mean_nrmse("train"),
+                best.test.mean_nrmse,
             )
         )
         _say(
@@ -206,11 +218,13 @@ def run_demo(
         )
         sections.append(
             Section(
-                heading=f"Round {k}: adding {EFFECTS[added.effect].title} on {added.joint}",
+                heading=f"Round {k}: adding {effect_place(added.effect, added.joint)}",
                 text=[
-                    f"Size {added.value:.4g} {EFFECTS[added.effect].unit}; refitted "
+                    f"{EFFECTS[added.effect].title}: size {added.value:.4g} {EFFECTS[added.effect].unit}; refitted "
                     + ", ".join(f"{p} = {v:.4g}" for p, v in added.parameters.items())
-                    + f". Mean test NRMSE {current.mean_nrmse('test'):.4f} -> {after.mean_nrmse('test'):.4f}."
+                    + f". {TEST_FROM_REST} {current.mean_nrmse('test'):.4f} -> {after.mean_nrmse('test'):.4f} "
+                    f"({model_path.name}); {TEST_X0_FITTED} {rk.current_test.mean_nrmse:.4f} -> "
+                    f"{best.test.mean_nrmse:.4f}."
                 ],
                 images=plots.plot_before_after(
                     current, after, out, prefix=f"round{k}_before_after", max_plots=3
@@ -225,7 +239,7 @@ def run_demo(
     _say("[5/6] LQR and PID on the final twin, MCAP logs, replay", since=t0)
     final = model_path
     twin = Twin.from_spec(spec, source=final)
-    control = {}
+    control, traces = {}, {}
     for name in ("lqr", "pid"):
         ctrl = make_controller(name, spec)
         eq = "up_up" if name == "lqr" else "down_down"
@@ -244,6 +258,10 @@ def run_demo(
             "final_error_theta2": float(err[1]),
             "peak_abs_u": float(np.max(np.abs(res.u))),
         }
+        traces[name] = plots.plot_control(
+            res, out / f"control_{name}.png", target=EQUILIBRIA[eq],
+            title=f"{name} on {final.name} from {eq} + 0.1 rad on theta1",
+        )  # fmt: skip
     replay = replay_log(out / "lqr.mcap", model=final, mode="closed").figures()
     seconds["control"] = time.perf_counter() - t
 
@@ -259,57 +277,8 @@ def run_demo(
     )
     truth_toml, _ = truth_paths(data)
     truth = tomllib.loads(truth_toml.read_text()) if truth_toml.is_file() else {}
-    head = _headline_rows(steps, first)
-    found = Section(
-        heading="What the workbench found",
-        verdict="; ".join(f"added {s.effect} on {s.joint} = {s.value:.4g}" for s in steps if s.effect)
-        or "no missing effect found",
-        text=[
-            f"Hidden in the virtual lab (read only now, from {truth_toml.name}): "
-            + ", ".join(f"{k} = {v:g}" for k, v in hidden.items())
-        ],
-        tables=[
-            Table(
-                ["step", "model", "mean test NRMSE", "mean train NRMSE"],
-                head,
-                caption="the error falls as the missing effects are added",
-            )
-        ],
-        cards=[
-            Card(
-                f"{EFFECTS[s.effect].title} on {s.joint}",
-                [
-                    ("Physics", EFFECTS[s.effect].physics),
-                    ("Signature", EFFECTS[s.effect].signature),
-                    ("MJCF", EFFECTS[s.effect].mjcf),
-                ],
-                highlight=True,
-            )
-            for s in steps
-            if s.effect
-        ],
-    )
-    ctl = Section(
-        heading="Control on the final twin",
-        tables=[
-            Table(
-                ["controller", "final error theta1 (rad)", "final error theta2 (rad)", "peak |u|"],
-                [
-                    [
-                        n,
-                        f"{v['final_error_theta1']:.3g}",
-                        f"{v['final_error_theta2']:.3g}",
-                        f"{v['peak_abs_u']:.3f}",
-                    ]
-                    for n, v in control.items()
-                ],
-            )
-        ],
-        text=[
-            f"Replay of lqr.mcap (closed loop on {final.name}): "
-            + ", ".join(f"{k} NRMSE {v['nrmse']:.2e}" for k, v in replay.items())
-        ],
-    )
+    found = _found_section(steps, first, first_x0, fitted.name, hidden, truth_toml.name)
+    ctl = _control_section(control, traces, replay, final.name)
     report = write_report(
         out / "report.html",
         title="rotpend demo: see where the model fails, find the missing effect, watch the error fall",
@@ -317,7 +286,7 @@ def run_demo(
         subtitle=f"seed {seed}; dataset {data}; truth {truth.get('truth', {}).get('model', '')}",
     )
     seconds["total"] = time.perf_counter() - t0
-    return DemoResult(
+    result = DemoResult(
         out=out,
         dataset=data,
         fitted=fitted,
@@ -332,6 +301,8 @@ def run_demo(
         found=tuple((n, j, float(v)) for n, j, v in effects_present(spec)),
         relative=_relative_sizes(spec, truth),
     )
+    atomic_write(out / RESULTS, results_json(result))
+    return result
 
 
 def _relative_sizes(spec, truth: dict) -> tuple[tuple[str, str, str, float, float], ...]:
@@ -353,21 +324,88 @@ def _relative_sizes(spec, truth: dict) -> tuple[tuple[str, str, str, float, floa
     return tuple(out)
 
 
-def _headline_rows(steps, first) -> list[list[str]]:
-    rows = [
-        [
-            "0",
-            "identified (no effects)",
-            f"{first.mean_nrmse('test'):.4f}",
-            f"{first.mean_nrmse('train'):.4f}",
-        ]
-    ]
+def _headline_rows(steps: Sequence[Step], first, first_x0: float, fitted: str) -> list[list[str]]:
+    """One row per model: step, what it adds, its file, and its NRMSE both ways (report MEASURES)."""
+
+    def num(x: float) -> str:
+        return f"{x:.4f}" if math.isfinite(x) else "-"
+
+    rows = [["0", "identified (no effects)", fitted, num(first.mean_nrmse("test")),
+             num(first.mean_nrmse("train")), num(first_x0)]]  # fmt: skip
     for k, s in enumerate(steps, 1):
-        if s.effect:
-            rows.append([str(k), f"+ {s.effect} on {s.joint} ({s.value:.4g})", f"{s.after:.4f}", ""])
-        elif s.model is not None:
-            rows.append([str(k), "no effect missing: parameters refitted", f"{s.after:.4f}", ""])
+        if s.model is None:
+            continue
+        what = f"+ {s.effect} on {s.joint} ({s.value:.4g})" if s.effect else "no effect missing: parameters refitted"
+        rows.append([str(k), what, s.model.name, num(s.after), num(s.after_train), num(s.after_x0)])
     return rows
+
+
+def _found_section(steps, first, first_x0: float, fitted: str, hidden: dict[str, float], truth_name: str):
+    """The page's first section: what was added, the error of each model, the effects' cards."""
+    from identification.report import (
+        TEST_FROM_REST,
+        TEST_X0_FITTED,
+        TRAIN_FROM_REST,
+        Card,
+        Section,
+        Table,
+        effect_place,
+    )
+    from twin.effects import EFFECTS
+
+    return Section(
+        heading="What the workbench found",
+        verdict="; ".join(f"added {effect_place(s.effect, s.joint)} = {s.value:.4g}" for s in steps if s.effect)
+        or "no missing effect found",
+        text=[
+            f"Hidden in the virtual lab (read only now, from {truth_name}): "
+            + ", ".join(f"{k} = {v:g}" for k, v in hidden.items())
+        ],
+        tables=[
+            Table(
+                ["step", "model", "file", TEST_FROM_REST, TRAIN_FROM_REST, TEST_X0_FITTED],
+                _headline_rows(steps, first, first_x0, fitted),
+                caption="the error falls as the missing effects are added",
+            )
+        ],
+        cards=[
+            Card(
+                f"{effect_place(s.effect, s.joint)}: {s.value:.4g} {EFFECTS[s.effect].unit}",
+                [
+                    ("Effect", EFFECTS[s.effect].title),
+                    ("Physics", EFFECTS[s.effect].physics),
+                    ("Signature", EFFECTS[s.effect].signature),
+                    ("MJCF", EFFECTS[s.effect].mjcf),
+                ],
+                highlight=True,
+            )
+            for s in steps
+            if s.effect
+        ],
+    )
+
+
+def _control_section(control: dict[str, dict[str, float]], traces: dict[str, Path], replay: dict, final: str):
+    """The controllers on the final twin: final errors, peak command, their traces, the replay."""
+    from identification.report import Section, Table
+
+    return Section(
+        heading="Control on the final twin",
+        tables=[
+            Table(
+                ["controller", "final error theta1 (rad)", "final error theta2 (rad)", "peak |u|"],
+                [
+                    [n, f"{v['final_error_theta1']:.3g}", f"{v['final_error_theta2']:.3g}", f"{v['peak_abs_u']:.3f}"]
+                    for n, v in control.items()
+                ],
+            )
+        ],
+        text=[
+            f"Replay of lqr.mcap (closed loop on {final}): "
+            + ", ".join(f"{k} NRMSE {v['nrmse']:.2e}" for k, v in replay.items())
+        ],
+        images=[(path, f"{n}: closed-loop theta1, theta2 and command u against time") for n, path in traces.items()],
+    )
 
 
 def format_summary(r: DemoResult) -> str:
@@ -422,6 +460,47 @@ def format_summary(r: DemoResult) -> str:
     return "\n".join(lines)
 
 
+RESULTS = "results.json"
+"""The demo's numbers in its output folder (:func:`results_json`), for scripts/render_report.py."""
+
+
+def results_json(r: DemoResult) -> str:
+    """The summary as JSON: steps, per experiment/signal test and train NRMSE from rest of every
+    model (identified first, then each round's), control, replay, times; NaN as null."""
+
+    def num(x: float) -> float | None:
+        return float(x) if math.isfinite(x) else None
+
+    models = ["identified"] + ["+" + (s.effect or "parameters") for s in r.steps if s.model is not None]
+    doc = {
+        "out": str(r.out),
+        "report": str(r.report),
+        "final_model": str(r.final),
+        "hidden": r.hidden,
+        "steps": [
+            {
+                "effect": s.effect,
+                "joint": s.joint,
+                "value": s.value,
+                "test_nrmse_before": num(s.before),
+                "test_nrmse_after": num(s.after),
+                "train_nrmse_after": num(s.after_train),
+                "test_nrmse_x0_fitted_after": num(s.after_x0),
+                "verdict": s.verdict,
+            }
+            for s in r.steps
+        ],
+        "models": models,
+        "nrmse_from_rest": [
+            {"run": name, "nrmse": [num(first), *(num(a) for a in after)]} for name, first, after in r.table
+        ],
+        "control": r.control,
+        "replay": r.replay,
+        "seconds": r.seconds,
+    }
+    return json.dumps(doc, indent=2)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", type=Path, default=DEFAULT_OUT, help="output folder (default: ./rotpend-demo)"
@@ -436,32 +515,7 @@ def run(args: argparse.Namespace) -> int:
     _say(f"rotpend demo: writing to {args.out} (default ./rotpend-demo)")
     r = run_demo(args.out, seed=args.seed)
     if args.json:
-        print(
-            json.dumps(
-                {
-                    "out": str(r.out),
-                    "report": str(r.report),
-                    "final_model": str(r.final),
-                    "hidden": r.hidden,
-                    "steps": [
-                        {
-                            "effect": s.effect,
-                            "joint": s.joint,
-                            "value": s.value,
-                            "test_nrmse_before": s.before,
-                            "test_nrmse_after": s.after,
-                            "verdict": s.verdict,
-                        }
-                        for s in r.steps
-                    ],
-                    "control": r.control,
-                    "replay": r.replay,
-                    "seconds": r.seconds,
-                },
-                indent=2,
-                default=lambda x: None if isinstance(x, float) and not math.isfinite(x) else str(x),
-            )
-        )
+        print(results_json(r))
     else:
         print(format_summary(r))
     return 0

@@ -481,10 +481,18 @@ def as_dict(d: Diagnosis) -> dict[str, object]:
     return out
 
 
+def labelled_verdict(verdict: str) -> str:
+    """The verdict with its NRMSE named for what it is: the candidates' score, each test run from
+    an initial state fitted to it (identification.report.TEST_X0_FITTED)."""
+    from identification.report import TEST_X0_FITTED
+
+    return verdict.replace("test NRMSE ", f"{TEST_X0_FITTED}: ")
+
+
 def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
     """Report sections (with plots written to ``out_dir``) for a diagnosis."""
     from identification import plots
-    from identification.report import Card, Section, Table
+    from identification.report import MSE_NOISE, TEST_X0_FITTED, Card, Section, Table, effect_place
 
     sections = []
     images = []
@@ -538,7 +546,7 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
         rk = d.ranking
         rows = [
             [
-                "(current model)",
+                "model under test",
                 "",
                 "",
                 f"{rk.current_test.mean_nrmse:.4f}",
@@ -564,14 +572,15 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                 card = EFFECTS[eff]
                 cards.append(
                     Card(
-                        title=f"{k + 1}. {card.title} on {r.candidate.joint}: {r.value:.4g} {card.unit}",
+                        title=f"{k + 1}. {effect_place(eff, r.candidate.joint)}: {r.value:.4g} {card.unit}",
                         entries=[
+                            ("Effect", card.title),
                             ("Physics", card.physics),
                             ("Signature in data", card.signature),
                             ("In the MJCF", card.mjcf),
                             (
                                 "Refit",
-                                f"test NRMSE {rk.current_test.mean_nrmse:.4f} -> {r.test.mean_nrmse:.4f}",
+                                f"{TEST_X0_FITTED} {rk.current_test.mean_nrmse:.4f} -> {r.test.mean_nrmse:.4f}",
                             ),
                         ],
                         highlight=rk.missing is not None and r is rk.missing,
@@ -585,11 +594,11 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                 rk.current_test.mean_nrmse,
                 out_dir / f"{prefix}_ranking.png",
             )
-            ranked_images.append((img, "mean test NRMSE per refitted candidate"))
+            ranked_images.append((img, f"{TEST_X0_FITTED} per refitted candidate"))
         sections.append(
             Section(
                 heading="Which physical effect is missing",
-                verdict=rk.verdict,
+                verdict=labelled_verdict(rk.verdict),
                 text=[
                     ("" if rk.not_refitted else
                      "Every candidate was screened (one linearized least-squares step from the model under test), and the "
@@ -598,8 +607,7 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                      "under test; the one that fits train better is kept), then scored on the test runs. ")
                     + "Noise floor (from third differences of the data): "
                     + ", ".join(f"{j} {1000 * s:.2f} mrad" for j, s in rk.floor.items())
-                    + ". 'test MSE/noise' is the typical test mean squared error in units of the noise variance (the "
-                    "geometric mean over test signals, each run from its estimated initial state; 1 = at the floor)."
+                    + f". Candidates are scored by {TEST_X0_FITTED} and {MSE_NOISE} (defined at the top of the page)."
                 ]
                 + ([f"None was screened or refitted: {rk.not_refitted}."] if rk.not_refitted else [])
                 + ([f"No candidate the screen chose explained the error, so the other {rk.widened} were refitted "
@@ -610,8 +618,8 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                             "candidate",
                             "size",
                             "refitted parameters",
-                            "test NRMSE",
-                            "test MSE/noise",
+                            TEST_X0_FITTED,
+                            MSE_NOISE,
                             "BIC (train)",
                         ],
                         rows,

@@ -7,7 +7,9 @@
   the model error model's frequency response with its bound;
 - :func:`plot_binned`: residual RMS against angle / velocity / command;
 - :func:`plot_decay`: free-swing decay envelopes;
-- :func:`plot_ranking`: test NRMSE per candidate effect.
+- :func:`plot_ranking`: test NRMSE per candidate effect;
+- :func:`plot_control`: a closed-loop run's angles and command on a shared time axis;
+- :func:`plot_error_by_round`: NRMSE per experiment/signal for each model of the demo's rounds.
 """
 
 from __future__ import annotations
@@ -34,9 +36,9 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
+def _save(fig: plt.Figure, path: Path, *, dpi: int = 80) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
 
@@ -45,7 +47,10 @@ def plot_comparison(
     comparison, out_dir: str | Path, *, prefix: str = "compare", max_plots: int = 12
 ) -> list[Path]:
     """One PNG per experiment (worst NRMSE first, at most ``max_plots``): y and y_hat, residual beneath."""
+    from identification.report import nrmse_label
+
     out_dir = Path(out_dir)
+    label = nrmse_label(getattr(comparison, "initial", "given"))
     worst = {}
     for s in comparison.scores:
         worst[s.experiment] = max(worst.get(s.experiment, 0.0), s.nrmse if np.isfinite(s.nrmse) else 0.0)
@@ -63,7 +68,7 @@ def plot_comparison(
             axes[0, k].plot(exp.t, pred[:, col], "C0", lw=1, label="simulated")
             s = comparison.score(exp.name, name)
             axes[0, k].set_title(
-                f"{exp.name} {name}: NRMSE {s.nrmse:.3f}, fit {s.fit_percent:.1f}%", fontsize=9
+                f"{exp.name} {name}: {label} {s.nrmse:.3f}, fit {s.fit_percent:.1f}%", fontsize=9
             )
             axes[0, k].set_ylabel("rad")
             axes[0, k].legend(fontsize=7, loc="best")
@@ -100,8 +105,8 @@ def plot_before_after(
             col = exp.outputs.index(name)
             b, a = before.score(exp.name, name), after.score(exp.name, name)
             axes[0, k].plot(exp.t, exp.y[:, col], "k", lw=1, label="measured")
-            axes[0, k].plot(exp.t, pb[:, col], color="0.6", lw=1, label=f"before (NRMSE {b.nrmse:.3f})")
-            axes[0, k].plot(exp.t, pa[:, col], "C2", lw=1, label=f"after (NRMSE {a.nrmse:.3f})")
+            axes[0, k].plot(exp.t, pb[:, col], color="0.6", lw=1, label=f"before (NRMSE from rest {b.nrmse:.3f})")
+            axes[0, k].plot(exp.t, pa[:, col], "C2", lw=1, label=f"after (NRMSE from rest {a.nrmse:.3f})")
             axes[0, k].set_title(f"{exp.name} ({exp.split}) {name}", fontsize=9)
             axes[0, k].set_ylabel("rad")
             axes[0, k].legend(fontsize=7, loc="best")
@@ -140,18 +145,71 @@ def plot_residual_tests(tests: Sequence[tuple[str, object, object | None]], path
     return _save(fig, Path(path))
 
 
-def plot_binned(binned: Sequence[object], path: str | Path) -> Path:
-    """Residual RMS per bin, one panel per BinnedResidual."""
+def plot_binned(binned: Sequence[object], path: str | Path, *, columns: int = 3) -> Path:
+    """Residual RMS per bin, one panel per BinnedResidual, ``columns`` panels a row."""
     n = max(1, len(binned))
-    fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 2.8), squeeze=False)
-    for k, b in enumerate(binned):
-        ax = axes[0, k]
+    cols = min(columns, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
+    for k, ax in enumerate(axes.flat):
+        if k >= len(binned):
+            ax.set_visible(False)
+            continue
+        b = binned[k]
         centres = 0.5 * (b.edges[1:] + b.edges[:-1])
         ax.bar(centres, np.nan_to_num(b.rms), width=np.diff(b.edges) * 0.9, color="C3")
-        ax.set_title(f"residual RMS vs {b.variable}", fontsize=9)
-        ax.set_ylabel("rad")
+        ax.set_title(f"residual RMS vs {b.variable}", fontsize=11)
+        ax.set_xlabel(b.variable, fontsize=10)
+        ax.set_ylabel("RMS residual (rad)", fontsize=10)
+        ax.tick_params(labelsize=9)
     fig.tight_layout()
-    return _save(fig, Path(path))
+    return _save(fig, Path(path), dpi=90)
+
+
+def plot_control(result, path: str | Path, *, title: str, target: Sequence[float] | None = None) -> Path:
+    """A closed-loop run (twin.loop.LoopResult): theta1, theta2 (rad) and the command u beneath,
+    one panel each on a shared time axis; ``target`` (theta1, theta2) drawn dashed."""
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 6.0), sharex=True)
+    theta = result.theta
+    for k, (ax, name) in enumerate(zip(axes[:2], ("theta1", "theta2"), strict=True)):
+        ax.plot(result.t, theta[:, k], "C0", lw=1.2)
+        if target is not None:
+            ax.axhline(target[k], color="0.5", ls="--", lw=0.9, label="set point")
+            ax.legend(fontsize=9, loc="best")
+        ax.set_ylabel(f"{name} (rad)", fontsize=10)
+    axes[2].step(result.t, result.u, "C3", lw=1.0, where="post")
+    axes[2].set_ylabel("u (command)", fontsize=10)
+    axes[2].set_xlabel("t (s)", fontsize=10)
+    for ax in axes:
+        ax.grid(True, lw=0.4, color="0.85")
+        ax.tick_params(labelsize=9)
+    axes[0].set_title(title, fontsize=11)
+    fig.tight_layout()
+    return _save(fig, Path(path), dpi=90)
+
+
+def plot_error_by_round(
+    rows: Sequence[tuple[str, Sequence[float]]], models: Sequence[str], path: str | Path, *, title: str
+) -> Path:
+    """Grouped bars of NRMSE per experiment/signal (``rows``: name, one value per model) for each
+    model in ``models`` (the identified model first, then each round's), on a log axis."""
+    n, m = len(rows), len(models)
+    fig, ax = plt.subplots(figsize=(10, 0.32 * n * max(1, m) / 2 + 1.6))
+    y = np.arange(n)
+    height = 0.8 / max(1, m)
+    colours = ["0.6"] + [f"C{k}" for k in range(m)]
+    for j, label in enumerate(models):
+        vals = [max(float(v[j]), 1e-4) if np.isfinite(v[j]) else np.nan for _, v in rows]
+        ax.barh(y + (j - (m - 1) / 2) * height, vals, height=height, color=colours[j], label=label)
+    ax.set_yticks(y, [name for name, _ in rows], fontsize=9)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlabel("NRMSE (log scale; 0 is perfect)", fontsize=10)
+    ax.set_title(title, fontsize=11)
+    ax.grid(True, axis="x", which="both", lw=0.4, color="0.85")
+    ax.legend(fontsize=9, loc="lower right")
+    fig.tight_layout()
+    return _save(fig, Path(path), dpi=90)
 
 
 def plot_decay(envelopes: Sequence[tuple[str, object]], path: str | Path) -> Path:
@@ -177,7 +235,7 @@ def plot_ranking(labels: Sequence[str], values: Sequence[float], baseline: float
     ax.axvline(baseline, color="k", ls="--", lw=1, label="current model")
     ax.set_yticks(y, labels, fontsize=8)
     ax.invert_yaxis()
-    ax.set_xlabel("mean test NRMSE (each run from its estimated initial state)")
+    ax.set_xlabel("test NRMSE, x0 fitted (each open-loop test run from an initial state fitted to it)")
     ax.legend(fontsize=7)
     fig.tight_layout()
     return _save(fig, Path(path))

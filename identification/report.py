@@ -1,13 +1,20 @@
 """One self-contained HTML page: tables, plots (PNG as base64 data URIs), cards; inline CSS, no network.
 
 A page is a list of :class:`Section` s; :func:`write_report` renders and writes it atomically
-(temporary file + rename), so a failed run never leaves half a report behind.
+(temporary file + rename), so a failed run never leaves half a report behind. The page fits a
+phone's width: images scale down, wide tables scroll inside their own box.
+
+Model errors are named by what they measure (:data:`MEASURES`): a whole run simulated from rest
+at its first reading (what ``rotpend compare --initial rest`` prints) scores differently from the
+same run simulated from an initial state fitted to it (what the diagnosis ranks by), so the two
+never share a label; the page defines each label it uses.
 """
 
 from __future__ import annotations
 
 import base64
 import html
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +22,7 @@ from pathlib import Path
 from identification.dataset import atomic_write
 
 _CSS = """
+html { -webkit-text-size-adjust: 100%; }
 body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 2em auto;
        max-width: 1100px; color: #222; line-height: 1.45; padding: 0 1em; }
 h1 { font-size: 1.6em; border-bottom: 2px solid #3465a4; padding-bottom: .2em; }
@@ -25,7 +33,11 @@ th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: right; }
 th { background: #eef2f8; }
 td:first-child, th:first-child { text-align: left; }
 caption { caption-side: top; text-align: left; font-style: italic; padding-bottom: .3em; }
-img { max-width: 100%; border: 1px solid #ddd; margin: .5em 0; }
+img { max-width: 100%; height: auto; border: 1px solid #ddd; margin: .5em 0; box-sizing: border-box; }
+.scroll { overflow-x: auto; max-width: 100%; }
+p, h1, h2, h3, li, dd, figcaption, .verdict { overflow-wrap: anywhere; }
+dt { font-weight: bold; margin-top: .4em; }
+dd { margin-left: 1.5em; }
 figure { margin: 1em 0; }
 figcaption { font-size: .85em; color: #555; }
 .card { border: 1px solid #bbb; border-left: 5px solid #3465a4; padding: .5em 1em; margin: .8em 0;
@@ -34,6 +46,58 @@ figcaption { font-size: .85em; color: #555; }
 .verdict { font-size: 1.1em; padding: .6em 1em; background: #fff7e0; border: 1px solid #e0c060; }
 .muted { color: #666; font-size: .85em; }
 """
+
+
+TEST_FROM_REST = "test NRMSE, from rest"
+TRAIN_FROM_REST = "train NRMSE, from rest"
+TEST_X0_FITTED = "test NRMSE, x0 fitted"
+TRAIN_X0_FITTED = "train NRMSE, x0 fitted"
+NRMSE_FROM_REST = "NRMSE, from rest"
+NRMSE_X0_ESTIMATED = "NRMSE, x0 estimated"
+NRMSE_X0_GIVEN = "NRMSE, x0 given"
+MSE_NOISE = "test MSE/noise"
+
+_ONE_SIGNAL = (
+    "one signal of one run: ||y - y_hat|| / ||y - mean(y)|| (0 is perfect; fit% = 100 (1 - NRMSE), as MATLAB "
+    "compare prints it), "
+)
+_FROM_REST = (
+    "each run simulated over its whole length from rest at its first reading, open-loop runs replaying "
+    "their recorded command and closed-loop runs with their controller in the loop (rotpend compare "
+    "--initial rest)"
+)
+_X0_FITTED = (
+    "each open-loop run simulated from initial angles and velocities fitted to that run (the model's "
+    "parameters held), as the diagnosis scores the model under test and every "
+    "refitted candidate; closed-loop runs are left out"
+)
+MEASURES: dict[str, str] = {
+    NRMSE_FROM_REST: _ONE_SIGNAL + _FROM_REST + ".",
+    NRMSE_X0_ESTIMATED: _ONE_SIGNAL + "each open-loop run simulated from initial "
+    "angles and velocities fitted to that run (the model's parameters held) and "
+    "closed-loop runs from rest with their controller in the loop (rotpend compare, its default).",
+    NRMSE_X0_GIVEN: _ONE_SIGNAL + "each run simulated from the initial state its caller gave.",
+    TEST_FROM_REST: "mean NRMSE over the signals of the test runs, " + _FROM_REST + ".",
+    TRAIN_FROM_REST: "mean NRMSE over the signals of the train runs, " + _FROM_REST + ".",
+    TEST_X0_FITTED: "mean NRMSE over the signals of the test runs, " + _X0_FITTED + ".",
+    TRAIN_X0_FITTED: "mean NRMSE over the signals of the train runs, " + _X0_FITTED + ".",
+    MSE_NOISE: "the typical test mean squared error in units of the sensor noise variance (geometric mean "
+    "over the test signals, " + _X0_FITTED + "; 1 = at the noise floor).",
+}
+"""Every model-error label the pages use, with what it measures."""
+
+
+def nrmse_label(initial: str) -> str:
+    """The per-signal NRMSE label of a Comparison started as ``initial`` (rest / estimate / given)."""
+    return {"rest": NRMSE_FROM_REST, "estimate": NRMSE_X0_ESTIMATED}.get(initial, NRMSE_X0_GIVEN)
+
+
+def effect_place(effect: str, joint: str) -> str:
+    """'delay on actuator motor', 'backlash on joint theta1': an effect and where it sits, each named once."""
+    from twin.effects import EFFECTS
+
+    target = EFFECTS[effect].target if effect in EFFECTS else "joint"
+    return f"{effect} on {target} {joint}" if joint else effect
 
 
 @dataclass(frozen=True)
@@ -78,13 +142,13 @@ def _img(path: Path, caption: str) -> str:
 
 
 def _table(t: Table) -> str:
-    out = ["<table>"]
+    out = ['<div class="scroll"><table>']
     if t.caption:
         out.append(f"<caption>{html.escape(t.caption)}</caption>")
     out.append("<tr>" + "".join(f"<th>{html.escape(str(h))}</th>" for h in t.header) + "</tr>")
     for row in t.rows:
         out.append("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>")
-    out.append("</table>")
+    out.append("</table></div>")
     return "\n".join(out)
 
 
@@ -94,27 +158,44 @@ def _card(c: Card) -> str:
     return f'<div class="{cls}"><h3>{html.escape(c.title)}</h3>{body}</div>'
 
 
+def _measures(body: str) -> str:
+    """A definition list of the MEASURES labels that ``body`` uses ('' if none)."""
+    used = [k for k in MEASURES if re.search(r"(?<!test )(?<!train )" + re.escape(html.escape(k)), body)]
+    if not used:
+        return ""
+    items = "".join(f"<dt>{html.escape(k)}</dt><dd>{html.escape(MEASURES[k])}</dd>" for k in used)
+    return f'<h2>What the numbers mean</h2><dl class="measures">{items}</dl>'
+
+
 def render(*, title: str, sections: Sequence[Section], subtitle: str = "") -> str:
-    """The page as one HTML string (images read from disk and embedded)."""
-    parts = [
+    """The page as one HTML string (images read from disk and embedded), the labels of the
+    model errors it shows defined after the first section."""
+    head = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
         f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>",
         f"<h1>{html.escape(title)}</h1>",
     ]
     if subtitle:
-        parts.append(f'<p class="muted">{html.escape(subtitle)}</p>')
-    for s in sections:
-        parts.append(f"<h2>{html.escape(s.heading)}</h2>")
-        if s.verdict:
-            parts.append(f'<p class="verdict">{html.escape(s.verdict)}</p>')
-        parts.extend(f"<p>{html.escape(p)}</p>" for p in s.text)
-        parts.extend(_table(t) for t in s.tables)
-        parts.extend(_card(c) for c in s.cards)
-        for img in s.images:
-            path, caption = img if isinstance(img, tuple) else (img, "")
-            parts.append(_img(Path(path), caption))
-    parts.append("</body></html>")
+        head.append(f'<p class="muted">{html.escape(subtitle)}</p>')
+    bodies = [_section(s) for s in sections]
+    glossary = _measures("\n".join(bodies))
+    if glossary:
+        bodies.insert(min(1, len(bodies)), glossary)
+    return "\n".join([*head, *bodies, "</body></html>"])
+
+
+def _section(s: Section) -> str:
+    parts = [f"<h2>{html.escape(s.heading)}</h2>"]
+    if s.verdict:
+        parts.append(f'<p class="verdict">{html.escape(s.verdict)}</p>')
+    parts.extend(f"<p>{html.escape(p)}</p>" for p in s.text)
+    parts.extend(_table(t) for t in s.tables)
+    parts.extend(_card(c) for c in s.cards)
+    for img in s.images:
+        path, caption = img if isinstance(img, tuple) else (img, "")
+        parts.append(_img(Path(path), caption))
     return "\n".join(parts)
 
 

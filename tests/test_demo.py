@@ -75,8 +75,8 @@ def test_parameters_off_verdict_keeps_the_refitted_parameters(tmp_path, monkeypa
     nominal = load_spec()
     off = nominal.copy()
     write_parameters(off, replace(read_parameters(off), b2=2 * read_parameters(off).b2))
-    refit = SimpleNamespace(xml=to_xml(nominal))
-    ranking = SimpleNamespace(missing=None, result=lambda label: refit)
+    refit = SimpleNamespace(xml=to_xml(nominal), test=SimpleNamespace(mean_nrmse=0.05))
+    ranking = SimpleNamespace(missing=None, result=lambda label: refit, current_test=SimpleNamespace(mean_nrmse=0.1))
     verdict = demo.PARAMETERS_OFF + " (stub)"
     monkeypatch.setattr(staged, "identify", lambda spec, exps, **kw: SimpleNamespace(spec=off))
     monkeypatch.setattr(diag, "diagnose", lambda *a, **kw: SimpleNamespace(ranking=ranking, verdict=verdict))
