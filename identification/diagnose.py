@@ -546,7 +546,7 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
         rk = d.ranking
         rows = [
             [
-                "model under test",
+                f"model under test ({Path(d.comparison.model).name})",
                 "",
                 "",
                 f"{rk.current_test.mean_nrmse:.4f}",

@@ -125,12 +125,12 @@ def plot_residual_tests(tests: Sequence[tuple[str, object, object | None]], path
     fig, axes = plt.subplots(rows, 3, figsize=(13, 2.6 * rows), squeeze=False)
     for r, (label, test, mem) in enumerate(tests):
         ax = axes[r, 0]
-        ax.bar(test.lags, test.auto, width=0.6, color="C0")
+        ax.vlines(test.lags, 0.0, test.auto, color="C0", lw=1.2)
         ax.axhspan(-test.band, test.band, color="C1", alpha=0.25)
         ax.set_title(f"{label}: residual autocorrelation", fontsize=9)
         ax = axes[r, 1]
         if test.cross is not None:
-            ax.bar(test.lags, test.cross, width=0.6, color="C0")
+            ax.vlines(test.lags, 0.0, test.cross, color="C0", lw=1.2)
             ax.axhspan(-test.band, test.band, color="C1", alpha=0.25)
         ax.set_title(f"{label}: cross-correlation e(t), u(t-k)", fontsize=9)
         ax.set_xlabel("lag k (samples)")

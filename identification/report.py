@@ -164,7 +164,7 @@ def _measures(body: str) -> str:
     if not used:
         return ""
     items = "".join(f"<dt>{html.escape(k)}</dt><dd>{html.escape(MEASURES[k])}</dd>" for k in used)
-    return f'<h2>What the numbers mean</h2><dl class="measures">{items}</dl>'
+    return f'<h2 id="measures">What the numbers mean</h2><dl class="measures">{items}</dl>'
 
 
 def render(*, title: str, sections: Sequence[Section], subtitle: str = "") -> str:
@@ -179,15 +179,26 @@ def render(*, title: str, sections: Sequence[Section], subtitle: str = "") -> st
     ]
     if subtitle:
         head.append(f'<p class="muted">{html.escape(subtitle)}</p>')
-    bodies = [_section(s) for s in sections]
+    seen: dict[str, int] = {}
+    bodies = []
+    for s in sections:
+        a = anchor(s.heading)
+        seen[a] = seen.get(a, 0) + 1
+        bodies.append(_section(s, a if seen[a] == 1 else f"{a}-{seen[a]}"))
     glossary = _measures("\n".join(bodies))
     if glossary:
         bodies.insert(min(1, len(bodies)), glossary)
     return "\n".join([*head, *bodies, "</body></html>"])
 
 
-def _section(s: Section) -> str:
-    parts = [f"<h2>{html.escape(s.heading)}</h2>"]
+def anchor(heading: str) -> str:
+    """The id of a section's heading: its words in lower case joined by '-' (a link target for #id;
+    a heading that comes again gets -2, -3, ...)."""
+    return "-".join(re.findall(r"[a-z0-9]+", heading.lower()))
+
+
+def _section(s: Section, ident: str) -> str:
+    parts = [f'<h2 id="{ident}">{html.escape(s.heading)}</h2>']
     if s.verdict:
         parts.append(f'<p class="verdict">{html.escape(s.verdict)}</p>')
     parts.extend(f"<p>{html.escape(p)}</p>" for p in s.text)
