@@ -6,8 +6,8 @@ DEMO_FOLDER (default ./rotpend-demo) is what ``rotpend demo --out`` wrote: repor
 results.json. Written to --img-dir (default docs/img of this checkout):
 
 - report-desktop.png, report-mobile.png: the top of the page at 1280 and 390 px width;
-- report-residuals.png, report-control.png: the binned residuals of round 1 and the control
-  section at 1280 px (the page scrolled to their headings by their #id);
+- report-residuals.png, report-control.png: round 1's "Where the model fails" section (the binned
+  residuals) and the control section at 1280 px, each cut out of the page with its style;
 - demo-error-by-round.png: test NRMSE from rest per run and signal for each model of the rounds.
 
 Before the screenshots, the page's own width is measured at 390 and 1280 px: Chromium loads the
@@ -30,7 +30,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 WIDTHS = {"desktop": (1280, 1800), "mobile": (390, 1800)}
-SECTIONS = {"residuals": "where-the-model-fails", "control": "control-on-the-final-twin"}
+SECTIONS = {"residuals": "Where the model fails", "control": "Control on the final twin"}
 TIMEOUT = 120  # s per Chromium call (a report of ~2 MB of inline PNG loads in a few seconds)
 
 
@@ -70,15 +70,30 @@ document.getElementById("f").addEventListener("load", function () {{
     return int(found.group(1)), int(found.group(2))
 
 
-def screenshot(chromium: str, report: Path, out: Path, size: tuple[int, int], fragment: str = "") -> Path:
-    """A ``size`` (width, height) screenshot of ``report`` (scrolled to #fragment), as a palette PNG."""
+def section_page(text: str, heading: str) -> str:
+    """The report's page with only its first section headed ``heading`` (to the next h2)."""
+    head, _, body = text.partition("<h1>")
+    found = re.search(r"<h2[^>]*>" + re.escape(html.escape(heading)) + "</h2>", body)
+    if found is None:
+        raise ValueError(f"the report has no section {heading!r}")
+    start = found.start()
+    end = body.find("<h2", start + 1)
+    return head + body[start : end if end > 0 else len(body)] + "</body></html>"
+
+
+def screenshot(chromium: str, report: Path, out: Path, size: tuple[int, int], section: str = "") -> Path:
+    """A ``size`` (width, height) screenshot of the top of ``report`` (or of its first section
+    headed ``section``, cut out with the page's own style), as a palette PNG."""
     from PIL import Image
 
-    url = report.resolve().as_uri() + (f"#{fragment}" if fragment else "")
     with tempfile.TemporaryDirectory() as tmp:
+        page = report
+        if section:
+            page = Path(tmp) / "section.html"
+            page.write_text(section_page(report.read_text(), section))
         raw = Path(tmp) / "shot.png"
         _run(chromium, f"--window-size={size[0]},{size[1]}", f"--screenshot={raw}", "--virtual-time-budget=10000",
-             url)  # fmt: skip
+             page.resolve().as_uri())  # fmt: skip
         with Image.open(raw) as img:
             out.parent.mkdir(parents=True, exist_ok=True)
             img.convert("RGB").quantize(colors=256).save(out, optimize=True)
@@ -125,8 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         if scroll > client:
             too_wide.append(f"{name}: {scroll} px > {client} px")
         written.append(screenshot(chromium, report, args.img_dir / f"report-{name}.png", (width, height)))
-    for name, fragment in SECTIONS.items():
-        written.append(screenshot(chromium, report, args.img_dir / f"report-{name}.png", (1280, 1400), fragment))
+    for name, section in SECTIONS.items():
+        written.append(screenshot(chromium, report, args.img_dir / f"report-{name}.png", (1280, 1400), section))
     for path in written:
         print(f"{path}: {path.stat().st_size // 1024} KB")
     if too_wide:
