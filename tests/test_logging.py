@@ -10,6 +10,7 @@ import struct
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import mujoco
@@ -22,7 +23,15 @@ from mcap_ros1.decoder import DecoderFactory
 
 from twin.controllers import make_controller
 from twin.errors import LogError
-from twin.logging import CHUNK_SPAN, LogRecoveryWarning, LoopLogger, _Frames, read_dataset_arrays, read_log
+from twin.logging import (
+    CHUNK_SPAN,
+    LogRecoveryWarning,
+    LoopLogger,
+    _angle_columns,
+    _Frames,
+    read_dataset_arrays,
+    read_log,
+)
 from twin.loop import TorqueImpulse, run_loop
 from twin.model import Twin
 
@@ -184,17 +193,19 @@ def test_simulate_writes_mcap(tmp_path: Path) -> None:
 
 
 def test_tf_from_angles_matches_mujoco_kinematics() -> None:
-    """The analytic /tf poses equal MuJoCo's body poses (parent frame) at arbitrary angles."""
+    """The /tf poses equal MuJoCo's body poses (parent frame) at arbitrary angles."""
     twin = Twin.from_file()
     model = twin.model
     data = mujoco.MjData(model)
-    frames = _Frames(model)
-    assert frames.ok
+    frames = _Frames(model, _angle_columns(twin))
+    assert frames._hinges is not None  # the closed form holds for the shipped model
     ids = [model.body(name).id for name in ("link1", "link2")]
     for theta in ((0.0, 0.0), (0.3, -1.2), (-math.pi, 2.5), (7.0, -9.0)):
         twin.set_state(data, np.array([0, 0, *theta, 0.0]))
         mujoco.mj_kinematics(model, data)
-        (p1, q1), (p2, q2) = frames.poses(theta)
+        message = tf_message(frames.messages([(0.0, 0.0, *theta, 0.0)], [5_000_000])[0])
+        (p1, q1), (p2, q2) = ((_xyz(tf.transform.translation), _wxyz(tf.transform.rotation))
+                              for tf in message.transforms)
         np.testing.assert_allclose(p1, data.xpos[ids[0]], atol=1e-15)
         np.testing.assert_allclose(q1, data.xquat[ids[0]], atol=1e-15)
         rel = np.zeros(4)
@@ -205,8 +216,14 @@ def test_tf_from_angles_matches_mujoco_kinematics() -> None:
         mujoco.mju_rotVecQuat(rel_pos, data.xpos[ids[1]] - data.xpos[ids[0]], inv)
         np.testing.assert_allclose(q2, rel, atol=1e-15)
         np.testing.assert_allclose(p2, rel_pos, atol=1e-15)
-        rotation = tf_message(frames.message(*theta, 5_000_000)).transforms[1].transform.rotation
-        assert [getattr(rotation, a) for a in "wxyz"] == list(q2)  # exact: float64 on the wire
+
+
+def _xyz(v: object) -> np.ndarray:
+    return np.array([v.x, v.y, v.z])  # type: ignore[attr-defined]
+
+
+def _wxyz(q: object) -> np.ndarray:
+    return np.array([q.w, q.x, q.y, q.z])  # type: ignore[attr-defined]
 
 
 def tf_message(data: bytes) -> object:
@@ -318,7 +335,7 @@ def test_messages_hold_exactly_the_logged_values(tmp_path: Path) -> None:
     run_loop(twin, Changing(), x0=np.array([0, 0, 0.1, 0, 0.0]), duration=0.62, sensor="realistic",
              logger=logger, disturbances=(TorqueImpulse(0.1, 1e-4),))
     fields = ("dtheta1", "dtheta2", "theta1", "theta2", "T")
-    frames = _Frames(twin.model)
+    frames = _Frames(twin.model, _angle_columns(twin))
     expected = []
     for call in logger.calls:
         x, v, y, e = call["x"], call["v"], call["y"], call["estimate"]
@@ -334,12 +351,13 @@ def test_messages_hold_exactly_the_logged_values(tmp_path: Path) -> None:
         expected.append(("/rotpend/tick", t_ns, pairs(tick)))
         if call["k"] % 4 == 0:
             sec, nsec = divmod(t_ns, 1_000_000_000)
+            poses = [(_xyz(tf.transform.translation), _wxyz(tf.transform.rotation))
+                     for tf in tf_message(frames.messages([x], [t_ns])[0]).transforms]
             transforms = [
                 {"header": {"seq": 0, "stamp": (sec, nsec), "frame_id": parent}, "child_frame_id": child,
-                 "transform": {"translation": dict(zip("xyz", pos, strict=True)),
+                 "transform": {"translation": dict(zip("xyz", pos.tolist(), strict=True)),
                                "rotation": {"x": q[1], "y": q[2], "z": q[3], "w": q[0]}}}
-                for parent, child, (pos, q) in zip(("world", "link1"), ("link1", "link2"),
-                                                   frames.poses((x[2], x[3])), strict=True)]
+                for parent, child, (pos, q) in zip(("world", "link1"), ("link1", "link2"), poses, strict=True)]
             expected.append(("/tf", t_ns, pairs({"transforms": transforms})))
     ros1 = DecoderFactory()  # mcap's own ROS 1 decoder (genpy classes made from our schema): not our reader
     got = []
@@ -379,8 +397,8 @@ def test_internal_names_that_ros_cannot_take_are_renamed_once() -> None:
         "u_unsaturated", "e", "x_y", "x2nd", "x_y_2", "x_i")
 
 
-def test_logs_written_as_json_by_earlier_versions_still_read(tmp_path: Path) -> None:
-    """Logs from before the binary tick messages (JSON, schema rotpend.Tick) read as they did."""
+def test_json_tick_messages_are_read(tmp_path: Path) -> None:
+    """Ticks in the JSON encoding (schema rotpend.Tick, message encoding json) read as columns."""
     from mcap.writer import Writer
 
     path = tmp_path / "old.mcap"
@@ -454,3 +472,115 @@ def test_binary_ticks_that_do_not_fit_their_schema_are_rejected(tmp_path: Path, 
         w.finish()
     with pytest.raises(LogError, match=error):
         read_log(path)
+
+
+def _decoded_tf(path: Path) -> list[tuple[int, object]]:
+    """(log time, message) of each /tf message, decoded by mcap's ROS 1 decoder."""
+    with path.open("rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        return [(m.message.log_time, m.decoded_message) for m in reader.iter_decoded_messages(topics=["/tf"])]
+
+
+def _compose(transforms: Sequence[object]) -> tuple[np.ndarray, np.ndarray]:
+    """World pose (position, quaternion w x y z) of the last frame of a world -> ... chain of transforms."""
+    pos, quat = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])
+    for tf in transforms:
+        step, turned, product = _xyz(tf.transform.translation), np.zeros(3), np.zeros(4)  # type: ignore[attr-defined]
+        mujoco.mju_rotVecQuat(turned, step, quat)
+        mujoco.mju_mulQuat(product, quat, _wxyz(tf.transform.rotation))  # type: ignore[attr-defined]
+        pos, quat = pos + turned, product
+    return pos, quat
+
+
+def test_a_model_with_backlash_logs_tf_from_its_kinematics(tmp_path: Path) -> None:
+    """Backlash adds a second hinge to link 1's body; /tf is still written, and link 2's world pose
+    composed from it is MuJoCo's body pose at the logged angles, however the link angle splits into
+    rotor and play (two turns about one axis and anchor)."""
+    from twin.effects import add_effect
+    from twin.model import BACKLASH_SUFFIX, load_spec
+
+    spec = load_spec()
+    add_effect(spec, "backlash", 0.02, joint="theta1")
+    twin = Twin.from_spec(spec)
+    assert twin.has_joint("theta1" + BACKLASH_SUFFIX)
+    path = tmp_path / "backlash.mcap"
+    result = run_loop(twin, make_controller("none"), x0=np.array([0, 0, -2.5, 0.8, 0.0]), duration=0.5,
+                      logger=LoopLogger(path))
+    log = read_log(path)
+    assert log.metadata["rotpend.run"]["tf_every_ticks"] == "4"
+    tf = _decoded_tf(path)
+    assert len(tf) == (len(result.t) + 3) // 4 == 26
+    model, data = twin.model, mujoco.MjData(twin.model)
+    last = model.nbody - 1
+    rotor, play, elbow = (twin.qpos_adr(j) for j in ("theta1", "theta1" + BACKLASH_SUFFIX, "theta2"))
+    x = log.state()
+    for k, (t_ns, message) in enumerate(tf):
+        assert t_ns == round(log.field("state", "t")[4 * k] * 1e9)
+        assert [(f.header.frame_id, f.child_frame_id) for f in message.transforms] == [
+            ("world", "link1"), ("link1", model.body(last).name)]
+        theta1, theta2 = x[4 * k, 2], x[4 * k, 3]
+        data.qpos[rotor], data.qpos[play], data.qpos[elbow] = theta1 - 0.013, 0.013, theta2
+        mujoco.mj_kinematics(model, data)
+        pos, quat = _compose(message.transforms)
+        np.testing.assert_allclose(pos, data.xpos[last], rtol=0, atol=1e-12)
+        sign = np.sign(np.dot(quat, data.xquat[last]))
+        np.testing.assert_allclose(sign * quat, data.xquat[last], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("build", ["shipped", "backlash", "acrobot2"])
+def test_tf_closed_form_equals_mj_kinematics(build: str) -> None:
+    """The /tf messages from the hinge closed form equal those from mj_kinematics (the general path)
+    for the shipped model, one with backlash and another rig's MJCF with other body and joint names."""
+    from twin.effects import add_effect
+    from twin.model import load_spec
+
+    if build == "acrobot2":
+        model = mujoco.MjModel.from_xml_path(str(Path(__file__).parent / "data" / "acrobot2.xml"))
+        angles = tuple((2 + i, int(model.joint(name).qposadr[0])) for i, name in enumerate(("q_shoulder", "q_elbow")))
+        names = [("world", "upper"), ("upper", "lower")]
+    else:
+        spec = load_spec()
+        if build == "backlash":
+            add_effect(spec, "backlash", 0.05, joint="theta1")
+        twin = Twin.from_spec(spec)
+        model, angles = twin.model, _angle_columns(twin)
+        names = [("world", "link1"), ("link1", "link2")]
+    fast, general = _Frames(model, angles), _Frames(model, angles, closed_form=False)
+    assert fast._hinges is not None and general._hinges is None
+    assert fast.names == general.names == names
+    states = np.random.default_rng(3).uniform(-10, 10, (40, 5)).tolist()
+    t_ns = [20_000_000 * k for k in range(40)]
+    a, b = fast.messages(states, t_ns), general.messages(states, t_ns)
+    assert len(a) == len(b) == 40
+    for x, y in zip(a, b, strict=True):
+        mx, my = tf_message(x), tf_message(y)
+        assert [(f.header.frame_id, f.child_frame_id, f.header.stamp) for f in mx.transforms] == \
+            [(f.header.frame_id, f.child_frame_id, f.header.stamp) for f in my.transforms]
+        for fx, fy in zip(mx.transforms, my.transforms, strict=True):
+            np.testing.assert_allclose(_xyz(fx.transform.translation), _xyz(fy.transform.translation), atol=1e-15)
+            qx, qy = _wxyz(fx.transform.rotation), _wxyz(fy.transform.rotation)
+            np.testing.assert_allclose(np.sign(np.dot(qx, qy)) * qx, qy, atol=1e-15)
+
+
+def test_header_profile_and_wall_clock_start(tmp_path: Path) -> None:
+    """The MCAP header says ros1 (the channels' encoding) and the run metadata holds the wall-clock start
+    (UTC ISO 8601 and ns since the epoch), so two logs can be lined up; log times start at 0."""
+    import datetime
+
+    from mcap.records import Header
+
+    path = tmp_path / "run.mcap"
+    before = time.time_ns()
+    run_loop(Twin.from_file(), make_controller("none"), x0=np.zeros(5), duration=0.1, logger=LoopLogger(path))
+    after = time.time_ns()
+    with path.open("rb") as fh:
+        header = next(r for r in StreamReader(fh).records if isinstance(r, Header))
+    assert header.profile == "ros1"
+    meta = read_log(path).metadata["rotpend.run"]
+    start_ns = int(meta["start_time_ns"])
+    assert before <= start_ns <= after
+    stamp = datetime.datetime.fromisoformat(meta["start_time_utc"])
+    assert stamp.utcoffset() == datetime.timedelta(0)
+    epoch = datetime.datetime(1970, 1, 1, tzinfo=datetime.UTC)
+    assert (stamp - epoch) // datetime.timedelta(microseconds=1) == start_ns // 1000  # one instant
+    assert read_log(path).field("state", "t")[0] == 0.0

@@ -12,13 +12,18 @@ Two topics, ROS 1 messages (``ros1`` message encoding, ``ros1msg`` schemas; Foxg
   All fields are float64, so a message is its values packed little-endian (one ``struct.pack``,
   bit for bit what was logged); each set of groups and internals keys is a channel of its own
   (:class:`_TickLayout`).
-* ``/tf`` (``tf2_msgs/TFMessage``): world -> link1 -> link2 at 50 Hz (every 4th tick; the
-  3D panel needs no more), computed from the two angles.
+* ``/tf`` (``tf2_msgs/TFMessage``): every named body of the model in its parent (world -> link1 ->
+  link2 for the shipped model) at 50 Hz (every 4th tick; the 3D panel needs no more), from MuJoCo's
+  kinematics at the logged angles (:class:`_Frames`).
 
-Logs written before session 12 hold JSON tick messages (schema ``rotpend.Tick``); they read as before.
+The reader also accepts an alternative JSON encoding of the ticks: channel ``/rotpend/tick`` with
+message encoding ``json`` and schema ``rotpend.Tick``, each message an object ``{"t": ..., group: {field:
+value}}`` (:func:`_decode_json`).
 
 Metadata ``rotpend.run`` holds the run settings, the controller name and settings, the model's
-source and the initial full physics state (JSON); metadata ``rotpend.status`` is written on a clean
+source, the initial full physics state (JSON) and the wall-clock start (``start_time_utc``, ISO 8601,
+and ``start_time_ns`` since the Unix epoch: log times count from 0, these line logs up); the MCAP
+header's profile is ``ros1``; metadata ``rotpend.status`` is written on a clean
 close; the attachment ``model.xml`` holds the MJCF text. Together they let ``rotpend replay``
 rebuild the run.
 
@@ -30,11 +35,13 @@ reads a truncated file with mcap's StreamReader (every complete record) and warn
 
 from __future__ import annotations
 
+import datetime
 import json
 import math
 import os
 import re
 import struct
+import time
 import warnings
 import zlib
 from collections.abc import Mapping, Sequence
@@ -66,12 +73,14 @@ from mcap.records import (
 from mcap.stream_reader import StreamReader
 
 from twin.errors import LogError
+from twin.model import JOINTS
 
 CHUNK_SIZE = 256 * 1024  # bytes; chunks are normally closed by CHUNK_SPAN first (~35 KB)
 CHUNK_SPAN = 0.25  # s of log time per chunk at most: what a SIGKILL may lose
 TF_RATE = 50.0  # Hz of /tf messages
 COMPRESSION_LEVEL = -1  # zstd; on our chunks half the time of level 1 for a 3% larger file (measured)
 TF_TOPIC = "/tf"
+PROFILE = "ros1"  # the MCAP profile: every channel is ROS 1 (ros1msg schemas, ros1 messages)
 MAGIC = b"\x89MCAP0\r\n"
 _OP_MESSAGE = int(Opcode.MESSAGE)
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
@@ -85,7 +94,6 @@ SENSOR_FIELDS = ("v_theta1", "v_theta2", "theta1", "theta2")
 CONTROL_FIELDS = ("u", "u_applied", "torque", "tau_disturbance")
 FRAME_SCHEMA = "tf2_msgs/TFMessage"
 REQUIRED_GROUPS = ("state", "control")
-_LINKS = ("link1", "link2")
 
 
 class LogRecoveryWarning(UserWarning):
@@ -108,7 +116,7 @@ _CONTROL_PROPS = {
 }
 GROUPS = ("state", "sensors", "control", "estimate", "controller")
 TICK_SCHEMA = "rotpend/Tick"
-_JSON_TICK_SCHEMA = "rotpend.Tick"  # logs written before session 12: JSON messages, read as before
+_JSON_TICK_SCHEMA = "rotpend.Tick"  # the JSON tick encoding the reader accepts besides rotpend/Tick
 _GROUP_TYPES = {"state": "rotpend/State", "sensors": "rotpend/Sensors", "control": "rotpend/Control",
                 "estimate": "rotpend/State", "controller": "rotpend/Controller"}
 _GROUP_NOTES = {"state": "true state (never seen by the controller)", "sensors": "what the sensors read",
@@ -219,7 +227,7 @@ def _parse_layout(text: str) -> list[tuple[str, str]] | None:
 
 
 _FRAME_SCHEMA = """\
-# tf2_msgs/TFMessage: world -> link1 -> link2 of the rotpend twin
+# tf2_msgs/TFMessage: each named body of the model in its parent body
 geometry_msgs/TransformStamped[] transforms
 ================================================================================
 MSG: geometry_msgs/TransformStamped
@@ -250,64 +258,170 @@ float64 w
 TICK_TOPIC = "/rotpend/tick"
 
 
-class _Frames:
-    """The /tf transforms world -> link1 -> link2 computed from the two hinge angles.
+# the left-multiplication matrix of a quaternion q (w, x, y, z), L(q) r = q r, is q[_MUL_INDEX] * _MUL_SIGN
+_MUL_INDEX = np.array([[0, 1, 2, 3], [1, 0, 3, 2], [2, 3, 0, 1], [3, 2, 1, 0]])
+_MUL_SIGN = np.array([[1, -1, -1, -1], [1, 1, -1, 1], [1, 1, 1, -1], [1, -1, 1, 1]], dtype=float)
+_CONJUGATE = np.array([1.0, -1.0, -1.0, -1.0])
+_CHECK_STATES = 8  # random states on which the hinge form of the frames is checked against mj_kinematics
+_CHECK_TOLERANCE = 1e-12  # a few hundred float64 roundings of poses of order 1
 
-    Each link body's pose in its parent is its fixed offset (``body_pos``, ``body_quat``) followed
-    by the rotation of its hinge about the hinge axis by the joint angle, so the transform needs
-    one sin/cos pair per link instead of ``mj_kinematics`` and quaternion algebra. Valid when
-    each link body has exactly that one hinge at its origin (the shipped model); otherwise
-    ``ok`` is False and no /tf is written.
+
+_HingeForm = tuple[list[object], list[int], list[tuple]]
+
+
+class _Frames:
+    """The /tf transforms of every named body in its parent, from MuJoCo's kinematics, for any model.
+
+    Each named body is a frame whose parent is its nearest named ancestor body (``world`` is the
+    root). A logged state holds the link angles only: ``angles`` maps state columns to the qpos
+    addresses of their hinges, and the rest of qpos stays at ``qpos0``. A backlash hinge (a second
+    hinge on the link's body, axis and anchor, see :mod:`twin.effects`) then stays at its qpos0 and
+    the body turns by the angle its sensor reads, rotor plus play: two rotations about one axis and
+    anchor add.
+
+    :meth:`poses` runs ``mj_kinematics`` per state and makes the world poses parent-relative.
+    :meth:`messages` packs the ROS 1 messages (one ``struct.pack`` each); when every frame's pose in
+    its parent is a fixed offset turned by at most one mapped hinge at the body's origin (the shipped
+    model, with or without backlash, and most planar rigs), the rotation is taken in closed form,
+    q_body (cos(a/2), sin(a/2) axis) = cos(a/2) q_body + sin(a/2) q_body (0, axis), with those
+    quaternions precomputed: one sin/cos pair per frame instead of ``mj_kinematics``. That form is
+    checked against :meth:`poses` on random states when the frames are built, and not used if it
+    differs (by more than 1e-12).
     """
 
-    def __init__(self, model: mujoco.MjModel) -> None:
-        self.parents = ["world", *_LINKS[:-1]]
-        self._links: list[tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]] = []
-        self.ok = True
-        for name in _LINKS:
-            bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
-            jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "theta" + name[-1])
-            if (bid < 0 or jid < 0 or int(model.body_jntnum[bid]) != 1 or int(model.jnt_bodyid[jid]) != bid
-                    or model.jnt_type[jid] != mujoco.mjtJoint.mjJNT_HINGE or np.any(model.jnt_pos[jid] != 0)):
-                self.ok = False
-                return
-            q = model.body_quat[bid].copy()
-            qa = np.zeros(4)
-            mujoco.mju_mulQuat(qa, q, np.array([0.0, *model.jnt_axis[jid]]))
-            self._links.append((tuple(model.body_pos[bid].tolist()), tuple(q.tolist()), tuple(qa.tolist())))
-        # message(): one struct.pack of the ROS 1 TFMessage, all but the stamp and rotations constant
-        names = [(parent.encode(), name.encode()) for parent, name in zip(self.parents, _LINKS, strict=True)]
-        self._struct = struct.Struct("<I" + "".join(f"IIII{len(p)}sI{len(c)}s7d" for p, c in names))
-        self._names = [(len(p), p, len(c), c) for p, c in names]
-        self._positions = [pos for pos, _q, _qa in self._links]
-        # q_body and q_axis of each link in message order x, y, z, w, flat
-        self._factors = tuple(v for _pos, q, qa in self._links for quat in (q, qa) for v in (*quat[1:], quat[0]))
+    def __init__(self, model: mujoco.MjModel, angles: Sequence[tuple[int, int]] = (), *,
+                 closed_form: bool = True) -> None:
+        self.model = model
+        self._data = mujoco.MjData(model)
+        self._angles = tuple(angles)
+        named = [b for b in range(1, model.nbody) if model.body(b).name]
+        parents = []
+        for b in named:
+            p = int(model.body_parentid[b])
+            while p != 0 and not model.body(p).name:
+                p = int(model.body_parentid[p])
+            parents.append(p)
+        self._child, self._parent = np.array(named, dtype=int), np.array(parents, dtype=int)
+        world = model.body(0).name or "world"
+        self.names = [(model.body(p).name if p else world, model.body(b).name) for p, b in zip(parents, named, strict=True)]
+        encoded = [(parent.encode(), child.encode()) for parent, child in self.names]
+        self._struct = struct.Struct("<I" + "".join(f"IIII{len(p)}sI{len(c)}s7d" for p, c in encoded))
+        self._labels = [(len(p), p, len(c), c) for p, c in encoded]
+        self._hinges = self._hinge_form() if closed_form else None
 
-    def poses(self, theta: tuple[float, float]) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
-        """(translation xyz, quaternion wxyz) of each link in its parent for hinge angles ``theta`` (rad).
-
-        The rotation is q_body (cos(a/2), sin(a/2) axis) = cos(a/2) q_body + sin(a/2) q_axis with
-        q_axis = q_body (0, axis) precomputed.
-        """
-        out = []
-        for (pos, q, qa), angle in zip(self._links, theta, strict=True):
-            c, s = math.cos(0.5 * angle), math.sin(0.5 * angle)
-            out.append((pos, (c * q[0] + s * qa[0], c * q[1] + s * qa[1], c * q[2] + s * qa[2], c * q[3] + s * qa[3])))
+    def poses(self, states: Sequence[Sequence[float]]) -> np.ndarray:
+        """(N, frames, 7): translation x, y, z and quaternion w, x, y, z of each frame in its parent for
+        ``states`` (N rows), by ``mj_kinematics``."""
+        model, data, angles = self.model, self._data, self._angles
+        n = len(states)
+        xpos = np.empty((n, model.nbody, 3))
+        xquat = np.empty((n, model.nbody, 4))
+        xmat = np.empty((n, model.nbody, 9))
+        q, pos, quat, mat, kinematics = data.qpos, data.xpos, data.xquat, data.xmat, mujoco.mj_kinematics
+        for i, row in enumerate(states):
+            for column, adr in angles:
+                q[adr] = row[column]
+            kinematics(model, data)
+            xpos[i] = pos
+            xquat[i] = quat
+            xmat[i] = mat
+        parent, child = self._parent, self._child
+        out = np.empty((n, len(parent), 7))
+        # orientation conj(q_parent) q_child, position R_parent^T (p_child - p_parent)
+        inverse = xquat[:, parent] * _CONJUGATE
+        out[..., 3:] = ((inverse[..., _MUL_INDEX] * _MUL_SIGN) @ xquat[:, child, :, None])[..., 0]
+        rotation = xmat[:, parent].reshape(n, len(parent), 3, 3)
+        out[..., :3] = (np.swapaxes(rotation, -1, -2) @ (xpos[:, child] - xpos[:, parent])[..., None])[..., 0]
         return out
 
-    def message(self, theta1: float, theta2: float, t_ns: int) -> bytes:
-        """The ROS 1 ``tf2_msgs/TFMessage`` at log time t_ns (stamp t_ns) for hinge angles theta1, theta2 (rad):
-        the rotations of :meth:`poses`, one ``struct.pack``."""
-        qx, qy, qz, qw, ax, ay, az, aw, px, py, pz, pw, bx, by, bz, bw = self._factors
-        sec, nsec = divmod(t_ns, 1_000_000_000)
-        (n1, p1, m1, c1), (n2, p2, m2, c2) = self._names
-        (x1, y1, z1), (x2, y2, z2) = self._positions
-        c, s = math.cos(0.5 * theta1), math.sin(0.5 * theta1)
-        d, e = math.cos(0.5 * theta2), math.sin(0.5 * theta2)
-        return self._struct.pack(
-            2, 0, sec, nsec, n1, p1, m1, c1, x1, y1, z1, c * qx + s * ax, c * qy + s * ay, c * qz + s * az,
-            c * qw + s * aw, 0, sec, nsec, n2, p2, m2, c2, x2, y2, z2, d * px + e * bx, d * py + e * by,
-            d * pz + e * bz, d * pw + e * bw)
+    def messages(self, states: Sequence[Sequence[float]], t_ns: Sequence[int]) -> list[bytes]:
+        """The ROS 1 ``tf2_msgs/TFMessage`` of each state, stamped with its log time t_ns."""
+        if self._hinges is None:
+            rows = self.poses(states)[..., [0, 1, 2, 4, 5, 6, 3]].tolist()  # the wire's x y z, x y z w
+            return [self._pack(row, t) for row, t in zip(rows, t_ns, strict=True)]
+        return self._closed_form(self._hinges, states, t_ns)
+
+    def _pack(self, poses: Sequence[Sequence[float]], t: int) -> bytes:
+        sec, nsec = divmod(t, 1_000_000_000)
+        args: list[object] = [len(poses)]
+        for labels, pose in zip(self._labels, poses, strict=True):
+            args += (0, sec, nsec, *labels, *pose)
+        return self._struct.pack(*args)
+
+    def _closed_form(self, form: _HingeForm, states: Sequence[Sequence[float]], t_ns: Sequence[int]) -> list[bytes]:
+        """Messages by the hinge form (:meth:`_hinge_form`): a copy of its argument list with the stamps
+        and the turned rotations written into their slots."""
+        template, stamps, rotations = form
+        pack, cos, sin = self._struct.pack, math.cos, math.sin
+        out = []
+        for row, t in zip(states, t_ns, strict=True):
+            sec, nsec = divmod(t, 1_000_000_000)
+            args = template.copy()
+            for stamp in stamps:
+                args[stamp] = sec
+                args[stamp + 1] = nsec
+            for slot, column, offset, bx, by, bz, bw, ax, ay, az, aw in rotations:
+                half = 0.5 * (row[column] - offset)
+                c, s = cos(half), sin(half)
+                args[slot:slot + 4] = c * bx + s * ax, c * by + s * ay, c * bz + s * az, c * bw + s * aw
+            out.append(pack(*args))
+        return out
+
+    def _hinge_form(self) -> _HingeForm | None:
+        """The :meth:`_closed_form` of the frames: the struct arguments of a message with each fixed offset
+        and unturned rotation in place, the stamp slots, and per turned frame (its rotation slot, state
+        column, qpos0 there, q_body and q_body (0, axis) in x y z w). None when a frame is not a fixed
+        offset turned by at most one mapped hinge at its origin, or the form disagrees with :meth:`poses`."""
+        model = self.model
+        column_of = {adr: column for column, adr in self._angles}
+        template: list[object] = [len(self.names)]
+        stamps, rotations = [], []
+        for b, p, labels in zip(self._child.tolist(), self._parent.tolist(), self._labels, strict=True):
+            joints = range(int(model.body_jntadr[b]), int(model.body_jntadr[b] + model.body_jntnum[b]))
+            mapped = [j for j in joints if int(model.jnt_qposadr[j]) in column_of]
+            if int(model.body_parentid[b]) != p or len(mapped) > 1 or model.body_mocapid[b] >= 0:
+                return None
+            qb = model.body_quat[b]
+            stamps.append(len(template) + 1)
+            template += (0, 0, 0, *labels, *model.body_pos[b].tolist(), *qb[1:].tolist(), float(qb[0]))
+            if mapped:
+                j = mapped[0]
+                if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE or np.any(model.jnt_pos[j] != 0):
+                    return None
+                qa = np.zeros(4)
+                mujoco.mju_mulQuat(qa, qb, np.array([0.0, *model.jnt_axis[j]]))
+                adr = int(model.jnt_qposadr[j])
+                rotations.append((len(template) - 4, column_of[adr], float(model.qpos0[adr]), *qb[1:].tolist(),
+                                  float(qb[0]), *qa[1:].tolist(), float(qa[0])))
+        form = (template, stamps, rotations)
+        return form if self._hinge_form_holds(form) else None
+
+    def _hinge_form_holds(self, form: _HingeForm) -> bool:
+        width = 1 + max((column for column, _adr in self._angles), default=-1)
+        states = np.random.default_rng(0).uniform(-7.0, 7.0, (_CHECK_STATES, width)).tolist()
+        got = np.array([[v for v in struct.unpack(self._struct.format, m) if isinstance(v, float)]
+                        for m in self._closed_form(form, states, [0] * len(states))])
+        want = self.poses(states)[..., [0, 1, 2, 4, 5, 6, 3]]
+        got = got.reshape(want.shape)
+        rotation = np.minimum(np.abs(got[..., 3:] - want[..., 3:]), np.abs(got[..., 3:] + want[..., 3:]))  # q ~ -q
+        return bool(np.all(np.abs(got[..., :3] - want[..., :3]) <= _CHECK_TOLERANCE)
+                    and np.all(rotation <= _CHECK_TOLERANCE))
+
+
+def _angle_columns(twin: object) -> tuple[tuple[int, int], ...]:
+    """(state column, qpos address) of each link angle of x = (dtheta1, dtheta2, theta1, theta2, T)
+    whose hinge ``twin`` has (a held joint is welded into the model at its angle)."""
+    return tuple((2 + i, twin.qpos_adr(name)) for i, name in enumerate(JOINTS)  # type: ignore[attr-defined]
+                 if twin.has_joint(name))  # type: ignore[attr-defined]
+
+
+def _wall_clock_start() -> dict[str, str]:
+    """The wall-clock time now, for the run metadata: log times count from 0 at the run's start, and
+    these line two logs up (UTC ISO 8601 to the microsecond, and ns since the Unix epoch)."""
+    now = time.time_ns()
+    seconds, ns = divmod(now, 1_000_000_000)
+    stamp = datetime.datetime.fromtimestamp(seconds, tz=datetime.UTC) + datetime.timedelta(microseconds=ns // 1000)
+    return {"start_time_utc": stamp.isoformat(timespec="microseconds"), "start_time_ns": str(now)}
 
 
 def _model_text(source: str | os.PathLike[str] | None) -> str:
@@ -350,7 +464,7 @@ class _Mcap:
         self._first = self._last = None
         self.closed = False
         self._write(MAGIC)
-        self._record(Header(profile="", library="rotpend"))
+        self._record(Header(profile=PROFILE, library="rotpend"))
         self.schemas: list[Schema] = []
         self.channels: list[Channel] = []
         self.tf_channel = self.add_channel(TF_TOPIC, FRAME_SCHEMA, "ros1msg", _FRAME_SCHEMA.encode(), "ros1")
@@ -552,8 +666,8 @@ class LoopLogger:
     def start(self, *, twin: object, controller: object, initial_state: np.ndarray, run: Mapping[str, object]) -> None:
         self._mcap = _Mcap(self.path, chunk_size=self.chunk_size, chunk_span=self.chunk_span)
         model = twin.model  # type: ignore[attr-defined]
-        frames = _Frames(model)
-        self._frames = frames if frames.ok else None
+        frames = _Frames(model, _angle_columns(twin))
+        self._frames = frames if frames.names else None
         h = float(run.get("h", 0.005))  # type: ignore[arg-type]
         self._tf_every = max(1, round(1.0 / (self.tf_rate * h)))
         self.batch = max(1, round(self.chunk_span / h))
@@ -568,6 +682,7 @@ class LoopLogger:
             "initial_state": json.dumps([float(v) for v in initial_state]),
             "state_fields": ",".join(STATE_FIELDS),
             "tf_every_ticks": str(self._tf_every),
+            **_wall_clock_start(),
         }
         self._mcap.add_metadata("rotpend.run", meta)
         text = _model_text(getattr(twin, "source", None))
@@ -585,6 +700,13 @@ class LoopLogger:
             self._layouts[key] = found
         return found
 
+    def _frame_messages(self, t: Sequence[float], x: Sequence[Sequence[float]], ticks: range) -> list[bytes]:
+        """The /tf messages of ``ticks`` (none when the model has no named body)."""
+        frames = self._frames
+        if frames is None or not ticks:
+            return []
+        return frames.messages([x[k] for k in ticks], [round(t[k] * 1e9) for k in ticks])
+
     def write(
         self, *, t: Sequence[float], x: Sequence[Sequence[float]], y: Sequence[Sequence[float]],
         u: Sequence[Sequence[float]], tau: Sequence[float], estimate: Sequence[Sequence[float] | None],
@@ -601,7 +723,8 @@ class LoopLogger:
             raise LogError(f"{self.path}: LoopLogger.start() was not called")
         if stop <= start:
             return
-        frame, tf_every, tf_id = (self._frames.message if self._frames else None), self._tf_every, self._tf_id
+        tf_every, tf_id = self._tf_every, self._tf_id
+        texts = iter(self._frame_messages(t, x, range(start + (-start) % tf_every, stop, tf_every)))
         head, op = _MESSAGE_HEAD.pack, _OP_MESSAGE
         parts: list[bytes] = []
         add = parts.append
@@ -629,8 +752,7 @@ class LoopLogger:
             entries.append(offset)
             add(data)
             offset += len(data)
-            if frame is not None and k % tf_every == 0:
-                text = frame(xk[2], xk[3], t_ns)
+            if k % tf_every == 0 and (text := next(texts, None)) is not None:
                 frames = index.get(tf_id)
                 if frames is None:
                     frames = index[tf_id] = []
@@ -673,19 +795,21 @@ def write_trajectory_mcap(path: str | os.PathLike[str], trajectory: object, *, m
                                "sensor": {"mode": "ideal"}, "seed": 0, "disturbances": []}),
             "model_source": str(source), "timestep": repr(float(twin.model.opt.timestep)),
             "initial_state": json.dumps(twin.initial_state_vector(data).tolist()),
-            "state_fields": ",".join(STATE_FIELDS), "tf_every_ticks": str(tf_every),
+            "state_fields": ",".join(STATE_FIELDS), "tf_every_ticks": str(tf_every), **_wall_clock_start(),
         }
         m.add_metadata("rotpend.run", meta)
         m.add_attachment("model.xml", "application/xml", _model_text(source).encode())
-        frames = _Frames(twin.model)
+        frames = _Frames(twin.model, _angle_columns(twin))
         layout = _TickLayout(sensors=False, estimate=False, controller=())
         tick_id, tf_id = m.tick_channel(layout), m.tf_channel
         pack = struct.Struct(f"<{layout.size}d").pack
+        due = range(0, len(t_arr), tf_every) if frames.names else range(0)
+        t_ns = [round(tk * 1e9) for tk in t_arr.tolist()]
+        texts = iter(frames.messages(x_arr[due].tolist(), [t_ns[k] for k in due]) if due else [])
         for k, (tk, xk, uk) in enumerate(zip(t_arr.tolist(), x_arr.tolist(), u_arr.tolist(), strict=True)):
-            t_ns = round(tk * 1e9)
-            m.add(tick_id, t_ns, pack(tk, *xk, uk, uk, xk[4], 0.0))
-            if k % tf_every == 0 and frames.ok:
-                m.add(tf_id, t_ns, frames.message(xk[2], xk[3], t_ns))
+            m.add(tick_id, t_ns[k], pack(tk, *xk, uk, uk, xk[4], 0.0))
+            if k % tf_every == 0 and (text := next(texts, None)) is not None:
+                m.add(tf_id, t_ns[k], text)
         m.add_metadata("rotpend.status", {"status": "ok", "ticks": str(len(t_arr))})
     finally:
         m.close()
@@ -739,7 +863,8 @@ class LogData:
 
 
 def _decode_json(path: Path, messages: Sequence[Message]) -> dict[str, dict[str, np.ndarray]]:
-    """Columns of JSON tick messages (``rotpend.Tick``, the logs written before session 12)."""
+    """Columns of JSON tick messages (schema ``rotpend.Tick``, message encoding ``json``): one object per
+    tick with ``t`` and a field -> number object per group; a field a tick lacks (or null) reads as NaN."""
     rows: dict[str, list[tuple[float, dict[str, object]]]] = {group: [] for group in GROUPS}
     for msg in messages:
         try:
@@ -790,7 +915,7 @@ def _decode(path: Path, schemas: dict[int, Schema], channels: dict[int, Channel]
     """Columns of the tick messages: per group, its ``t`` and one (N_group,) array per field (NaN: absent).
 
     Each channel on the tick topic is decoded by its schema (a layout of its own, see
-    :class:`_TickLayout`; or JSON in older logs); a group in several channels is merged in time order.
+    :class:`_TickLayout`; or the JSON encoding, :func:`_decode_json`); a group in several channels is merged in time order.
     """
     by_channel: dict[int, list[Message]] = {}
     for msg in messages:
