@@ -63,6 +63,38 @@ def test_simulate_from_a_csv_input(tmp_path):
     assert float(rows[1][2]) == pytest.approx(-3.0) and float(rows[1][3]) == pytest.approx(0.2)
 
 
+def test_simulate_writes_the_clipped_u_and_warns_once(tmp_path, capsys):
+    """|u| > 1 is clipped by the motor's ctrlrange: the CSV holds the u the motor got (so a later
+    identification sees the real input) and one stderr line says how many samples and the max |u|."""
+    source = tmp_path / "u.csv"
+    values = [0.0] * 10 + [1.5, -1.25, 2.0] + [0.5] * 37
+    source.write_text("t,u\n" + "".join(f"{k * 0.005:.3f},{v}\n" for k, v in enumerate(values)))
+    out = tmp_path / "run.csv"
+    assert cli.main(["simulate", "--input", str(source), "--out", str(out)]) == 0
+    rows = _csv_rows(out)
+    assert len(rows) == 51
+    assert [float(r[1]) for r in rows[1:]] == [max(-1.0, min(1.0, v)) for v in values]
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "warning: 3 of 50 input samples are outside the motor's range [-1, 1]" in err[0]
+    assert "max |u| = 2" in err[0]
+    # the same trajectory as the clipped input gives: MuJoCo applied the clipped u all along
+    clipped = tmp_path / "clipped.csv"
+    clipped.write_text("t,u\n" + "".join(f"{k * 0.005:.3f},{max(-1.0, min(1.0, v))}\n" for k, v in enumerate(values)))
+    again = tmp_path / "again.csv"
+    assert cli.main(["simulate", "--input", str(clipped), "--out", str(again)]) == 0
+    assert _csv_rows(again) == rows
+    assert capsys.readouterr().err == ""
+
+
+def test_simulate_clips_a_generated_signal_too(tmp_path, capsys):
+    out = tmp_path / "run.csv"
+    assert cli.main(["simulate", "--input", "step", "--amplitude", "1.4", "--duration", "0.5", "--out", str(out)]) == 0
+    u = [float(r[1]) for r in _csv_rows(out)[1:]]
+    assert len(u) == 101 and max(u) == 1.0
+    assert "max |u| = 1.4" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [

@@ -75,6 +75,34 @@ def _command(args: argparse.Namespace) -> np.ndarray:
     return SIGNALS[args.input](t, **kwargs)
 
 
+def motor_range(twin: Twin) -> tuple[float, float] | None:
+    """The actuator's ctrlrange as MuJoCo clamps the command to it; None if the model has no motor,
+    does not limit its control or disables the clamp."""
+    model = twin.model
+    if not twin.has_motor or model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL:
+        return None
+    aid = twin.actuator_id
+    if not model.actuator_ctrllimited[aid]:
+        return None
+    lo, hi = model.actuator_ctrlrange[aid]
+    return float(lo), float(hi)
+
+
+def applied_command(twin: Twin, u: np.ndarray) -> np.ndarray:
+    """The command the motor gets: ``u`` clipped to :func:`motor_range`. When any sample is clipped,
+    one stderr line says how many and the largest |u| asked for."""
+    limits = motor_range(twin)
+    if limits is None:
+        return u
+    applied = np.clip(u, *limits)
+    clipped = int(np.count_nonzero(applied != u))
+    if clipped:
+        print(f"rotpend simulate: warning: {clipped} of {len(u)} input samples are outside the motor's range "
+              f"[{limits[0]:g}, {limits[1]:g}] (max |u| = {float(np.max(np.abs(u))):g}); they are clipped, "
+              "and the output holds the clipped u", file=sys.stderr)
+    return applied
+
+
 def write_csv(path: Path, trajectory: Trajectory) -> None:
     """Write t,u,theta1,theta2 (the dataset convention), atomically."""
     tmp = path.with_suffix(path.suffix + ".part")
@@ -94,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.out.parent.exists():
         raise ValueError(f"--out {args.out}: folder {args.out.parent} does not exist")
     theta = _initial_angles(twin.model, args)
-    u = _command(args)
+    u = applied_command(twin, _command(args))
     trajectory = simulate(twin, np.array([0.0, 0.0, theta[0], theta[1], 0.0]), u)
     if suffix == ".csv":
         write_csv(args.out, trajectory)
