@@ -122,7 +122,8 @@ def _closed_loop(spec: mujoco.MjSpec, exp: Experiment) -> np.ndarray:
         if joint in exp.outputs:
             x0[2 + k] = float(exp.y[0, exp.outputs.index(joint)])
     duration = float(exp.t[-1] - exp.t[0])
-    result = run_loop(twin, controller, x0=x0, duration=duration, h=exp.h)
+    # fits and candidate searches score diverging trial models as poor fits, not errors
+    result = run_loop(twin, controller, x0=x0, duration=duration, h=exp.h, check_divergence=False)
     n = len(exp.t)
     y = np.empty((n, len(exp.outputs)))
     for col, joint in enumerate(exp.outputs):

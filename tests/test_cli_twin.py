@@ -160,3 +160,27 @@ def test_crosscheck_exits_1_when_a_check_fails(monkeypatch, capsys):
     assert cli.main(["crosscheck"]) == 1
     out = capsys.readouterr().out
     assert "FAIL" in out and "crosscheck: FAILED" in out
+
+
+@pytest.fixture
+def stiff_model(tmp_path):
+    """The shipped model with link-1 damping 1000 N m s/rad: a valid MJCF whose motor-side pole,
+    -b1/I1 ~ -9e4 rad/s, is far outside RK4's stable region at 2.5 ms (|lambda h| <= 2.785), so
+    every simulation of it diverges within a few steps."""
+    from twin.model import DEFAULT_MODEL
+
+    text = DEFAULT_MODEL.read_text()
+    assert text.count('<joint name="theta1" damping="5.33518"/>') == 1
+    path = tmp_path / "stiff.xml"
+    path.write_text(text.replace('<joint name="theta1" damping="5.33518"/>', '<joint name="theta1" damping="1000"/>'))
+    return path
+
+
+@pytest.mark.parametrize("command", [["simulate", "--out", "{tmp}/run.csv"], ["control", "none", "--duration", "1"]])
+def test_a_diverging_simulation_exits_2_with_one_line(tmp_path, capsys, monkeypatch, stiff_model, command):
+    monkeypatch.chdir(tmp_path)  # MuJoCo appends its warning to MUJOCO_LOG.TXT in the working directory
+    argv = [a.format(tmp=tmp_path) for a in command] + ["--model", str(stiff_model)]
+    assert cli.main(argv) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("rotpend")]
+    assert len(err) == 1 and "stiff.xml: the simulation diverged at t = " in err[0]
+    assert not (tmp_path / "run.csv").exists()

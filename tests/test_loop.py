@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
 
 from twin.controllers import make_controller
-from twin.errors import ControllerError
+from twin.errors import ControllerError, SimulationError
 from twin.loop import InputStep, TorqueImpulse, parse_disturbance, run_loop
 from twin.model import Twin
 from twin.sensors import Unwrapper, calibrate_chain, sensor_chain_from_model, voltage
@@ -115,3 +116,67 @@ def test_overlapping_impulses_on_both_joints(twin: Twin) -> None:
     single = run_loop(twin, make_controller("none"), x0=x0, duration=0.5, disturbances=dist[:1])
     assert not np.array_equal(single.theta[:, 1], result.theta[:, 1])
     np.testing.assert_array_equal(single.theta[result.t <= 0.11], result.theta[result.t <= 0.11])
+
+
+def _mujoco_time(messages: list[str]) -> float:
+    """The time MuJoCo's divergence warning names ("... The simulation is unstable. Time = 0.0050.")."""
+    assert len(messages) == 1 and "unstable" in messages[0]
+    return float(re.search(r"Time = ([0-9.]+)", messages[0]).group(1).rstrip("."))  # type: ignore[union-attr]
+
+
+def _unstable() -> Twin:
+    """The shipped model with a negative link-1 damping written into the compiled model (the loader
+    refuses it in an MJCF): the motionless state's pole at -b1/I1 becomes a fast unstable one."""
+    unstable = Twin.from_file()
+    unstable.model.dof_damping[unstable.dof_adr("theta1")] = -5.0
+    return unstable
+
+
+def test_a_loop_that_diverges_stops_with_a_simulation_error(tmp_path) -> None:
+    """MuJoCo resets a diverging simulation to qpos0 and carries on; the loop stops at the reset with
+    SimulationError naming the model file and MuJoCo's time, keeps the ticks before in the result and
+    the log (closed, status stopped)."""
+    from twin.logging import LoopLogger, read_log
+    from twin.mjwarnings import collected_warnings
+
+    path = tmp_path / "run.mcap"
+    with collected_warnings() as messages, pytest.raises(SimulationError) as caught:
+        run_loop(_unstable(), make_controller("none"), x0=np.array([0, 0, -3.0, 0.1, 0.0]), duration=1.0,
+                 logger=LoopLogger(path))
+    t_reset = _mujoco_time(messages)
+    message = str(caught.value)
+    assert "rotpend.xml" in message and f"diverged at t = {t_reset:.4f} s" in message and "\n" not in message
+    result = caught.value.result  # type: ignore[attr-defined]
+    assert len(result.t) == round(t_reset / 0.005) + 1 and result.t[-1] <= t_reset
+    log = read_log(path)
+    assert log.metadata["rotpend.status"]["status"] == f"stopped: {message}"
+    np.testing.assert_array_equal(log.state(), result.x)
+
+
+def test_a_diverging_loop_runs_on_when_the_caller_scores_it() -> None:
+    """check_divergence=False (identification scoring a trial model) gives the whole reset run."""
+    from twin.mjwarnings import collected_warnings
+
+    with collected_warnings() as messages:
+        result = run_loop(_unstable(), make_controller("none"), x0=np.array([0, 0, -3.0, 0.1, 0.0]), duration=1.0,
+                          check_divergence=False)
+    assert len(messages) == 1 and len(result.t) == 201
+
+
+def test_simulate_that_diverges_is_an_error() -> None:
+    from twin.mjwarnings import collected_warnings
+
+    with collected_warnings() as messages, pytest.raises(SimulationError) as caught:
+        simulate(_unstable(), np.array([0, 0, -3.0, 0.1, 0.0]), np.zeros(201))
+    assert f"diverged at t = {_mujoco_time(messages):.4f} s" in str(caught.value)
+    assert "rotpend.xml" in str(caught.value)
+
+
+def test_a_divergence_in_the_first_step_is_caught(twin: Twin) -> None:
+    """A reset in the very first physics step leaves data.time on schedule; MuJoCo's warning counters
+    still tell it."""
+    from twin.mjwarnings import collected_warnings
+
+    with collected_warnings() as messages, pytest.raises(SimulationError, match=r"diverged at t = 0\.0000 s"):
+        run_loop(twin, make_controller("none"), x0=np.array([1e11, 0, -3.0, 0.1, 0.0]), duration=0.1)
+    assert _mujoco_time(messages) == 0.0

@@ -32,3 +32,8 @@ class LogError(ValueError):
 
 class ControllerError(RuntimeError):
     """A controller that raised or returned a non-finite command during a run."""
+
+
+class SimulationError(RuntimeError):
+    """A simulation that diverged: MuJoCo met a non-finite or huge position, velocity or acceleration
+    and reset the state (or left it non-finite); the message names the model and the time."""

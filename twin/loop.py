@@ -11,8 +11,10 @@ Per tick k (t_k = k h, h = 5 ms):
    a joint's dof (``qfrc_applied``) for its width;
 5. the physics steps h / timestep times (RK4 at 2.5 ms: two steps).
 
-A controller that raises or returns a non-finite command stops the run with ControllerError; the
-ticks before it are in ``err.result`` and in the log, which is closed cleanly.
+A controller that raises or returns a non-finite command stops the run with ControllerError, and a
+simulation that diverges (MuJoCo resets the state after a non-finite or huge position, velocity or
+acceleration) with SimulationError; the ticks before either are in ``err.result`` and in the log,
+which is closed cleanly.
 """
 
 from __future__ import annotations
@@ -27,11 +29,11 @@ import numpy as np
 
 from twin.controllers import Controller
 from twin.effects import command_effects, has_io_effects, reading_effects
-from twin.errors import ControllerError
+from twin.errors import ControllerError, SimulationError
 from twin.model import ACTUATOR, BACKLASH_SUFFIX, JOINTS, Twin
 from twin.sensors import TWO_PI, SensorChain, Unwrapper, calibrate_chain, sensor_chain_from_model
 from twin.signals import SAMPLE_PERIOD
-from twin.simulate import substeps
+from twin.simulate import diverged, divergence_error, substeps
 
 SENSOR_MODES = ("ideal", "realistic")
 
@@ -274,6 +276,7 @@ def run_loop(
     seed: int = 0,
     h: float = SAMPLE_PERIOD,
     sensor_initial: np.ndarray | None = None,
+    check_divergence: bool = True,
 ) -> LoopResult:
     """Run ``controller`` against the twin from x0 (5,) for ``duration`` s; N = round(duration/h) + 1 ticks.
 
@@ -282,7 +285,9 @@ def run_loop(
     (default: the true start angles, i.e. the rig is switched on at a known pose). ``logger`` is a
     :class:`twin.logging.LoopLogger` (or anything with its ``start``, ``batch``, ``write`` and
     ``close``) or None; every ``batch`` ticks it is handed the new ones.
-    Raises ControllerError (with ``.result``, the ticks so far) if the controller fails.
+    Raises ControllerError (with ``.result``, the ticks so far) if the controller fails, and
+    SimulationError (with ``.result``) if the simulation diverges, unless ``check_divergence`` is
+    False (a caller that scores trial models and treats a diverging one as a poor fit).
     """
     if not (math.isfinite(duration) and duration > 0):
         raise ValueError(f"duration = {duration!r}: must be > 0 s")
@@ -342,9 +347,12 @@ def run_loop(
         logger.write(t=times, x=xs, y=ys, u=us, tau=taus, estimate=est, internals=inner,  # type: ignore[union-attr]
                      start=written, stop=stop)
 
-    error: ControllerError | None = None
+    error: ControllerError | SimulationError | None = None
     forced = False
     last = n_ticks - 1
+    # after tick k's steps data.time is t_k + h; MuJoCo's reset after a divergence sets it back to 0,
+    # so it then lags by at least one timestep (a reset in the very first step is caught at the end)
+    lag = h - 0.5 * model.opt.timestep if check_divergence else -math.inf
     try:
         for k in range(n_ticks):
             tk = times[k]
@@ -383,6 +391,11 @@ def run_loop(
                 written = k + 1
             if k < last:
                 mj_step(model, data, n_sub)
+                if data.time < tk + lag:
+                    error = divergence_error(twin, tk + h - data.time)  # the start of the step that was reset
+                    break
+        if check_divergence and not isinstance(error, SimulationError) and diverged(data):
+            error = divergence_error(twin, _first_nonfinite(times, xs))
     finally:
         if logger is not None:
             done = len(xs)
@@ -393,6 +406,12 @@ def run_loop(
         error.result = result  # type: ignore[attr-defined]
         raise error
     return result
+
+
+def _first_nonfinite(times: Sequence[float], xs: Sequence[tuple[float, ...]]) -> float:
+    """Time of the first tick whose state is not finite (a divergence MuJoCo did not reset), else 0."""
+    finite = np.all(np.isfinite(np.array(xs, dtype=float).reshape(len(xs), -1)), axis=1)
+    return float(times[int(np.argmin(finite))]) if not np.all(finite) else 0.0
 
 
 def _result(
