@@ -584,3 +584,51 @@ def test_header_profile_and_wall_clock_start(tmp_path: Path) -> None:
     epoch = datetime.datetime(1970, 1, 1, tzinfo=datetime.UTC)
     assert (stamp - epoch) // datetime.timedelta(microseconds=1) == start_ns // 1000  # one instant
     assert read_log(path).field("state", "t")[0] == 0.0
+
+
+def test_tf_of_a_model_outside_the_hinge_form_comes_from_mj_kinematics(tmp_path: Path) -> None:
+    """A hinge whose anchor is off its body's origin moves the body as it turns: the closed form does
+    not hold, is refused by its check, and /tf comes from mj_kinematics; link 2's world pose composed
+    from the logged /tf is MuJoCo's."""
+    from twin.model import load_spec
+
+    spec = load_spec()
+    spec.joint("theta2").pos = [0.0, 0.0, 0.03]
+    twin = Twin.from_spec(spec)
+    frames = _Frames(twin.model, _angle_columns(twin))
+    assert frames._hinges is None and frames.names == [("world", "link1"), ("link1", "link2")]
+    path = tmp_path / "anchor.mcap"
+    run_loop(twin, make_controller("none"), x0=np.array([0, 0, -2.0, 1.0, 0.0]), duration=0.2, logger=LoopLogger(path))
+    tf, x = _decoded_tf(path), read_log(path).state()
+    assert len(tf) == 11
+    model, data = twin.model, mujoco.MjData(twin.model)
+    for k, (_t, message) in enumerate(tf):
+        data.qpos[twin.qpos_adr("theta1")], data.qpos[twin.qpos_adr("theta2")] = x[4 * k, 2], x[4 * k, 3]
+        mujoco.mj_kinematics(model, data)
+        pos, quat = _compose(message.transforms)
+        np.testing.assert_allclose(pos, data.xpos[-1], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.sign(np.dot(quat, data.xquat[-1])) * quat, data.xquat[-1], rtol=0, atol=1e-12)
+
+
+def test_simulate_of_a_backlash_model_logs_tf(tmp_path: Path) -> None:
+    """`rotpend simulate --out x.mcap` of a model with backlash (an MJCF file, as add-effect writes it)
+    has /tf at 50 Hz with link 2's pose from MuJoCo's kinematics at the logged angles."""
+    from twin.cli import main
+    from twin.effects import add_effect
+    from twin.model import load_spec
+
+    spec = load_spec()
+    add_effect(spec, "backlash", 0.02, joint="theta1")
+    model_path = tmp_path / "backlash.xml"
+    model_path.write_text(spec.to_xml())
+    out = tmp_path / "sim.mcap"
+    assert main(["simulate", "--model", str(model_path), "--input", "sine", "--duration", "1", "--out", str(out)]) == 0
+    tf, x = _decoded_tf(out), read_log(out).state()
+    assert len(tf) == 51 and len(x) == 201
+    twin = Twin.from_file(model_path)
+    model, data = twin.model, mujoco.MjData(twin.model)
+    for k, (_t, message) in enumerate(tf):
+        data.qpos[twin.qpos_adr("theta1")], data.qpos[twin.qpos_adr("theta2")] = x[4 * k, 2], x[4 * k, 3]
+        mujoco.mj_kinematics(model, data)
+        pos, _quat = _compose(message.transforms)
+        np.testing.assert_allclose(pos, data.xpos[-1], rtol=0, atol=1e-12)
