@@ -262,7 +262,7 @@ _CHECK_STATES = 8  # random states on which the hinge form of the frames is chec
 _CHECK_TOLERANCE = 1e-12  # a few hundred float64 roundings of poses of order 1
 
 
-_HingeForm = tuple[list[tuple[bytes, bytes, tuple | None]], bytes]
+_HingeForm = tuple[list[bytes], list[int], list[tuple]]
 _STAMP = struct.Struct("<II")  # time: sec, nsec
 _ROTATION = struct.Struct("<4d")  # geometry_msgs/Quaternion: x, y, z, w
 
@@ -293,17 +293,18 @@ class _Frames:
         self.model = model
         self._data = mujoco.MjData(model)
         self._angles = tuple(angles)
-        named = [b for b in range(1, model.nbody) if model.body(b).name]
+        name = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(model.nbody)]
+        named = [b for b in range(1, model.nbody) if name[b]]
         parents = []
         for b in named:
             p = int(model.body_parentid[b])
-            while p != 0 and not model.body(p).name:
+            while p != 0 and not name[p]:
                 p = int(model.body_parentid[p])
             parents.append(p)
         self._child, self._parent = np.array(named, dtype=int), np.array(parents, dtype=int)
         self._pairs = list(zip(parents, named, strict=True))
-        world = model.body(0).name or "world"
-        self.names = [(model.body(p).name if p else world, model.body(b).name) for p, b in zip(parents, named, strict=True)]
+        world = name[0] or "world"
+        self.names = [(name[p] if p else world, name[b]) for p, b in zip(parents, named, strict=True)]
         encoded = [(parent.encode(), child.encode()) for parent, child in self.names]
         self._struct = struct.Struct("<I" + "".join(f"IIII{len(p)}sI{len(c)}s7d" for p, c in encoded))
         self._labels = [(len(p), p, len(c), c) for p, c in encoded]
@@ -353,36 +354,33 @@ class _Frames:
         return self._struct.pack(*args)
 
     def _closed_form(self, form: _HingeForm) -> Callable[[Sequence[float], int], bytes]:
-        """The message function of the hinge form (:meth:`_hinge_form`): the constant bytes of the message
-        joined with the packed stamp and each turned frame's packed rotation."""
-        frames, tail = form
-        stamp_of, rotation_of, join, cos, sin = _STAMP.pack, _ROTATION.pack, b"".join, math.cos, math.sin
+        """The message function of the hinge form (:meth:`_hinge_form`): its byte pieces with the packed
+        stamp and each turned frame's packed rotation in their slots, joined."""
+        pieces, stamps, turns = form
+        stamp_of, rotation_of, join, cos, sin, copy = _STAMP.pack, _ROTATION.pack, b"".join, math.cos, math.sin, pieces.copy
 
         def message(row: Sequence[float], t: int) -> bytes:
             stamp = stamp_of(*divmod(t, 1_000_000_000))
-            parts: list[bytes] = []
-            for before, between, turn in frames:
-                parts += (before, stamp, between)
-                if turn is not None:
-                    column, offset, bx, by, bz, bw, ax, ay, az, aw = turn
-                    half = 0.5 * (row[column] - offset)
-                    c, s = cos(half), sin(half)
-                    parts.append(rotation_of(c * bx + s * ax, c * by + s * ay, c * bz + s * az, c * bw + s * aw))
-            parts.append(tail)
+            parts = copy()
+            for slot in stamps:
+                parts[slot] = stamp
+            for slot, column, offset, bx, by, bz, bw, ax, ay, az, aw in turns:
+                half = 0.5 * (row[column] - offset)
+                c, s = cos(half), sin(half)
+                parts[slot] = rotation_of(c * bx + s * ax, c * by + s * ay, c * bz + s * az, c * bw + s * aw)
             return join(parts)
 
         return message
 
     def _hinge_form(self) -> _HingeForm | None:
-        """The :meth:`_closed_form` of the frames: per frame the message's constant bytes before its stamp
-        and after it (names, fixed offset, the rotation of an unturned frame) and, for a turned frame, its
-        state column, qpos0 there, q_body and q_body (0, axis) in x y z w; then the message's last constant
-        bytes. None when a frame is not a fixed offset turned by at most one mapped hinge at its origin,
-        or the form disagrees with :meth:`poses`."""
+        """The :meth:`_closed_form` of the frames: the message as byte pieces (the constant ones: count,
+        seq, names, fixed offsets, the rotations of unturned frames), the slots of the stamps, and per
+        turned frame its slot, state column, qpos0 there, q_body and q_body (0, axis) in x y z w. None
+        when a frame is not a fixed offset turned by at most one mapped hinge at its origin, or the form
+        disagrees with :meth:`poses`."""
         model = self.model
         column_of = {adr: column for column, adr in self._angles}
-        before = struct.pack("<I", len(self.names))
-        frames = []
+        pieces, stamps, turns = [struct.pack("<I", len(self.names))], [], []
         for b, p, (lp, pn, lc, cn) in zip(self._child.tolist(), self._parent.tolist(), self._labels, strict=True):
             joints = range(int(model.body_jntadr[b]), int(model.body_jntadr[b] + model.body_jntnum[b]))
             mapped = [j for j in joints if int(model.jnt_qposadr[j]) in column_of]
@@ -390,8 +388,9 @@ class _Frames:
                 return None
             qb = model.body_quat[b]
             rotation = (*qb[1:].tolist(), float(qb[0]))
-            between = struct.pack(f"<I{lp}sI{lc}s3d", lp, pn, lc, cn, *model.body_pos[b].tolist())
-            turn = None
+            stamps.append(len(pieces) + 1)
+            pieces += (struct.pack("<I", 0), b"", struct.pack(f"<I{lp}sI{lc}s3d", lp, pn, lc, cn, *model.body_pos[b].tolist()),
+                       _ROTATION.pack(*rotation))
             if mapped:
                 j = mapped[0]
                 if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE or np.any(model.jnt_pos[j] != 0):
@@ -399,10 +398,9 @@ class _Frames:
                 qa = np.zeros(4)
                 mujoco.mju_mulQuat(qa, qb, np.array([0.0, *model.jnt_axis[j]]))
                 adr = int(model.jnt_qposadr[j])
-                turn = (column_of[adr], float(model.qpos0[adr]), *rotation, *qa[1:].tolist(), float(qa[0]))
-            frames.append((before + struct.pack("<I", 0), between + (b"" if turn else _ROTATION.pack(*rotation)), turn))
-            before = b""
-        form = (frames, before)
+                turns.append((len(pieces) - 1, column_of[adr], float(model.qpos0[adr]), *rotation, *qa[1:].tolist(),
+                              float(qa[0])))
+        form = (pieces, stamps, turns)
         return form if self._hinge_form_holds(form) else None
 
     def _hinge_form_holds(self, form: _HingeForm) -> bool:
