@@ -48,6 +48,11 @@ class ControllerError(InputError, RuntimeError):
     """A controller that raised or returned a non-finite command during a run."""
 
 
+class SimulationError(InputError, RuntimeError):
+    """A simulation that diverged: MuJoCo met a non-finite or huge position, velocity or acceleration
+    and reset the state (or left it non-finite); the message names the model and the time."""
+
+
 def one_line(message: object) -> str:
     """A multi-line message (MuJoCo's, say) on one line, every part kept.
 
