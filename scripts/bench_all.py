@@ -100,6 +100,14 @@ def _numpy_blas() -> str:
     return f"{blas.get('name', '?')} {blas.get('version', '')} (numpy's build; threadpoolctl not installed)".strip()
 
 
+def _load() -> str:
+    """The machine's load average: other work on the cores inflates every wall time below."""
+    try:
+        return ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "unknown"
+
+
 def machine() -> dict[str, str]:
     """What the figures depend on: CPU, cores, memory, Python, mujoco, numpy, BLAS and its threads."""
     import mujoco
@@ -115,6 +123,7 @@ def machine() -> dict[str, str]:
         "numpy": numpy.__version__,
         "BLAS": _blas(),
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "unset"),
+        "load average at the start (1, 5, 15 min)": _load(),
     }
 
 
