@@ -413,11 +413,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--effect-joint", action="append", metavar="NAME=JOINT", help="put effect NAME on JOINT (or actuator)"
     )
     parser.add_argument("--seed", type=random_seed, default=0, help="plant and noise seed (default 0)")
-    parser.add_argument("--model", type=Path, default=None, help="nominal MJCF (default: the shipped twin)")
+    parser.add_argument("--model", type=Path, default=None,
+                        help="nominal MJCF (default: the shipped twin); a rig driven by torque sources only "
+                        "gets the torque-rig lab (identification.rig_lab)")  # fmt: skip
+    parser.add_argument("--regular-time", action="store_true",
+                        help="torque-rig lab: samples exactly 5 ms apart instead of a jittering logger's "
+                        "(the shipped rig's lab is always regular)")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.model is not None:
+        from identification import rig_lab
+
+        if rig_lab.is_torque_rig(load_spec(args.model)):
+            return rig_lab.run(args)
     raw = _pairs(args.effect, "--effect")
     effects = {}
     for name, text in raw.items():
