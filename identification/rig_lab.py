@@ -61,6 +61,7 @@ from identification.dataset import MANIFEST, toml_text
 from twin.errors import ModelError, OptionError
 from twin.files import atomic_write
 from twin.model import compile_spec, load_spec
+from twin.parameters import to_xml
 
 NOMINAL_PERIOD = 0.005  # s
 STEP_RANGE_US = (1200, 8400)  # logger steps, microseconds
@@ -489,7 +490,7 @@ def make_rig_dataset(
     truth_toml, truth_xml = truth_paths(out)
     atomic_write(truth_toml, _truth_text(out, seed=seed, model=model, regular=regular, nominal=nominal,
                                          plant=perturbed, factors=factors, hidden=hidden, runs=runs))  # fmt: skip
-    atomic_write(truth_xml, plant.to_xml())
+    atomic_write(truth_xml, to_xml(plant))
     return out
 
 
