@@ -51,7 +51,7 @@ import json
 import math
 import sys
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import mujoco
@@ -243,7 +243,6 @@ class Run:
     torque: Callable[[np.ndarray], np.ndarray]  # t (N,) -> (N, nu) N m
     about: str
     split: str = "train"
-    extra: Mapping[str, object] = field(default_factory=dict)
 
 
 def _chirp(t: np.ndarray, amplitude: float, f0: float, f1: float, duration: float) -> np.ndarray:
@@ -273,6 +272,10 @@ def _amplitudes(rig: Rig, mgc: np.ndarray, share: float) -> np.ndarray:
     return np.array(out)
 
 
+def _unused(t: np.ndarray, a: int) -> np.ndarray:
+    raise AssertionError("a free swing has no torque to evaluate")
+
+
 def _only(columns: Sequence[int], nu: int, fn: Callable[[np.ndarray, int], np.ndarray]) -> Callable:
     def torque(t: np.ndarray) -> np.ndarray:
         u = np.zeros((len(t), nu))
@@ -292,9 +295,9 @@ def plan(rig: Rig, mgc: np.ndarray, *, seed: int) -> list[Run]:
     runs = []
     for k, (j, angle) in enumerate(starts, start=1):
         q0 = tuple(angle if i == j else 0.0 for i in range(n))
-        runs.append(Run(f"swing_{k:02d}", "free_swing", 8.0, q0, _only((), nu, None), f"free swing from {q0}"))
+        runs.append(Run(f"swing_{k:02d}", "free_swing", 8.0, q0, _only((), nu, _unused), f"free swing from {q0}"))
     q0 = tuple(-0.9 if i % 2 == 0 else 0.9 for i in range(n))
-    runs.append(Run("swing_03", "free_swing", 8.0, q0, _only((), nu, None), f"free swing from {q0}"))
+    runs.append(Run("swing_03", "free_swing", 8.0, q0, _only((), nu, _unused), f"free swing from {q0}"))
     chirp_amp = _amplitudes(rig, mgc, CHIRP_SHARE)
     bands = {0: (0.2, 3.0), nu - 1: (0.3, 4.0)}
     for k, (cols, duration) in enumerate((((0,), 10.0), ((nu - 1,), 10.0), (tuple(range(nu)), 8.0)), start=1):
@@ -314,7 +317,7 @@ def plan(rig: Rig, mgc: np.ndarray, *, seed: int) -> list[Run]:
     fn = lambda t, a: prbs_amp[a] * bits[(np.floor(t / PRBS_BIT).astype(int) + 97 * a) % 511]  # noqa: E731
     runs.append(Run("prbs_01", "waveform", 6.0, zero, _only(range(nu), nu, fn),
                     f"PRBS (9-bit LFSR, {PRBS_BIT * 1e3:g} ms bits) on all actuators"))  # fmt: skip
-    return [Run(**{**r.__dict__, "split": "test" if r.name in TEST_RUNS else "train"}) for r in runs]
+    return [replace(r, split="test" if r.name in TEST_RUNS else "train") for r in runs]
 
 
 def timestamps_us(duration: float, rng: np.random.Generator, *, regular: bool) -> np.ndarray:
