@@ -84,6 +84,19 @@
     <numeric name="sensor_vmax" data="4.9"/>
     <numeric name="sensor_noise" data="0.001"/>
     <numeric name="sensor_bits" data="12"/>
+    <!-- Plausible sizes "lo hi" of the effects this rig may lack (twin.effects), stated here where
+         the ranges derived from the rig's scales do not fit it: link 1 carries the motor's brush and
+         bearing friction and rotor (far above link 1's own gravity torque and inertia would
+         suggest), link 2 turns on a small ball bearing. Dry and static friction in N m, quadratic
+         drag in N m s^2/rad^2, armature in kg m^2. -->
+    <numeric name="effect_typical_dry_friction_theta1" data="0.01 0.5"/>
+    <numeric name="effect_typical_dry_friction_theta2" data="1e-4 3e-3"/>
+    <numeric name="effect_typical_static_friction_theta1" data="0.01 0.5"/>
+    <numeric name="effect_typical_static_friction_theta2" data="1e-4 3e-3"/>
+    <numeric name="effect_typical_quadratic_drag_theta1" data="1e-5 1e-3"/>
+    <numeric name="effect_typical_quadratic_drag_theta2" data="1e-6 1e-4"/>
+    <numeric name="effect_typical_armature_theta1" data="1e-4 5e-3"/>
+    <numeric name="effect_typical_armature_theta2" data="1e-6 1e-4"/>
   </custom>
 
   <keyframe>

@@ -51,13 +51,13 @@ import mujoco
 import numpy as np
 
 from twin.errors import ModelError, show
-from twin.model import BACKLASH_SUFFIX
+from twin.model import load_spec
+from twin.rig import BACKLASH_SUFFIX, STATIC_FRICTION_PREFIX, Rig, rig_of
 
 _JOINT, _ACTUATOR, _SENSOR = "joint", "actuator", "sensor"
 
 DEADZONE_START = 0.47 * math.pi  # rad, lower edge of the seed's sensor dead zone (2.2)
 BACKLASH_ROTOR_PREFIX = "effect_backlash_rotor_"
-STATIC_FRICTION_PREFIX = "static_friction_"
 _LUGRE_COULOMB_RATIO = 0.5
 _LUGRE_STRIBECK = 0.1  # rad/s
 _LUGRE_DEFLECTION = 0.02  # rad of bristle deflection at breakaway
@@ -65,17 +65,44 @@ _DCMOTOR_K = 1e-9  # N m/A: passive motor with (practically) no back-EMF
 _RK4_MARGIN = 2.0  # b h / r bound for the backlash rotor (RK4 real-axis limit 2.785)
 
 
+_Source = Rig | mujoco.MjSpec | mujoco.MjModel | None
+"""Where an effect's places and scales come from: a rig, a model or spec (whose stated ranges
+count), or None for the shipped model."""
+_HINGE, _DRIVEN, _ACTUATORS, _SENSED = "hinge", "driven", "actuator", "sensed"
+_FIRST, _LAST, _FIRST_DRIVEN = "first", "last", "first driven"
+_GRAVITY, _INERTIA, _DRAG = "gravity", "inertia", "drag"
+TYPICAL_PREFIX = "effect_typical_"
+"""A custom numeric ``effect_typical_<effect>_<joint>`` = "lo hi" states an effect's plausible
+range on one joint or actuator of a model; it overrides the range derived from the rig's scales."""
+
+_FRICTION_RANGE = (1e-3, 0.2)
+"""Dry friction relative to the joint's gravity torque scale G (twin.rig.Hinge.gravity_torque):
+F / G is the sine of the angle off the bottom within which the link sticks. Below 1e-3 (0.06
+degrees, under one count of a 12-bit angle sensor) it is not seen; above 0.2 (11 degrees) the link
+hardly swings, a range a rig built as a pendulum does not reach without a geared motor on it."""
+_DRAG_AMPLITUDE = 1.0
+"""rad: the swing amplitude that sets the velocity scale of quadratic drag. A drag torque b v^2
+compared to the gravity torque G at v = w A, with the joint's natural frequency w^2 = G / M, is
+b A^2 / M: a drag coefficient's scale is M / A^2, the inertia the joint sees over the amplitude
+squared, whatever the gravity torque (the relative range is the energy lost per radian of swing)."""
+
+
 @dataclass(frozen=True)
 class Effect:
     """One candidate physical effect: its card, unit, where it may go and its typical size.
 
     ``target`` is what it attaches to: "joint" (a hinge), "actuator" or "sensor" (the reading of a
-    joint). ``joints`` are the names it may go on in the rotpend model (another rig's model may use
-    any hinge / actuator of its own), ``default_joint`` the one used when none is given.
-    ``typical`` is (low, high) of a plausible size per name in ``joints``. ``interacts`` lists the
-    identifiable parameters a refit with this effect should free as well. ``generalizes`` names a
-    simpler effect this one contains as a special case (LuGre static friction contains Coulomb
-    friction: breakaway = Coulomb level, no Stribeck drop, rigid bristles).
+    joint). Where it may go comes from the rig (twin.rig): ``places`` is "hinge" (every hinge),
+    "driven" (the hinges an actuator drives), "actuator" (every actuator) or "sensed" (every
+    joint whose angle is read); ``default`` picks the place used when none is given ("first",
+    "last" or "first driven" of those). The typical size (low, high) on a place is ``relative``
+    times the rig's scale there: ``scale`` "gravity" (the joint's gravity torque, N m), "inertia"
+    (the inertia it sees, kg m^2), "drag" (that inertia over _DRAG_AMPLITUDE^2) or "" (an angle,
+    a time or a command: ``relative`` is the range itself). A model may state a range with a custom
+    numeric (TYPICAL_PREFIX). ``interacts`` lists the identifiable parameters a refit with this
+    effect should free as well. ``generalizes`` names a simpler effect this one contains as a
+    special case (LuGre static friction contains Coulomb friction: breakaway = Coulomb level, no
+    Stribeck drop, rigid bristles).
     """
 
     name: str
@@ -83,12 +110,13 @@ class Effect:
     unit: str
     meaning: str
     target: str
-    joints: tuple[str, ...]
-    default_joint: str
-    typical: Mapping[str, tuple[float, float]]
+    places: str
+    default: str
+    relative: tuple[float, float]
     physics: str
     signature: str
     mjcf: str
+    scale: str = ""
     interacts: tuple[str, ...] = ()
     native: bool = True
     signed: bool = False
@@ -98,15 +126,95 @@ class Effect:
     def __post_init__(self) -> None:
         if self.target not in (_JOINT, _ACTUATOR, _SENSOR):
             raise ValueError(f"effect {self.name}: target {self.target!r} is not joint/actuator/sensor")
-        if self.default_joint not in self.joints:
-            raise ValueError(f"effect {self.name}: default joint {self.default_joint!r} not in {self.joints}")
-        for joint, (lo, hi) in self.typical.items():
-            if joint not in self.joints or not lo <= hi:
-                raise ValueError(f"effect {self.name}: bad typical range {joint}: ({lo}, {hi})")
+        if self.places not in (_HINGE, _DRIVEN, _ACTUATORS, _SENSED) or self.default not in (_FIRST, _LAST, _FIRST_DRIVEN):
+            raise ValueError(f"effect {self.name}: places {self.places!r} / default {self.default!r} unknown")
+        if (self.places == _ACTUATORS) != (self.target == _ACTUATOR):
+            raise ValueError(f"effect {self.name}: an actuator effect goes on actuators, the others on joints")
+        if self.scale not in ("", _GRAVITY, _INERTIA, _DRAG):
+            raise ValueError(f"effect {self.name}: scale {self.scale!r} unknown")
+        lo, hi = self.relative
+        if not 0 < lo <= hi:
+            raise ValueError(f"effect {self.name}: bad typical range ({lo}, {hi})")
 
-    def typical_range(self, joint: str | None = None) -> tuple[float, float]:
-        """(low, high) plausible size on ``joint`` (default joint if None or not listed)."""
-        return self.typical.get(joint or self.default_joint, self.typical[self.default_joint])
+    def joints_on(self, source: _Source = None) -> tuple[str, ...]:
+        """The joints (or actuators) of ``source``'s rig this effect may go on (None: the shipped model)."""
+        return _places(self, _rig(source))
+
+    def default_on(self, source: _Source = None) -> str:
+        """The place used when none is given, on ``source``'s rig; ModelError when there is none."""
+        rig = _rig(source)
+        places = _places(self, rig)
+        if self.default == _FIRST_DRIVEN:
+            places = tuple(p for p in places if p in rig.driven) or places
+        if not places:
+            raise ModelError(f"effect {self.name}: the model has no {self.places} to put it on")
+        return places[-1] if self.default == _LAST else places[0]
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        """:meth:`joints_on` the shipped model."""
+        return self.joints_on()
+
+    @property
+    def default_joint(self) -> str:
+        """:meth:`default_on` the shipped model."""
+        return self.default_on()
+
+    def typical_range(self, joint: str | None = None, source: _Source = None) -> tuple[float, float]:
+        """(low, high) plausible size on ``joint`` of ``source`` (None: the shipped model; joint None:
+        the default place). A range the model states (TYPICAL_PREFIX) wins over the derived one."""
+        spec_or_model = _source_model(source)
+        rig = _rig(spec_or_model)
+        where = joint or self.default_on(rig)
+        stated = _View(spec_or_model).numeric(f"{TYPICAL_PREFIX}{self.name}_{where}") if spec_or_model is not None else None
+        if stated is not None:
+            if len(stated) != 2 or not 0 < stated[0] <= stated[1]:
+                raise ModelError(f"custom numeric {TYPICAL_PREFIX}{self.name}_{where} = {stated.tolist()}: "
+                                 "expected two numbers 0 < lo <= hi")  # fmt: skip
+            return float(stated[0]), float(stated[1])
+        lo, hi = self.relative
+        if not self.scale:
+            return lo, hi
+        scale = _scale(self, rig, where)
+        return lo * scale, hi * scale
+
+
+def _source_model(source: _Source) -> mujoco.MjSpec | mujoco.MjModel | None:
+    """The model behind ``source`` (the shipped one for None), or None for a bare Rig."""
+    if source is None:
+        return load_spec()
+    return None if isinstance(source, Rig) else source
+
+
+def _rig(source: _Source) -> Rig:
+    return source if isinstance(source, Rig) else rig_of(_source_model(source))
+
+
+def _places(effect: Effect, rig: Rig) -> tuple[str, ...]:
+    if effect.places == _ACTUATORS:
+        return rig.actuator_names
+    if effect.places == _DRIVEN:
+        return rig.driven
+    if effect.places == _SENSED:
+        return rig.sensed
+    return rig.joint_names
+
+
+def _scale(effect: Effect, rig: Rig, where: str) -> float:
+    """The rig's scale of ``effect`` on joint ``where``: see Effect and _FRICTION_RANGE/_DRAG_AMPLITUDE."""
+    hinge = rig.joint(where)
+    if effect.scale == _INERTIA:
+        return hinge.inertia
+    if effect.scale == _DRAG:
+        return hinge.inertia / _DRAG_AMPLITUDE**2
+    if hinge.gravity_torque > 0:
+        return hinge.gravity_torque
+    reach = [abs(a.gain) * max(abs(v) for v in (a.ctrlrange or (1.0, 1.0))) for a in rig.actuators_on(where)]
+    if not any(reach):
+        raise ModelError(f"effect {effect.name} on {where!r}: gravity exerts no torque there and no actuator "
+                         f"drives it, so its size has no scale; state it as custom numeric "
+                         f"{TYPICAL_PREFIX}{effect.name}_{where} = \"lo hi\"")  # fmt: skip
+    return max(reach)
 
 
 EFFECTS: dict[str, Effect] = {
@@ -118,9 +226,10 @@ EFFECTS: dict[str, Effect] = {
             unit="N m",
             meaning="friction torque opposing motion, independent of speed; holds the joint below it",
             target=_JOINT,
-            joints=("theta1", "theta2"),
-            default_joint="theta2",
-            typical={"theta1": (0.01, 0.5), "theta2": (1e-4, 3e-3)},
+            places=_HINGE,
+            default=_LAST,
+            scale=_GRAVITY,
+            relative=_FRICTION_RANGE,
             physics="Bearing and brush friction: a torque of fixed size against the direction of motion, "
             "and enough torque to hold the joint still while the applied torque stays below it.",
             signature="Free-swing amplitude decays linearly (not exponentially) and the link stops at a "
@@ -135,9 +244,10 @@ EFFECTS: dict[str, Effect] = {
             unit="N m",
             meaning="breakaway torque Fs; sliding friction drops to Fs/2 above ~0.1 rad/s",
             target=_JOINT,
-            joints=("theta1", "theta2"),
-            default_joint="theta2",
-            typical={"theta1": (0.01, 0.5), "theta2": (1e-4, 3e-3)},
+            places=_HINGE,
+            default=_LAST,
+            scale=_GRAVITY,
+            relative=_FRICTION_RANGE,
             physics="Stiction: more torque is needed to start the joint moving than to keep it moving; "
             "the friction falls from the breakaway level to the Coulomb level as speed grows "
             "(Stribeck effect), with elastic pre-sliding below breakaway.",
@@ -154,9 +264,10 @@ EFFECTS: dict[str, Effect] = {
             unit="N m s^2/rad^2",
             meaning="coefficient b of the drag torque -b v|v|",
             target=_JOINT,
-            joints=("theta1", "theta2"),
-            default_joint="theta2",
-            typical={"theta1": (1e-5, 1e-3), "theta2": (1e-6, 1e-4)},
+            places=_HINGE,
+            default=_LAST,
+            scale=_DRAG,
+            relative=(1e-3, 0.1),
             physics="Aerodynamic drag on a moving link grows with the square of its speed.",
             signature="Free-swing decay rate grows with amplitude: large swings lose energy fast, small "
             "ones barely decay (viscous damping decays at one rate, dry friction linearly).",
@@ -169,9 +280,10 @@ EFFECTS: dict[str, Effect] = {
             unit="kg m^2",
             meaning="extra inertia reflected to the joint, not felt by gravity",
             target=_JOINT,
-            joints=("theta1", "theta2"),
-            default_joint="theta1",
-            typical={"theta1": (1e-4, 5e-3), "theta2": (1e-6, 1e-4)},
+            places=_HINGE,
+            default=_FIRST_DRIVEN,
+            scale=_INERTIA,
+            relative=(2e-3, 0.5),
             physics="The motor's rotor (times the gear ratio squared) adds inertia to the joint that "
             "does not carry the link's mass, so it changes the inertia without changing gravity.",
             signature="Motor responses are slower than the fitted P1 predicts while the swing "
@@ -186,16 +298,16 @@ EFFECTS: dict[str, Effect] = {
             unit="rad",
             meaning="half-width of the play: the link moves +/- gap relative to the rotor",
             target=_JOINT,
-            joints=("theta1",),
-            default_joint="theta1",
-            typical={"theta1": (0.005, 0.1)},
+            places=_DRIVEN,
+            default=_FIRST,
+            relative=(0.005, 0.1),
             physics="Play in the coupling (gears, a loose hub): when the motor reverses, it turns "
             "through the gap before it pushes the link again; meanwhile the link swings freely.",
-            signature="Dead time and hysteresis at motor reversals: theta1 lags the command for a "
+            signature="Dead time and hysteresis at motor reversals: the driven link lags the command for a "
             "moment each time u changes sign; residual peaks right after reversals; the link wobbles "
             "within the gap at rest.",
-            mjcf='a second hinge "theta1_backlash" on link 1, limited to range="-gap gap"; the rotor '
-            "inertia as armature on theta1",
+            mjcf='a second hinge "<joint>_backlash" on the joint\'s body, limited to range="-gap gap"; the rotor '
+            "inertia as armature on the joint",
             interacts=("P1", "b1", "km"),
         ),
         Effect(
@@ -204,9 +316,9 @@ EFFECTS: dict[str, Effect] = {
             unit="s",
             meaning="time between a command and the motor acting on it",
             target=_ACTUATOR,
-            joints=("motor",),
-            default_joint="motor",
-            typical={"motor": (0.0025, 0.05)},
+            places=_ACTUATORS,
+            default=_FIRST,
+            relative=(0.0025, 0.05),
             physics="Communication, driver and sampling latency: the motor acts on the command of a "
             "few milliseconds ago.",
             signature="Input-residual cross-correlation peaks at a positive lag; responses to steps "
@@ -220,9 +332,9 @@ EFFECTS: dict[str, Effect] = {
             unit="command units",
             meaning="commands with |u| below d do nothing; above, the motor gets sign(u)(|u| - d)",
             target=_ACTUATOR,
-            joints=("motor",),
-            default_joint="motor",
-            typical={"motor": (0.005, 0.1)},
+            places=_ACTUATORS,
+            default=_FIRST,
+            relative=(0.005, 0.1),
             physics="The driver (or the motor's own stiction) ignores small commands.",
             signature="Small commands produce no motion; the response to large commands is as if the "
             "gain were slightly lower; residual correlated with sign(u) when |u| is small.",
@@ -237,9 +349,9 @@ EFFECTS: dict[str, Effect] = {
             unit="rad",
             meaning="width of the band of the wrapped angle, from 0.47 pi up, where the reading is clamped",
             target=_SENSOR,
-            joints=("theta1", "theta2"),
-            default_joint="theta2",
-            typical={"theta1": (0.1, 0.5), "theta2": (0.1, 0.5)},
+            places=_SENSED,
+            default=_LAST,
+            relative=(0.1, 0.5),
             physics="The potentiometer's track has a gap (seed 2.2): over a band of angles the output "
             "does not change.",
             signature="Flat readings in a fixed band of the wrapped angle, in every run that crosses "
@@ -254,9 +366,9 @@ EFFECTS: dict[str, Effect] = {
             unit="rad",
             meaning="constant added to the reading (a calibration error)",
             target=_SENSOR,
-            joints=("theta1", "theta2"),
-            default_joint="theta1",
-            typical={"theta1": (0.005, 0.1), "theta2": (0.005, 0.1)},
+            places=_SENSED,
+            default=_FIRST,
+            relative=(0.005, 0.1),
             physics="A calibration off by a constant: the sensor's zero is not the true upright.",
             signature="A constant residual in the affected angle in every run, also at rest; free swings "
             "settle off the expected equilibrium by the same amount.",
@@ -479,11 +591,11 @@ def add_effect(spec: mujoco.MjSpec, name: str, value: float, *, joint: str | Non
     """Add effect ``name`` of size ``value`` (its unit, see EFFECTS) on ``joint`` to ``spec`` in place.
 
     ``joint`` is a hinge name for joint and sensor effects, an actuator name for actuator effects
-    (default: the effect's default). An effect already present gets the new size; 0 removes it.
+    (default: the effect's default place on ``spec``'s rig). An effect already present gets the new size; 0 removes it.
     Negative sizes are refused except for the sensor offset. Raises ModelError for unknown names.
     """
     effect = _effect(name)
-    where = joint or effect.default_joint
+    where = joint or effect.default_on(spec)
     value = float(value)
     if not math.isfinite(value):
         raise ModelError(f"effect {name}: value {show(value)} must be finite")
@@ -587,7 +699,7 @@ def effect_value(
     Works on an MjSpec or a compiled MjModel. A joint or actuator the model lacks reads 0.
     """
     effect = _effect(name)
-    where = joint or effect.default_joint
+    where = joint or effect.default_on(spec_or_model)
     view = _View(spec_or_model)
 
     def numeric0(key: str, index: int = 0) -> float:
@@ -633,18 +745,23 @@ def _candidates(spec: mujoco.MjSpec, effect: Effect) -> list[str]:
     ]
 
 
-def size_scale(name: str, joint: str) -> str | None:
+def size_scale(name: str, joint: str, source: _Source = None) -> str | None:
     """The identifiable combination an effect's size is measured against, or None if the size is
-    scale-free (an angle, a time, a command).
+    scale-free (an angle, a time, a command). ``source`` gives the rig (None: the shipped model).
 
-    Angle data fix torques and inertias only up to one common scale (the reference km is a
-    prior), so a torque-like size is compared as a ratio: on theta2 to link 2's gravity torque g2
-    (dry friction F/g2 is the angle from the bottom within which link 2 sticks), elsewhere to km
-    (the command that overcomes it); rotor inertia to km as well."""
+    Angle data fix torques and inertias only up to one common scale (the reference gain is a
+    prior), so a torque-like size is compared as a ratio: on a joint a filtered motor drives, to the
+    motor's gain "km" (the command that overcomes it; rotor inertia too); on any other joint, to
+    that joint's gravity combination "g<k>" (k its 1-based place in the rig; dry friction F/g<k> is
+    the sine of the angle from the bottom within which the link sticks). The shipped rig: "km" on
+    theta1, "g2" on theta2."""
     unit = _effect(name).unit
     if "N m" not in unit and "kg m^2" not in unit:
         return None
-    return "g2" if joint == "theta2" else "km"
+    rig = _rig(source)
+    if any(a.kind == "filter" for a in rig.actuators_on(joint)):
+        return "km"
+    return f"g{rig.joint_names.index(rig.joint(joint).name) + 1}"
 
 
 def effects_present(spec: mujoco.MjSpec | mujoco.MjModel) -> list[tuple[str, str, float]]:

@@ -7,6 +7,7 @@ actuator addresses by name once, so no caller slices raw arrays. Joints removed 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -17,6 +18,7 @@ import numpy as np
 
 from twin.errors import ModelError, ParameterError, one_line
 from twin.profiler import disable_profiler
+from twin.rig import BACKLASH_SUFFIX, Rig, hinge_names, rig_of
 
 # Every simulation in the project loads its model through this module; the profiler's clock costs a
 # third of each physics step and nothing here reads mjData.timer (twin/profiler.py).
@@ -24,6 +26,7 @@ disable_profiler()
 
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "model" / "rotpend.xml"
 
+# the shipped model's names (another rig's come from its Rig, twin.rig)
 JOINTS = ("theta1", "theta2")
 ACTUATOR = "motor"
 STATE_NAMES = ("dtheta1", "dtheta2", "theta1", "theta2", "T")
@@ -33,7 +36,6 @@ EQUILIBRIA: dict[str, tuple[float, float]] = {
     "down_up": (-math.pi, -math.pi),
     "down_down": (-math.pi, 0.0),
 }
-BACKLASH_SUFFIX = "_backlash"
 
 
 def load_spec(path: str | Path | None = None) -> mujoco.MjSpec:
@@ -198,29 +200,55 @@ def fix_joints(spec: mujoco.MjSpec, fixed: Mapping[str, float]) -> mujoco.MjSpec
 
 @dataclass(frozen=True)
 class Twin:
-    """A compiled twin with its named addresses.
+    """A compiled twin with its named addresses and its rig (twin.rig.Rig, derived from the model).
 
     ``fixed`` holds the angles of joints that were removed by :func:`fix_joints`; reading such a
-    joint returns its held angle and zero velocity.
+    joint returns its held angle and zero velocity. ``joints`` are the hinges the state covers, in
+    model order, held ones included (default: the rig's). The command drives the rig's first
+    actuator ("the motor"); x = (joint velocities, joint angles, the motor's torque T).
     """
 
     model: mujoco.MjModel
     fixed: Mapping[str, float] = field(default_factory=dict)
     source: str = "<spec>"
+    joints: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.joints:
+            names = hinge_names(self.model)
+            object.__setattr__(self, "joints", names + tuple(j for j in self.fixed if j not in names))
+
+    @functools.cached_property
+    def rig(self) -> Rig:
+        """The rig of the compiled model (held joints are not in it)."""
+        return rig_of(self.model)
 
     @classmethod
     def from_spec(
         cls, spec: mujoco.MjSpec, *, fixed: Mapping[str, float] | None = None, source: object = "<spec>"
     ) -> Twin:
         fixed = dict(fixed or {})
+        joints: tuple[str, ...] = ()
         if fixed:
+            joints = tuple(j.name for j in spec.joints
+                           if j.type == mujoco.mjtJoint.mjJNT_HINGE and not j.name.endswith(BACKLASH_SUFFIX))  # fmt: skip
             spec = fix_joints(spec, fixed)
-        return cls(model=compile_spec(spec, source=source), fixed=fixed, source=str(source))
+        return cls(model=compile_spec(spec, source=source), fixed=fixed, source=str(source), joints=joints)
 
     @classmethod
     def from_file(cls, path: str | Path | None = None, *, fixed: Mapping[str, float] | None = None) -> Twin:
         path = Path(path) if path is not None else DEFAULT_MODEL
         return cls.from_spec(load_spec(path), fixed=fixed, source=path)
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """Names of the entries of x: d<joint> for each velocity, <joint> for each angle, then T."""
+        return (*(f"d{j}" for j in self.joints), *self.joints, "T")
+
+    @property
+    def motor(self) -> str | None:
+        """Name of the actuator the command drives (the rig's first), None when the rig has none."""
+        return self.rig.actuators[0].name if self.rig.actuators else None
 
     # -- names -------------------------------------------------------------------------------
     def _joint(self, name: str) -> mujoco._structs._MjModelJointViews | None:
@@ -244,14 +272,13 @@ class Twin:
 
     @property
     def has_motor(self) -> bool:
-        return mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, ACTUATOR) >= 0
+        return self.motor is not None
 
     @property
     def actuator_id(self) -> int:
-        aid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, ACTUATOR)
-        if aid < 0:
-            raise ModelError(f"{self.source}: no actuator named {ACTUATOR!r}")
-        return aid
+        if self.motor is None:
+            raise ModelError(f"{self.source}: the model has no actuator")
+        return self.rig.actuators[0].index
 
     @property
     def gain(self) -> float:
@@ -287,36 +314,36 @@ class Twin:
         return float(data.actuator_force[self.actuator_id])
 
     def state(self, data: mujoco.MjData) -> np.ndarray:
-        """x = (dtheta1, dtheta2, theta1, theta2, T), shape (5,), rad/s, rad, N m."""
+        """x = (velocities, angles of ``joints``, T), shape (2 n + 1,), rad/s, rad, N m
+        ((dtheta1, dtheta2, theta1, theta2, T) on the shipped model)."""
         return np.array(
             [
-                self.velocity(data, "theta1"),
-                self.velocity(data, "theta2"),
-                self.angle(data, "theta1"),
-                self.angle(data, "theta2"),
+                *(self.velocity(data, j) for j in self.joints),
+                *(self.angle(data, j) for j in self.joints),
                 self.torque(data) if self.has_motor else 0.0,
             ]
         )
 
     def outputs(self, data: mujoco.MjData) -> np.ndarray:
-        """y = (theta1, theta2) in rad, shape (2,)."""
-        return np.array([self.angle(data, "theta1"), self.angle(data, "theta2")])
+        """y = the angles of ``joints`` in rad, shape (n,)."""
+        return np.array([self.angle(data, j) for j in self.joints])
 
     def set_state(self, data: mujoco.MjData, x: np.ndarray, *, u: float = 0.0) -> None:
-        """Reset ``data`` to state x = (dtheta1, dtheta2, theta1, theta2, T) and command u.
+        """Reset ``data`` to state x = (velocities, angles, T) (see :meth:`state`) and command u.
 
         Backlash hinges start centred. Held joints ignore the given values. The motor torque is
         set through the actuator's filter state (T / km).
         """
         x = np.asarray(x, dtype=float)
-        if x.shape != (5,):
-            raise ValueError(f"state must have shape (5,), got {x.shape}")
+        n = len(self.joints)
+        if x.shape != (2 * n + 1,):
+            raise ValueError(f"state must have shape ({2 * n + 1},), got {x.shape}")
         mujoco.mj_resetData(self.model, data)
-        for i, name in enumerate(JOINTS):
+        for i, name in enumerate(self.joints):
             if name in self.fixed:
                 continue
             data.qvel[self.dof_adr(name)] = x[i]
-            data.qpos[self.qpos_adr(name)] = x[2 + i]
+            data.qpos[self.qpos_adr(name)] = x[n + i]
         if self.has_motor and self.model.actuator_actnum[self.actuator_id]:
             act_adr = int(self.model.actuator_actadr[self.actuator_id])
             data.act[act_adr] = x[4] / self.gain
@@ -332,7 +359,7 @@ class Twin:
         return out
 
     def states_from_rollout(self, states: np.ndarray) -> np.ndarray:
-        """Map ``mujoco.rollout`` full-physics states (K, nstate) to x (K, 5) by joint name.
+        """Map ``mujoco.rollout`` full-physics states (K, nstate) to x (K, 2 n + 1) by joint name.
 
         Angles and velocities are read at the joints' addresses within the state layout; the torque
         is km * act when the motor is a plain first-order filter (no bias, no force limit), else
@@ -343,18 +370,19 @@ class Twin:
             return self._states_by_forward(states)
         qpos = self._state_offset(mujoco.mjtState.mjSTATE_QPOS)
         qvel = self._state_offset(mujoco.mjtState.mjSTATE_QVEL)
-        out = np.zeros((len(states), 5))
-        for i, name in enumerate(JOINTS):
+        n = len(self.joints)
+        out = np.zeros((len(states), 2 * n + 1))
+        for i, name in enumerate(self.joints):
             if name in self.fixed:
-                out[:, 2 + i] = float(self.fixed[name])
+                out[:, n + i] = float(self.fixed[name])
                 continue
             for joint in (name, name + BACKLASH_SUFFIX):
                 if self.has_joint(joint):
                     out[:, i] += states[:, qvel + self.dof_adr(joint)]
-                    out[:, 2 + i] += states[:, qpos + self.qpos_adr(joint)]
-        if self.has_motor:
+                    out[:, n + i] += states[:, qpos + self.qpos_adr(joint)]
+        if self.has_motor and self.model.actuator_actnum[self.actuator_id]:
             act = self._state_offset(mujoco.mjtState.mjSTATE_ACT) + int(self.model.actuator_actadr[self.actuator_id])
-            out[:, 4] = self.gain * states[:, act]
+            out[:, 2 * n] = self.gain * states[:, act]
         return out
 
     def _state_offset(self, component: mujoco.mjtState) -> int:
@@ -383,7 +411,7 @@ class Twin:
     def _states_by_forward(self, states: np.ndarray) -> np.ndarray:
         data = mujoco.MjData(self.model)
         spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        out = np.empty((len(states), 5))
+        out = np.empty((len(states), 2 * len(self.joints) + 1))
         for k, row in enumerate(states):
             mujoco.mj_setState(self.model, data, row, spec)
             mujoco.mj_forward(self.model, data)
