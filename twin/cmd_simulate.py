@@ -15,7 +15,7 @@ import numpy as np
 from twin.cli import finite_float
 from twin.errors import ModelError, OptionError
 from twin.files import atomic_write
-from twin.model import EQUILIBRIA, Twin
+from twin.model import Twin
 from twin.signals import SIGNALS, read_input_csv, time_grid
 from twin.simulate import Trajectory, simulate
 
@@ -24,7 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, default=None, help="MJCF file (default: model/rotpend.xml)")
     start = p.add_mutually_exclusive_group()
     start.add_argument(
-        "--keyframe", default="down_down", choices=sorted(EQUILIBRIA), help="start at this keyframe"
+        "--keyframe", default=None,
+        help=f"start at this keyframe of the model (default: {DEFAULT_KEYFRAME}; on a model without it, qpos0)",
     )
     start.add_argument(
         "--initial",
@@ -49,15 +50,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
 
 
-def _initial_angles(model: mujoco.MjModel, args: argparse.Namespace) -> np.ndarray:
+DEFAULT_KEYFRAME = "down_down"
+
+
+def _initial_angles(twin: Twin, args: argparse.Namespace) -> np.ndarray:
+    """Start angles: --initial, else the keyframe asked for, else DEFAULT_KEYFRAME, else qpos0 (the
+    model's zero pose, said on stderr); plus --offset. A keyframe the model lacks is an error that
+    lists the ones it has."""
     if args.initial is not None:
         return np.asarray(args.initial, dtype=float) + np.asarray(args.offset)
-    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, args.keyframe)
-    if key < 0:
-        raise ModelError(f"model has no keyframe {args.keyframe!r}")
-    twin = Twin(model=model)
+    model = twin.model
+    name = args.keyframe if args.keyframe is not None else DEFAULT_KEYFRAME
+    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, name)
     data = mujoco.MjData(model)
-    mujoco.mj_resetDataKeyframe(model, data, key)
+    if key >= 0:
+        mujoco.mj_resetDataKeyframe(model, data, key)
+    elif args.keyframe is not None:
+        keys = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_KEY, k) or f"#{k}" for k in range(model.nkey)]
+        raise ModelError(f"model {twin.source}: no keyframe {name!r}; its keyframes: {', '.join(keys) or 'none'}")
+    else:
+        print(f"rotpend simulate: model {twin.source} has no keyframe {name!r}: starting from qpos0", file=sys.stderr)
     mujoco.mj_forward(model, data)
     return twin.outputs(data) + np.asarray(args.offset)
 
@@ -106,11 +118,11 @@ def applied_command(twin: Twin, u: np.ndarray) -> np.ndarray:
     return applied
 
 
-def write_csv(path: Path, trajectory: Trajectory) -> None:
-    """Write t,u,theta1,theta2 (the dataset convention), atomically."""
+def write_csv(path: Path, trajectory: Trajectory, joints: tuple[str, ...] = ("theta1", "theta2")) -> None:
+    """Write t,u,<joint 1>,<joint 2> (the dataset convention: t,u,theta1,theta2 on the shipped model), atomically."""
     text = io.StringIO(newline="")
     writer = csv.writer(text)
-    writer.writerow(["t", "u", "theta1", "theta2"])
+    writer.writerow(["t", "u", *joints])
     for t, u, (q1, q2) in zip(trajectory.t, trajectory.u, trajectory.y, strict=True):
         writer.writerow([f"{t:.6f}", f"{u:.9g}", f"{q1:.12g}", f"{q2:.12g}"])
     atomic_write(path, text.getvalue())
@@ -123,11 +135,14 @@ def run(args: argparse.Namespace) -> int:
         raise OptionError(f"--out {args.out}: expected a .csv or .mcap file")
     if not args.out.parent.exists():
         raise OptionError(f"--out {args.out}: folder {args.out.parent} does not exist")
-    theta = _initial_angles(twin.model, args)
+    if len(twin.joints) != 2:
+        raise ModelError(f"model {args.model}: simulate runs a rig of two hinges, this one has {len(twin.joints)} "
+                         f"({', '.join(twin.joints)})")
+    theta = _initial_angles(twin, args)
     u = applied_command(twin, _command(args))
     trajectory = simulate(twin, np.array([0.0, 0.0, theta[0], theta[1], 0.0]), u)
     if suffix == ".csv":
-        write_csv(args.out, trajectory)
+        write_csv(args.out, trajectory, twin.joints)
     else:
         from twin.logging import write_trajectory_mcap
 

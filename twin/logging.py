@@ -89,8 +89,20 @@ _INDEX_HEAD = struct.Struct("<BQHI")  # opcode, record length, channel id, byte 
 # Chunk record up to its compression string: opcode, record length, message start and end time,
 # uncompressed size and CRC, byte length of the compression name (then the name, the records' length, records)
 _CHUNK_HEAD = struct.Struct("<BQQQQII")
-STATE_FIELDS = ("dtheta1", "dtheta2", "theta1", "theta2", "T")
-SENSOR_FIELDS = ("v_theta1", "v_theta2", "theta1", "theta2")
+
+
+def state_fields(joints: Sequence[str]) -> tuple[str, ...]:
+    """Field names of a logged state x over ``joints``: d<joint> each, <joint> each, T."""
+    return (*(f"d{j}" for j in joints), *joints, "T")
+
+
+def sensor_fields(joints: Sequence[str]) -> tuple[str, ...]:
+    """Field names of the sensors group over ``joints``: v_<joint> each (V), then <joint> each (rad)."""
+    return (*(f"v_{j}" for j in joints), *joints)
+
+
+STATE_FIELDS = state_fields(JOINTS)
+SENSOR_FIELDS = sensor_fields(JOINTS)
 CONTROL_FIELDS = ("u", "u_applied", "torque", "tau_disturbance")
 FRAME_SCHEMA = "tf2_msgs/TFMessage"
 REQUIRED_GROUPS = ("state", "control")
@@ -157,16 +169,17 @@ class _TickLayout:
     sensors: bool
     estimate: bool
     controller: tuple[str, ...]
+    joints: tuple[str, ...] = JOINTS
 
     @property
     def groups(self) -> dict[str, tuple[str, ...]]:
         """group -> its field names, in message order (``t`` comes first, outside the groups)."""
-        out = {"state": STATE_FIELDS}
+        out = {"state": state_fields(self.joints)}
         if self.sensors:
-            out["sensors"] = SENSOR_FIELDS
+            out["sensors"] = sensor_fields(self.joints)
         out["control"] = CONTROL_FIELDS
         if self.estimate:
-            out["estimate"] = STATE_FIELDS
+            out["estimate"] = state_fields(self.joints)
         if self.controller:
             out["controller"] = _field_names(self.controller)
         return out
@@ -416,9 +429,10 @@ class _Frames:
 
 
 def _angle_columns(twin: object) -> tuple[tuple[int, int], ...]:
-    """(state column, qpos address) of each link angle of x = (dtheta1, dtheta2, theta1, theta2, T)
-    whose hinge ``twin`` has (a held joint is welded into the model at its angle)."""
-    return tuple((2 + i, twin.qpos_adr(name)) for i, name in enumerate(JOINTS)  # type: ignore[attr-defined]
+    """(state column, qpos address) of each link angle of x = (velocities, angles, T) whose hinge
+    ``twin`` has (a held joint is welded into the model at its angle)."""
+    joints = twin.joints  # type: ignore[attr-defined]
+    return tuple((len(joints) + i, twin.qpos_adr(name)) for i, name in enumerate(joints)  # type: ignore[attr-defined]
                  if twin.has_joint(name))  # type: ignore[attr-defined]
 
 
@@ -668,11 +682,13 @@ class LoopLogger:
         self.batch = 1  # ticks per chunk, set by start()
         # (has estimate, internals keys) -> (channel id, record Struct, record content length)
         self._layouts: dict[tuple[bool, tuple[str, ...]], tuple[int, struct.Struct, int]] = {}
+        self._joints: tuple[str, ...] = JOINTS
         self.ticks = 0
 
     def start(self, *, twin: object, controller: object, initial_state: np.ndarray, run: Mapping[str, object]) -> None:
         self._mcap = _Mcap(self.path, chunk_size=self.chunk_size, chunk_span=self.chunk_span)
         model = twin.model  # type: ignore[attr-defined]
+        self._joints = tuple(twin.joints)  # type: ignore[attr-defined]
         frames = _Frames(model, _angle_columns(twin))
         self._frames = frames if frames.names else None
         h = float(run.get("h", 0.005))  # type: ignore[arg-type]
@@ -687,7 +703,7 @@ class LoopLogger:
             "model_source": str(getattr(twin, "source", "")),
             "timestep": repr(float(model.opt.timestep)),
             "initial_state": json.dumps([float(v) for v in initial_state]),
-            "state_fields": ",".join(STATE_FIELDS),
+            "state_fields": ",".join(state_fields(self._joints)),
             "tf_every_ticks": str(self._tf_every),
             **_wall_clock_start(),
         }
@@ -702,7 +718,7 @@ class LoopLogger:
         found = self._layouts.get(key)
         if found is None:
             assert self._mcap is not None
-            layout = _TickLayout(sensors=True, estimate=key[0], controller=key[1])
+            layout = _TickLayout(sensors=True, estimate=key[0], controller=key[1], joints=self._joints)
             found = (self._mcap.tick_channel(layout), struct.Struct(f"<BQHIQQ{layout.size}d"), 22 + 8 * layout.size)
             self._layouts[key] = found
         return found
@@ -795,12 +811,13 @@ def write_trajectory_mcap(path: str | os.PathLike[str], trajectory: object, *, m
                                "sensor": {"mode": "ideal"}, "seed": 0, "disturbances": []}),
             "model_source": str(source), "timestep": repr(float(twin.model.opt.timestep)),
             "initial_state": json.dumps(twin.initial_state_vector(data).tolist()),
-            "state_fields": ",".join(STATE_FIELDS), "tf_every_ticks": str(tf_every), **_wall_clock_start(),
+            "state_fields": ",".join(state_fields(twin.joints)), "tf_every_ticks": str(tf_every),
+            **_wall_clock_start(),
         }
         m.add_metadata("rotpend.run", meta)
         m.add_attachment("model.xml", "application/xml", _model_text(source).encode())
         frames = _Frames(twin.model, _angle_columns(twin))
-        layout = _TickLayout(sensors=False, estimate=False, controller=())
+        layout = _TickLayout(sensors=False, estimate=False, controller=(), joints=twin.joints)
         tick_id, tf_id = m.tick_channel(layout), m.tf_channel
         pack = struct.Struct(f"<{layout.size}d").pack
         for k, (tk, xk, uk) in enumerate(zip(t_arr.tolist(), x_arr.tolist(), u_arr.tolist(), strict=True)):
@@ -855,9 +872,21 @@ class LogData:
         data = self.attachments.get("model.xml")
         return None if data is None else data.decode()
 
+    @property
+    def state_fields(self) -> tuple[str, ...]:
+        """The state's field names as the log's metadata lists them (the shipped model's by default)."""
+        text = self.metadata.get("rotpend.run", {}).get("state_fields")
+        return tuple(text.split(",")) if text else STATE_FIELDS
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        """The logged rig's joints: the angle fields of the state."""
+        fields = self.state_fields
+        return fields[(len(fields) - 1) // 2 : -1]
+
     def state(self) -> np.ndarray:
-        """True state (N, 5) from the ``state`` group."""
-        return np.column_stack([self.field("state", n) for n in STATE_FIELDS])
+        """True state (N, 2 n + 1) from the ``state`` group."""
+        return np.column_stack([self.field("state", n) for n in self.state_fields])
 
 
 def _decode_json(path: Path, messages: Sequence[Message]) -> dict[str, dict[str, np.ndarray]]:
@@ -1032,7 +1061,7 @@ def read_log(path: str | os.PathLike[str], *, require: tuple[str, ...] = REQUIRE
 
 
 def read_dataset_arrays(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(t, u, theta1, theta2), each (N,), from a rotpend MCAP log, for dataset import.
+    """(t, u, angle 1, angle 2), each (N,), from a rotpend MCAP log of a two-hinge rig, for dataset import.
 
     u is the motor input (``u_applied``: the controller's command plus any input disturbance);
     the angles are what the sensors reported (group ``sensors``, calibrated) when logged, else
@@ -1043,4 +1072,5 @@ def read_dataset_arrays(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.nd
     u = log.field("control", "u_applied")
     source = "sensors" if "sensors" in log.topics else "state"
     n = min(len(t), len(log.field(source, "t")))
-    return t[:n], u[:n], log.field(source, "theta1")[:n], log.field(source, "theta2")[:n]
+    first, second = log.joints[:2]
+    return t[:n], u[:n], log.field(source, first)[:n], log.field(source, second)[:n]

@@ -30,7 +30,7 @@ import numpy as np
 from twin.controllers import Controller
 from twin.effects import command_effects, has_io_effects, reading_effects
 from twin.errors import ControllerError, OptionError, ParameterError, SimulationError, show
-from twin.model import ACTUATOR, BACKLASH_SUFFIX, JOINTS, Twin
+from twin.model import BACKLASH_SUFFIX, Twin
 from twin.sensors import TWO_PI, SensorChain, Unwrapper, calibrate_chain, sensor_chain_from_model
 from twin.signals import SAMPLE_PERIOD
 from twin.simulate import diverged, divergence_error, substeps
@@ -40,11 +40,13 @@ SENSOR_MODES = ("ideal", "realistic")
 
 @dataclass(frozen=True)
 class TorqueImpulse:
-    """An impulse ``impulse`` (N m s) on ``joint``'s dof from ``t0`` (s), spread over ``width`` (s)."""
+    """An impulse ``impulse`` (N m s) on ``joint``'s dof from ``t0`` (s), spread over ``width`` (s).
+
+    ``joint`` "" is the rig's last joint (theta2 on the shipped model), resolved by :func:`run_loop`."""
 
     t0: float
     impulse: float
-    joint: str = "theta2"
+    joint: str = ""
     width: float = SAMPLE_PERIOD
 
     def __post_init__(self) -> None:
@@ -52,14 +54,21 @@ class TorqueImpulse:
             raise ParameterError(f"torque impulse t0={show(self.t0)}, impulse={show(self.impulse)}: need finite, t0 >= 0")
         if not self.width > 0:
             raise ParameterError(f"torque impulse width = {show(self.width)}: must be > 0 s")
-        if self.joint not in JOINTS:
-            raise ParameterError(f"torque impulse joint {self.joint!r}: expected one of {', '.join(JOINTS)}")
 
     def torque(self, t: float) -> float:
         return self.impulse / self.width if self.t0 - 1e-12 <= t < self.t0 + self.width - 1e-12 else 0.0
 
     def describe(self) -> str:
         return f"impulse:{self.t0}:{self.impulse}:{self.joint}"
+
+    def on(self, twin: Twin) -> TorqueImpulse:
+        """This impulse with its joint resolved on ``twin``'s rig; ParameterError for a joint it lacks."""
+        joints = twin.rig.joint_names
+        if not self.joint:
+            return TorqueImpulse(self.t0, self.impulse, joints[-1], self.width)
+        if self.joint not in joints:
+            raise ParameterError(f"torque impulse joint {self.joint!r}: expected one of {', '.join(joints)}")
+        return self
 
 
 @dataclass(frozen=True)
@@ -84,11 +93,11 @@ Disturbance = TorqueImpulse | InputStep
 
 
 def parse_disturbance(text: str) -> Disturbance:
-    """``impulse:T0:J[:JOINT]`` (N m s on theta2 by default) or ``step:T0:A`` -> a disturbance."""
+    """``impulse:T0:J[:JOINT]`` (N m s, on the rig's last joint by default) or ``step:T0:A`` -> a disturbance."""
     parts = text.split(":")
     try:
         if parts[0] == "impulse" and len(parts) in (3, 4):
-            return TorqueImpulse(float(parts[1]), float(parts[2]), *(parts[3:4] or ["theta2"]))
+            return TorqueImpulse(float(parts[1]), float(parts[2]), *(parts[3:4] or [""]))
         if parts[0] == "step" and len(parts) == 3:
             return InputStep(float(parts[1]), float(parts[2]))
     except ValueError as err:
@@ -144,10 +153,11 @@ class _Sensors:
             raise OptionError(f"sensor mode {mode!r}: expected one of {', '.join(SENSOR_MODES)}")
         self.mode = mode
         self.rng = rng
+        self.joints = twin.joints
         self.chains: list[SensorChain] = []
         self.unwrappers: list[Unwrapper] = []
         if mode == "realistic":
-            for joint, start in zip(JOINTS, initial, strict=True):
+            for joint, start in zip(twin.joints, initial, strict=True):
                 chain = sensor_chain_from_model(twin.model, joint)
                 gamma0, gamma1 = calibrate_chain(chain, rng=rng)
                 self.chains.append(chain)
@@ -176,7 +186,7 @@ class _Sensors:
 
     def settings(self) -> dict[str, object]:
         out: dict[str, object] = {"mode": self.mode}
-        for joint, chain, w in zip(JOINTS, self.chains, self.unwrappers, strict=False):
+        for joint, chain, w in zip(self.joints, self.chains, self.unwrappers, strict=False):
             out[joint] = {
                 "gamma0": chain.gamma0, "gamma1": chain.gamma1, "vmax": chain.vmax,
                 "deadzone": list(chain.deadzone) if chain.deadzone else None,
@@ -190,7 +200,7 @@ def _plain(twin: Twin) -> bool:
     """True when x can be read straight from qpos/qvel/act after mj_step (no held or backlash joints,
     a first-order motor whose torque is km * act)."""
     model = twin.model
-    if twin.fixed or not twin.has_motor or any(twin.has_joint(j + BACKLASH_SUFFIX) for j in JOINTS):
+    if twin.fixed or not twin.has_motor or any(twin.has_joint(j + BACKLASH_SUFFIX) for j in twin.joints):
         return False
     a = twin.actuator_id
     return bool(
@@ -218,8 +228,8 @@ def _state_reader(twin: Twin, data: mujoco.MjData) -> Callable[[], tuple[float, 
 
         return slow
     qpos, qvel, act = data.qpos, data.qvel, data.act
-    p1, p2 = (twin.qpos_adr(j) for j in JOINTS)
-    d1, d2 = (twin.dof_adr(j) for j in JOINTS)
+    p1, p2 = (twin.qpos_adr(j) for j in twin.joints)
+    d1, d2 = (twin.dof_adr(j) for j in twin.joints)
     a = int(model.actuator_actadr[twin.actuator_id])
     gain = twin.gain
 
@@ -292,8 +302,12 @@ def run_loop(
     if not (math.isfinite(duration) and duration > 0):
         raise ParameterError(f"duration = {show(duration)}: must be > 0 s")
     x0 = np.asarray(x0, dtype=float)
+    if len(twin.joints) != 2:
+        raise ParameterError(f"model {twin.source}: the control loop runs a rig of two hinges, this one has "
+                             f"{len(twin.joints)} ({', '.join(twin.joints)})")
     if x0.shape != (5,) or not np.all(np.isfinite(x0)):
         raise ParameterError(f"initial state must be 5 finite numbers, got {show(x0)}")
+    disturbances = tuple(d.on(twin) if isinstance(d, TorqueImpulse) else d for d in disturbances)
     n_sub = substeps(twin, h)
     n_ticks = round(duration / h) + 1
     model = twin.model
@@ -307,13 +321,14 @@ def run_loop(
     has_estimate = hasattr(controller, "estimate")
     read_state = _state_reader(twin, data)
     read_sensors = sensors.read
-    command_fx, reading_fx = has_io_effects(model, actuator=ACTUATOR, joints=JOINTS)
+    joints, motor = twin.joints, twin.motor or ""
+    command_fx, reading_fx = has_io_effects(model, actuator=motor, joints=joints)
     if reading_fx:
         raw_read = sensors.read
 
         def read_sensors(q1: float, q2: float) -> tuple[float, float, float, float]:
             y1, y2, v1, v2 = raw_read(q1, q2)
-            return (float(reading_effects(model, JOINTS[0], y1)), float(reading_effects(model, JOINTS[1], y2)),
+            return (float(reading_effects(model, joints[0], y1)), float(reading_effects(model, joints[1], y2)),
                     v1, v2)
     step = controller.step
     internals_of = controller.internals
@@ -377,7 +392,7 @@ def run_loop(
             elif forced:
                 qfrc[:] = 0.0
                 forced = False
-            ctrl[aid] = float(command_effects(model, ACTUATOR, applied)) if command_fx else applied
+            ctrl[aid] = float(command_effects(model, motor, applied)) if command_fx else applied
             values = dict(internals_of())  # a copy: a plug-in may hand out one dict it keeps changing
             e = controller.estimate if has_estimate else None  # type: ignore[attr-defined]
             e = e.tolist() if e is not None else None

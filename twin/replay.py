@@ -39,7 +39,7 @@ def nrmse(y: np.ndarray, y_hat: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class ReplayResult:
-    """Logged and replayed t (N,), angles (N, 2), command u (N,); per-signal NRMSE and max error."""
+    """Logged and replayed t (N,), angles (N, n) of ``joints``, command u (N,); per-signal NRMSE and max error."""
 
     mode: str
     t: np.ndarray
@@ -48,10 +48,11 @@ class ReplayResult:
     u_logged: np.ndarray
     u_replayed: np.ndarray
     diverged_at: float | None
+    joints: tuple[str, ...] = ("theta1", "theta2")
 
     def figures(self) -> dict[str, dict[str, float]]:
         out = {}
-        for i, name in enumerate(("theta1", "theta2")):
+        for i, name in enumerate(self.joints):
             ok = np.isfinite(self.replayed[:, i])
             out[name] = {"nrmse": nrmse(self.logged[ok, i], self.replayed[ok, i]),
                          "max_error": float(np.max(np.abs(self.logged[ok, i] - self.replayed[ok, i])))}
@@ -82,11 +83,12 @@ def replay_open(log: LogData, twin: Twin) -> ReplayResult:
     u_applied = log.field("control", "u_applied")[: len(t)]
     tau = log.field("control", "tau_disturbance")[: len(t)]
     run = log.run
-    joint = "theta2"
+    n = len(twin.joints)
+    joint = twin.rig.joint_names[-1]
     for text in run.get("disturbances", []):  # type: ignore[union-attr]
         d = parse_disturbance(str(text))
         if isinstance(d, TorqueImpulse):
-            joint = d.joint
+            joint = d.on(twin).joint
     h = float(run.get("h", 0.005))  # type: ignore[arg-type]
     n_sub = substeps(twin, h)
     data = mujoco.MjData(twin.model)
@@ -98,18 +100,18 @@ def replay_open(log: LogData, twin: Twin) -> ReplayResult:
     else:
         twin.set_state(data, x_log[0])
     aid, dof = twin.actuator_id, twin.dof_adr(joint)
-    out = np.full((len(t), 2), np.nan)
+    out = np.full((len(t), n), np.nan)
     diverged = None
     for k in range(len(t)):
         out[k] = twin.outputs(data)
-        if diverged is None and not np.all(np.abs(out[k] - x_log[k, 2:4]) < DIVERGED_RAD):
+        if diverged is None and not np.all(np.abs(out[k] - x_log[k, n : 2 * n]) < DIVERGED_RAD):
             diverged = float(t[k])
         data.ctrl[aid] = u_applied[k]
         data.qfrc_applied[:] = 0.0
         data.qfrc_applied[dof] = tau[k]
         for _ in range(n_sub):
             mujoco.mj_step(twin.model, data)
-    return ReplayResult("open", t, x_log[:, 2:4], out, u_applied, u_applied.copy(), diverged)
+    return ReplayResult("open", t, x_log[:, n : 2 * n], out, u_applied, u_applied.copy(), diverged, twin.joints)
 
 
 def replay_closed(log: LogData, twin: Twin, spec: mujoco.MjSpec) -> ReplayResult:
@@ -132,7 +134,7 @@ def replay_closed(log: LogData, twin: Twin, spec: mujoco.MjSpec) -> ReplayResult
     )
     n = min(len(t), len(result.t))
     return ReplayResult("closed", t[:n], x_log[:n, 2:4], result.theta[:n],
-                        log.field("control", "u")[:n], result.u[:n], None)
+                        log.field("control", "u")[:n], result.u[:n], None, twin.joints)
 
 
 def replay_log(path: str | Path, *, model: Path | None = None, mode: str = "open") -> ReplayResult:
@@ -150,7 +152,7 @@ def plot(result: ReplayResult, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    for i, name in enumerate(("theta1", "theta2")):
+    for i, name in enumerate(result.joints[:2]):
         axes[i].plot(result.t, result.logged[:, i], label="logged")
         axes[i].plot(result.t, result.replayed[:, i], "--", label=f"replayed ({result.mode} loop)")
         axes[i].set_ylabel(f"{name} [rad]")

@@ -94,7 +94,9 @@ def simulate(
     twin.set_state(data, np.asarray(x0, dtype=float), u=float(u[0]) if len(u) else 0.0)
     x_start = twin.state(data)
     initial = twin.initial_state_vector(data)
-    control = np.repeat(u[:-1], n).reshape(1, -1, 1) if twin.model.nu else np.zeros((1, (len(u) - 1) * n, 0))
+    control = np.zeros((1, (len(u) - 1) * n, twin.model.nu))
+    if twin.has_motor:  # the command drives the motor; any other actuator of the rig gets 0
+        control[0, :, twin.actuator_id] = np.repeat(u[:-1], n)
     states = [x_start]
     if len(u) > 1:
         state, _ = rollout.rollout(twin.model, data, initial[None], control)
