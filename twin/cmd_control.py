@@ -14,13 +14,14 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from twin.cli import finite_float, random_seed
 from twin.controllers import CONTROLLERS, controller_equilibrium, make_controller
 from twin.errors import ControllerError, OptionError
 from twin.loop import SENSOR_MODES, Disturbance, LoopResult, parse_disturbance, run_loop
-from twin.model import DEFAULT_MODEL, EQUILIBRIA, Twin, load_spec
+from twin.model import ACTUATOR, DEFAULT_MODEL, EQUILIBRIA, JOINTS, Twin, load_spec
 
 REFERENCE_DURATION = 150.0  # s: the uncontrolled link-2 swing decays at 0.044 1/s, 2% after ~90 s
 
@@ -63,7 +64,7 @@ def disturbance_figures(
                     disturbances=disturbances)
     out: dict[str, dict[str, float]] = {}
     settled_by = float(free.t[-1]) - 1.0  # the last second is the final-value window
-    for i, joint in enumerate(("theta1", "theta2")):
+    for i, joint in enumerate(twin.joints):
         c = response(controlled.t, controlled.theta[:, i], t0=t0)
         f = response(free.t, free.theta[:, i], t0=t0)
         if f.settling >= settled_by - t0:  # never settled (e.g. a step that spins link 1): no reference
@@ -107,8 +108,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
 
 
-def summarize(result: LoopResult, equilibrium: str) -> dict[str, object]:
-    target = np.asarray(EQUILIBRIA[equilibrium])
+def summarize(result: LoopResult, equilibrium: str, target: np.ndarray | None = None) -> dict[str, object]:
+    """Figures of a run against the pose ``target`` (rad; default: the shipped model's ``equilibrium``)."""
+    target = np.asarray(EQUILIBRIA[equilibrium] if target is None else target)
     err = np.abs(result.theta - target).max(axis=1)
     outside = np.nonzero(err >= 0.01)[0]
     settled = float(result.t[outside[-1] + 1]) if len(outside) and outside[-1] + 1 < len(result.t) else (
@@ -124,19 +126,42 @@ def summarize(result: LoopResult, equilibrium: str) -> dict[str, object]:
     }
 
 
+def _pose(twin: Twin, equilibrium: str, *, announce: bool = False) -> np.ndarray:
+    """The angles of ``equilibrium``: EQUILIBRIA on the rotpend form, else the model's keyframe of that
+    name, else qpos0 (said on stderr when ``announce``)."""
+    if not announce:
+        return np.asarray(EQUILIBRIA[equilibrium], dtype=float)
+    model = twin.model
+    data = mujoco.MjData(model)
+    key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, equilibrium)
+    if key >= 0:
+        mujoco.mj_resetDataKeyframe(model, data, key)
+    else:
+        print(f"rotpend control: model {twin.source} has no keyframe {equilibrium!r}: starting from qpos0",
+              file=sys.stderr)
+    mujoco.mj_forward(model, data)
+    return twin.outputs(data)
+
+
 def run(args: argparse.Namespace) -> int:
     from twin.logging import LoopLogger
 
     equilibrium = controller_equilibrium(args.controller)
     spec = load_spec(args.model)
     twin = Twin.from_spec(spec, source=args.model if args.model is not None else DEFAULT_MODEL)
+    rotpend_form = twin.joints == JOINTS and twin.motor == ACTUATOR
+    if args.controller != "none" and not rotpend_form:
+        raise ControllerError(f"controller {args.controller!r} is designed on the rotpend form (joints "
+                              f"{', '.join(JOINTS)}, actuator {ACTUATOR}); {twin.source} has joints "
+                              f"{', '.join(twin.joints)}: only 'none' runs on it")
     settings = _settings(args.set)
     controller = make_controller(args.controller, spec, **settings)
     disturbances = tuple(parse_disturbance(d) for d in args.disturbance)
+    pose = _pose(twin, equilibrium) if rotpend_form else _pose(twin, equilibrium, announce=True)
     if args.initial is not None:
         theta = np.asarray(args.initial, dtype=float)
     else:
-        theta = np.asarray(EQUILIBRIA[equilibrium]) + (np.array([0.1, 0.0]) if args.controller == "lqr" else 0.0)
+        theta = pose + (np.array([0.1, 0.0]) if args.controller == "lqr" else 0.0)
     x0 = np.array([0.0, 0.0, theta[0], theta[1], 0.0])
     if args.log is not None and args.log.suffix.lower() != ".mcap":
         raise OptionError(f"--log {args.log}: expected a .mcap file")
@@ -148,7 +173,7 @@ def run(args: argparse.Namespace) -> int:
         partial = getattr(err, "result", None)
         kept = f"; {len(partial.t)} ticks kept in {args.log}" if partial is not None and args.log else ""
         raise ControllerError(f"{err}{kept}") from None
-    summary = summarize(result, equilibrium)
+    summary = summarize(result, equilibrium, pose)
     summary.update({"controller": args.controller, "equilibrium": equilibrium, "sensor": args.sensor,
                     "log": str(args.log) if args.log else None})
     if disturbances and args.controller != "none":

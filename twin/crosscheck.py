@@ -44,8 +44,10 @@ import mujoco
 import numpy as np
 
 from twin import analytic
+from twin.errors import ModelError, ParameterError
 from twin.model import ACTUATOR, EQUILIBRIA, JOINTS, Twin, load_spec
 from twin.parameters import IdentifiableParameters, read_identifiable
+from twin.rig import rig_of
 from twin.signals import SAMPLE_PERIOD, chirp, time_grid
 from twin.simulate import simulate
 
@@ -162,18 +164,17 @@ def _geometry_the_reader_ignores(model: mujoco.MjModel) -> list[str]:
             found.append("a joint axis off y or a joint offset from its body origin")
             break
     identity = np.array([1.0, 0.0, 0.0, 0.0])
-    for name in ("link1", "link2"):
+    bodies = rig_of(model).bodies
+    for i, name in enumerate(bodies):
         b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
-        if b < 0:
-            continue
         if np.any(model.body_ipos[b, :2] != 0):
             found.append(f"{name}: centre of mass off the link axis")
         if not np.allclose(model.body_quat[b], identity) and model.body_jntnum[b]:
             found.append(f"{name}: body frame rotated")
         if not np.allclose(model.body_iquat[b], identity) and np.ptp(model.body_inertia[b]) > 0:
             found.append(f"{name}: rotated anisotropic inertia")
-        if name == "link2" and np.any(model.body_pos[b, :2] != 0):
-            found.append("link2 hinge off the link-1 axis")
+        if i == 1 and np.any(model.body_pos[b, :2] != 0):
+            found.append(f"{name} hinge off the {bodies[0]} axis")
     g = model.opt.gravity
     if g[0] != 0 or g[1] != 0:
         found.append("gravity not along z")
@@ -455,7 +456,10 @@ def crosscheck(
     spec = load_spec(path)
     source = str(path) if path is not None else "model/rotpend.xml"
     twin = Twin.from_spec(spec, source=source)
-    p = params if params is not None else read_identifiable(spec)
+    try:
+        p = params if params is not None else read_identifiable(spec)
+    except (ModelError, ParameterError) as err:
+        return _not_rotpend_form(source, twin, str(err))
     effects = unmodelled_effects(twin.model)
     skip = f"skipped: the model has {'; '.join(effects)}, which the analytic model lacks" if effects else ""
     checks: list[Check] = []
@@ -516,6 +520,16 @@ def crosscheck(
                   trajectories=tuple(traj), convergence=tuple(conv))
 
 
+def _not_rotpend_form(source: str, twin: Twin, reason: str) -> Report:
+    """The report for a model outside the rotpend form: the analytic model has no parameters for it,
+    so every comparison is skipped, once, with the reason."""
+    why = f"not the rotpend form the analytic model describes ({reason}; joints {', '.join(twin.joints)})"
+    check = Check("analytic comparison (dynamics, linearization, trajectories)", None, INSTANT_TOL, None,
+                  f"skipped: the model is {why}")
+    return Report(model=source, timestep=float(twin.model.opt.timestep), integrator=_integrator(twin.model),
+                  unmodelled=(why,), checks=(check,), equilibria=())
+
+
 # -- output -------------------------------------------------------------------------------------
 def _fmt_number(v: float) -> str:
     return f"{v:+.2f}" if abs(v) >= 0.1 else f"{v:+.3f}"
@@ -531,12 +545,8 @@ def _fmt_eig(values: tuple[complex, ...]) -> str:
     return "{" + ", ".join(parts) + "}"
 
 
-def format_report(report: Report) -> str:
-    lines = [f"crosscheck of {report.model} (timestep {report.timestep * 1e3:g} ms, {report.integrator})"]
-    if report.unmodelled:
-        lines.append("NOTE: the model has effects the analytic model lacks: " + "; ".join(report.unmodelled))
-        lines.append("      comparisons with MuJoCo are skipped; the analytic linearization is shown alone.")
-    lines.append("")
+def _linearization_lines(report: Report) -> list[str]:
+    lines: list[str] = []
     lines.append("Linearization at the equilibria (continuous-time eigenvalues, rad/s; MuJoCo's from log(z)/h)")
     header = f"{'equilibrium':<10} {'source':<8} {'eigenvalues':<56} {'stable':<6} {'ctrb':>4} {'obsv':>4}"
     lines.append(header)
@@ -553,6 +563,17 @@ def format_report(report: Report) -> str:
         fast_mj = min(rows_mj[0].eig_mujoco, key=lambda v: v.real).real
         lines.append(f"(the discrete map moves the fast pole: {fast:.1f} -> {fast_mj:.1f} rad/s at "
                      f"h = {report.timestep * 1e3:g} ms, {report.integrator}; the 5 ms sampling cannot resolve it)")
+    return lines
+
+
+def format_report(report: Report) -> str:
+    lines = [f"crosscheck of {report.model} (timestep {report.timestep * 1e3:g} ms, {report.integrator})"]
+    if report.unmodelled and report.equilibria:
+        lines.append("NOTE: the model has effects the analytic model lacks: " + "; ".join(report.unmodelled))
+        lines.append("      comparisons with MuJoCo are skipped; the analytic linearization is shown alone.")
+    lines.append("")
+    if report.equilibria:
+        lines += _linearization_lines(report)
     if report.trajectories:
         lines.append("")
         lines.append("Trajectories, 5 ms samples, vs DOP853 (rtol 1e-11) of the analytic model")
