@@ -15,7 +15,7 @@ import numpy as np
 from twin.cli import finite_float
 from twin.errors import ModelError, OptionError
 from twin.files import atomic_write
-from twin.model import Twin
+from twin.model import JOINTS, Twin
 from twin.signals import SIGNALS, read_input_csv, time_grid
 from twin.simulate import Trajectory, simulate
 
@@ -118,7 +118,7 @@ def applied_command(twin: Twin, u: np.ndarray) -> np.ndarray:
     return applied
 
 
-def write_csv(path: Path, trajectory: Trajectory, joints: tuple[str, ...] = ("theta1", "theta2")) -> None:
+def write_csv(path: Path, trajectory: Trajectory, joints: tuple[str, ...] = JOINTS) -> None:
     """Write t,u,<joint 1>,<joint 2> (the dataset convention: t,u,theta1,theta2 on the shipped model), atomically."""
     text = io.StringIO(newline="")
     writer = csv.writer(text)

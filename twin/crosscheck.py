@@ -188,8 +188,8 @@ def _mujoco_derivative(twin: Twin, data: mujoco.MjData, x: np.ndarray, u: float)
     act_adr = int(twin.model.actuator_actadr[twin.actuator_id])
     return np.array(
         [
-            data.qacc[twin.dof_adr("theta1")],
-            data.qacc[twin.dof_adr("theta2")],
+            data.qacc[twin.dof_adr(twin.joints[0])],
+            data.qacc[twin.dof_adr(twin.joints[1])],
             twin.gain * data.act_dot[act_adr],
         ]
     )
@@ -297,7 +297,8 @@ def discrete_linearization(twin: Twin, x0: np.ndarray, u0: float = 0.0) -> tuple
     A, B = step_jacobians(model, data)
     nv = model.nv
     act = 2 * nv + int(model.actuator_actadr[twin.actuator_id])
-    idx = [nv + twin.dof_adr("theta1"), nv + twin.dof_adr("theta2"), twin.dof_adr("theta1"), twin.dof_adr("theta2"), act]
+    d1, d2 = (twin.dof_adr(j) for j in twin.joints)
+    idx = [nv + d1, nv + d2, d1, d2, act]
     scale = np.array([1.0, 1.0, 1.0, 1.0, twin.gain])
     Ax = A[np.ix_(idx, idx)] * scale[:, None] / scale[None, :]
     Bx = B[idx][:, [twin.actuator_id]] * scale[:, None]

@@ -24,7 +24,7 @@ from twin.errors import LogError, ModelError, OptionError
 from twin.files import atomic_output
 from twin.logging import LogData, read_log
 from twin.loop import TorqueImpulse, parse_disturbance, run_loop
-from twin.model import Twin, load_spec, spec_from_string
+from twin.model import JOINTS, Twin, load_spec, spec_from_string
 from twin.simulate import substeps
 
 DIVERGED_RAD = 0.5
@@ -48,7 +48,7 @@ class ReplayResult:
     u_logged: np.ndarray
     u_replayed: np.ndarray
     diverged_at: float | None
-    joints: tuple[str, ...] = ("theta1", "theta2")
+    joints: tuple[str, ...] = JOINTS
 
     def figures(self) -> dict[str, dict[str, float]]:
         out = {}
