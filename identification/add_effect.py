@@ -2,8 +2,10 @@
 
 Writes the model with the effect (native MJCF where MuJoCo has one, see twin.effects), refits its
 size with the parameters it interacts with on the train runs (as ``diagnose`` does for a
-candidate), and shows the error fall: a before/after table per experiment and signal and, with
-``--report``, before/after plots. The new MJCF loads in plain ``mujoco``; effects that live in the
+candidate), and shows whether the error fell: the test NRMSE of the model before and after
+(identification.compare.held_out_nrmse, the number compare and diagnose print), a before/after
+table per experiment and signal and, with ``--report``, before/after plots. An error that rose
+is said so, and the command exits with status :data:`EXIT_ROSE`. The new MJCF loads in plain ``mujoco``; effects that live in the
 sensor or the command (dead zone, offset, dead band) are stored as documented custom numerics.
 ``rotpend crosscheck`` compares against the analytic Lagrangian model, which has none of these
 effects: with an effect added it reports the difference the effect makes, not an error.
@@ -17,24 +19,53 @@ import math
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 
 import mujoco
-import numpy as np
 
 from identification.candidates import Candidate, _interacts, noise_floor, refit_candidate
-from identification.compare import Comparison, compare, format_table
+from identification.compare import (
+    Comparison,
+    HeldOutNRMSE,
+    compare,
+    format_table,
+    held_out_from,
+    open_loop,
+    split_mean,
+)
 from identification.experiments import Experiment
 from twin.effects import EFFECTS, add_effect, effect_value
 from twin.errors import DatasetError, ModelError, OptionError
 from twin.parameters import read_identifiable, save_model
 from twin.progress import say
 
+EXIT_ROSE = 3
+"""Exit status of ``rotpend add-effect`` when the test NRMSE rose (0: it fell or stayed)."""
+
+
+class Outcome(Enum):
+    """What adding the effect did to the test NRMSE (identification.compare.HeldOutNRMSE)."""
+
+    FELL = "fell"
+    ROSE = "rose"
+    UNCHANGED = "unchanged"
+
+
+def outcome(before: float, after: float) -> Outcome:
+    """FELL when ``after`` < ``before``, ROSE when above (or the after model diverged), else UNCHANGED."""
+    if math.isfinite(before) and not math.isfinite(after):
+        return Outcome.ROSE
+    if after < before:
+        return Outcome.FELL
+    return Outcome.ROSE if after > before else Outcome.UNCHANGED
+
 
 @dataclass(frozen=True)
 class AddedEffect:
     """The effect added: size (its unit) and standard error, refitted interacting parameters, the
-    new spec, and the comparisons before and after on every experiment."""
+    new spec, the comparisons before and after on every experiment, and the test NRMSE before and
+    after (None where the comparisons were not made from fitted initial states)."""
 
     effect: str
     joint: str
@@ -44,6 +75,14 @@ class AddedEffect:
     spec: mujoco.MjSpec = field(repr=False)
     before: Comparison = field(repr=False)
     after: Comparison = field(repr=False)
+    test_before: HeldOutNRMSE | None = None
+    test_after: HeldOutNRMSE | None = None
+
+    @property
+    def outcome(self) -> Outcome | None:
+        if self.test_before is None or self.test_after is None:
+            return None
+        return outcome(self.test_before.nrmse, self.test_after.nrmse)
 
     def as_dict(self) -> dict[str, object]:
         rows = []
@@ -68,10 +107,15 @@ class AddedEffect:
             "stderr": _num(self.stderr),
             "parameters": self.parameters,
             "table": rows,
+            "test_nrmse": {
+                "before": self.test_before.as_dict() if self.test_before else None,
+                "after": self.test_after.as_dict() if self.test_after else None,
+            },
+            "outcome": self.outcome.value if self.outcome else None,
             "mean_nrmse": {
                 split: {
-                    "before": _num(self.before.mean_nrmse(split)),
-                    "after": _num(self.after.mean_nrmse(split)),
+                    "before": _num(split_mean(self.before, split)[1]),
+                    "after": _num(split_mean(self.after, split)[1]),
                 }
                 for split in ("train", "test")
             },
@@ -101,7 +145,10 @@ def add_and_refit(
     (``full=False``), or (``full=True``) by the staged re-identification of every combination and
     effect size from the combinations of ``start`` that diagnose uses
     (identification.candidates.refit_candidate). With ``refit=False`` the given ``value`` is
-    written as is. ``before`` reuses a comparison of ``spec`` already made.
+    written as is. ``before`` reuses a comparison of ``spec`` already made (``initial="estimate"``).
+    Before and after are scored alike: every run from initial states fitted to it
+    (identification.compare.compare ``initial="estimate"``), the test NRMSE from those
+    (identification.compare.held_out_from).
     """
     if name not in EFFECTS:
         raise ModelError(f"unknown effect {name!r}: known are {', '.join(EFFECTS)}")
@@ -112,17 +159,18 @@ def add_and_refit(
             f"effect {name} on {where} is already in the model (size {effect_value(spec, name, joint=where)})"
         )
     experiments = tuple(experiments)
+    if not refit and value is None:
+        raise OptionError("add-effect: --no-refit needs --value")
+    if not [e for e in open_loop(experiments) if e.split == "test"]:
+        raise DatasetError("add-effect: the dataset has no open-loop test runs to score the effect on (dataset split)")
     if before is None:
-        before = compare(spec, experiments, model_name="before", initial="rest", nthread=nthread)
+        before = compare(spec, experiments, model_name="before", initial="estimate", nthread=nthread)
     if not refit:
-        if value is None:
-            raise OptionError("add-effect: --no-refit needs --value")
         new = spec.copy()
         add_effect(new, name, value, joint=where)
-        after = compare(new, experiments, model_name="after", initial="rest", nthread=nthread)
-        return AddedEffect(name, where, float(value), float("nan"), {}, new, before, after)
+        return _added(name, where, float(value), float("nan"), {}, new, before, experiments, nthread)
     train = [e for e in experiments if e.split == "train"]
-    test = [e for e in experiments if e.split == "test"] or train
+    test = [e for e in experiments if e.split == "test"]
     if not train:
         raise DatasetError("add-effect: the dataset has no train runs to refit on")
     available = set(read_identifiable(spec).as_dict())
@@ -141,8 +189,14 @@ def add_and_refit(
         polish=4 if full else 0,
     )
     new = mujoco.MjSpec.from_string(result.xml)
-    after = compare(new, experiments, model_name="after", initial="rest", nthread=nthread)
-    return AddedEffect(name, where, result.value, result.stderr, result.parameters, new, before, after)
+    return _added(name, where, result.value, result.stderr, result.parameters, new, before, experiments, nthread)
+
+
+def _added(name: str, where: str, value: float, stderr: float, parameters: dict[str, float], new: mujoco.MjSpec,
+           before: Comparison, experiments: Sequence[Experiment], nthread: int) -> AddedEffect:  # fmt: skip
+    after = compare(new, experiments, model_name="after", initial="estimate", nthread=nthread)
+    return AddedEffect(name, where, value, stderr, parameters, new, before, after,
+                       held_out_from(before), held_out_from(after))  # fmt: skip
 
 
 # -- CLI ------------------------------------------------------------------------------------------
@@ -170,6 +224,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the before/after table as JSON")
     parser.add_argument("--report", metavar="DIR", help="write before/after plots and an HTML page to DIR")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")
+    parser.epilog = f"exit status {EXIT_ROSE}: the test NRMSE rose (the model is still written to --out)"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -218,17 +273,33 @@ def run(args: argparse.Namespace) -> int:
         print(format_table(added.before, other=added.after))
         print(f"wrote {out}")
         print("note: rotpend crosscheck compares with the analytic model, which lacks this effect")
-    return 0
+    return EXIT_ROSE if added.outcome is Outcome.ROSE else 0
 
 
 def _headline(added: AddedEffect) -> str:
     card = EFFECTS[added.effect]
     ci = f" +- {1.96 * added.stderr:.2g}" if math.isfinite(added.stderr) else ""
     params = ", ".join(f"{k} = {v:.4g}" for k, v in added.parameters.items())
-    b, a = added.before.mean_nrmse("test"), added.after.mean_nrmse("test")
-    ratio = b / a if a > 0 else np.inf
     return (
         f"{card.title} on {added.joint}: {added.value:.4g}{ci} {card.unit}"
         + (f" (refitted with {params})" if params else "")
-        + f"; mean test NRMSE {b:.4f} -> {a:.4f} ({ratio:.1f}x lower)"
+        + "; "
+        + _change(added)
     )
+
+
+def _change(added: AddedEffect) -> str:
+    """``test NRMSE, x0 fitted 0.0621 -> 0.0704 (rose 13%): the effect does not explain the error``."""
+    if added.test_before is None or added.test_after is None:
+        b, a = added.before.mean_nrmse("test"), added.after.mean_nrmse("test")
+        return f"mean test NRMSE {b:.4f} -> {a:.4f}"
+    b, a = added.test_before.nrmse, added.test_after.nrmse
+    text = f"{added.test_before.label} {b:.4f} -> {a:.4f}"
+    how = added.outcome
+    if how is Outcome.UNCHANGED:
+        return text + " (unchanged): the effect does not explain the error"
+    if how is Outcome.ROSE:
+        rise = f"rose {100 * (a / b - 1):.0f}%" if math.isfinite(a) and b > 0 else "rose: the model diverged"
+        return text + f" ({rise}): the effect does not explain the error"
+    ratio = f", {b / a:.1f}x lower" if a > 0 else ""
+    return text + f" (fell {100 * (1 - a / b):.0f}%{ratio})"

@@ -45,7 +45,13 @@ from dataclasses import dataclass, field, replace
 import mujoco
 import numpy as np
 
-from identification.compare import simulate_experiments
+from identification.compare import (
+    HeldOutNRMSE,
+    estimated_predictions,
+    held_out_nrmse,
+    open_loop,
+    simulate_experiments,
+)
 from identification.experiments import Experiment
 from identification.fitting import IDENTIFIABLE, FitParameter, fit, identifiable_parameter
 from twin.effects import EFFECTS, add_effect, effect_value, effects_present
@@ -324,27 +330,18 @@ def _simulate(spec: mujoco.MjSpec, experiments: Sequence[Experiment], nthread: i
         return simulate_experiments(spec, experiments, initial=None, nthread=nthread)
 
 
-INITIAL_ITERATIONS = 5
-"""Gauss-Newton iterations of the initial-state estimate behind every score (:func:`_predict`)."""
-
-
 def _predict(spec: mujoco.MjSpec, experiments: Sequence[Experiment], nthread: int) -> list[np.ndarray]:
-    """Predictions of ``experiments`` (open loop) from initial states estimated on each run itself:
-    the free joints' angles and velocities at the first sample (4 numbers for ~1600 readings a run),
-    as system identification's ``compare`` estimates them on validation data. From the raw first
-    reading instead, its one-sigma noise grows through a swing-up into a late error that no model
-    parameter causes, and a few such runs decide a test sum of squares (seen on the demo data: the
-    ranking put the motor delay ahead of the backlash that fitted train 2x better)."""
-    try:
-        res = fit(spec, experiments, [], estimate_initial=True, estimate_initial_angles=True,
-                  max_nfev=INITIAL_ITERATIONS, nthread=nthread)  # fmt: skip
-    except (ModelError, ValueError):
-        return _simulate(spec, experiments, nthread)
-    return list(res.predictions)
+    """Predictions of ``experiments`` (open loop) from initial states estimated on the runs
+    themselves (identification.compare.estimated_predictions): 4 numbers for ~1600 readings a
+    run. From the raw first reading instead, its one-sigma noise grows through a swing-up into a
+    late error that no model parameter causes, and a few such runs decide a test sum of squares
+    (seen on the demo data: the ranking put the motor delay ahead of the backlash that fitted
+    train 2x better)."""
+    return estimated_predictions(spec, experiments, nthread=nthread)
 
 
 def _open_loop(experiments: Sequence[Experiment]) -> list[Experiment]:
-    return [e for e in experiments if not (e.kind == "closed_loop" and e.controller)]
+    return open_loop(experiments)
 
 
 def _grid_start(
@@ -1073,6 +1070,7 @@ def evaluate_candidates(
     refit_at_floor: bool = False,
     widen: bool = True,
     staged_parameters_only: CandidateResult | None = None,
+    current: HeldOutNRMSE | None = None,
 ) -> Ranking:
     """Screen every candidate (:func:`screen_candidates`), refit the ``refit_top`` best effects (and
     the simpler effect each general one contains, for :data:`OCCAM`) and the parameters-only
@@ -1102,7 +1100,9 @@ def evaluate_candidates(
     ``polish`` iterations of the polish stage (see :func:`refit_candidate`): the missing effect's
     refitted model is the one to continue from. ``workers`` > 1 runs the
     refits in a process pool (each on one simulation thread); 1 runs them here on two threads.
-    Progress lines go to stderr (or to a callable).
+    Progress lines go to stderr (or to a callable). ``current``: the model under test's test NRMSE
+    (identification.compare.held_out_nrmse of ``spec`` on ``experiments``) if already made: its
+    predictions are the model under test's test scores.
     """
     import time
 
@@ -1119,7 +1119,12 @@ def evaluate_candidates(
         progress = None
     cands = list(candidates) if candidates is not None else candidates_for(spec, effects=effects)
     floor = noise_floor(experiments)
-    current_test = score(test, _predict(spec, test, 2), floor)
+    if current is None:
+        current = held_out_nrmse(spec, experiments)
+    if current.runs != tuple(e.name for e in test):
+        raise ValueError(f"evaluate_candidates: current scores runs {current.runs}, the test runs are "
+                         f"{tuple(e.name for e in test)}")  # fmt: skip
+    current_test = score(test, list(current.predictions), floor)
     not_refitted = ""
     screens: list[Screen] = []
     if current_test.excess < MIN_EXCESS and not refit_at_floor:

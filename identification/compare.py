@@ -22,7 +22,7 @@ import numpy as np
 
 from identification.experiments import Experiment, apply_measurement_effects, compile_for, predict
 from identification.metrics import nrmse
-from twin.errors import ModelError
+from twin.errors import DatasetError, ModelError
 
 
 @dataclass(frozen=True)
@@ -148,7 +148,7 @@ def simulate_experiments(
     out: list[np.ndarray | None] = [None] * len(experiments)
     groups: dict[tuple, list[int]] = {}
     for i, exp in enumerate(experiments):
-        if exp.kind == "closed_loop" and exp.controller:
+        if not replays(exp):
             out[i] = _closed_loop(spec, exp)
             continue
         key = (tuple(sorted(exp.fixed.items())), exp.h)
@@ -187,33 +187,55 @@ def score_predictions(
     return scores
 
 
-def estimate_initial_states(
-    spec: mujoco.MjSpec, experiments: Sequence[Experiment], *, nthread: int = 2, max_nfev: int = 10
-) -> list[Mapping[str, tuple[float, float]] | None]:
-    """Initial (angle rad, velocity rad/s) of each free joint of each open-loop run, fitted on ``spec``.
+INITIAL_ITERATIONS = 5
+"""Gauss-Newton iterations of the initial-state estimate behind every x0-fitted score."""
 
-    As MATLAB ``compare`` does by default: the first reading carries sensor noise and the release
-    velocity is unknown, and either error persists through a lightly damped swing. Only the
-    initial states are fitted (the model's parameters stay as they are). Closed-loop runs get None.
-    """
+
+def replays(exp: Experiment) -> bool:
+    """Whether a run replays its recorded command (a closed-loop record with a controller re-runs it)."""
+    return not (exp.kind == "closed_loop" and exp.controller)
+
+
+def open_loop(experiments: Sequence[Experiment]) -> list[Experiment]:
+    """The runs that replay their recorded command (:func:`replays`)."""
+    return [e for e in experiments if replays(e)]
+
+
+def estimated_predictions(
+    spec: mujoco.MjSpec, experiments: Sequence[Experiment], *, nthread: int = 2
+) -> list[np.ndarray]:
+    """y_hat of open-loop ``experiments`` on ``spec``, each from the initial angles and velocities of
+    its free joints fitted together with the others' (:data:`INITIAL_ITERATIONS` iterations; the
+    model's parameters held), as MATLAB ``compare`` estimates them on validation data: the first
+    reading carries sensor noise and the release velocity is unknown, and either error persists
+    through a lightly damped swing. A model whose fit cannot start (a run it cannot simulate)
+    gives the runs from rest at their first reading. The result depends on the set of runs fitted
+    together: every caller fits one split's open-loop runs, in dataset order."""
     from identification.fitting import fit
+    from twin.mjwarnings import collected_warnings
 
-    open_idx = [i for i, e in enumerate(experiments) if not (e.kind == "closed_loop" and e.controller)]
-    out: list[Mapping[str, tuple[float, float]] | None] = [None] * len(experiments)
-    if not open_idx:
-        return out
-    result = fit(
-        spec,
-        [experiments[i] for i in open_idx],
-        (),
-        estimate_initial=True,
-        estimate_initial_angles=True,
-        max_nfev=max_nfev,
-        nthread=nthread,
-    )
-    for i, init in zip(open_idx, result.initial, strict=True):
-        out[i] = init
-    return out
+    try:
+        res = fit(spec, experiments, [], estimate_initial=True, estimate_initial_angles=True,
+                  max_nfev=INITIAL_ITERATIONS, nthread=nthread)  # fmt: skip
+    except (ModelError, ValueError):
+        with collected_warnings():
+            return simulate_experiments(spec, experiments, initial=None, nthread=nthread)
+    return list(res.predictions)
+
+
+def _estimated(spec: mujoco.MjSpec, experiments: Sequence[Experiment], nthread: int) -> list[np.ndarray]:
+    """Every run's y_hat: open-loop runs from x0 fitted per split (:func:`estimated_predictions`),
+    closed-loop records from rest with their controller in the loop."""
+    out: list[np.ndarray | None] = [None] * len(experiments)
+    for split in dict.fromkeys(e.split for e in open_loop(experiments)):
+        idx = [i for i, e in enumerate(experiments) if replays(e) and e.split == split]
+        for i, p in zip(idx, estimated_predictions(spec, [experiments[i] for i in idx], nthread=nthread),
+                        strict=True):  # fmt: skip
+            out[i] = p
+    for i, e in enumerate(experiments):
+        if out[i] is None:
+            out[i] = _closed_loop(spec, e)
+    return [p for p in out if p is not None]
 
 
 def compare(
@@ -226,21 +248,22 @@ def compare(
 ) -> Comparison:
     """Simulate ``experiments`` on ``spec`` and score them (see :class:`Comparison`).
 
-    ``initial``: "estimate" fits each open-loop run's initial state on the model
-    (:func:`estimate_initial_states`), "rest" starts each run at rest from its first reading, or a
-    sequence as in :func:`predict`.
+    ``initial``: "estimate" fits each open-loop run's initial state on the model, the runs of one
+    split together (:func:`estimated_predictions`: the test runs' scores are then
+    :func:`test_error`'s), "rest" starts each run at rest from its first reading, or a sequence
+    as in :func:`predict`.
     """
     experiments = tuple(experiments)
     if not experiments:
         raise ValueError("compare: no experiments")
     how = initial if isinstance(initial, str) else "given"
     if initial == "estimate":
-        initial = estimate_initial_states(spec, experiments, nthread=nthread)
-    elif initial == "rest":
-        initial = None
-    elif isinstance(initial, str):
+        preds = _estimated(spec, experiments, nthread)
+    elif initial == "rest" or not isinstance(initial, str):
+        preds = simulate_experiments(spec, experiments, initial=None if initial == "rest" else initial,
+                                     nthread=nthread)  # fmt: skip
+    else:
         raise ValueError(f"compare: initial {initial!r} must be 'estimate', 'rest' or a sequence")
-    preds = simulate_experiments(spec, experiments, initial=initial, nthread=nthread)
     notes = []
     for exp, p in zip(experiments, preds, strict=True):
         if not np.all(np.isfinite(p)):
@@ -253,6 +276,79 @@ def compare(
         notes=tuple(notes),
         initial=how,
     )
+
+
+@dataclass(frozen=True)
+class HeldOutNRMSE:
+    """The test NRMSE of a model: the mean NRMSE over the free signals of the open-loop test runs,
+    each simulated from initial angles and velocities fitted to it (the test runs together,
+    :func:`estimated_predictions`), the model's parameters held. Closed-loop test records re-run
+    their controller from rest, which scores the controller as much as the model: they are left
+    out (``left_out``) and shown in ``rotpend compare``'s table only. A run whose simulation
+    diverges scores no NRMSE and is named in ``diverged``.
+
+    This one number is what compare, diagnose and add-effect print under
+    :data:`identification.report.TEST_X0_FITTED`, and what the diagnosis ranks the model under
+    test by."""
+
+    nrmse: float
+    runs: tuple[str, ...]
+    left_out: tuple[str, ...] = ()
+    diverged: tuple[str, ...] = ()
+    predictions: tuple[np.ndarray, ...] = field(default=(), repr=False, compare=False)
+
+    @property
+    def label(self) -> str:
+        from identification.report import TEST_X0_FITTED
+
+        return TEST_X0_FITTED
+
+    def as_dict(self) -> dict[str, object]:
+        return {"label": self.label, "nrmse": _num(self.nrmse), "runs": list(self.runs),
+                "left_out": list(self.left_out), "diverged": list(self.diverged)}  # fmt: skip
+
+
+def held_out_nrmse(
+    spec: mujoco.MjSpec, experiments: Sequence[Experiment], *, nthread: int = 2
+) -> HeldOutNRMSE:
+    """The test NRMSE of ``spec`` on ``experiments`` (:class:`HeldOutNRMSE`)."""
+    tests = [e for e in experiments if e.split == "test"]
+    runs = open_loop(tests)
+    if not runs:
+        raise DatasetError("the dataset has no open-loop test runs to score the model on (dataset split)")
+    preds = estimated_predictions(spec, runs, nthread=nthread)
+    return _held_out(runs, preds, left_out=[e.name for e in tests if not replays(e)])
+
+
+def held_out_from(comparison: Comparison) -> HeldOutNRMSE:
+    """:func:`held_out_nrmse` of a comparison made with ``initial="estimate"`` (the same predictions)."""
+    if comparison.initial != "estimate":
+        raise ValueError(f"held_out_from: the comparison started its runs as {comparison.initial!r}, not 'estimate'")
+    pairs = [(e, p) for e, p in zip(comparison.experiments, comparison.predictions, strict=True) if e.split == "test"]
+    runs = [(e, p) for e, p in pairs if replays(e)]
+    if not runs:
+        raise DatasetError("the dataset has no open-loop test runs to score the model on (dataset split)")
+    return _held_out([e for e, _ in runs], [p for _, p in runs],
+                     left_out=[e.name for e, _ in pairs if not replays(e)])  # fmt: skip
+
+
+def _held_out(runs: Sequence[Experiment], preds: Sequence[np.ndarray], *, left_out: Sequence[str]) -> HeldOutNRMSE:
+    scores = score_predictions(runs, preds)
+    vals = [s.nrmse for s in scores if math.isfinite(s.nrmse)]
+    return HeldOutNRMSE(
+        nrmse=float(np.mean(vals)) if vals else float("nan"),
+        runs=tuple(e.name for e in runs),
+        left_out=tuple(left_out),
+        diverged=tuple(e.name for e, p in zip(runs, preds, strict=True) if not np.all(np.isfinite(p))),
+        predictions=tuple(preds),
+    )
+
+
+def held_out_line(h: HeldOutNRMSE) -> str:
+    """The headline: ``test NRMSE, x0 fitted 0.0621 (3 open-loop test runs; ...)``."""
+    extra = f"; closed-loop records left out: {', '.join(h.left_out)}" if h.left_out else ""
+    extra += f"; diverged: {', '.join(h.diverged)}" if h.diverged else ""
+    return f"{h.label} {h.nrmse:.4f} ({len(h.runs)} open-loop test runs{extra})"
 
 
 def format_table(comparison: Comparison, *, other: Comparison | None = None) -> str:
@@ -275,16 +371,32 @@ def format_table(comparison: Comparison, *, other: Comparison | None = None) -> 
                 f"{s.experiment:<22} {s.split:<5} {s.signal:<7} {s.nrmse:12.4f} {a.nrmse:12.4f} {ratio:9.1f}"
             )
     for split in ("train", "test"):
-        m = comparison.mean_nrmse(split)
+        label, m = split_mean(comparison, split)
         if other is None:
-            lines.append(f"mean {split:<5} NRMSE {m:.4f}   fit% {100 * (1 - m):.1f}")
+            lines.append(f"mean {label} {m:.4f}   fit% {100 * (1 - m):.1f}")
         else:
-            a = other.mean_nrmse(split)
-            lines.append(
-                f"mean {split:<5} NRMSE {m:.4f} -> {a:.4f}   fit% {100 * (1 - m):.1f} -> {100 * (1 - a):.1f}"
-            )
+            a = split_mean(other, split)[1]
+            lines.append(f"mean {label} {m:.4f} -> {a:.4f}   fit% {100 * (1 - m):.1f} -> {100 * (1 - a):.1f}")
     lines.extend(comparison.notes)
     return "\n".join(lines)
+
+
+def split_mean(comparison: Comparison, split: str) -> tuple[str, float]:
+    """(label, mean NRMSE) of a split, named by how its runs started (identification.report):
+    from rest over every run of the split; with initial states fitted over its open-loop runs (the
+    test split's is :func:`held_out_from`'s number); with given states over every run."""
+    from identification.report import TEST_FROM_REST, TEST_X0_FITTED, TRAIN_FROM_REST, TRAIN_X0_FITTED
+
+    if comparison.initial == "estimate":
+        runs = {e.name for e in open_loop(comparison.experiments) if e.split == split}
+        vals = [s.nrmse for s in comparison.scores if s.experiment in runs and math.isfinite(s.nrmse)]
+        label = TEST_X0_FITTED if split == "test" else TRAIN_X0_FITTED
+        return label, float(np.mean(vals)) if vals else float("nan")
+    if comparison.initial == "rest":
+        label = TEST_FROM_REST if split == "test" else TRAIN_FROM_REST
+    else:
+        label = f"{split} NRMSE, x0 given"
+    return label, comparison.mean_nrmse(split)
 
 
 # -- CLI ------------------------------------------------------------------------------------------
@@ -329,10 +441,14 @@ def run(args: argparse.Namespace) -> int:
             sections=[comparison_section(comparison, images=images)],
         )
         print(f"report: {page}", file=sys.stderr)
+    held = None
+    if open_loop([e for e in experiments if e.split == "test"]):
+        held = held_out_from(comparison) if args.initial == "estimate" else held_out_nrmse(spec, experiments)
     if args.json:
-        print(json.dumps(comparison.as_dict(), indent=2))
+        print(json.dumps({**comparison.as_dict(), "test_nrmse": held.as_dict() if held else None}, indent=2))
     else:
         print(format_table(comparison))
+        print(held_out_line(held) if held else "no open-loop test runs: no test NRMSE (dataset split)")
     return 0
 
 

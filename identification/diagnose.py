@@ -28,7 +28,7 @@ import numpy as np
 
 from identification import residuals as res
 from identification.candidates import PARAMETERS_ONLY, CandidateResult, Ranking, evaluate_candidates
-from identification.compare import Comparison, compare
+from identification.compare import Comparison, HeldOutNRMSE, compare, held_out_line, held_out_nrmse, open_loop
 from identification.experiments import Experiment
 from twin.effects import EFFECTS
 from twin.errors import OptionError
@@ -66,6 +66,7 @@ class Diagnosis:
     delay: res.DelayEstimate | None
     ranking: Ranking | None
     sparse: tuple[SparseDiscrepancy, ...] = ()
+    test_nrmse: HeldOutNRMSE | None = None  # the model under test's (None: no open-loop test runs)
 
     @property
     def verdict(self) -> str:
@@ -249,12 +250,15 @@ def diagnose(
             tests.append((f"{exp.name} {joint}", t, mem))
             delays.append(res.input_delay(exp.u[:, 0], np.gradient(e), h=exp.h))
     delay = max(delays, key=lambda d: abs(d.peak) / d.band) if delays else None
+    held = None
+    if open_loop([e for e in experiments if e.split == "test"]):
+        held = held_out_nrmse(spec, experiments)
     ranking = None
     if candidates:
         ranking = evaluate_candidates(
             spec, experiments, effects=effects, refit_top=refit_top, workers=workers, progress=progress,
             max_nfev=max_nfev, start=start, polish=polish, refit_at_floor=refit_at_floor,
-            widen=widen, staged_parameters_only=staged_parameters_only,
+            widen=widen, staged_parameters_only=staged_parameters_only, current=held,
         )  # fmt: skip
     sp = ()
     if sparse:
@@ -272,6 +276,7 @@ def diagnose(
         delay=delay,
         ranking=ranking,
         sparse=sp,
+        test_nrmse=held,
     )
 
 
@@ -296,6 +301,8 @@ def _merge(what: str, parts: Sequence[res.WindowContrast]) -> res.WindowContrast
 def summary_lines(d: Diagnosis) -> list[str]:
     """Plain-text findings, most useful first."""
     lines = [f"verdict: {d.verdict}", ""]
+    if d.test_nrmse is not None:
+        lines[1:1] = [f"model under test: {held_out_line(d.test_nrmse)}"]
     lines.append("where it fails (RMS residual, rad):")
     for c in d.breakdown.cells[:6]:
         lines.append(
@@ -385,6 +392,7 @@ def as_dict(d: Diagnosis) -> dict[str, object]:
 
     out: dict[str, object] = {
         "verdict": d.verdict,
+        "test_nrmse": d.test_nrmse.as_dict() if d.test_nrmse is not None else None,
         "missing": None,
         "comparison": d.comparison.as_dict(),
         "where": {

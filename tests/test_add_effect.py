@@ -133,7 +133,7 @@ def test_cli_no_refit_says_what_it_does(tmp_path, capsys):
     out = tmp_path / "m2.xml"
     code = main(["add-effect", "quadratic_drag", "--value", "1e-05", "--no-refit", "--model", str(tmp_path / "m.xml"),
                  "--data", str(tmp_path / "data"), "--out", str(out)])  # fmt: skip
-    assert code == 0
+    assert code == ae.EXIT_ROSE  # the data has no drag: the error rises
     err = capsys.readouterr().err
     assert "refit" in err and "refitting" not in err
     assert "quadratic_drag of size 1e-05 as given (no refit)" in err
