@@ -215,8 +215,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--start",
-        default="twin",
-        help="start values of the staged refit: twin (default), model, table4, table9 or an MJCF file",
+        default=None,
+        help="start values of the staged refit: twin (the default for the shipped model), model (the "
+        "default for any other), table4, table9 or an MJCF file",
     )
     parser.add_argument("--model", required=True, help="MJCF model to extend")
     parser.add_argument("--data", required=True, help="dataset folder (dataset.toml) to refit on")
@@ -240,7 +241,7 @@ def run(args: argparse.Namespace) -> int:
     from identification.diagnose import start_spec
 
     spec, experiments = load_inputs(args.data, args.model)
-    start = start_spec(args.start, spec)
+    start = start_spec(args.start, spec, model=args.model)
     if args.no_refit:
         say(f"adding {args.name} of size {args.value} as given (no refit) ...", quiet=args.quiet)
     else:

@@ -134,7 +134,7 @@ def run_demo(
     data = out / "data"
     step(f"[1/6] virtual lab: hiding {', '.join(f'{k}={v:g}' for k, v in hidden.items())} -> {data}", "lab")
     make_lab_dataset(data, effects=hidden, seed=seed)
-    experiments = list(load_dataset(data).experiments)
+    experiments = list(load_dataset(data, model_spec=load_spec()).experiments)
     seconds["lab"] = time.perf_counter() - t0
     bar.update()
 

@@ -45,8 +45,8 @@ import math
 import re
 import sys
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import mujoco
@@ -100,6 +100,7 @@ class StageResult:
     fit: FitResult
     identifiable: IdentifiableParameters
     seconds: float
+    at_bound: Mapping[str, str] = field(default_factory=dict)  # parameter -> "lower" / "upper" it ended on
 
 
 @dataclass(frozen=True)
@@ -118,6 +119,17 @@ class IdentifyResult:
     physics_seconds: float = 0.0  # wall time inside mujoco.rollout
     effects: tuple[tuple[str, str, float], ...] = ()  # (effect, joint, fitted size) of the effects in the model
     interrupted_at: str = ""  # where Ctrl-C stopped the identification ("" if it was not interrupted)
+    skipped: tuple[tuple[str, str], ...] = ()  # (stage title, why) of the stages with nothing to fit
+
+    def at_bound(self) -> dict[str, str]:
+        """Each parameter whose last fit ended on one of its bounds: "lower" or "upper"."""
+        out: dict[str, str] = {}
+        for stage in self.stages:
+            for name in stage.fit.names:
+                out.pop(name, None)
+                if name in stage.at_bound:
+                    out[name] = stage.at_bound[name]
+        return out
 
     def effect_interval(self, effect: str, joint: str) -> tuple[float, float] | None:
         """95% interval of an effect's fitted size (from the last stage that fitted it), or None."""
@@ -506,6 +518,24 @@ _TITLES = {
     "step": "motor: steps, theta2 held (seed Tables 2, 7)",
     "free": "link 1: unconstrained runs (seed Tables 3, 8)",
 }
+_KINDS = {
+    "swing": "train runs with theta1 held",
+    "step": "train runs with theta2 held",
+    "free": "unconstrained open-loop train runs",
+    "polish": "train runs of the other stages",
+}
+
+
+def ended_on_bound(parameters: Sequence[FitParameter], result: FitResult) -> dict[str, str]:
+    """The parameters of a fit that ended on a bound (the solver projects onto them): name -> side."""
+    out = {}
+    for p in parameters:
+        v = result.values.get(p.name)
+        if v is not None and v <= p.lower:
+            out[p.name] = "lower"
+        elif v is not None and v >= p.upper:
+            out[p.name] = "upper"
+    return out
 
 
 def _say(message: str, quiet: bool) -> None:
@@ -623,9 +653,10 @@ def identify(
              + ", ".join(f"{n}@{j}" for n, j in effects), quiet)  # fmt: skip
     known: dict[str, dict[str, tuple[float, float]]] = {}  # initial states estimated so far, per run
     final_preds: dict[str, np.ndarray] = {}  # predictions of the last stage that fitted each run
+    skipped: list[tuple[str, str]] = []
     for title, group, exps, base_coords in plan:
         if not exps:
-            _say(f"identify: {title}: no experiments, skipped", quiet)
+            skipped.append((title, f"no {_KINDS[group]}"))
             continue
 
         def coords(q: IdentifiableParameters, s: mujoco.MjSpec, base_coords=base_coords, group=group) -> list[FitParameter]:
@@ -651,8 +682,9 @@ def identify(
                 _say("identify: interrupted, keeping the best model so far", quiet)
                 break
         q = read_identifiable(current)
+        params = coords(q, current)
         result, interrupted_at = _fit_with_bar(
-            title, quiet, current, exps, coords(q, current), estimate_initial=True, estimate_initial_angles=True,
+            title, quiet, current, exps, params, estimate_initial=True, estimate_initial_angles=True,
             initial=[known.get(e.name) for e in exps],
             max_nfev=((max_nfev if polish_nfev is None else polish_nfev) if group == "polish"
                       else max_nfev if not polished else min(max_nfev, _START_ITERATIONS)), ftol=_FTOL,
@@ -668,15 +700,21 @@ def identify(
             if name not in changed:
                 del final_preds[name]
         stages.append(StageResult(title, tuple(e.name for e in exps), result, read_identifiable(current),
-                                  time.perf_counter() - t0))  # fmt: skip
+                                  time.perf_counter() - t0, ended_on_bound(params, result)))  # fmt: skip
         if result.interrupted:
             interrupted = True
             _say("identify: interrupted, keeping the best model so far", quiet)
             break
         if mirror and title.startswith("stage 4") and reference not in ("P1", "tau_e"):
             exchanges = 0
+            made: dict[str, list[FitParameter]] = {}
+
+            def recorded(q: IdentifiableParameters, s: mujoco.MjSpec, coords=coords, made=made) -> list[FitParameter]:
+                made["params"] = coords(q, s)
+                return made["params"]
+
             for _ in range(_MIRROR_ROUNDS):  # polish from the mirror of the best so far, while that improves
-                mirror = _mirror_polish(current, exps, coords, known, prior, max_nfev=max_nfev, nthread=nthread,
+                mirror = _mirror_polish(current, exps, recorded, known, prior, max_nfev=max_nfev, nthread=nthread,
                                         quiet=quiet)  # fmt: skip
                 if mirror is None:
                     break
@@ -690,13 +728,13 @@ def identify(
                 if not mirror.cost < result.cost:
                     break
                 exchanges += 1
-                result, current = mirror, mirror.spec
+                result, current, params = mirror, mirror.spec, made["params"]
                 for e, init, pred in zip(exps, mirror.initial, mirror.predictions, strict=True):
                     known[e.name] = dict(init)
                     final_preds[e.name] = pred
             side = f"{title} (polished from both sides of the tau_e <-> J/b1 mirror, exchanged {exchanges}x)"
             stages[-1] = StageResult(side, tuple(e.name for e in exps), result, read_identifiable(current),
-                                     time.perf_counter() - t0)  # fmt: skip
+                                     time.perf_counter() - t0, ended_on_bound(params, result))  # fmt: skip
             if interrupted:
                 break
     ident = read_identifiable(current)
@@ -737,6 +775,7 @@ def identify(
         physics_seconds=physics,
         effects=tuple((n, j, float(v)) for n, j, v in effects_present(current)),
         interrupted_at=interrupted_at,
+        skipped=tuple(skipped),
     )
 
 
@@ -822,6 +861,7 @@ def result_dict(result: IdentifyResult) -> dict[str, object]:
                 "steps": f.steps,
                 "seconds": s.seconds,
                 "interrupted": f.interrupted,
+                "at_bound": dict(s.at_bound),
             }
         )
     return {
@@ -835,6 +875,8 @@ def result_dict(result: IdentifyResult) -> dict[str, object]:
             f"one common scale of P1, P2, P3, g1, g2, b1, b2, km: {result.reference} held at the model's value",
         ],
         "stages": stages,
+        "skipped": [{"stage": title, "why": why} for title, why in result.skipped],
+        "at_bound": result.at_bound(),
         "effects": [
             {
                 "effect": n,
@@ -854,19 +896,22 @@ def result_dict(result: IdentifyResult) -> dict[str, object]:
 
 
 def format_result(result: IdentifyResult) -> str:
-    lines = []
+    lines = [f"{title}: skipped, {why}" for title, why in result.skipped]
     for s in result.stages:
         f = s.fit
         lines.append(f"{s.title}: {len(s.experiments)} runs, {f.njev} iterations, {s.seconds:.1f} s, "
                      f"residual sigma {f.sigma:.3g} rad"
                      + (f", {f.diverged} trial simulations diverged (rejected)" if f.diverged else ""))  # fmt: skip
         for n in f.names:
-            lines.append(f"  {n:8s} {f.values[n]:12.6g}   {_interval_text(f, n)}   start {f.start[n]:.6g}")
+            lines.append(f"  {n:8s} {f.values[n]:12.6g}   {_interval_text(f, n)}   start {f.start[n]:.6g}"
+                         + _bound_mark(s.at_bound.get(n)))  # fmt: skip
         for a, b, r in f.strong_correlations():
             lines.append(f"  strongly correlated: {a} ~ {b}  rho = {r:+.4f}")
     lines.append("Identified combinations:")
+    ends = result.at_bound()
     for n, v in result.identifiable.as_dict().items():
         tag = "  (reference, held: one common scale is not identifiable)" if n == result.reference else ""
+        tag += _bound_mark(ends.get(n))
         lines.append(f"  {n:6s} = {v:.6g} {UNITS[n]}{tag}")
     if result.effects:
         lines.append("Effects in the model (fitted sizes):")
@@ -881,6 +926,10 @@ def format_result(result: IdentifyResult) -> str:
     lines.append(f"identify: {result.seconds:.1f} s, {result.steps} simulated steps"
                  + (f" (interrupted in {result.interrupted_at})" if result.interrupted else ""))  # fmt: skip
     return "\n".join(lines)
+
+
+def _bound_mark(side: str | None) -> str:
+    return f"   [at {side} bound]" if side else ""
 
 
 def _interval_text(f: FitResult, name: str) -> str:
@@ -902,10 +951,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")
 
 
-def _load(path: Path) -> list[Experiment]:
+def _load(path: Path, spec: mujoco.MjSpec) -> list[Experiment]:
     from identification.dataset import load_dataset
 
-    return list(load_dataset(path).experiments)
+    return list(load_dataset(path, model_spec=spec).experiments)
+
+
+def shipped_rig(spec: mujoco.MjSpec) -> bool:
+    """Whether ``spec`` describes the shipped rig (its bodies, joints and actuators by name), whose
+    values (the shipped model's, the seed's tables) can start a fit of it."""
+    from twin.model import load_spec
+
+    def rig(s: mujoco.MjSpec) -> tuple[tuple[str, ...], ...]:
+        return tuple(tuple(sorted(x.name for x in xs)) for xs in (s.bodies, s.joints, s.actuators))
+
+    return rig(spec) == rig(load_spec())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -916,7 +976,9 @@ def run(args: argparse.Namespace) -> int:
     if args.out.suffix.lower() != ".xml":
         raise OptionError(f"--out {args.out}: the fitted model must be an .xml file")
     spec = load_spec(args.model)
-    experiments = _load(args.data)
+    if args.start in START_TABLES and not shipped_rig(spec):
+        raise OptionError(f"--start {args.start}: the shipped rig's values do not apply to {args.model}")
+    experiments = _load(args.data, spec)
     result = identify(spec, experiments, start=start_parameters(args.start, spec), reference=args.reference,
                       polish=not args.no_polish, max_nfev=args.max_iterations, quiet=args.quiet)  # fmt: skip
     atomic_write(args.out, annotated_xml(result, str(args.data)))
