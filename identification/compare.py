@@ -92,8 +92,8 @@ class Comparison:
     def averages(self) -> dict[str, dict[str, float | None]]:
         out = {}
         for split in ("train", "test"):
-            m = self.mean_nrmse(split)
-            out[split] = {"nrmse": _num(m), "fit_percent": _num(100.0 * (1.0 - m))}
+            label, m = split_mean(self, split)
+            out[split] = {"nrmse": _num(m), "fit_percent": _num(100.0 * (1.0 - m)), "label": label}
         return out
 
     def as_dict(self) -> dict[str, object]:
@@ -465,7 +465,7 @@ def comparison_section(
         for s in comparison.scores
     ]
     for split in ("train", "test"):
-        m = comparison.mean_nrmse(split)
+        m = split_mean(comparison, split)[1]
         rows.append([f"mean {split}", "", split, "all", f"{m:.4f}", f"{100 * (1 - m):.1f}"])
     return Section(
         heading=heading,
