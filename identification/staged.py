@@ -958,14 +958,16 @@ def _load(path: Path, spec: mujoco.MjSpec) -> list[Experiment]:
 
 
 def shipped_rig(spec: mujoco.MjSpec) -> bool:
-    """Whether ``spec`` describes the shipped rig (its bodies, joints and actuators by name), whose
-    values (the shipped model's, the seed's tables) can start a fit of it."""
+    """Whether ``spec`` describes the shipped rig, whose values (the shipped model's, the seed's
+    tables) can start a fit of it: it has every body, joint and actuator of the shipped model by
+    name (effects may add their own, as backlash adds a rotor hinge)."""
     from twin.model import load_spec
 
-    def rig(s: mujoco.MjSpec) -> tuple[tuple[str, ...], ...]:
-        return tuple(tuple(sorted(x.name for x in xs)) for xs in (s.bodies, s.joints, s.actuators))
+    def rig(s: mujoco.MjSpec) -> set[tuple[str, str]]:
+        return {(kind, x.name) for kind, xs in (("body", s.bodies), ("joint", s.joints), ("actuator", s.actuators))
+                for x in xs}  # fmt: skip
 
-    return rig(spec) == rig(load_spec())
+    return rig(load_spec()) <= rig(spec)
 
 
 def run(args: argparse.Namespace) -> int:
