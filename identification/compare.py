@@ -377,6 +377,10 @@ def format_table(comparison: Comparison, *, other: Comparison | None = None) -> 
         else:
             a = split_mean(other, split)[1]
             lines.append(f"mean {label} {m:.4f} -> {a:.4f}   fit% {100 * (1 - m):.1f} -> {100 * (1 - a):.1f}")
+    closed = [e.name for e in comparison.experiments if not replays(e)]
+    if comparison.initial == "estimate" and closed:
+        lines.append(f"closed-loop records (from rest, their controller in the loop) are not in the x0-fitted means: "
+                     f"{', '.join(closed)}")  # fmt: skip
     lines.extend(comparison.notes)
     return "\n".join(lines)
 
