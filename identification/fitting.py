@@ -70,10 +70,35 @@ _PENALTY = 10.0  # rad: residual of an infeasible or diverged sample, far beyond
 
 
 @dataclass(frozen=True)
+class Prior:
+    """A Gaussian prior on one parameter: ``mean`` and standard deviation ``sd`` (its units).
+
+    :func:`fit` adds the residual (value - mean) / sd per parameter that carries one, so that with
+    the data residuals in units of the noise (``weights`` = 1 / noise sd) the fit is the MAP point.
+    """
+
+    mean: float
+    sd: float
+
+    def __post_init__(self) -> None:
+        for what in ("mean", "sd"):
+            v = getattr(self, what)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ParameterError(f"prior: {what} = {show(v)} is not a finite number")
+        if self.sd <= 0:
+            raise ParameterError(f"prior: sd = {show(self.sd)} must be > 0")
+
+    def z(self, value: float) -> float:
+        """(value - mean) / sd: how many standard deviations ``value`` lies from the prior mean."""
+        return (float(value) - self.mean) / self.sd
+
+
+@dataclass(frozen=True)
 class FitParameter:
     """One scalar to fit: start ``value`` within [lower, upper], typical magnitude ``scale``.
 
     ``apply(spec, value)`` writes the value into ``spec`` in place. ``unit`` is for tables only.
+    ``prior`` (optional) adds a prior residual to the fit (:class:`Prior`).
     """
 
     name: str
@@ -83,6 +108,7 @@ class FitParameter:
     scale: float
     apply: ApplyFn = field(repr=False, compare=False)
     unit: str = ""
+    prior: Prior | None = None
 
     def __post_init__(self) -> None:
         if not self.name:
@@ -101,6 +127,8 @@ class FitParameter:
             )
         if not callable(self.apply):
             raise ParameterError(f"fit parameter {self.name}: apply is not callable")
+        if self.prior is not None and not isinstance(self.prior, Prior):
+            raise ParameterError(f"fit parameter {self.name}: prior {self.prior!r} is not a Prior")
 
 
 @dataclass(frozen=True)
@@ -114,7 +142,9 @@ class FitResult:
     holds y_hat (N_i, ny) per experiment, ``initial`` the initial state used per experiment
     ({joint: (angle rad, velocity rad/s)}). ``diverged`` counts the simulations (trial points,
     Jacobian columns) MuJoCo warned were unstable: their residuals got the penalty, the solver
-    rejected them, and the warnings were collected (twin.mjwarnings), not printed.
+    rejected them, and the warnings were collected (twin.mjwarnings), not printed. ``prior_z``
+    holds (value - mean) / sd for each parameter with a prior; ``cost`` then includes the prior
+    residuals and ``sigma`` is the data residuals' alone.
     """
 
     spec: mujoco.MjSpec = field(repr=False)
@@ -135,6 +165,7 @@ class FitResult:
     message: str = ""
     physics_seconds: float = 0.0
     diverged: int = 0
+    prior_z: Mapping[str, float] = field(default_factory=dict)
 
     def strong_correlations(self, threshold: float = 0.9) -> list[tuple[str, str, float]]:
         """Pairs of fitted parameters with |rho| > threshold."""
@@ -492,6 +523,11 @@ def fit(
     finite differences before the solver gives up. The updated iterations cost one simulation of
     the runs instead of one per variable.
 
+    A parameter with a ``prior`` (:class:`Prior`) adds the residual (value - mean) / sd after the
+    data residuals: with the data weighted by the noise (``weights`` = 1 / noise sd) the fit is the
+    MAP point under Gaussian priors, its intervals the Laplace posterior's (:func:`_posterior`), and
+    ``FitResult.prior_z`` gives each such parameter's z-score. Without priors nothing is added.
+
     Ctrl-C during the fit stops it and returns the best point evaluated so far with
     ``interrupted=True`` (uncertainties NaN). ``spec`` itself is not modified.
     """
@@ -531,8 +567,12 @@ def fit(
     free_cols = [[e.outputs.index(n) for n in e.free_outputs] for e in experiments]
     sizes = [len(e.t) * len(fc) for e, fc in zip(experiments, free_cols, strict=True)]
     offsets = np.concatenate([[0], np.cumsum(sizes)])
-    if offsets[-1] <= nvar:
-        raise DatasetError(f"fit: {offsets[-1]} residuals cannot determine {nvar} unknowns")
+    with_prior = [k for k, p in enumerate(parameters) if p.prior is not None]
+    prior_mean = np.array([parameters[k].prior.mean for k in with_prior])  # type: ignore[union-attr]
+    prior_sd = np.array([parameters[k].prior.sd for k in with_prior])  # type: ignore[union-attr]
+    n_data = int(offsets[-1])
+    if n_data + len(with_prior) <= nvar:
+        raise DatasetError(f"fit: {n_data + len(with_prior)} residuals cannot determine {nvar} unknowns")
     if jacobian_every < 1:
         raise ParameterError(f"fit: jacobian_every = {show(jacobian_every)} must be >= 1")
 
@@ -580,10 +620,15 @@ def fit(
         r = residual_of(i, y_hat)
         return np.where(np.isfinite(r), r, _PENALTY)
 
-    def simulated(models: list[mujoco.MjModel], init: list, bound: float) -> list[np.ndarray] | None:
+    def prior_residual(x: np.ndarray) -> np.ndarray:
+        return (x[with_prior] - prior_mean) / prior_sd
+
+    def simulated(models: list[mujoco.MjModel], init: list, bound: float,
+                  total: float = 0.0) -> list[np.ndarray] | None:  # fmt: skip
         """Predictions of every run, or None once the runs simulated so far (in chunks, the ones the
         last full evaluation fitted worst first) cost more than ``bound``: each residual adds a
-        square, so the whole cost can only be higher. On one thread a chunk is a sixth of the runs;
+        square, so the whole cost can only be higher (``total``: the prior residuals' cost, counted
+        from the start). On one thread a chunk is a sixth of the runs;
         on more, the runs of one model structure, which one rollout call shares among the threads
         as it would without a bound."""
         rows = [_Row(i, models[i], tuple(init[i])) for i in range(len(experiments))]
@@ -600,7 +645,6 @@ def fit(
             size = -(-len(rows) // _TRIAL_CHUNKS)
             chunks = [order[lo : lo + size] for lo in range(0, len(rows), size)]
         preds: list[np.ndarray] = [None] * len(rows)  # type: ignore[list-item]
-        total = 0.0
         for k, idx in enumerate(chunks):
             for i, y in zip(idx, sim.run([rows[i] for i in idx]), strict=True):
                 preds[i] = y
@@ -618,14 +662,15 @@ def fit(
         models = models_at(x[:npar])
         init = initial_at(x)
         counters["nfev"] += 1
+        r_prior = prior_residual(x) if with_prior else None
         if models is None:
             preds = [np.full_like(e.y, np.nan) for e in experiments]
         else:
-            preds = simulated(models, init, bound)
+            preds = simulated(models, init, bound, 0.0 if r_prior is None else 0.5 * float(r_prior @ r_prior))
             if preds is None:
                 return None
         parts = [run_residual(i, p) for i, p in enumerate(preds)]
-        r = np.concatenate(parts)
+        r = np.concatenate(parts if r_prior is None else [*parts, r_prior])
         cost = 0.5 * float(r @ r)
         if cost < best["cost"]:
             best["cost"], best["x"] = cost, x.copy()
@@ -684,6 +729,8 @@ def fit(
             sl = slice(offsets[i], offsets[i + 1])
             col = (residual_of(i, p) - r0[sl]) / steps[j]  # type: ignore[index]
             J[sl, j] = np.where(np.isfinite(col), col, 0.0)
+        for k, j in enumerate(with_prior):
+            J[n_data + k, j] = 1.0 / prior_sd[k]
         counters["njev"] += 1
         return J
 
@@ -720,8 +767,8 @@ def fit(
     if not np.array_equal(last["x"], x_best):
         evaluate(x_best)
     r, preds = np.asarray(last["r"]), last["preds"]
-    dof = max(1, len(r) - nvar)
-    sigma = math.sqrt(float(r @ r) / dof)
+    dof = max(1, n_data - nvar)
+    sigma = math.sqrt(float(r[:n_data] @ r[:n_data]) / dof)
     nan = float("nan")
     stderr = dict.fromkeys(names, nan)
     intervals = {n: (nan, nan) for n in names}
@@ -730,11 +777,14 @@ def fit(
         if J_last is None:
             J_last = computed[0] if computed else jac(x_best)
         Js = J_last * scale  # in units of each variable's scale: J^T J is then well conditioned
-        from mujoco.sysid import calculate_intervals  # loads matplotlib and scipy.optimize
+        if with_prior:
+            Sigma, half = _posterior(Js, n_data, sigma, scale)
+        else:
+            from mujoco.sysid import calculate_intervals  # loads matplotlib and scipy.optimize
 
-        _, half = calculate_intervals([r], Js)
-        half = half * scale
-        Sigma = np.linalg.pinv(Js.T @ Js) * sigma**2 * np.outer(scale, scale)
+            _, half = calculate_intervals([r], Js)
+            half = half * scale
+            Sigma = np.linalg.pinv(Js.T @ Js) * sigma**2 * np.outer(scale, scale)
         sd = np.sqrt(np.clip(np.diag(Sigma)[:npar], 0, None))
         with np.errstate(divide="ignore", invalid="ignore"):
             correlation = Sigma[:npar, :npar] / np.outer(sd, sd)
@@ -764,7 +814,26 @@ def fit(
         message=message,
         physics_seconds=sim.seconds,
         diverged=sim.diverged,
+        prior_z={parameters[k].name: parameters[k].prior.z(x_best[k]) for k in with_prior},  # type: ignore[union-attr]
     )
+
+
+_Z95 = 1.959963984540054  # two-sided 95 % quantile of the standard normal
+
+
+def _posterior(Js: np.ndarray, n_data: int, sigma: float, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Covariance (in the variables' units) and 95 % half-widths of a MAP fit (Laplace approximation).
+
+    ``Js`` (n_data + n_prior, nvar) is the Jacobian in scaled variables, the prior rows last. The
+    posterior information is J_d^T J_d / s^2 + J_p^T J_p: the data rows are divided by the residual
+    variance s^2 (= ``sigma``^2, 1 when the weights are 1 / noise sd and the model fits) so that the
+    prior keeps its stated width whatever the weighting; the half-widths are normal quantiles.
+    """
+    Jd, Jp = Js[:n_data], Js[n_data:]
+    info = Jd.T @ Jd / max(sigma, 1e-300) ** 2 + Jp.T @ Jp
+    Sigma = np.linalg.pinv(info) * np.outer(scale, scale)
+    half = _Z95 * np.sqrt(np.clip(np.diag(Sigma), 0, None))
+    return Sigma, half
 
 
 def _sparse_broyden(
