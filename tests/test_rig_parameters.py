@@ -1,0 +1,140 @@
+"""Identification of a hinge chain not in the rotpend form (tests/data/acrobot2.xml: two torque motors)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from identification.experiments import Experiment, compile_for, predict
+from identification.fitting import fit
+from identification.rig_parameters import (
+    DEFAULT_PRIORS,
+    actuator_kind,
+    in_rotpend_form,
+    rig_fit_parameters,
+)
+from identification.staged import RigIdentifyResult, identify
+from twin.cli import main
+from twin.model import load_spec
+
+ACROBOT = Path(__file__).parent / "data" / "acrobot2.xml"
+INPUTS = ("tau_shoulder", "tau_elbow")
+OUTPUTS = ("q_shoulder", "q_elbow")
+NOISE = 1e-3  # rad, white noise on each reading
+DAMPING = {"q_shoulder": 0.02, "q_elbow": 0.01}  # the plant's: twice the MJCF's
+
+
+def _plant() -> mujoco.MjSpec:
+    """acrobot2 with its masses x1.1 and its damping x2."""
+    spec = mujoco.MjSpec.from_file(str(ACROBOT))
+    for body in ("upper", "lower"):
+        spec.body(body).mass *= 1.1
+    for joint, b in DAMPING.items():
+        spec.joint(joint).damping = [b, 0.0, 0.0]
+    return spec
+
+
+def _runs(spec: mujoco.MjSpec, seed: int = 0) -> list[Experiment]:
+    """Six 2 s runs of torque sines and chirps from rest at random angles (swings of a few tenths
+    of a radian: not chaotic), 4 train, 2 test, kinds other, sine and chirp."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(400) * 0.005
+    out = []
+    for k, kind in enumerate(("other", "sine", "chirp", "other", "sine", "other")):
+        f1, f2 = rng.uniform(0.5, 3.0, 2)
+        a1, a2 = rng.uniform(0.1, 0.3), rng.uniform(0.03, 0.1)
+        if kind == "chirp":
+            u = np.column_stack([a1 * np.sin(2 * np.pi * (0.3 + t) * t), a2 * np.sin(2 * np.pi * (0.5 + 1.5 * t) * t)])
+        else:
+            u = np.column_stack([a1 * np.sin(2 * np.pi * f1 * t), a2 * np.sin(2 * np.pi * f2 * t + 1.0)])
+        init = {j: (float(rng.uniform(-0.3, 0.3)), 0.0) for j in OUTPUTS}
+        probe = Experiment(f"run_{k}", kind, t, u, np.zeros((len(t), 2)), inputs=INPUTS, outputs=OUTPUTS)
+        y = predict(compile_for(spec, probe), [probe], initial=[init])[0] + rng.normal(0.0, NOISE, (len(t), 2))
+        out.append(Experiment(f"run_{k}", kind, t, u, y, split="test" if k >= 4 else "train", inputs=INPUTS,
+                              outputs=OUTPUTS))  # fmt: skip
+    return out
+
+
+def _mse_in_noise_variances(spec: mujoco.MjSpec, runs: list[Experiment]) -> float:
+    """Mean square of y - y_hat over the runs, each from its estimated initial state, over NOISE^2."""
+    ev = fit(spec, runs, [], estimate_initial=True, estimate_initial_angles=True, max_nfev=10)
+    r = np.concatenate([(e.y - p).ravel() for e, p in zip(runs, ev.predictions, strict=True)])
+    return float(np.mean(r**2)) / NOISE**2
+
+
+def test_the_chain_parameters_of_another_rig_are_read_by_name_with_priors_from_its_values():
+    spec = mujoco.MjSpec.from_file(str(ACROBOT))
+    assert not in_rotpend_form(spec)
+    assert in_rotpend_form(load_spec(None))
+    assert [actuator_kind(a) for a in spec.actuators] == ["torque", "torque"]  # measured torques: nothing to fit
+    params = {p.name: p for p in rig_fit_parameters(spec)}
+    assert sorted(params) == sorted(
+        ["mass@upper", "com@upper", "inertia@upper", "mass@lower", "com@lower", "inertia@lower",
+         "damping@q_shoulder", "damping@q_elbow"])  # fmt: skip
+    assert params["com@upper"].value == pytest.approx(0.1)  # along the link, towards the elbow (-z)
+    assert params["mass@upper"].prior.sd == pytest.approx(DEFAULT_PRIORS.mass * 0.3)
+    assert params["com@lower"].prior.sd == pytest.approx(DEFAULT_PRIORS.com * 0.1)  # the end link: to its COM
+    out = spec.copy()
+    for name, value in (("mass@lower", 0.25), ("com@lower", 0.12), ("inertia@lower", 0.002), ("damping@q_elbow", 0.3)):
+        params[name].apply(out, value)
+    assert out.body("lower").mass == 0.25
+    np.testing.assert_allclose(out.body("lower").ipos, [0.0, 0.0, -0.12])
+    np.testing.assert_allclose(out.body("lower").inertia, [0.002] * 3)
+    assert list(out.joint("q_elbow").damping) == [0.3, 0.0, 0.0]
+    shipped = {p.name for p in rig_fit_parameters(load_spec(None))}
+    assert {"gain@motor", "tau@motor"} <= shipped  # a filtered motor has gain and lag
+
+
+def test_generic_identify_recovers_the_damping_and_reaches_the_noise_floor():
+    """The plant is acrobot2 with masses x1.1 and damping x2; the fit starts from acrobot2. The
+    damping enters the dynamics on its own (the torque is measured, so no common scale is free):
+    its 95 % interval must cover the truth. Test runs: with each run's 4 initial-state values
+    estimated, E[MSE] = (1 - 4/800) NOISE^2 per run and its relative sd sqrt(2 / 1600) = 3.5 % over
+    the two test runs, the model's parameter error adds ~ p/n << 1 %: 1.15 is over 4 sd above 1.
+    The start model must be far above it (masses 10 % and damping 2x off)."""
+    start = mujoco.MjSpec.from_file(str(ACROBOT))
+    runs = _runs(_plant())
+    test = [e for e in runs if e.split == "test"]
+    res = identify(start, runs, quiet=True)
+    assert isinstance(res, RigIdentifyResult)
+    assert res.stages[0].experiments == ("run_0", "run_1", "run_2", "run_3")  # kind other included
+    for joint, b in DAMPING.items():
+        lo, hi = res.fit.intervals[f"damping@{joint}"]
+        assert lo <= b <= hi, (joint, lo, b, hi)
+    assert _mse_in_noise_variances(start, test) > 10.0
+    assert _mse_in_noise_variances(res.spec, test) < 1.15
+    assert {t.title for t in res.tables} == {"runs of kind other", "runs of kind sine", "runs of kind chirp"}
+
+
+def _write_dataset(folder: Path, runs: list[Experiment]) -> None:
+    lines = ["[dataset.columns]", 'time = "t"', 'inputs = { T1 = "tau_shoulder", T2 = "tau_elbow" }',
+             'outputs = { a1 = "q_shoulder", a2 = "q_elbow" }']  # fmt: skip
+    for e in runs:
+        rows = [f"{t:.17g},{u[0]:.17g},{u[1]:.17g},{y[0]:.17g},{y[1]:.17g}" for t, u, y in zip(e.t, e.u, e.y, strict=True)]
+        (folder / f"{e.name}.csv").write_text("t,T1,T2,a1,a2\n" + "\n".join(rows) + "\n")
+        lines += ["", "[[experiment]]", f'name = "{e.name}"', f'file = "{e.name}.csv"', f'kind = "{e.kind}"',
+                  f'split = "{e.split}"']  # fmt: skip
+    (folder / "dataset.toml").write_text("\n".join(lines) + "\n")
+
+
+def test_identify_cli_on_another_rig_prints_the_posterior_and_writes_the_fitted_model(tmp_path, capsys):
+    runs = _runs(_plant(), seed=1)
+    _write_dataset(tmp_path, runs)
+    out = tmp_path / "fitted.xml"
+    assert main(["identify", str(tmp_path), "--model", str(ACROBOT), "--out", str(out), "--json", "--quiet"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    rows = {r["name"]: r for r in doc["parameters"]}
+    assert len(rows) == 8
+    assert all(r["at_bound"] is None for r in rows.values())
+    assert all(r["prior_mean"] is not None and r["z"] is not None for r in rows.values())
+    # the (m, c, I) of a link: the data fix combinations, the prior the split
+    assert any({a.split("@")[1], b.split("@")[1]} == {"lower"} for a, b, _ in doc["not_separable"])
+    fitted = mujoco.MjSpec.from_file(str(out))
+    for joint in DAMPING:
+        assert fitted.joint(joint).damping[0] == rows[f"damping@{joint}"]["value"]
+    assert main(["identify", str(tmp_path), "--model", str(ACROBOT), "--out", str(out), "--start", "table4"]) == 2
+    assert "--start table4" in capsys.readouterr().err
