@@ -48,6 +48,7 @@ import numpy as np
 from identification.compare import simulate_experiments
 from identification.experiments import Experiment
 from identification.fitting import IDENTIFIABLE, FitParameter, fit, identifiable_parameter
+from identification.rig_parameters import in_rotpend_form, rig_fit_parameters
 from twin.effects import EFFECTS, add_effect, effect_value, effects_present
 from twin.errors import DatasetError, ModelError, OptionError, ParameterError
 from twin.mjwarnings import collected_warnings
@@ -491,9 +492,10 @@ def refit_candidate(
 
     t0 = time.perf_counter()
     effect = candidate.effect != PARAMETERS_ONLY
-    base = start_combinations(spec, start) if full else spec.copy()
-    prior = read_parameters(base)
-    ident = read_identifiable(base).as_dict()
+    rotpend = in_rotpend_form(spec)  # otherwise the chain's physical parameters under their priors
+    base = start_combinations(spec, start) if full and rotpend else spec.copy()
+    prior = read_parameters(base) if rotpend else None
+    ident = read_identifiable(base).as_dict() if rotpend else {}
     params: list[FitParameter] = []
     unknown = [s for s in starts if s not in STARTS] if full else []
     if unknown or (full and not starts):
@@ -509,13 +511,15 @@ def refit_candidate(
             value0 = _golden(base, candidate, _open_loop(train), floor, nthread, value0)
         add_effect(base, candidate.effect, value0, joint=candidate.joint)
         params.append(_effect_parameter(candidate.effect, candidate.joint, value0))
-    for p in candidate.interacts:
+    for p in candidate.interacts if rotpend else ():
         v = ident[p]
         if v <= 0:
             continue
         params.append(
-            identifiable_parameter(p, v, prior=prior, span=3.0, lower=0.0 if p in ("b1", "b2") else None)
+            identifiable_parameter(p, v, prior=prior, span=3.0, lower=0.0 if p in ("b1", "b2") else None)  # type: ignore[arg-type]
         )
+    rig = [] if rotpend else rig_fit_parameters(base)  # after the effect: the model under test with it
+    params += rig
     fit_runs = _open_loop(train)
     message = ""
     if full:
@@ -575,7 +579,7 @@ def refit_candidate(
         fitted, values, stderr = base, {}, {}
     return _scored(fitted, candidate, train, test, floor=floor, nthread=nthread, k=len(params),
                    value=values.get(candidate.effect, 0.0), stderr=stderr.get(candidate.effect, float("nan")),
-                   parameters={p: float(values[p]) for p in candidate.interacts if p in values},
+                   parameters={p: float(values[p]) for p in (candidate.interacts if rotpend else [q.name for q in rig]) if p in values},
                    seconds=time.perf_counter() - t0, message=message)  # fmt: skip
 
 
@@ -678,7 +682,9 @@ def _from_identify(res, candidate: Candidate, train: Sequence[Experiment], test:
     effect's size and standard error from the last stage that fitted it, every combination
     (``train_pred``: :func:`_train_predictions` if already made)."""
     fitted = res.spec
-    values = dict(read_identifiable(fitted).as_dict())
+    rotpend = in_rotpend_form(fitted)  # otherwise identification.staged.identify_rig's physical parameters
+    values = dict(read_identifiable(fitted).as_dict()) if rotpend else {
+        n: v for n, v in res.stages[-1].fit.values.items() if n.split("@")[0] not in EFFECTS}  # fmt: skip
     value, stderr = 0.0, float("nan")
     if candidate.effect != PARAMETERS_ONLY:
         label = f"{candidate.effect}@{candidate.joint}"
@@ -686,7 +692,8 @@ def _from_identify(res, candidate: Candidate, train: Sequence[Experiment], test:
         fitted_in = [st.fit for st in res.stages if label in st.fit.stderr]
         stderr = fitted_in[-1].stderr[label] if fitted_in else float("nan")
     refitted = Candidate(candidate.effect, candidate.joint,
-                         tuple(n for n in IDENTIFIABLE if n in values and n != REFERENCE))  # fmt: skip
+                         tuple(n for n in (IDENTIFIABLE if rotpend else values)
+                               if n in values and n != REFERENCE))  # fmt: skip
     return _scored(fitted, refitted, train, test, floor=floor, nthread=nthread,
                    k=len({n for st in res.stages for n in st.fit.names}), value=value, stderr=stderr,
                    parameters={p: float(values[p]) for p in refitted.interacts},
@@ -933,9 +940,12 @@ def screen_candidates(
     from scipy.optimize import lsq_linear
 
     runs = _open_loop(train)
-    ident = read_identifiable(spec).as_dict()
-    prior = read_parameters(spec)
+    rig = None if in_rotpend_form(spec) else {p.name: p for p in rig_fit_parameters(spec)}
+    ident = read_identifiable(spec).as_dict() if rig is None else {n: p.value for n, p in rig.items()}
+    prior = read_parameters(spec) if rig is None else None
     def moved(c: Candidate) -> tuple[str, ...]:
+        if rig is not None:  # another rig: its chain's parameters when the caller asks for parameters
+            return tuple(rig) if parameters is not None else ()
         return tuple(parameters) if parameters is not None else c.interacts
 
     params = sorted({p for c in candidates for p in moved(c)})
@@ -943,8 +953,11 @@ def screen_candidates(
     steps = {}
     for p in params:
         s = spec.copy()
-        step = 1e-3 * ident[p] if ident[p] != 0 else 1e-6
-        identifiable_parameter(p, ident[p], prior=prior).apply(s, ident[p] + step)
+        step = 1e-3 * ident[p] if ident[p] != 0 else (1e-6 if rig is None else 1e-3 * rig[p].scale)
+        if rig is None:
+            identifiable_parameter(p, ident[p], prior=prior).apply(s, ident[p] + step)  # type: ignore[arg-type]
+        else:
+            rig[p].apply(s, ident[p] + step)
         steps[p] = step
         jobs.append((p, s))
     probes: dict[str, tuple[float, float]] = {}

@@ -138,3 +138,28 @@ def test_identify_cli_on_another_rig_prints_the_posterior_and_writes_the_fitted_
         assert fitted.joint(joint).damping[0] == rows[f"damping@{joint}"]["value"]
     assert main(["identify", str(tmp_path), "--model", str(ACROBOT), "--out", str(out), "--start", "table4"]) == 2
     assert "--start table4" in capsys.readouterr().err
+
+
+def test_a_candidate_refit_on_another_rig_fits_the_effect_with_the_chain_parameters():
+    """Dry friction hidden on the elbow (0.02 N m, about a tenth of the lower link's gravity torque):
+    the refit with it moves the chain's physical parameters under their priors, not the rotpend's
+    combinations, recovers the size within 3 standard errors and brings the typical test error
+    (mean square over the noise variance, each run counted once) to the floor: the 1.15 of
+    test_generic_identify_recovers_the_damping_and_reaches_the_noise_floor, for the same reason.
+    Without the effect no parameter set gets there."""
+    from identification.candidates import PARAMETERS_ONLY, Candidate, noise_floor, refit_candidate
+    from twin.effects import add_effect
+
+    plant = _plant()
+    add_effect(plant, "dry_friction", 0.02, joint="q_elbow")
+    runs = _runs(plant)
+    train = [e for e in runs if e.split == "train"]
+    test = [e for e in runs if e.split == "test"]
+    spec = mujoco.MjSpec.from_file(str(ACROBOT))
+    floor = noise_floor(train)
+    with_effect = refit_candidate(spec, Candidate("dry_friction", "q_elbow", ()), train, test, floor=floor, nthread=2)
+    assert abs(with_effect.value - 0.02) < 3 * with_effect.stderr
+    assert set(with_effect.parameters) == {p.name for p in rig_fit_parameters(spec)}
+    assert with_effect.test.typical < 1.15
+    without = refit_candidate(spec, Candidate(PARAMETERS_ONLY, "", ()), train, test, floor=floor, nthread=2)
+    assert without.test.typical > 10.0
