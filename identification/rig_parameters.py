@@ -31,7 +31,7 @@ import numpy as np
 
 from identification.fitting import FitParameter, FitResult, Prior
 from twin.errors import ModelError, ParameterError
-from twin.model import BACKLASH_SUFFIX
+from twin.model import BACKLASH_SUFFIX, compile_spec
 
 MASS_SD = 0.10  # relative: a CAD or published link mass is good to about 10 % (fasteners, cables, paint)
 COM_SD = 0.10  # of the link length: CAD puts the centre of mass within a tenth of the link
@@ -228,7 +228,7 @@ def _body_parameters(body: mujoco.MjsBody, ref: mujoco.MjsBody, widths: PriorWid
 
 def _seen_inertia(spec: mujoco.MjSpec) -> dict[str, float]:
     """The inertia each hinge sees at qpos0 (diagonal of the joint-space mass matrix), by name."""
-    model = spec.compile()
+    model = compile_spec(spec, source=spec.modelname or "<spec>")
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     M = np.zeros((model.nv, model.nv))

@@ -163,3 +163,47 @@ def test_a_candidate_refit_on_another_rig_fits_the_effect_with_the_chain_paramet
     assert with_effect.test.typical < 1.15
     without = refit_candidate(spec, Candidate(PARAMETERS_ONLY, "", ()), train, test, floor=floor, nthread=2)
     assert without.test.typical > 10.0
+
+
+SPATIAL = """<mujoco model="spatial3">
+  <compiler angle="radian" inertiafromgeom="false"/>
+  <worldbody>
+    <body name="base">
+      <joint name="yaw" type="hinge" axis="0 0 1"/>
+      <inertial pos="0.05 0 0" mass="1.0" fullinertia="0.02 0.025 0.03 0.001 0.0 0.002"/>
+      <body name="arm" pos="0.1 0 0">
+        <joint name="pitch" type="hinge" axis="0 1 0" damping="0.2"/>
+        <inertial pos="0.1 0.01 0" mass="0.5" quat="0.9238795 0 0 0.3826834" diaginertia="0.004 0.003 0.001"/>
+        <body name="tip" pos="0.3 0 0">
+          <joint name="roll" type="hinge" axis="1 0 0"/>
+          <inertial pos="0 0 0.05" mass="0.1" diaginertia="0.0002 0.0002 0.0001"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <general name="drive" joint="yaw" dyntype="filterexact" dynprm="0.02" gainprm="3"/>
+  </actuator>
+</mujoco>"""
+
+
+def test_a_spatial_chain_gets_axis_inertias_of_its_full_and_rotated_tensors():
+    spec = mujoco.MjSpec.from_string(SPATIAL)
+    params = {p.name: p for p in rig_fit_parameters(spec)}
+    model = spec.compile()
+    for body, axis in (("base", [0, 0, 1]), ("arm", [0, 1, 0]), ("tip", [1, 0, 0])):
+        b = model.body(body)
+        R = np.empty(9)
+        mujoco.mju_quat2Mat(R, b.iquat)
+        R = R.reshape(3, 3)
+        expected = float(np.asarray(axis) @ R @ np.diag(b.inertia) @ R.T @ np.asarray(axis))  # the compiler's own
+        assert params[f"inertia@{body}"].value == pytest.approx(expected, rel=1e-6)
+    assert params["com@arm"].value == pytest.approx(0.1)  # along the link towards the tip (+x)
+    assert params["com@tip"].value == pytest.approx(0.05)  # the end link: towards its centre of mass
+    assert params["gain@drive"].value == 3.0 and params["tau@drive"].value == 0.02
+    out = spec.copy()
+    params["inertia@base"].apply(out, 2 * params["inertia@base"].value)
+    np.testing.assert_allclose(out.body("base").fullinertia, 2 * np.asarray(spec.body("base").fullinertia))
+    params["com@arm"].apply(out, 0.15)
+    np.testing.assert_allclose(out.body("arm").ipos, [0.15, 0.01, 0.0])  # the sideways offset kept
+    assert out.compile().body("base").mass[0] == 1.0
