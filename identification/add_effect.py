@@ -35,6 +35,7 @@ from identification.compare import (
     split_mean,
 )
 from identification.experiments import Experiment
+from identification.rig_parameters import in_rotpend_form
 from twin.effects import EFFECTS, add_effect, effect_value
 from twin.errors import DatasetError, ModelError, OptionError
 from twin.parameters import read_identifiable, save_model
@@ -153,7 +154,9 @@ def add_and_refit(
     if name not in EFFECTS:
         raise ModelError(f"unknown effect {name!r}: known are {', '.join(EFFECTS)}")
     card = EFFECTS[name]
-    where = joint or card.default_joint
+    where = joint or card.default_on(spec)
+    if where not in card.joints_on(spec):
+        raise ModelError(f"effect {name} cannot go on {where!r}: on this model it goes on {', '.join(card.joints_on(spec))}")
     if effect_value(spec, name, joint=where) != 0:
         raise ModelError(
             f"effect {name} on {where} is already in the model (size {effect_value(spec, name, joint=where)})"
@@ -173,7 +176,7 @@ def add_and_refit(
     test = [e for e in experiments if e.split == "test"]
     if not train:
         raise DatasetError("add-effect: the dataset has no train runs to refit on")
-    available = set(read_identifiable(spec).as_dict())
+    available = set(read_identifiable(spec).as_dict()) if in_rotpend_form(spec) else set()
     candidate = Candidate(name, where, _interacts(name, where, available))
     result = refit_candidate(
         spec,

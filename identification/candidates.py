@@ -87,10 +87,26 @@ class Candidate:
     effect: str
     joint: str
     interacts: tuple[str, ...]
+    typical: tuple[float, float] | None = None
+    """(low, high) plausible size on the model the candidate was made for (candidates_for,
+    on_model); None: the shipped rig's range (twin.effects.Effect.typical_range)."""
 
     def __post_init__(self) -> None:
         if self.effect != PARAMETERS_ONLY and self.effect not in EFFECTS:
             raise ModelError(f"candidate: unknown effect {self.effect!r}")
+
+    def size_range(self) -> tuple[float, float]:
+        """(low, high) plausible size of the effect (see ``typical``)."""
+        if self.typical is not None:
+            return self.typical
+        return EFFECTS[self.effect].typical_range(self.joint)
+
+    def on_model(self, spec: mujoco.MjSpec) -> Candidate:
+        """This candidate with its plausible size range read from ``spec``'s rig (unchanged if it
+        has one, or is the parameters-only candidate)."""
+        if self.effect == PARAMETERS_ONLY or self.typical is not None:
+            return self
+        return replace(self, typical=EFFECTS[self.effect].typical_range(self.joint, spec))
 
     @property
     def label(self) -> str:
@@ -142,7 +158,7 @@ def candidates_for(spec: mujoco.MjSpec, *, effects: Sequence[str] | None = None)
             raise ModelError(f"unknown effect {name!r}: known are {', '.join(EFFECTS)}")
         effect = EFFECTS[name]
         pool = actuators if effect.target == "actuator" else joints
-        for where in effect.joints:
+        for where in effect.joints_on(spec):
             if where not in pool or effect_value(spec, name, joint=where) != 0:
                 continue
             nested = [n for n, j, _ in effects_present(spec)
@@ -150,7 +166,7 @@ def candidates_for(spec: mujoco.MjSpec, *, effects: Sequence[str] | None = None)
             if nested:  # dry friction on a joint with static friction (or the reverse): one Coulomb level, not two
                 continue
             inter = _interacts(name, where, available)
-            out.append(Candidate(name, where, inter))
+            out.append(Candidate(name, where, inter, effect.typical_range(where, spec)))
             union.extend(p for p in inter if p not in union)
     out.insert(0, Candidate(PARAMETERS_ONLY, "", tuple(union)))
     return out
@@ -297,10 +313,14 @@ class CandidateResult:
         return self.candidate.label
 
 
-def _effect_parameter(effect: str, joint: str, start: float, *, name: str | None = None) -> FitParameter:
+def _effect_parameter(
+    effect: str, joint: str, start: float, *, name: str | None = None, typical: tuple[float, float] | None = None
+) -> FitParameter:
+    """The effect's size as a fit parameter, bounded around its plausible range ``typical``
+    (None: the shipped rig's)."""
     card = EFFECTS[effect]
     name = name or effect
-    lo, hi = card.typical_range(joint)
+    lo, hi = typical if typical is not None else card.typical_range(joint)
     if card.signed:
         bound = 10.0 * hi
         return FitParameter(
@@ -354,7 +374,7 @@ def _grid_start(
 ) -> float:
     """Best of GRID log-spaced sizes over the effect's typical range (signed effects: both signs)."""
     card = EFFECTS[candidate.effect]
-    lo, hi = card.typical_range(candidate.joint)
+    lo, hi = candidate.size_range()
     values = list(np.geomspace(lo, hi, GRID))
     if card.signed:
         values = values + [-v for v in values]
@@ -488,6 +508,7 @@ def refit_candidate(
     import time
 
     t0 = time.perf_counter()
+    candidate = candidate.on_model(spec)
     effect = candidate.effect != PARAMETERS_ONLY
     rotpend = in_rotpend_form(spec)  # otherwise the chain's physical parameters under their priors
     base = start_combinations(spec, start) if full and rotpend else spec.copy()
@@ -507,7 +528,7 @@ def refit_candidate(
         if searched and not EFFECTS[candidate.effect].signed:
             value0 = _golden(base, candidate, _open_loop(train), floor, nthread, value0)
         add_effect(base, candidate.effect, value0, joint=candidate.joint)
-        params.append(_effect_parameter(candidate.effect, candidate.joint, value0))
+        params.append(_effect_parameter(candidate.effect, candidate.joint, value0, typical=candidate.size_range()))
     for p in candidate.interacts if rotpend else ():
         v = ident[p]
         if v <= 0:
@@ -690,7 +711,7 @@ def _from_identify(res, candidate: Candidate, train: Sequence[Experiment], test:
         stderr = fitted_in[-1].stderr[label] if fitted_in else float("nan")
     refitted = Candidate(candidate.effect, candidate.joint,
                          tuple(n for n in (IDENTIFIABLE if rotpend else values)
-                               if n in values and n != REFERENCE))  # fmt: skip
+                               if n in values and n != REFERENCE), candidate.typical)  # fmt: skip
     return _scored(fitted, refitted, train, test, floor=floor, nthread=nthread,
                    k=len({n for st in res.stages for n in st.fit.names}), value=value, stderr=stderr,
                    parameters={p: float(values[p]) for p in refitted.interacts},
@@ -791,7 +812,7 @@ def negligible(result: CandidateResult) -> bool:
     """Whether a refitted effect's size is below NEGLIGIBLE x its typical range's low end."""
     if result.candidate.effect == PARAMETERS_ONLY:
         return False
-    lo, _ = EFFECTS[result.candidate.effect].typical_range(result.candidate.joint)
+    lo, _ = result.candidate.size_range()
     return abs(result.value) < NEGLIGIBLE * lo
 
 
@@ -849,7 +870,7 @@ def verdict(
         return (
             "No missing effect: every candidate refitted to a negligible size (best: "
             f"{best.label} = {best.value:.3g} {EFFECTS[best.candidate.effect].unit}, below its plausible "
-            f"{EFFECTS[best.candidate.effect].typical_range(best.candidate.joint)[0]:g}); what the refits gain "
+            f"{best.candidate.size_range()[0]:g}); what the refits gain "
             f"(test NRMSE {current_test.mean_nrmse:.4f} -> {best.test.mean_nrmse:.4f}) comes from the other parameters.",
             None,
         )
@@ -937,6 +958,7 @@ def screen_candidates(
     from scipy.optimize import lsq_linear
 
     runs = _open_loop(train)
+    candidates = [c.on_model(spec) for c in candidates]
     rig = None if in_rotpend_form(spec) else {p.name: p for p in rig_fit_parameters(spec)}
     ident = read_identifiable(spec).as_dict() if rig is None else {n: p.value for n, p in rig.items()}
     prior = read_parameters(spec) if rig is None else None
@@ -961,7 +983,7 @@ def screen_candidates(
     for c in candidates:
         if c.effect == PARAMETERS_ONLY:
             continue
-        lo, hi = EFFECTS[c.effect].typical_range(c.joint)
+        lo, hi = c.size_range()
         pr = tuple(float(np.exp(np.log(lo) + f * np.log(hi / lo))) for f in PROBES)
         probes[c.label] = pr
         for v in pr:
@@ -1165,7 +1187,7 @@ def evaluate_candidates(
         beat the current model (the screen then keeps size and probe at 0)."""
         if sc.candidate.effect == PARAMETERS_ONLY:
             return None
-        lo, hi = EFFECTS[sc.candidate.effect].typical_range(sc.candidate.joint)
+        lo, hi = sc.candidate.size_range()
         inside = lo / 20.0 <= abs(sc.value) <= 10.0 * hi
         if inside and (sc.value > 0 or EFFECTS[sc.candidate.effect].signed):
             return sc.value
