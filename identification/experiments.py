@@ -12,10 +12,17 @@ and applied here, so a model file carries them with it:
 - ``effect_offset_<joint>``: sensor offset (rad) added to the reading;
 - ``effect_deadzone_<joint>``: "lo hi" (rad, of the wrapped angle in [0, 2 pi)): the reading is
   clamped to lo while the wrapped angle lies in [lo, hi], as the seed's sensors do (2.2).
+
+Time: a run on a regular grid whose period is a whole number of physics timesteps is simulated
+with its commands held for that many steps and read at every n-th step. A run with irregular
+sample times (a real logger's jitter) is simulated at its recorded times (:func:`schedule`,
+:func:`hold_on_steps`, :func:`read_at_samples`): the physics keeps the model's own timestep, and
+the same batched ``mujoco.rollout`` call serves both.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -37,13 +44,29 @@ KINDS = ("free_swing", "step", "chirp", "sine", "sine_ramp", "waveform", "closed
 SPLITS = ("train", "test")
 
 
+_REGULAR_RTOL = 1e-6  # relative spread of the steps of a regular grid (text rounding of t)
+
+
+def is_regular(t: np.ndarray) -> bool:
+    """True when the steps of ``t`` are one period (relative spread up to 1e-6, text rounding)."""
+    dt = np.diff(t)
+    return bool(dt[0] > 0 and np.allclose(dt, dt[0], rtol=_REGULAR_RTOL, atol=1e-9))
+
+
 @dataclass(frozen=True)
 class Experiment:
-    """One run: t (N,) s on a regular grid, u (N, nu) commands, y (N, ny) measured angles (rad).
+    """One run: t (N,) s, u (N, nu) commands, y (N, ny) measured angles (rad).
 
     ``inputs`` names the actuators (columns of u), ``outputs`` the joints (columns of y). ``fixed``
     maps held joints to their angle. ``controller`` holds the settings of the controller that ran a
     closed-loop record (None for open-loop runs).
+
+    ``t`` is either a regular grid (``regular``; the sample period ``h`` is its step) or the
+    recorded times of an irregular run, strictly increasing; such a run is simulated at those times
+    and ``h`` is its nominal period: ``period`` if given (a dataset's ``h``), else the median step.
+    ``resampled_from`` is the median step (s) of the recorded times of a run the loader resampled
+    onto its regular grid (None if it was not); ``segment`` is (k, n) for the k-th of the n pieces
+    a run with time gaps was split into (None for a whole run).
     """
 
     name: str
@@ -57,6 +80,10 @@ class Experiment:
     fixed: Mapping[str, float] = field(default_factory=dict)
     source: str = ""
     controller: Mapping[str, object] | None = None
+    period: float | None = None
+    resampled_from: float | None = None
+    segment: tuple[int, int] | None = None
+    regular: bool = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         where = self.source or self.name
@@ -72,13 +99,18 @@ class Experiment:
         if self.y.shape != (n, len(self.outputs)):
             raise DatasetError(f"{where}: y has shape {self.y.shape}, expected {(n, len(self.outputs))}")
         dt = np.diff(self.t)
-        if not np.allclose(dt, dt[0], rtol=1e-6, atol=1e-9) or dt[0] <= 0:
-            raise DatasetError(f"{where}: time is not a regular increasing grid")
+        if not np.all(dt > 0):
+            raise DatasetError(f"{where}: time is not strictly increasing")
+        if self.period is not None and not (math.isfinite(self.period) and self.period > 0):
+            raise DatasetError(f"{where}: period {self.period!r} must be a positive number of s")
+        object.__setattr__(self, "regular", is_regular(self.t))
 
     @property
     def h(self) -> float:
-        """Sample period in s."""
-        return float(self.t[1] - self.t[0])
+        """Sample period in s: the grid's step, or the nominal period of an irregular run."""
+        if self.regular:
+            return float(self.t[1] - self.t[0])
+        return float(self.period) if self.period is not None else float(np.median(np.diff(self.t)))
 
     @property
     def free_outputs(self) -> tuple[str, ...]:
@@ -111,26 +143,28 @@ class Addresses:
     qpos: tuple[tuple[int, ...], ...]  # per output joint: its qpos address and its backlash's
     dof: tuple[int, ...]
     act: tuple[int, ...]  # per input: actuator id
+    vel: tuple[tuple[int, ...], ...] = ()  # per output joint: its dof address and its backlash's
 
 
 def addresses(model: mujoco.MjModel, exp: Experiment) -> Addresses:
     """Resolve, by name, the qpos/dof addresses of ``exp``'s free outputs and its actuator ids."""
-    qpos, dof = [], []
+    qpos, dof, vel = [], [], []
     for name in exp.free_outputs:
         jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
         if jid < 0:
             raise ModelError(f"{exp.source or exp.name}: model has no joint {name!r}")
-        adrs = [int(model.jnt_qposadr[jid])]
+        joints = [jid]
         bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name + BACKLASH_SUFFIX)
         if bid >= 0:
-            adrs.append(int(model.jnt_qposadr[bid]))
-        qpos.append(tuple(adrs))
+            joints.append(bid)
+        qpos.append(tuple(int(model.jnt_qposadr[j]) for j in joints))
+        vel.append(tuple(int(model.jnt_dofadr[j]) for j in joints))
         dof.append(int(model.jnt_dofadr[jid]))
     acts = []
     for name in exp.inputs:
         aid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
         acts.append(aid)  # -1: actuator removed with a held joint; its command is ignored
-    return Addresses(tuple(qpos), tuple(dof), tuple(acts))
+    return Addresses(tuple(qpos), tuple(dof), tuple(acts), tuple(vel))
 
 
 def compile_for(spec: mujoco.MjSpec, exp: Experiment) -> mujoco.MjModel:
@@ -141,6 +175,142 @@ def compile_for(spec: mujoco.MjSpec, exp: Experiment) -> mujoco.MjModel:
     model = compile_spec(spec, source=exp.source or exp.name)
     model.opt.disableflags |= _UNUSED_STAGES
     return model
+
+
+_ON_GRID = 1e-6  # physics steps: a sample time this close to a step boundary lies on it (rounding of t)
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """An irregular run on the physics grid of timestep ``dt`` (see :func:`schedule`).
+
+    ``nstep`` physics steps are simulated from the first sample time; step j holds the input of
+    sample ``held[j]``; sample k is read between the states ``left[k]`` and ``left[k] + 1``, at the
+    fraction ``frac[k]`` in [0, 1) of that step (0: exactly at state ``left[k]``).
+    """
+
+    dt: float
+    nstep: int
+    held: np.ndarray  # (nstep,) int
+    left: np.ndarray  # (N,) int
+    frac: np.ndarray  # (N,) float
+
+
+def schedule(t: np.ndarray, dt: float) -> Schedule:
+    """Map the sample times ``t`` (N,) s of a run onto the physics steps of timestep ``dt``.
+
+    Inputs are zero-order held from t_k to t_{k+1}: each physics step takes the input of the last
+    sample at or before the step's start time. So the input switch times are quantized to the
+    physics step: the command of sample k starts at the first step boundary at or after t_k, a
+    delay delta_k in [0, dt) (none when t_k lies on the grid, as on a regular grid whose period is a
+    whole number of steps), and a sample shorter than dt may never be applied. The applied input
+    then differs from the exact hold by a pulse of height du_k (the change of command at sample k)
+    and width delta_k: an impulse error of at most |B du_k| dt per switch (B the actuator's gain),
+    which reaches the angle through the inverse inertia, growing at most like (t - t_k) / I
+    until the swing turns (and bounded by 1 / (I w) for an oscillation at w). This error is first
+    order in dt, unlike the 4th-order integration and read-out (:func:`read_at_samples`), so it
+    dominates: for a smooth input it amounts to an input delay between 0 and dt, dt / 2 on average.
+    Halving the model's timestep halves it.
+
+    Sample times within 1e-6 steps of a step boundary count as on it (text rounding of t), so a
+    regular grid given as times gives exactly the commands of the regular path.
+    """
+    r = (np.asarray(t, dtype=float) - float(t[0])) / dt
+    near = np.round(r)
+    on = np.abs(r - near) <= _ON_GRID
+    left = np.where(on, near, np.floor(r)).astype(np.int64)
+    frac = np.where(on, 0.0, r - left)
+    switch = np.where(on, near, np.floor(r) + 1).astype(np.int64)  # first step starting at or after t_k
+    nstep = int(left[-1] + (frac[-1] > 0))
+    held = np.searchsorted(switch, np.arange(nstep), side="right") - 1
+    return Schedule(float(dt), nstep, held, left, frac)
+
+
+def hold_on_steps(u: np.ndarray, sched: Schedule) -> np.ndarray:
+    """Per-sample inputs (N, ...) as the (nstep, ...) per-step inputs of :func:`schedule`'s hold."""
+    return np.asarray(u)[sched.held]
+
+
+def read_at_samples(q: np.ndarray, v: np.ndarray, sched: Schedule) -> np.ndarray:
+    """An angle at the sample times from its simulated angle ``q`` and velocity ``v`` (nstep + 1,)
+    at the physics steps: cubic Hermite interpolation between the two bracketing steps.
+
+    Why it is 4th-order accurate, matching RK4: the cubic Hermite interpolant of a smooth q from q
+    and its derivative at both ends of a step of length dt errs by (s (1 - s))^2 dt^4 / 4! times
+    the 4th derivative of q somewhere in the step, at most dt^4 / 384 of its maximum (s the
+    fraction of the step). The end values are the integrator's states: RK4's global error is
+    O(dt^4) in the angle and in the velocity, and they enter the interpolant with weights of at
+    most 1 (on the angles) and 4 dt / 27 (on the velocities), so they add O(dt^4) as well. Linear
+    interpolation of the angle alone would be O(dt^2) and lose RK4's accuracy between steps;
+    Hermite needs nothing beyond the states each step already gives. (With a first-order
+    integrator the states' own O(dt) error dominates instead.) Samples on a step boundary read the
+    state exactly. Across a backlash impact q is not smooth and the bound holds on either side only.
+    """
+    i, s = sched.left, sched.frac
+    j = np.minimum(i + 1, len(q) - 1)
+    s2, s3 = s * s, s * s * s
+    dt = sched.dt
+    herm = (
+        (2 * s3 - 3 * s2 + 1) * q[i]
+        + (s3 - 2 * s2 + s) * dt * v[i]
+        + (3 * s2 - 2 * s3) * q[j]
+        + (s3 - s2) * dt * v[j]
+    )
+    return np.where(s == 0.0, q[i], herm)
+
+
+def sample_outputs(
+    model: mujoco.MjModel, exp: Experiment, adr: Addresses, sched: Schedule, traj: np.ndarray
+) -> np.ndarray:
+    """y_hat (N, ny) of an irregular run from its full-physics states ``traj`` (nstep + 1, nstate)
+    at the physics steps (the initial state first): held outputs read their held angle."""
+    y = np.empty((len(exp.t), len(exp.outputs)))
+    free = exp.free_outputs
+    for col, name in enumerate(exp.outputs):
+        if name in exp.fixed:
+            y[:, col] = exp.fixed[name]
+            continue
+        k = free.index(name)
+        q = traj[:, 1 + np.array(adr.qpos[k])].sum(axis=1)
+        v = traj[:, 1 + model.nq + np.array(adr.vel[k])].sum(axis=1)
+        y[:, col] = apply_measurement_effects(model, name, read_at_samples(q, v, sched))
+    return y
+
+
+def step_controls(
+    model: mujoco.MjModel, exp: Experiment, adr: Addresses, sched: Schedule, nstep: int
+) -> np.ndarray:
+    """Per-step commands (nstep, nu) of an irregular run as the motor sees them (input effects),
+    held by :func:`hold_on_steps` and padded with the last held command up to ``nstep``."""
+    ctrl = np.zeros((nstep, model.nu))
+    for j, (name, aid) in enumerate(zip(exp.inputs, adr.act, strict=True)):
+        if aid < 0:
+            continue
+        u = hold_on_steps(apply_input_effects(model, name, exp.u[:, j]), sched)
+        ctrl[: len(u), aid] = u
+        ctrl[len(u) :, aid] = u[-1]
+    return ctrl
+
+
+def _initial_state(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    exp: Experiment,
+    adr: Addresses,
+    init: Mapping[str, tuple[float, float]] | None,
+) -> np.ndarray:
+    """Full-physics state at rest at the first reading (less the sensor offset), or ``init``."""
+    mujoco.mj_resetData(model, data)
+    for k, name in enumerate(exp.free_outputs):
+        col = exp.outputs.index(name)
+        offset = _numeric(model, f"effect_offset_{name}")
+        reading = float(exp.y[0, col]) - (float(offset[0]) if offset is not None else 0.0)
+        angle, velocity = (init or {}).get(name, (reading, 0.0))
+        data.qpos[adr.qpos[k][0]] = angle
+        data.qvel[adr.dof[k]] = velocity
+    state = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+    mujoco.mj_getState(model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    return state
 
 
 def predict(
@@ -157,13 +327,30 @@ def predict(
     (angle rad, velocity rad/s). Commands are zero-order held for one sample period and pass
     through the input effects; readings pass through the measurement effects. Returns arrays of
     shape (N_i, len(outputs)); held outputs read their held angle. Runs of different length are
-    batched in one ``mujoco.rollout`` call, padded with their last command.
+    batched in one ``mujoco.rollout`` call, padded with their last command. Regular runs share one
+    sample period, a whole number of timesteps; irregular runs are simulated at their recorded
+    times (:func:`schedule`, :func:`read_at_samples`) in a second batched call.
     """
     if not experiments:
         return []
     initial = list(initial) if initial is not None else [None] * len(experiments)
+    out: list[np.ndarray | None] = [None] * len(experiments)
+    for regular, simulate in ((True, _predict_regular), (False, _predict_irregular)):
+        idx = [i for i, e in enumerate(experiments) if e.regular == regular]
+        if idx:
+            preds = simulate(model, [experiments[i] for i in idx], [initial[i] for i in idx], nthread)
+            for i, y in zip(idx, preds, strict=True):
+                out[i] = y
+    return out  # type: ignore[return-value]
+
+
+def _predict_regular(
+    model: mujoco.MjModel,
+    experiments: Sequence[Experiment],
+    initial: Sequence[Mapping[str, tuple[float, float]] | None],
+    nthread: int | None,
+) -> list[np.ndarray]:
     data = mujoco.MjData(model)
-    spec_state = mujoco.mjtState.mjSTATE_FULLPHYSICS
     nsub_f = experiments[0].h / model.opt.timestep
     nsub = round(nsub_f)
     if abs(nsub_f - nsub) > 1e-6 or nsub < 1:
@@ -175,17 +362,7 @@ def predict(
     for exp, init in zip(experiments, initial, strict=True):
         adr = addresses(model, exp)
         addrs.append(adr)
-        mujoco.mj_resetData(model, data)
-        for k, name in enumerate(exp.free_outputs):
-            col = exp.outputs.index(name)
-            offset = _numeric(model, f"effect_offset_{name}")
-            reading = float(exp.y[0, col]) - (float(offset[0]) if offset is not None else 0.0)
-            angle, velocity = (init or {}).get(name, (reading, 0.0))
-            data.qpos[adr.qpos[k][0]] = angle
-            data.qvel[adr.dof[k]] = velocity
-        state = np.empty(mujoco.mj_stateSize(model, spec_state))
-        mujoco.mj_getState(model, data, state, spec_state)
-        states0.append(state)
+        states0.append(_initial_state(model, data, exp, adr, init))
         ctrl = np.zeros((nmax - 1, model.nu))
         for j, (name, aid) in enumerate(zip(exp.inputs, adr.act, strict=True)):
             if aid < 0:
@@ -213,6 +390,33 @@ def predict(
             y[:, col] = apply_measurement_effects(model, name, angle)
         out.append(y)
     return out
+
+
+def _predict_irregular(
+    model: mujoco.MjModel,
+    experiments: Sequence[Experiment],
+    initial: Sequence[Mapping[str, tuple[float, float]] | None],
+    nthread: int | None,
+) -> list[np.ndarray]:
+    data = mujoco.MjData(model)
+    scheds = [schedule(e.t, model.opt.timestep) for e in experiments]
+    nmax = max(s.nstep for s in scheds)
+    addrs = [addresses(model, e) for e in experiments]
+    states0 = np.array(
+        [_initial_state(model, data, e, a, i) for e, a, i in zip(experiments, addrs, initial, strict=True)]
+    )
+    datas = [mujoco.MjData(model) for _ in range(max(1, nthread or 1))]
+    if model.nu:
+        controls = np.array(
+            [step_controls(model, e, a, s, nmax) for e, a, s in zip(experiments, addrs, scheds, strict=True)]
+        )
+        states, _ = rollout.rollout(model, datas, states0, controls)
+    else:
+        states, _ = rollout.rollout(model, datas, states0, nstep=nmax)
+    return [
+        sample_outputs(model, e, a, s, np.vstack([states0[i][None], states[i, : s.nstep]]))
+        for i, (e, a, s) in enumerate(zip(experiments, addrs, scheds, strict=True))
+    ]
 
 
 def residuals(experiments: Sequence[Experiment], predictions: Sequence[np.ndarray]) -> list[np.ndarray]:

@@ -46,6 +46,9 @@ from identification.experiments import (
     apply_input_effects,
     apply_measurement_effects,
     compile_for,
+    sample_outputs,
+    schedule,
+    step_controls,
 )
 from twin.errors import DatasetError, ModelError, ParameterError, show
 from twin.mjwarnings import collected_warnings
@@ -319,11 +322,48 @@ class _Simulator:
         out: list[np.ndarray | None] = [None] * len(rows)
         groups: dict[tuple, list[int]] = {}
         for k, row in enumerate(rows):
-            groups.setdefault(self.group_key(row), []).append(k)
-        for key, members in groups.items():
-            for k, y in zip(members, self._run_group([rows[k] for k in members], key), strict=True):
+            groups.setdefault((self.group_key(row), self.experiments[row.exp].regular), []).append(k)
+        for (key, regular), members in groups.items():
+            run_group = self._run_group if regular else self._run_irregular
+            for k, y in zip(members, run_group([rows[k] for k in members], key), strict=True):
                 out[k] = y
         return out  # type: ignore[return-value]
+
+    def _run_irregular(self, rows: Sequence[_Row], key: tuple) -> list[np.ndarray]:
+        """Rows of irregular runs: simulated at their recorded times on the model's own timestep
+        (identification.experiments.schedule: inputs held, outputs read by Hermite interpolation)."""
+        first = rows[0].model
+        scheds = [schedule(self.experiments[r.exp].t, r.model.opt.timestep) for r in rows]
+        addrs = [addresses(r.model, self.experiments[r.exp]) for r in rows]
+        n = max(s.nstep for s in scheds)
+        if key not in self._datas:
+            self._datas[key] = [mujoco.MjData(first) for _ in range(self.nthread)]
+        datas = self._datas[key]
+        states0 = np.empty((len(rows), mujoco.mj_stateSize(first, _STATE)))
+        controls = np.empty((len(rows), n, first.nu))
+        for i, (row, adr, sched) in enumerate(zip(rows, addrs, scheds, strict=True)):
+            exp = self.experiments[row.exp]
+            mujoco.mj_resetData(row.model, datas[0])
+            for k, (angle, velocity) in enumerate(row.init):
+                datas[0].qpos[adr.qpos[k][0]] = angle
+                datas[0].qvel[adr.dof[k]] = velocity
+            mujoco.mj_getState(row.model, datas[0], states0[i], _STATE)
+            controls[i] = step_controls(row.model, exp, adr, sched, n)
+        models = [r.model for r in rows]
+        t0 = time.perf_counter()
+        with collected_warnings() as warned:
+            if first.nu:
+                states, _ = rollout.rollout(models, datas, states0, controls)
+            else:
+                states, _ = rollout.rollout(models, datas, states0, nstep=n)
+        self.diverged += len(warned)
+        self.seconds += time.perf_counter() - t0
+        self.steps += len(rows) * n
+        return [
+            sample_outputs(r.model, self.experiments[r.exp], adr, sched,
+                           np.vstack([states0[i][None], states[i, : sched.nstep]]))
+            for i, (r, adr, sched) in enumerate(zip(rows, addrs, scheds, strict=True))
+        ]  # fmt: skip
 
     def _run_group(self, rows: Sequence[_Row], key: tuple) -> list[np.ndarray]:
         first = rows[0].model
