@@ -20,7 +20,13 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from identification.experiments import Experiment, apply_measurement_effects, compile_for, predict
+from identification.experiments import (
+    Experiment,
+    apply_measurement_effects,
+    compile_for,
+    predict,
+    timing_notes,
+)
 from identification.metrics import nrmse
 from twin.errors import ModelError
 
@@ -241,7 +247,7 @@ def compare(
     elif isinstance(initial, str):
         raise ValueError(f"compare: initial {initial!r} must be 'estimate', 'rest' or a sequence")
     preds = simulate_experiments(spec, experiments, initial=initial, nthread=nthread)
-    notes = []
+    notes = timing_notes(experiments)
     for exp, p in zip(experiments, preds, strict=True):
         if not np.all(np.isfinite(p)):
             notes.append(f"{exp.name}: simulation diverged (non-finite angles)")

@@ -46,6 +46,7 @@ a coarse sensor's count: :func:`_check_degrees`, :func:`_check_units`). Nothing 
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 import re
 import tomllib
@@ -56,7 +57,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from identification.experiments import KINDS, SPLITS, Experiment
+from identification.experiments import KINDS, SPLITS, Experiment, is_regular
 from twin.errors import DatasetError, one_line, show
 from twin.files import atomic_write
 from twin.model import load_spec
@@ -67,9 +68,22 @@ DEFAULT_COLUMNS: Mapping[str, object] = {
     "inputs": {"u": "motor"},
     "outputs": {"theta1": "theta1", "theta2": "theta2"},
 }
-_EXPERIMENT_FIELDS = {"name", "file", "kind", "split", "fixed", "initial", "controller", "columns"}
+_EXPERIMENT_FIELDS = {
+    "name", "file", "kind", "split", "fixed", "initial", "controller", "columns", "resample", "max_gap",
+}  # fmt: skip
 _COLUMN_FIELDS = {"time", "inputs", "outputs", "voltages"}
 _TIME_RTOL = 1e-6  # relative jitter of the sample period allowed (text rounding of t)
+GAP_RATIO = 10.0
+"""A time step longer than this many median steps is a gap: samples were lost there.
+
+A logger's jitter stays within a few median steps (steps of 1.2 to 8.4 ms around 5 ms are at most
+1.7 times the median), and a run's inputs are held from one sample to the next; across a step ten
+times the typical one the command is unknown, and holding the last one would feed the model a
+command it may never have had for that long. Such a run is split there into pieces, each simulated
+from its own estimated initial state; ``max_gap`` (s) in dataset.toml sets the threshold instead.
+"""
+_TIMING_FIELDS = ("resample", "max_gap")  # per dataset ([dataset]) or per experiment
+_MIN_SEGMENT = 3  # samples: a piece between gaps needs a first angle and a velocity to start from
 _DEGREE_SPAN = 4 * math.pi  # rad: an open-loop angle column spanning more looks like degrees
 _COARSEST_SENSOR = 2 * math.pi / 256  # rad: one count of a 256-count encoder (1.4 degrees)
 _UNIT_RATIO = math.sqrt(180 / math.pi)  # halfway, in log scale, between the same unit and degrees
@@ -272,25 +286,82 @@ def _row_line(first: int | None, index: int) -> int | None:
 
 
 def _check_time(t: np.ndarray, *, path: Path, first: int | None, h: float | None) -> None:
+    """Refuse time that does not increase (a repeated or backward time, naming its row), a regular
+    grid whose period is not ``h``, and irregular time whose median step is not within a factor of
+    2 of ``h`` (for irregular time ``h`` is the nominal period: a logger's steps jitter around it)."""
     if len(t) < 2:
         raise DatasetError("needs at least two samples", path=path)
     dt = np.diff(t)
     back = np.flatnonzero(dt <= 0)
     if back.size:
+        i = int(back[0])
+        what = "repeats" if dt[i] == 0 else "goes back"
         raise DatasetError(
-            f"time is not increasing (t = {show(t[back[0] + 1])} after {show(t[back[0]])})",
-            path=path,
-            line=_row_line(first, int(back[0]) + 1),
-        )
-    period = h if h is not None else float(dt[0])
-    off = np.flatnonzero(np.abs(dt - period) > _TIME_RTOL * period + 1e-12)
-    if off.size:
-        i = int(off[0])
-        raise DatasetError(
-            f"irregular time: step {dt[i]:.9g} s, expected {period:.9g} s (no resampling is done)",
+            f"time is not increasing: it {what} (t = {show(t[i + 1])} after {show(t[i])})",
             path=path,
             line=_row_line(first, i + 1),
         )
+    if h is None:
+        return
+    if is_regular(t):
+        if abs(dt[0] - h) > _TIME_RTOL * h + 1e-12:
+            raise DatasetError(
+                f"sample period {dt[0]:.9g} s differs from dataset.h = {h:.9g} s",
+                path=path,
+                line=_row_line(first, 1),
+            )
+        return
+    median = float(np.median(dt))
+    if not h / 2 <= median <= 2 * h:
+        raise DatasetError(
+            f"irregular time with a median step of {median:.6g} s, not near the nominal dataset.h = {h:.9g} s",
+            path=path,
+        )
+
+
+def _max_gap(t: np.ndarray, given: float | None) -> float:
+    """The longest step that is not a gap: ``given`` (max_gap in dataset.toml), else
+    :data:`GAP_RATIO` times the median step."""
+    return given if given is not None else GAP_RATIO * float(np.median(np.diff(t)))
+
+
+def _segments(t: np.ndarray, *, max_gap: float, path: Path, first: int | None) -> list[slice]:
+    """The pieces of a run between its time gaps (steps longer than ``max_gap``); a piece of fewer
+    than :data:`_MIN_SEGMENT` samples is refused, naming the row after its gap."""
+    dt = np.diff(t)
+    cuts = (np.flatnonzero(dt > max_gap) + 1).tolist()
+    bounds = [0, *cuts, len(t)]
+    pieces = [slice(a, b) for a, b in itertools.pairwise(bounds)]
+    for piece in pieces:
+        n = piece.stop - piece.start
+        if n < _MIN_SEGMENT:
+            raise DatasetError(
+                f"time gaps leave a piece of {n} sample(s) at t = {show(t[piece.start])} (a gap is a step over "
+                f"max_gap = {max_gap:.6g} s): set max_gap in dataset.toml or remove those rows",
+                path=path,
+                line=_row_line(first, piece.start),
+            )
+    return pieces
+
+
+def resample(
+    t: np.ndarray, u: np.ndarray, y: np.ndarray, period: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A run (t (N,), u (N, nu), y (N, ny)) on the regular grid t0 + k period up to its last time.
+
+    Inputs are zero-order held (the command of the last sample at or before each grid time, as the
+    rig applied it); angles are interpolated by a not-a-knot cubic spline through the samples,
+    whose error on a smooth motion is at most 5/384 s^4 max|q''''| for steps s (4th order: for
+    a 10 rad/s swing sampled at 8 ms, ~5e-7 of its amplitude). The spline passes through every
+    reading, so noise and quantization are carried to the grid, mixed between neighbouring
+    samples, not filtered.
+    """
+    from scipy.interpolate import CubicSpline
+
+    count = math.floor((t[-1] - t[0]) / period * (1 + 1e-12)) + 1
+    grid = t[0] + period * np.arange(count)
+    held = np.searchsorted(t, grid + 1e-9 * period, side="right") - 1
+    return grid, u[held], CubicSpline(t, y, axis=0)(grid)
 
 
 def _model_names(spec: mujoco.MjSpec) -> tuple[set[str], set[str], dict[str, tuple[float, float]]]:
@@ -365,6 +436,7 @@ def load_dataset(path: str | Path, *, model_spec: mujoco.MjSpec | None = None) -
     h = meta.get("h")
     if h is not None and (isinstance(h, bool) or not isinstance(h, (int, float)) or not h > 0):
         raise DatasetError(f"field dataset.h = {show(h)}: must be a positive number (s)", path=manifest)
+    timing = {key: _seconds(meta.get(key), f"dataset.{key}", path=manifest) for key in _TIMING_FIELDS}
     entries = doc.get("experiment")
     if not isinstance(entries, list) or not entries:
         raise DatasetError("no [[experiment]] tables", path=manifest)
@@ -432,11 +504,27 @@ def load_dataset(path: str | Path, *, model_spec: mujoco.MjSpec | None = None) -
                 raise DatasetError(
                     f"{where}: input actuator {actuator!r} is not in the model", path=manifest, line=start
                 )
-        checked.append({**entry, "_fixed": fixed, "_initial": initial, "_columns": columns, "_line": start})
+        own = {
+            key: _seconds(entry.get(key), f"{where}: field {key}", path=manifest, line=line(key))
+            for key in _TIMING_FIELDS
+        }
+        chosen = {key: own[key] if own[key] is not None else timing[key] for key in _TIMING_FIELDS}
+        checked.append({**entry, "_fixed": fixed, "_initial": initial, "_columns": columns, "_line": start,
+                        "_timing": chosen})  # fmt: skip
     _assign_splits(checked)
-    experiments = tuple(_load_experiment(folder, entry, meta, h=h, ranges=ranges) for entry in checked)
-    _check_units(checked, experiments)
+    pairs = [(e, x) for e in checked for x in _load_experiment(folder, e, meta, h=h, ranges=ranges)]
+    experiments = tuple(x for _, x in pairs)
+    _check_units([e for e, _ in pairs], experiments)
     return Dataset(experiments=experiments, path=folder, metadata=dict(meta))
+
+
+def _seconds(value: object, field: str, *, path: Path, line: int | None = None) -> float | None:
+    """A resample/max_gap field: None when absent, else a positive finite number of seconds."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+        raise DatasetError(f"{field} = {show(value)}: must be a positive number (s)", path=path, line=line)
+    return float(value)
 
 
 def _load_experiment(
@@ -446,7 +534,7 @@ def _load_experiment(
     *,
     h: float | None,
     ranges: Mapping[str, tuple[float, float]],
-) -> Experiment:
+) -> list[Experiment]:
     file = folder / str(entry["file"])
     manifest = folder / MANIFEST
     if not file.is_file():
@@ -514,19 +602,61 @@ def _load_experiment(
         else:
             _check_degrees(values, column=column, kind=str(entry["kind"]), path=file)
         y[:, k] = values
-    return Experiment(
-        name=str(entry["name"]),
-        kind=str(entry["kind"]),
-        t=t,
-        u=u,
-        y=y,
-        split=str(entry["split"]),
-        inputs=tuple(a for _, a in cmap.inputs),
-        outputs=tuple(j for _, j in cmap.outputs),
-        fixed=fixed,
-        source=str(file),
-        controller=dict(entry["controller"]) if entry.get("controller") is not None else None,  # type: ignore[arg-type]
-    )
+    return _pieces(entry, file, t, u, y, h=h, first=first)
+
+
+def _pieces(
+    entry: Mapping[str, object],
+    file: Path,
+    t: np.ndarray,
+    u: np.ndarray,
+    y: np.ndarray,
+    *,
+    h: float | None,
+    first: int | None,
+) -> list[Experiment]:
+    """The run as Experiments: one, or one per piece between time gaps (named ``<name>.part<k>``),
+    each resampled onto its ``resample`` grid if the manifest asks for one."""
+    cmap: _ColumnMap = entry["_columns"]  # type: ignore[assignment]
+    timing: Mapping[str, float | None] = entry["_timing"]  # type: ignore[assignment]
+    pieces = [slice(0, len(t))]
+    if not is_regular(t):
+        pieces = _segments(t, max_gap=_max_gap(t, timing["max_gap"]), path=file, first=first)
+    out = []
+    for k, piece in enumerate(pieces, start=1):
+        tk, uk, yk = t[piece], u[piece], y[piece]
+        period, resampled_from = (h if not is_regular(tk) else None), None
+        every = timing["resample"]
+        if every is not None and not (is_regular(tk) and abs(tk[1] - tk[0] - every) <= _TIME_RTOL * every):
+            if tk[-1] - tk[0] < every:
+                raise DatasetError(
+                    f"a piece of {show(tk[-1] - tk[0])} s at t = {show(tk[0])} is shorter than resample = {every} s",
+                    path=file,
+                    line=_row_line(first, piece.start),
+                )
+            resampled_from = float(np.median(np.diff(tk)))
+            tk, uk, yk = resample(tk, uk, yk, every)
+            period = None
+        name = str(entry["name"]) if len(pieces) == 1 else f"{entry['name']}.part{k}"
+        out.append(
+            Experiment(
+                name=name,
+                kind=str(entry["kind"]),
+                t=tk,
+                u=uk,
+                y=yk,
+                split=str(entry["split"]),
+                inputs=tuple(a for _, a in cmap.inputs),
+                outputs=tuple(j for _, j in cmap.outputs),
+                fixed=entry["_fixed"],  # type: ignore[arg-type]
+                source=str(file),
+                controller=dict(entry["controller"]) if entry.get("controller") is not None else None,  # type: ignore[arg-type]
+                period=period,
+                resampled_from=resampled_from,
+                segment=(k, len(pieces)) if len(pieces) > 1 else None,
+            )
+        )
+    return out
 
 
 # -- degrees ----------------------------------------------------------------------------------------

@@ -422,3 +422,23 @@ def _predict_irregular(
 def residuals(experiments: Sequence[Experiment], predictions: Sequence[np.ndarray]) -> list[np.ndarray]:
     """Measured minus predicted angles per run, shape (N_i, ny) each."""
     return [e.y - p for e, p in zip(experiments, predictions, strict=True)]
+
+
+def timing_notes(experiments: Sequence[Experiment]) -> list[str]:
+    """One line each for the runs resampled onto a regular grid, the runs simulated at their
+    irregular recorded times and the runs split at time gaps (none for regular, whole runs)."""
+    resampled = [f"{e.name} (median step {1e3 * e.resampled_from:.3g} ms -> h = {1e3 * e.h:.3g} ms)"
+                 for e in experiments if e.resampled_from is not None]  # fmt: skip
+    irregular = [e.name for e in experiments if not e.regular]
+    pieces: dict[str, int] = {}
+    for e in experiments:
+        if e.segment is not None:
+            pieces[e.name.rsplit(".part", 1)[0]] = e.segment[1]
+    lines = []
+    if resampled:
+        lines.append("resampled onto a regular grid (angles by cubic spline, inputs held): " + ", ".join(resampled))
+    if irregular:
+        lines.append("simulated at the recorded irregular times (inputs held): " + ", ".join(irregular))
+    if pieces:
+        lines.append("split at time gaps into pieces: " + ", ".join(f"{n} x{k}" for n, k in pieces.items()))
+    return lines
