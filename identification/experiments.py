@@ -177,6 +177,15 @@ def compile_for(spec: mujoco.MjSpec, exp: Experiment) -> mujoco.MjModel:
     return model
 
 
+def on_step_grid(exp: Experiment, timestep: float) -> bool:
+    """True when ``exp`` is regular with a period of a whole number of ``timestep``: the fast path
+    (commands repeated per step, every n-th state read) simulates it."""
+    if not exp.regular:
+        return False
+    nsub = exp.h / timestep
+    return round(nsub) >= 1 and abs(nsub - round(nsub)) <= 1e-6
+
+
 _ON_GRID = 1e-6  # physics steps: a sample time this close to a step boundary lies on it (rounding of t)
 
 
@@ -327,16 +336,17 @@ def predict(
     (angle rad, velocity rad/s). Commands are zero-order held for one sample period and pass
     through the input effects; readings pass through the measurement effects. Returns arrays of
     shape (N_i, len(outputs)); held outputs read their held angle. Runs of different length are
-    batched in one ``mujoco.rollout`` call, padded with their last command. Regular runs share one
-    sample period, a whole number of timesteps; irregular runs are simulated at their recorded
-    times (:func:`schedule`, :func:`read_at_samples`) in a second batched call.
+    batched in one ``mujoco.rollout`` call, padded with their last command. Regular runs whose
+    period is a whole number of timesteps (:func:`on_step_grid`) share one sample period; the
+    others (irregular time, or a period that is no multiple of the timestep) are simulated at their
+    sample times (:func:`schedule`, :func:`read_at_samples`) in a second batched call.
     """
     if not experiments:
         return []
     initial = list(initial) if initial is not None else [None] * len(experiments)
     out: list[np.ndarray | None] = [None] * len(experiments)
-    for regular, simulate in ((True, _predict_regular), (False, _predict_irregular)):
-        idx = [i for i, e in enumerate(experiments) if e.regular == regular]
+    for fast, simulate in ((True, _predict_regular), (False, _predict_irregular)):
+        idx = [i for i, e in enumerate(experiments) if on_step_grid(e, model.opt.timestep) == fast]
         if idx:
             preds = simulate(model, [experiments[i] for i in idx], [initial[i] for i in idx], nthread)
             for i, y in zip(idx, preds, strict=True):

@@ -46,6 +46,7 @@ from identification.experiments import (
     apply_input_effects,
     apply_measurement_effects,
     compile_for,
+    on_step_grid,
     sample_outputs,
     schedule,
     step_controls,
@@ -322,7 +323,8 @@ class _Simulator:
         out: list[np.ndarray | None] = [None] * len(rows)
         groups: dict[tuple, list[int]] = {}
         for k, row in enumerate(rows):
-            groups.setdefault((self.group_key(row), self.experiments[row.exp].regular), []).append(k)
+            fast = on_step_grid(self.experiments[row.exp], row.model.opt.timestep)
+            groups.setdefault((self.group_key(row), fast), []).append(k)
         for (key, regular), members in groups.items():
             run_group = self._run_group if regular else self._run_irregular
             for k, y in zip(members, run_group([rows[k] for k in members], key), strict=True):
@@ -330,7 +332,7 @@ class _Simulator:
         return out  # type: ignore[return-value]
 
     def _run_irregular(self, rows: Sequence[_Row], key: tuple) -> list[np.ndarray]:
-        """Rows of irregular runs: simulated at their recorded times on the model's own timestep
+        """Rows of irregular runs (or of a period that is no multiple of the timestep): simulated at their sample times on the model's own timestep
         (identification.experiments.schedule: inputs held, outputs read by Hermite interpolation)."""
         first = rows[0].model
         scheds = [schedule(self.experiments[r.exp].t, r.model.opt.timestep) for r in rows]
