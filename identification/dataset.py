@@ -4,7 +4,10 @@
 
     [dataset]                       # optional: metadata, kept in Dataset.metadata
     name = "rig-2024-05"
-    h = 0.005                       # optional sample period (s); every file must match it
+    h = 0.005                       # optional sample period (s): regular files must match it;
+                                    # for irregular time it is the nominal period
+    resample = 0.005                # optional: resample every run onto this regular grid (s)
+    max_gap = 0.05                  # optional: a longer time step is a gap (default GAP_RATIO x median)
 
     [dataset.columns]               # optional default column map (file column -> MJCF name)
     time = "t"
@@ -25,6 +28,8 @@
     initial = { theta1 = -3.14 }    # optional: start angle for unwrapping voltages (rad)
     controller = { name = "lqr" }   # optional: settings of the controller of a closed-loop record
     columns = { ... }               # optional: this experiment's column map (same keys as above)
+    resample = 0.005                # optional: as in [dataset], for this run
+    max_gap = 0.05                  # optional: as in [dataset], for this run
 
 Without a column map the rotpend defaults apply: ``t,u,theta1,theta2`` (u drives actuator
 ``motor``). Voltage columns are calibrated on import with the given gammas and unwrapped
@@ -35,12 +40,21 @@ absent from the file.
 Missing splits are assigned per kind in file order: every third run (the 3rd, 6th, ...) is a test
 run, the rest train (about 2/3 train, 1/3 test; a kind with fewer than three runs is all train).
 
+Time: a regular run is simulated on its grid. A run with irregular time (a logger's jitter) is
+simulated at its recorded times (identification.experiments.schedule), or, with ``resample = H``,
+resampled onto the grid t0 + k H (:func:`resample`: angles by cubic spline, inputs held); the
+Experiment records it (``resampled_from``). A step longer than ``max_gap`` (default
+:data:`GAP_RATIO` median steps) is a gap: the run is split there into pieces ``<name>.part1``, ...,
+each simulated from its own initial state.
+
 Validation refuses, with a DatasetError naming the file and line (or the dataset.toml field):
 unknown or missing fields, unknown kinds or splits, duplicate names, missing files or columns,
-non-numeric or non-finite values, non-increasing or irregular time, a period other than ``h``,
+non-numeric or non-finite values, non-increasing (repeated or backward) time, a regular period other
+than ``h`` (or irregular time whose median step is not within a factor 2 of it),
 commands outside the actuator's ctrlrange, joints or actuators the model lacks, and angles that
 look like degrees (a held angle beyond 2 pi; a column spanning more than 4 pi or stepping by more than
-a coarse sensor's count: :func:`_check_degrees`, :func:`_check_units`). Nothing is dropped, resampled or clipped.
+a coarse sensor's count: :func:`_check_degrees`, :func:`_check_units`). Nothing is dropped or clipped,
+and nothing resampled unless ``resample`` asks for it.
 """
 
 from __future__ import annotations
