@@ -152,3 +152,19 @@ def test_cli_runs_on_another_rig(tmp_path, capsys):
 def test_simulate_names_the_keyframes_a_model_has(capsys):
     assert main(["simulate", "--model", str(ACROBOT), "--keyframe", "up", "--out", "/nonexistent.csv"]) == 2
     assert "no keyframe 'up'; its keyframes: none" in capsys.readouterr().err
+
+
+def test_backlash_on_a_slender_link_keeps_the_axis_inertia_and_a_physical_tensor():
+    """A slender link (small moment about its own length) whose hinge-axis moment gives its rotor
+    share to the armature must still compile, and the axis moment plus armature is unchanged."""
+    path = Path(__file__).parent / "data" / "torque_pendulum.xml"
+    spec = mujoco.MjSpec.from_file(str(path))
+    before = spec.compile()
+    axis_before = before.body_inertia[before.body("upper").id][1] + before.dof_armature[before.joint("shoulder").dofadr[0]]
+    add_effect(spec, "backlash", 0.02, joint="shoulder")
+    model = spec.compile()
+    inertia = model.body_inertia[model.body("upper").id]
+    axis_after = inertia[1] + model.dof_armature[model.joint("shoulder").dofadr[0]]
+    assert axis_after == pytest.approx(axis_before, rel=1e-12)
+    a, b, c = sorted(inertia)
+    assert a + b >= c

@@ -502,6 +502,21 @@ def _backlash_rotor(spec: mujoco.MjSpec, joint: mujoco.MjsJoint) -> float:
     return rotor
 
 
+def _triangle(inertia: list[float], index: int) -> list[float]:
+    """``inertia`` (principal moments) with the two moments off the hinge axis ``index`` raised to
+    their larger one when the link share left on the axis breaks A + B >= C (a slender link whose
+    axis moment lost the rotor): only the hinge-axis moment enters the dynamics of a chain of
+    parallel hinges, so the others need only make the tensor physical."""
+    others = [k for k in range(3) if k != index]
+    a, b = (inertia[k] for k in others)
+    if a + b >= inertia[index] and abs(a - b) <= inertia[index]:
+        return inertia
+    out = list(inertia)
+    for k in others:
+        out[k] = max(a, b)
+    return out
+
+
 def _set_backlash(spec: mujoco.MjSpec, name: str, gap: float) -> None:
     joint = _hinge(spec, name, "backlash")
     if name.endswith(BACKLASH_SUFFIX):
@@ -538,7 +553,7 @@ def _set_backlash(spec: mujoco.MjSpec, name: str, gap: float) -> None:
         index = _axis_inertia(body, np.asarray(joint.axis, dtype=float), "backlash")
         inertia = list(body.inertia)
         inertia[index] -= rotor
-        body.inertia = inertia
+        body.inertia = _triangle(inertia, index)
         joint.armature = float(joint.armature) + rotor
         play = body.add_joint(
             name=play_name, type=mujoco.mjtJoint.mjJNT_HINGE, axis=list(joint.axis), pos=list(joint.pos)
