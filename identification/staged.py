@@ -268,7 +268,7 @@ def effect_coordinates(spec: mujoco.MjSpec, group: str) -> list[FitParameter]:
     from identification.candidates import _effect_parameter
 
     return [
-        _effect_parameter(name, joint, value, name=f"{name}@{joint}")
+        _effect_parameter(name, joint, value, name=f"{name}@{joint}", typical=EFFECTS[name].typical_range(joint, spec))
         for name, joint, value in effects_present(spec)
         if exercised(name, joint, group)
     ]
