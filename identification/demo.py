@@ -107,13 +107,14 @@ def run_demo(
     from identification.add_effect import AddedEffect
     from identification.candidates import PARAMETERS_ONLY
     from identification.compare import compare, comparison_section
-    from identification.dataset import atomic_write, load_dataset
+    from identification.dataset import load_dataset
     from identification.diagnose import diagnose, report_sections
     from identification.lab import make_lab_dataset, truth_paths
     from identification.report import TEST_FROM_REST, TEST_X0_FITTED, Section, effect_place, write_report
     from identification.staged import identify
     from twin.controllers import make_controller
     from twin.effects import EFFECTS, effects_present
+    from twin.files import atomic_write
     from twin.logging import LoopLogger
     from twin.loop import run_loop
     from twin.model import EQUILIBRIA, Twin, load_spec

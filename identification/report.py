@@ -19,7 +19,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from identification.dataset import atomic_write
+from twin.files import atomic_write
 
 _CSS = """
 html { -webkit-text-size-adjust: 100%; }
