@@ -41,6 +41,7 @@ import numpy as np
 from mujoco import rollout
 
 from identification.experiments import (
+    Addresses,
     Experiment,
     addresses,
     apply_input_effects,
@@ -312,6 +313,16 @@ class _Row:
     init: tuple[tuple[float, float], ...]
 
 
+def _initial_state(row: _Row, where: _Layout | Addresses, data: mujoco.MjData, out: np.ndarray) -> None:
+    """Write ``row``'s initial angles and velocities (at ``where``'s addresses) into ``out`` as a
+    full physics state of ``row.model`` (``data`` is scratch)."""
+    mujoco.mj_resetData(row.model, data)
+    for k, (angle, velocity) in enumerate(row.init):
+        data.qpos[where.qpos[k][0]] = angle
+        data.qvel[where.dof[k]] = velocity
+    mujoco.mj_getState(row.model, data, out, _STATE)
+
+
 class _Simulator:
     """Runs batches of (experiment, model, initial state) rows, one rollout call per model structure.
 
@@ -376,11 +387,7 @@ class _Simulator:
         controls = np.empty((len(rows), n, first.nu))
         for i, (row, adr, sched) in enumerate(zip(rows, addrs, scheds, strict=True)):
             exp = self.experiments[row.exp]
-            mujoco.mj_resetData(row.model, datas[0])
-            for k, (angle, velocity) in enumerate(row.init):
-                datas[0].qpos[adr.qpos[k][0]] = angle
-                datas[0].qvel[adr.dof[k]] = velocity
-            mujoco.mj_getState(row.model, datas[0], states0[i], _STATE)
+            _initial_state(row, adr, datas[0], states0[i])
             controls[i] = step_controls(row.model, exp, adr, sched, n)
         models = [r.model for r in rows]
         t0 = time.perf_counter()
@@ -412,11 +419,7 @@ class _Simulator:
         states0 = np.empty((len(rows), mujoco.mj_stateSize(first, _STATE)))
         controls = np.empty((len(rows), (n - 1) * nsub, first.nu))
         for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
-            mujoco.mj_resetData(row.model, data)
-            for k, (angle, velocity) in enumerate(row.init):
-                data.qpos[lay.qpos[k][0]] = angle
-                data.qvel[lay.dof[k]] = velocity
-            mujoco.mj_getState(row.model, data, states0[i], _STATE)
+            _initial_state(row, lay, data, states0[i])
             ctrl = self._control(row, lay)
             if len(ctrl) < n - 1:  # pad with the last command; the tail is dropped below
                 last = ctrl[-1:] if len(ctrl) else np.zeros((1, first.nu))
