@@ -1,8 +1,9 @@
 """``rotpend add-effect NAME [--joint J] [--value V] --model M --data DATA --out M2.xml``.
 
 Writes the model with the effect (native MJCF where MuJoCo has one, see twin.effects), refits its
-size with the parameters it interacts with on the train runs (as ``diagnose`` does for a
-candidate), and shows whether the error fell: the test NRMSE of the model before and after
+size with every parameter of the rig and every effect already in the model, MAP on the train
+windows as ``diagnose`` refits a candidate (identification.diagnosis.search restricted to this one
+candidate, so its likelihood-ratio test is printed too), and shows whether the error fell: the test NRMSE of the model before and after
 (identification.compare.held_out_nrmse, the number compare and diagnose print), a before/after
 table per experiment and signal and, with ``--report``, before/after plots. An error that rose
 is said so, and the command exits with status :data:`EXIT_ROSE`. The new MJCF loads in plain ``mujoco``; effects that live in the
@@ -18,13 +19,12 @@ import json
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from pathlib import Path
 
 import mujoco
 
-from identification.candidates import Candidate, _interacts, noise_floor, refit_candidate
 from identification.compare import (
     Comparison,
     HeldOutNRMSE,
@@ -34,11 +34,12 @@ from identification.compare import (
     open_loop,
     split_mean,
 )
+from identification.diagnosis.candidate import Candidate
+from identification.diagnosis.select import Decision
 from identification.experiments import Experiment
-from identification.rig_parameters import in_rotpend_form
 from twin.effects import EFFECTS, add_effect, effect_value
 from twin.errors import DatasetError, ModelError, OptionError
-from twin.parameters import read_identifiable, save_model
+from twin.parameters import save_model
 from twin.progress import say
 
 EXIT_ROSE = 3
@@ -78,6 +79,7 @@ class AddedEffect:
     after: Comparison = field(repr=False)
     test_before: HeldOutNRMSE | None = None
     test_after: HeldOutNRMSE | None = None
+    decision: Decision | None = None  # the search's decision on this one candidate (None: no refit)
 
     @property
     def outcome(self) -> Outcome | None:
@@ -135,21 +137,18 @@ def add_and_refit(
     joint: str | None = None,
     value: float | None = None,
     refit: bool = True,
-    max_nfev: int = 10,
+    max_nfev: int = 8,
     nthread: int = 2,
     before: Comparison | None = None,
-    full: bool = False,
-    start: mujoco.MjSpec | None = None,
+    reference: mujoco.MjSpec | None = None,
+    quiet: bool = True,
 ) -> AddedEffect:
-    """Add effect ``name`` on ``joint`` to a copy of ``spec``; refit its size (start: ``value``, or
-    the best of a grid over its typical range) on the train runs: with its interacting parameters
-    (``full=False``), or (``full=True``) by the staged re-identification of every combination and
-    effect size from the combinations of ``start`` that diagnose uses
-    (identification.candidates.refit_candidate). With ``refit=False`` the given ``value`` is
-    written as is. ``before`` reuses a comparison of ``spec`` already made (``initial="estimate"``).
-    Before and after are scored alike: every run from initial states fitted to it
-    (identification.compare.compare ``initial="estimate"``), the test NRMSE from those
-    (identification.compare.held_out_from).
+    """Add effect ``name`` on ``joint`` to a copy of ``spec``; with ``refit``, refit it with every
+    parameter (the search of identification.diagnosis.search on this one candidate, priors centred
+    on ``reference``, default ``spec``; ``value`` if given is the refit's start instead of the
+    score test's size), else write ``value`` as is. ``before`` reuses a comparison of ``spec``
+    (``initial="estimate"``). Before and after are scored alike, every run from initial states
+    fitted to it, the test NRMSE by identification.compare.held_out_from.
     """
     if name not in EFFECTS:
         raise ModelError(f"unknown effect {name!r}: known are {', '.join(EFFECTS)}")
@@ -166,33 +165,22 @@ def add_and_refit(
         raise OptionError("add-effect: --no-refit needs --value")
     if not [e for e in open_loop(experiments) if e.split == "test"]:
         raise DatasetError("add-effect: the dataset has no open-loop test runs to score the effect on (dataset split)")
+    if not [e for e in open_loop(experiments) if e.split == "train"]:
+        raise DatasetError("add-effect: the dataset has no open-loop train runs to refit on")
     if before is None:
         before = compare(spec, experiments, model_name="before", initial="estimate", nthread=nthread)
     if not refit:
         new = spec.copy()
         add_effect(new, name, value, joint=where)
         return _added(name, where, float(value), float("nan"), {}, new, before, experiments, nthread)
-    train = [e for e in experiments if e.split == "train"]
-    test = [e for e in experiments if e.split == "test"]
-    if not train:
-        raise DatasetError("add-effect: the dataset has no train runs to refit on")
-    available = set(read_identifiable(spec).as_dict()) if in_rotpend_form(spec) else set()
-    candidate = Candidate(name, where, _interacts(name, where, available))
-    result = refit_candidate(
-        spec,
-        candidate,
-        train,
-        test,
-        floor=noise_floor(experiments),
-        max_nfev=max_nfev,
-        nthread=nthread,
-        start_value=value,
-        full=full,
-        start=start,
-        polish=4 if full else 0,
-    )
-    new = mujoco.MjSpec.from_string(result.xml)
-    return _added(name, where, result.value, result.stderr, result.parameters, new, before, experiments, nthread)
+    from identification.diagnosis.search import search
+
+    found = search(spec, experiments, reference=reference, candidates=[Candidate.on(spec, name, where)],
+                   max_nfev=max_nfev, quiet=quiet, start_sizes={f"{name}@{where}": value} if value else None)  # fmt: skip
+    result = found.refits[0]
+    added = _added(name, where, result.value, result.stderr, dict(result.parameters), result.spec, before,
+                   experiments, nthread)  # fmt: skip
+    return replace(added, decision=found.decision)
 
 
 def _added(name: str, where: str, value: float, stderr: float, parameters: dict[str, float], new: mujoco.MjSpec,
@@ -210,18 +198,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--value", type=float, help="size in the effect's unit: the refit's start (default: a grid)"
     )
     parser.add_argument("--no-refit", action="store_true", help="write --value as is, do not refit")
-    parser.add_argument(
-        "--quick",
-        action="store_true",
-        help="refit only the effect and the parameters it interacts with (default: the staged "
-        "re-identification of all combinations from --start, as diagnose does)",
-    )
-    parser.add_argument(
-        "--start",
-        default=None,
-        help="start values of the staged refit: twin (the default for the shipped model), model (the "
-        "default for any other), table4, table9 or an MJCF file",
-    )
+    parser.add_argument("--priors", metavar="MJCF", help="model whose values centre the priors (default: --model)")
     parser.add_argument("--model", required=True, help="MJCF model to extend")
     parser.add_argument("--data", required=True, help="dataset folder (dataset.toml) to refit on")
     parser.add_argument("--out", required=True, help="MJCF to write (the model with the effect)")
@@ -241,16 +218,20 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if not out.parent.is_dir():
         raise OptionError(f"--out {out}: folder {out.parent} does not exist")
-    from identification.diagnose import start_spec
+    from twin.model import load_spec
 
     spec, experiments = load_inputs(args.data, args.model)
-    start = start_spec(args.start, spec, model=args.model)
+    reference = load_spec(args.priors) if args.priors else None
+    card = EFFECTS[args.name]
+    where = args.joint or card.default_on(spec)
+    if where not in card.joints_on(spec):  # before any work: the place is part of the input
+        raise ModelError(f"effect {args.name} cannot go on {where!r}: on this model it goes on {', '.join(card.joints_on(spec))}")
     if args.no_refit:
         say(f"adding {args.name} of size {args.value} as given (no refit) ...", quiet=args.quiet)
     else:
         say(f"adding {args.name} and refitting on the train runs ...", quiet=args.quiet)
-    added = add_and_refit(spec, experiments, args.name, joint=args.joint, value=args.value,
-                          refit=not args.no_refit, full=not args.quick, start=start, max_nfev=8)  # fmt: skip
+    added = add_and_refit(spec, experiments, args.name, joint=where, value=args.value,
+                          refit=not args.no_refit, reference=reference, quiet=args.quiet)  # fmt: skip
     save_model(added.spec, out)
     mujoco.MjModel.from_xml_path(str(out))  # the written file loads in plain mujoco
     if args.report:
@@ -274,6 +255,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(added.as_dict(), indent=2))
     else:
         print(_headline(added))
+        if added.decision is not None:
+            print(_test_line(added))
         print(format_table(added.before, other=added.after))
         print(f"wrote {out}")
         print("note: rotpend crosscheck compares with the analytic model, which lacks this effect")
@@ -290,6 +273,13 @@ def _headline(added: AddedEffect) -> str:
         + "; "
         + _change(added)
     )
+
+
+def _test_line(added: AddedEffect) -> str:
+    """The likelihood-ratio test of the added effect against the model without it."""
+    d = added.decision
+    need = "the data need it" if d.missing else "the data do not need it"  # type: ignore[union-attr]
+    return f"likelihood-ratio test against the model without it: LR {d.statistic:.1f}, critical {d.threshold:.1f}: {need}"  # type: ignore[union-attr]
 
 
 def _change(added: AddedEffect) -> str:

@@ -4,13 +4,10 @@
    between the links (theta2) and backlash between motor and link 1;
 2. staged identification fits the nominal MJCF to it;
 3. compare scores the fitted model (NRMSE / fit% per experiment and signal);
-4. diagnose + add the top-ranked effect, re-diagnose, ... until "no missing effect" (at most
-   ``rounds`` times), the error falling each time. diagnose refits its top candidates by re-running
-   the staged identification with the candidate added (every combination and every effect size
-   present refitted, identification.candidates.refit_candidate with ``full=True``) from the
-   twin's start values, not from the fit under test: a bias the missing effect put into the
-   nominal fit (with backlash hidden: P1 ~2x, g1 ~0.3x) is undone, not frozen. The missing
-   effect's refit is the model the next round starts from;
+4. improve (identification.diagnosis.improve): diagnose, add the missing effect, refit every
+   parameter and effect together under the priors of the shipped model (the seed's measured
+   values), re-test the earlier effects, and again, until a round's decision is not
+   ``effect_missing`` (at most ``rounds`` effects), the error falling each time;
 5. LQR (up-up) and PID (down-down) run on the final twin with MCAP logs; the LQR log is replayed;
 6. one HTML report, and a short summary on stdout.
 
@@ -36,7 +33,6 @@ from twin.errors import OptionError
 from twin.progress import Progress, say
 
 DEFAULT_OUT = Path("rotpend-demo")
-PARAMETERS_OFF = "No missing effect: the parameters were off"  # identification.candidates.verdict
 HIDDEN = {"dry_friction": 5e-4, "backlash": 0.03}  # N m on theta2; rad on theta1 (their default joints)
 CONTROL_SECONDS = 5.0
 
@@ -96,7 +92,6 @@ def run_demo(
     seed: int = 0,
     hidden: dict[str, float] | None = None,
     rounds: int = 3,
-    refit_top: int = 2,
     workers: int = 2,
     max_nfev: int = 8,
     quiet: bool = False,
@@ -104,16 +99,15 @@ def run_demo(
     """Run the demo into folder ``out`` (created; files in it are overwritten). See module doc.
     Progress goes to stderr (a bar over the steps on a terminal) unless ``quiet``."""
     from identification import plots
-    from identification.add_effect import AddedEffect
-    from identification.candidates import PARAMETERS_ONLY
     from identification.compare import compare, comparison_section
     from identification.dataset import load_dataset
-    from identification.diagnose import diagnose, report_sections
+    from identification.diagnosis.executor import LocalExecutor
+    from identification.diagnosis.improve import improve
     from identification.lab import make_lab_dataset, truth_paths
-    from identification.report import TEST_FROM_REST, TEST_X0_FITTED, Section, effect_place, write_report
+    from identification.report import write_report
     from identification.staged import identify
     from twin.controllers import make_controller
-    from twin.effects import EFFECTS, effects_present
+    from twin.effects import effects_present
     from twin.files import atomic_write
     from twin.logging import LoopLogger
     from twin.loop import run_loop
@@ -126,7 +120,7 @@ def run_demo(
     out.mkdir(parents=True, exist_ok=True)
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
-    bar = Progress("demo", total=5 + rounds, quiet=quiet, unit="step")
+    bar = Progress("demo", total=6, quiet=quiet, unit="step")
 
     def step(msg: str, status: str) -> None:
         _say(msg, since=t0, quiet=quiet)
@@ -164,93 +158,13 @@ def run_demo(
             heading="The identified model against the data",
         )
     ]
-    current = first
-    first_x0 = math.nan  # the identified model's test NRMSE with x0 fitted, as round 1 scores it
-    model_path = fitted
-    staged = None  # the staged refit that made this round's model structure (the last round's)
-    for k in range(1, rounds + 1):
-        step(f"[4/6] diagnose, round {k}", f"diagnose round {k}")
-        d = diagnose(spec, experiments, model_name=model_path.name, refit_top=refit_top, workers=workers,
-                     max_nfev=max_nfev, start=load_spec(), staged_parameters_only=staged, progress=not quiet)  # fmt: skip
-        bar.update()
-        sections.extend(report_sections(d, out, prefix=f"round{k}"))
-        rk = d.ranking
-        if k == 1 and rk is not None:
-            first_x0 = rk.current_test.mean_nrmse
-        if rk is None or rk.missing is None:
-            refit = None
-            if rk is not None and d.verdict.startswith(PARAMETERS_OFF):
-                import mujoco
-
-                # nothing is missing but the parameters were off: the refit of the parameters is the twin
-                refit = mujoco.MjSpec.from_string(rk.result(PARAMETERS_ONLY).xml)
-                after = compare(refit, experiments, model_name="parameters refitted", initial="rest")
-                model_path = save_model(refit, out / f"model_{k}_parameters.xml")
-                steps.append(Step(None, "", 0.0, current.mean_nrmse("test"), after.mean_nrmse("test"), d.verdict,
-                                  model_path, after.mean_nrmse("train"), rk.result(PARAMETERS_ONLY).test.mean_nrmse))  # fmt: skip
-                spec, current = refit, after
-                comparisons.append(after)
-            else:
-                steps.append(
-                    Step(None, "", 0.0, current.mean_nrmse("test"), current.mean_nrmse("test"), d.verdict, None,
-                         current.mean_nrmse("train"))
-                )
-            _say(f"      {d.verdict}" if refit is None else f"      {d.verdict.rstrip('.')}; the refitted parameters are kept.",
-                 quiet=quiet)  # fmt: skip
-            bar.update(rounds - k)  # the rounds not needed
-            break
-        best = rk.missing
-        staged = rk.staged.get(best.label)
-        import mujoco
-
-        new = mujoco.MjSpec.from_string(best.xml)
-        after = compare(new, experiments, model_name=f"+{best.label}", initial="rest")
-        added = AddedEffect(
-            best.candidate.effect,
-            best.candidate.joint,
-            best.value,
-            best.stderr,
-            best.parameters,
-            new,
-            current,
-            after,
-        )
-        model_path = save_model(new, out / f"model_{k}_{best.candidate.effect}.xml")
-        steps.append(
-            Step(
-                best.candidate.effect,
-                best.candidate.joint,
-                best.value,
-                current.mean_nrmse("test"),
-                after.mean_nrmse("test"),
-                d.verdict,
-                model_path,
-                after.mean_nrmse("train"),
-                best.test.mean_nrmse,
-            )
-        )
-        _say(
-            f"      added {best.label} = {best.value:.4g} {EFFECTS[best.candidate.effect].unit}: "
-            f"test NRMSE {current.mean_nrmse('test'):.4f} -> {after.mean_nrmse('test'):.4f}",
-            quiet=quiet,
-        )
-        sections.append(
-            Section(
-                heading=f"Round {k}: adding {effect_place(added.effect, added.joint)}",
-                text=[
-                    f"{EFFECTS[added.effect].title}: size {added.value:.4g} {EFFECTS[added.effect].unit}; refitted "
-                    + ", ".join(f"{p} = {v:.4g}" for p, v in added.parameters.items())
-                    + f". {TEST_FROM_REST} {current.mean_nrmse('test'):.4f} -> {after.mean_nrmse('test'):.4f} "
-                    f"({model_path.name}); {TEST_X0_FITTED} {rk.current_test.mean_nrmse:.4f} -> "
-                    f"{best.test.mean_nrmse:.4f}."
-                ],
-                images=plots.plot_before_after(
-                    current, after, out, prefix=f"round{k}_before_after", max_plots=3
-                ),
-            )
-        )
-        spec, current = new, after
-        comparisons.append(after)
+    step("[4/6] improve: diagnose, add the missing effect, refit, again", "improve")
+    with LocalExecutor(workers) as ex:
+        result = improve(spec, experiments, out=out, reference=load_spec(), max_effects=rounds, max_nfev=max_nfev,
+                         executor=ex, quiet=quiet)  # fmt: skip
+    bar.update()
+    steps, comparisons, spec, model_path = _rounds(result, experiments, first, out, sections, fitted)
+    first_x0 = result.rounds[0].search.current.mean_nrmse if result.rounds else math.nan
     seconds["diagnose"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -324,6 +238,43 @@ def run_demo(
     )
     atomic_write(out / RESULTS, results_json(result))
     return result
+
+
+def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path):
+    """Steps, report sections (appended to ``sections``), comparisons, the final spec and its path
+    from the rounds of identification.diagnosis.improve."""
+    from identification import plots
+    from identification.compare import compare
+    from identification.diagnose import search_section
+    from identification.diagnosis.text import describe
+    from identification.report import TEST_FROM_REST, Section, effect_place
+    from twin.effects import EFFECTS
+    from twin.model import load_spec
+
+    steps, comparisons, current, spec, path = [], [first], first, load_spec(fitted), fitted
+    for r in result.rounds:
+        sections.append(search_section(r.search, out, prefix=f"round{r.index}"))
+        d = r.search.decision
+        if r.joint is None:
+            steps.append(Step(None, "", 0.0, current.mean_nrmse("test"), current.mean_nrmse("test"), describe(d), None,
+                              current.mean_nrmse("train")))  # fmt: skip
+            continue
+        new = r.joint.spec
+        after = compare(new, experiments, model_name=f"+{d.effect}@{d.joint}", initial="rest")
+        size = dict(((n, j), v) for n, j, v in r.joint.effects).get((d.effect, d.joint), d.size)
+        steps.append(Step(d.effect, d.joint, size, current.mean_nrmse("test"), after.mean_nrmse("test"), describe(d),
+                          r.model, after.mean_nrmse("train"), r.joint.test.mean_nrmse))  # fmt: skip
+        sections.append(Section(
+            heading=f"Round {r.index}: adding {effect_place(d.effect, d.joint)}",
+            text=[f"{EFFECTS[d.effect].title}: size {size:.4g} {EFFECTS[d.effect].unit} after the joint refit of every "
+                  f"parameter and effect. {TEST_FROM_REST} {current.mean_nrmse('test'):.4f} -> "
+                  f"{after.mean_nrmse('test'):.4f} ({r.model.name})."
+                  + (f" The backward step removed {', '.join(f'{n}@{j}' for n, j in r.removed)}." if r.removed else "")],
+            images=plots.plot_before_after(current, after, out, prefix=f"round{r.index}_before_after", max_plots=3),
+        ))  # fmt: skip
+        comparisons.append(after)
+        current, spec, path = after, new, r.model
+    return steps, comparisons, spec, path
 
 
 def _relative_sizes(spec, truth: dict) -> tuple[tuple[str, str, str, float, float], ...]:

@@ -8,7 +8,8 @@
   lag of the input cross-correlation peak;
 - the residual tests per driven run: whiteness, input cross-correlation (99% band), model error
   model;
-- the candidate ranking (:mod:`identification.candidates`) and its verdict;
+- the search for the missing effect (identification.diagnosis.search: score test, refits, one
+  likelihood-ratio test) and its decision;
 - optionally a SINDy-style sparse regression of the link-2 acceleration residual of the free
   swings on a library of terms (:func:`sparse_discrepancy`).
 """
@@ -27,8 +28,9 @@ import mujoco
 import numpy as np
 
 from identification import residuals as res
-from identification.candidates import PARAMETERS_ONLY, CandidateResult, Ranking, evaluate_candidates
 from identification.compare import Comparison, HeldOutNRMSE, compare, held_out_line, held_out_nrmse, open_loop
+from identification.diagnosis.search import Search
+from identification.diagnosis.text import describe, implausible_note
 from identification.experiments import Experiment
 from twin.effects import EFFECTS
 from twin.errors import OptionError
@@ -64,13 +66,17 @@ class Diagnosis:
     decay: tuple[tuple[str, res.DecayEnvelope, res.DecayEnvelope], ...]
     tests: tuple[tuple[str, res.CorrelationTest, res.ModelErrorModel | None], ...]
     delay: res.DelayEstimate | None
-    ranking: Ranking | None
+    search: Search | None
     sparse: tuple[SparseDiscrepancy, ...] = ()
     test_nrmse: HeldOutNRMSE | None = None  # the model under test's (None: no open-loop test runs)
 
     @property
     def verdict(self) -> str:
-        return self.ranking.verdict if self.ranking is not None else "candidates not evaluated"
+        """The decision in words (made from the values, never parsed back)."""
+        if self.search is None:
+            return "candidates not evaluated"
+        note = implausible_note(self.search.decision)
+        return describe(self.search.decision) + (f" {note}" if note else "")
 
 
 def _wrap_points(spec: mujoco.MjSpec, joint: str) -> list[tuple[float, float]]:
@@ -173,26 +179,15 @@ def diagnose(
     model_name: str = "<spec>",
     candidates: bool = True,
     effects: Sequence[str] | None = None,
-    refit_top: int = 3,
-    workers: int = 2,
+    reference: mujoco.MjSpec | None = None,
+    executor=None,
     sparse: bool = False,
     progress: bool = True,
     max_nfev: int = 8,
-    start: mujoco.MjSpec | None = None,
-    polish: int = 4,
-    refit_at_floor: bool = False,
-    widen: bool = True,
-    staged_parameters_only: CandidateResult | None = None,
 ) -> Diagnosis:
-    """Where the model fails, the residual tests and (with ``candidates``) the ranking of effects.
-
-    Candidate refits re-run the staged identification from the combinations of ``start`` (None:
-    ``spec``'s own) plus ``polish`` polish iterations (identification.candidates.refit_candidate);
-    a model at the noise floor is neither screened nor refitted unless ``refit_at_floor``; with ``widen``,
-    when no refitted candidate explains the error every other screened one is refitted too;
-    ``staged_parameters_only`` (a CandidateResult) saves the parameters-only candidate's staged
-    refit when it was made before (identification.candidates.evaluate_candidates).
-    """
+    """Where the model fails, the residual tests and (with ``candidates``) the search for the
+    missing effect (identification.diagnosis.search.search; ``reference``: the priors' centre,
+    default ``spec``; ``executor``: where the refits run, default here)."""
     experiments = tuple(experiments)
     comp = compare(spec, experiments, model_name=model_name, initial="rest")
     preds = comp.predictions
@@ -253,17 +248,16 @@ def diagnose(
     held = None
     if open_loop([e for e in experiments if e.split == "test"]):
         held = held_out_nrmse(spec, experiments)
-    ranking = None
+    found = None
     if candidates:
-        ranking = evaluate_candidates(
-            spec, experiments, effects=effects, refit_top=refit_top, workers=workers, progress=progress,
-            max_nfev=max_nfev, start=start, polish=polish, refit_at_floor=refit_at_floor,
-            widen=widen, staged_parameters_only=staged_parameters_only, current=held,
-        )  # fmt: skip
+        from identification.diagnosis.search import search
+
+        found = search(spec, experiments, reference=reference, effects=effects, executor=executor,
+                       max_nfev=max_nfev, quiet=not progress)  # fmt: skip
     sp = ()
     if sparse:
-        found = sparse_discrepancy(experiments, preds)
-        sp = (found,) if found is not None else ()
+        regression = sparse_discrepancy(experiments, preds)
+        sp = (regression,) if regression is not None else ()
     return Diagnosis(
         comparison=comp,
         breakdown=breakdown,
@@ -274,7 +268,7 @@ def diagnose(
         decay=tuple(decay),
         tests=tuple(tests),
         delay=delay,
-        ranking=ranking,
+        search=found,
         sparse=sp,
         test_nrmse=held,
     )
@@ -348,41 +342,31 @@ def summary_lines(d: Diagnosis) -> list[str]:
             f"  {label:<24} autocorr outside {100 * t.auto_outside:3.0f}%  cross outside {100 * t.cross_outside:3.0f}%"
             f" (peak lag {t.cross_peak_lag}){extra}"
         )
-    if d.ranking is not None:
-        lines.append("")
-        lines.append("candidate effects (refitted on train, scored on test; best first):")
-        lines.append(
-            f"  {'candidate':<28} {'size':>12} {'test NRMSE':>10} {'test MSE/noise':>14} {'BIC(train)':>11}"
-        )
-        lines.append(
-            f"  {'(current model)':<28} {'':>12} {d.ranking.current_test.mean_nrmse:10.4f} "
-            f"{1 + d.ranking.current_test.excess:14.2f}"
-        )
-        for r in d.ranking.results:
-            unit = EFFECTS[r.candidate.effect].unit if r.candidate.effect != PARAMETERS_ONLY else ""
-            size = f"{r.value:.4g}" if r.candidate.effect != PARAMETERS_ONLY else "-"
-            lines.append(
-                f"  {r.label:<28} {size:>12} {r.test.mean_nrmse:10.4f} {1 + r.test.excess:14.2f} {r.bic:11.0f}  {unit}"
-            )
-        refit = {r.label for r in d.ranking.results}
-        rest = [s for s in d.ranking.screens if s.candidate.label not in refit]
-        if d.ranking.not_refitted:
-            lines.append(f"  none screened or refitted: {d.ranking.not_refitted} (--refit-at-floor screens and "
-                         "refits anyway)")  # fmt: skip
-        elif d.ranking.widened:
-            lines.append(f"  no candidate the screen chose explained the error: the other {d.ranking.widened} "
-                         "were refitted too (--no-widen stops at the screen's choice)")  # fmt: skip
-        elif rest:
-            lines.append(
-                "  screened out (one Gauss-Newton step did not reach the top): "
-                + ", ".join(s.candidate.label for s in rest)
-            )
+    if d.search is not None:
+        lines += search_lines(d.search)
     for sp in d.sparse:
         terms = ", ".join(f"{t.coefficient:+.3g} {t.name}" for t in sp.terms)
         lines.append("")
         lines.append(
             f"sparse regression of the {sp.joint} acceleration residual: {terms} (explains {100 * sp.explained:.0f}%)"
         )
+    return lines
+
+
+def search_lines(found: Search) -> list[str]:
+    """The score test and the refits as text lines."""
+    lines = ["", "score test at the null refit (chi2(1) in effective samples; best first):"]
+    for sc in found.screens:
+        lines.append(f"  {sc.candidate.label:<28} {sc.statistic:12.1f}")
+    lines.append("")
+    lines.append(f"refits (MAP, train windows; LR against the null, critical {found.decision.threshold:.1f} for an effect):")
+    lines.append(f"  {'candidate':<28} {'size':>12} {'LR':>10} {'test MSE/noise':>14}")
+    lines.append(f"  {'(null: parameters only)':<28} {'':>12} {'':>10} {found.null.test.mse:14.2f}")
+    from identification.diagnosis.select import statistic_of
+
+    for r in found.refits:
+        lines.append(f"  {r.label:<28} {r.value:12.4g} {statistic_of(r, found.null):10.1f} {r.test.mse:14.2f}  "
+                     f"{r.added.unit}")  # type: ignore[union-attr]  # fmt: skip
     return lines
 
 
@@ -446,48 +430,42 @@ def as_dict(d: Diagnosis) -> dict[str, object]:
             for label, t, mem in d.tests
         ],
     }
-    if d.ranking is not None:
-        rk = d.ranking
-        if rk.missing is not None:
-            out["missing"] = {
-                "effect": rk.missing.candidate.effect,
-                "joint": rk.missing.candidate.joint,
-                "value": rk.missing.value,
-                "stderr": num(rk.missing.stderr),
-            }
-        out["ranking"] = {
-            "current": {
-                "test_nrmse": num(rk.current_test.mean_nrmse),
-                "test_mse_over_noise": num(1 + rk.current_test.excess),
-            },
-            "noise_floor_rad": rk.floor,
-            "seconds": rk.seconds,
-            "candidates": [
-                {
-                    "effect": r.candidate.effect,
-                    "joint": r.candidate.joint,
-                    "value": r.value,
-                    "stderr": num(r.stderr),
-                    "parameters": r.parameters,
-                    "test_nrmse": num(r.test.mean_nrmse),
-                    "train_nrmse": num(r.train.mean_nrmse),
-                    "test_mse_over_noise": num(1 + r.test.excess),
-                    "bic_train": num(r.bic),
-                }
-                for r in rk.results
-            ],
-            "screened": [
-                {"candidate": s.candidate.label, "predicted_typical_train_mse_over_noise": s.predicted} for s in rk.screens
-            ],
-            "not_refitted": rk.not_refitted or None,
-            "widened": rk.widened,
-        }
+    if d.search is not None:
+        out.update(search_dict(d.search))
     if d.sparse:
         out["sparse"] = [
             {"joint": s.joint, "terms": {t.name: t.coefficient for t in s.terms}, "explained": s.explained}
             for s in d.sparse
         ]
     return out
+
+
+def search_dict(found: Search) -> dict[str, object]:
+    """The search's decision, screens and refits as JSON-ready values."""
+    from identification.diagnosis.select import statistic_of
+
+    def num(x: float) -> float | None:
+        return float(x) if x is not None and math.isfinite(x) else None
+
+    dec = found.decision
+    return {
+        "decision": {"reason": dec.reason.value, "effect": dec.effect, "joint": dec.joint, "size": num(dec.size),
+                     "interval": [num(v) for v in dec.interval], "statistic": num(dec.statistic),
+                     "threshold": num(dec.threshold), "test_mse_over_noise": num(dec.mse),
+                     "floor_band": num(dec.floor_band), "implausible": dict(dec.implausible), "moved": dict(dec.moved)},
+        "missing": None if not dec.missing else {"effect": dec.effect, "joint": dec.joint, "value": dec.size,
+                                                  "interval": [num(v) for v in dec.interval]},
+        "noise_floor_rad": found.floor,
+        "seconds": found.seconds,
+        "null": {"test_mse_over_noise": num(found.null.test.mse), "parameters": dict(found.null.parameters),
+                 "prior_z": dict(found.null.prior_z)},
+        "screens": [{"candidate": sc.candidate.label, "statistic": num(sc.statistic), "size": num(sc.size)}
+                    for sc in found.screens],
+        "refits": [{"effect": r.added.effect, "joint": r.added.joint, "value": r.value, "stderr": num(r.stderr),  # type: ignore[union-attr]
+                    "statistic": num(statistic_of(r, found.null)), "test_mse_over_noise": num(r.test.mse),
+                    "train_mse_over_noise": num(r.train.mse), "parameters": dict(r.parameters)}
+                   for r in found.refits],
+    }  # fmt: skip
 
 
 def labelled_verdict(verdict: str) -> str:
@@ -501,7 +479,7 @@ def labelled_verdict(verdict: str) -> str:
 def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
     """Report sections (with plots written to ``out_dir``) for a diagnosis."""
     from identification import plots
-    from identification.report import MSE_NOISE, TEST_X0_FITTED, Card, Section, Table, effect_place
+    from identification.report import Section, Table
 
     sections = []
     images = []
@@ -551,94 +529,41 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
             images=images,
         )
     )
-    if d.ranking is not None:
-        rk = d.ranking
-        rows = [
-            [
-                f"model under test ({Path(d.comparison.model).name})",
-                "",
-                "",
-                f"{rk.current_test.mean_nrmse:.4f}",
-                f"{1 + rk.current_test.excess:.2f}",
-                "",
-            ]
-        ]
-        cards = []
-        for k, r in enumerate(rk.results):
-            eff = r.candidate.effect
-            unit = EFFECTS[eff].unit if eff != PARAMETERS_ONLY else ""
-            rows.append(
-                [
-                    r.label,
-                    f"{r.value:.4g} {unit}" if eff != PARAMETERS_ONLY else "-",
-                    ", ".join(f"{p}={v:.4g}" for p, v in r.parameters.items()),
-                    f"{r.test.mean_nrmse:.4f}",
-                    f"{1 + r.test.excess:.2f}",
-                    f"{r.bic:.0f}",
-                ]
-            )
-            if eff != PARAMETERS_ONLY:
-                card = EFFECTS[eff]
-                cards.append(
-                    Card(
-                        title=f"{k + 1}. {effect_place(eff, r.candidate.joint)}: {r.value:.4g} {card.unit}",
-                        entries=[
-                            ("Effect", card.title),
-                            ("Physics", card.physics),
-                            ("Signature in data", card.signature),
-                            ("In the MJCF", card.mjcf),
-                            (
-                                "Refit",
-                                f"{TEST_X0_FITTED} {rk.current_test.mean_nrmse:.4f} -> {r.test.mean_nrmse:.4f}",
-                            ),
-                        ],
-                        highlight=rk.missing is not None and r is rk.missing,
-                    )
-                )
-        ranked_images = []
-        if rk.results:
-            img = plots.plot_ranking(
-                [r.label for r in rk.results],
-                [r.test.mean_nrmse for r in rk.results],
-                rk.current_test.mean_nrmse,
-                out_dir / f"{prefix}_ranking.png",
-            )
-            ranked_images.append((img, f"{TEST_X0_FITTED} per refitted candidate"))
-        sections.append(
-            Section(
-                heading="Which physical effect is missing",
-                verdict=labelled_verdict(rk.verdict),
-                text=[
-                    ("" if rk.not_refitted else
-                     "Every candidate was screened (one linearized least-squares step from the model under test), and the "
-                     "best were refitted: the effect added to a copy of the model and every combination re-identified with "
-                     "it on the train runs (the staged identification from the start values, and a polish of the model "
-                     "under test; the one that fits train better is kept), then scored on the test runs. ")
-                    + "Noise floor (from third differences of the data): "
-                    + ", ".join(f"{j} {1000 * s:.2f} mrad" for j, s in rk.floor.items())
-                    + f". Candidates are scored by {TEST_X0_FITTED} and {MSE_NOISE} (defined at the top of the page)."
-                ]
-                + ([f"None was screened or refitted: {rk.not_refitted}."] if rk.not_refitted else [])
-                + ([f"No candidate the screen chose explained the error, so the other {rk.widened} were refitted "
-                    "too before the verdict."] if rk.widened else []),
-                tables=[
-                    Table(
-                        [
-                            "candidate",
-                            "size",
-                            "refitted parameters",
-                            TEST_X0_FITTED,
-                            MSE_NOISE,
-                            "BIC (train)",
-                        ],
-                        rows,
-                    )
-                ],
-                cards=cards,
-                images=ranked_images,
-            )
-        )
+    if d.search is not None:
+        sections.append(search_section(d.search, out_dir, prefix=prefix))
     return sections
+
+
+def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose"):
+    """The report section of a search: the decision, the refits and a card for the accepted effect."""
+    from identification import plots
+    from identification.diagnosis.select import statistic_of
+    from identification.report import MSE_NOISE, Card, Section, Table, effect_place
+
+    rows = [["null: parameters only", "-", "-", f"{found.null.test.mse:.2f}"]]
+    rows += [[r.label, f"{r.value:.4g} {r.added.unit}", f"{statistic_of(r, found.null):.1f}", f"{r.test.mse:.2f}"]  # type: ignore[union-attr]
+             for r in found.refits]  # fmt: skip
+    cards = []
+    accepted = found.accepted
+    if accepted is not None:
+        card = EFFECTS[accepted.added.effect]  # type: ignore[union-attr]
+        cards.append(Card(title=f"{effect_place(card.name, accepted.added.joint)}: {accepted.value:.4g} {card.unit}",  # type: ignore[union-attr]
+                          entries=[("Effect", card.title), ("Physics", card.physics),
+                                   ("Signature in data", card.signature), ("In the MJCF", card.mjcf)],
+                          highlight=True))  # fmt: skip
+    images = []
+    if found.screens:
+        img = plots.plot_ranking([sc.candidate.label for sc in found.screens], [sc.statistic for sc in found.screens],
+                                 found.decision.threshold, out_dir / f"{prefix}_ranking.png",
+                                 xlabel="score statistic at the null refit (chi2(1), effective samples)",
+                                 baseline_label="acceptance level")  # fmt: skip
+        images.append((img, "score test of every candidate; the dashed line is the acceptance level of the refits' test"))
+    text = ["Every candidate effect was score-tested at the null refit (the model's own parameters refitted under "
+            "their priors on the multiple-shooting windows of the train runs), the best ones refitted with every "
+            "parameter, and one likelihood-ratio test decided. Noise floor (from third differences of the data): "
+            + ", ".join(f"{j} {1000 * sd:.2f} mrad" for j, sd in found.floor.items()) + "."]  # fmt: skip
+    return Section(heading="Which physical effect is missing", verdict=describe(found.decision), text=text,
+                   tables=[Table(["candidate", "size", "LR", MSE_NOISE], rows)], cards=cards, images=images)  # fmt: skip
 
 
 # -- CLI ------------------------------------------------------------------------------------------
@@ -648,25 +573,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the findings as JSON")
     parser.add_argument("--report", metavar="DIR", help="write plots and an HTML report to DIR")
     parser.add_argument("--effects", help="comma-separated effect names to try (default: the whole library)")
-    parser.add_argument(
-        "--refit-top", type=int, default=3, help="screened candidates refitted in full (default 3)"
-    )
-    parser.add_argument("--workers", type=int, default=2, help="parallel refits (default 2)")
-    parser.add_argument("--no-widen", action="store_true",
-                        help="when no refitted candidate explains the error, say so instead of refitting the "
-                        "candidates the screen ranked lower")  # fmt: skip
-    parser.add_argument("--refit-at-floor", action="store_true",
-                        help="screen and refit the candidates even when the model is at the noise floor (the "
-                        "verdict is then fixed; the refits only fill the ranking table)")  # fmt: skip
+    parser.add_argument("--workers", type=int, default=2, help="local worker processes for the refits (default 2)")
+    parser.add_argument("--scheduler", metavar="ADDRESS",
+                        help="run the refits on a Dask scheduler (pip install -e \".[dask]\")")  # fmt: skip
+    parser.add_argument("--priors", metavar="MJCF", help="model whose values centre the priors (default: --model)")
     parser.add_argument("--sparse", action="store_true", help="also run the sparse (SINDy-style) regression")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")
-    parser.add_argument(
-        "--start",
-        default=None,
-        help="combinations the candidate refits start from: twin (the shipped model's; the default for the "
-        "shipped model), model (the model under test's; the default for any other), table4, table9 (the "
-        "seed's tables) or an MJCF file",
-    )
 
 
 def is_shipped(model: str | Path | None) -> bool:
@@ -711,24 +623,15 @@ def start_spec(name: str | None, spec: mujoco.MjSpec, *, model: str | Path | Non
 
 def run(args: argparse.Namespace) -> int:
     from identification.compare import load_inputs
+    from identification.diagnosis.executor import executor_for
+    from twin.model import load_spec
 
     spec, experiments = load_inputs(args.data, args.model)
     effects = [e.strip() for e in args.effects.split(",")] if args.effects else None
-    if args.refit_top < 1 or args.workers < 1:
-        raise OptionError("--refit-top and --workers must be >= 1")
-    d = diagnose(
-        spec,
-        experiments,
-        model_name=str(args.model),
-        effects=effects,
-        refit_top=args.refit_top,
-        workers=args.workers,
-        sparse=args.sparse,
-        start=start_spec(args.start, spec, model=args.model),
-        refit_at_floor=args.refit_at_floor,
-        widen=not args.no_widen,
-        progress=not args.quiet,
-    )
+    reference = load_spec(args.priors) if args.priors else None
+    with executor_for(workers=args.workers, scheduler=args.scheduler) as ex:
+        d = diagnose(spec, experiments, model_name=str(args.model), effects=effects, reference=reference,
+                     executor=ex, sparse=args.sparse, progress=not args.quiet)  # fmt: skip
     if args.report:
         from identification.compare import comparison_section
         from identification.plots import plot_comparison

@@ -149,7 +149,10 @@ class FitResult:
     Jacobian columns) MuJoCo warned were unstable: their residuals got the penalty, the solver
     rejected them, and the warnings were collected (twin.mjwarnings), not printed. ``prior_z``
     holds (value - mean) / sd for each parameter with a prior; ``cost`` then includes the prior
-    residuals and ``sigma`` is the data residuals' alone.
+    residuals and ``sigma`` is the data residuals' alone. With ``keep_jacobian``, ``residual``
+    (n_data + n_prior,) holds the weighted residuals at the returned point (data, then priors) and
+    ``jacobian`` (n_data + n_prior, n_parameters + n_initial) their derivatives with respect to
+    the parameters (in ``names`` order), then the initial-state variables.
     """
 
     spec: mujoco.MjSpec = field(repr=False)
@@ -171,6 +174,8 @@ class FitResult:
     physics_seconds: float = 0.0
     diverged: int = 0
     prior_z: Mapping[str, float] = field(default_factory=dict)
+    jacobian: np.ndarray | None = field(default=None, repr=False)
+    residual: np.ndarray | None = field(default=None, repr=False)
 
     def strong_correlations(self, threshold: float = 0.9) -> list[tuple[str, str, float]]:
         """Pairs of fitted parameters with |rho| > threshold."""
@@ -532,6 +537,7 @@ def fit(
     uncertainties: bool = True,
     jacobian_every: int = 3,
     fresh_jacobian: bool = True,
+    keep_jacobian: bool = False,
 ) -> FitResult:
     """Least-squares fit of ``parameters`` (and initial states) to the experiments' measured angles.
 
@@ -572,6 +578,9 @@ def fit(
     data residuals: with the data weighted by the noise (``weights`` = 1 / noise sd) the fit is the
     MAP point under Gaussian priors, its intervals the Laplace posterior's (:func:`_posterior`), and
     ``FitResult.prior_z`` gives each such parameter's z-score. Without priors nothing is added.
+
+    ``keep_jacobian`` returns the residuals and the Jacobian at the end point (:class:`FitResult`;
+    it needs ``uncertainties``), for a score test of a parameter the fit did not have.
 
     Ctrl-C during the fit stops it and returns the best point evaluated so far with
     ``interrupted=True`` (uncertainties NaN). ``spec`` itself is not modified.
@@ -620,6 +629,8 @@ def fit(
         raise DatasetError(f"fit: {n_data + len(with_prior)} residuals cannot determine {nvar} unknowns")
     if jacobian_every < 1:
         raise ParameterError(f"fit: jacobian_every = {show(jacobian_every)} must be >= 1")
+    if keep_jacobian and not uncertainties:
+        raise ParameterError("fit: keep_jacobian needs uncertainties (the end point's Jacobian)")
 
     def spec_at(theta: np.ndarray) -> mujoco.MjSpec:
         s = spec.copy()
@@ -818,7 +829,7 @@ def fit(
     stderr = dict.fromkeys(names, nan)
     intervals = {n: (nan, nan) for n in names}
     correlation = np.full((npar, npar), nan)
-    if uncertainties and not interrupted and npar:
+    if uncertainties and not interrupted and (npar or keep_jacobian):
         if J_last is None:
             J_last = computed[0] if computed else jac(x_best)
         Js = J_last * scale  # in units of each variable's scale: J^T J is then well conditioned
@@ -860,6 +871,8 @@ def fit(
         physics_seconds=sim.seconds,
         diverged=sim.diverged,
         prior_z={parameters[k].name: parameters[k].prior.z(x_best[k]) for k in with_prior},  # type: ignore[union-attr]
+        jacobian=J_last if keep_jacobian and not interrupted else None,
+        residual=r.copy() if keep_jacobian and not interrupted else None,
     )
 
 

@@ -227,15 +227,32 @@ def plot_decay(envelopes: Sequence[tuple[str, object]], path: str | Path) -> Pat
     return _save(fig, Path(path))
 
 
-def plot_ranking(labels: Sequence[str], values: Sequence[float], baseline: float, path: str | Path) -> Path:
-    """Horizontal bars of test NRMSE per candidate, the current model as a dashed line."""
+def plot_ranking(labels: Sequence[str], values: Sequence[float], baseline: float, path: str | Path, *,
+                 xlabel: str = "test NRMSE, x0 fitted (each open-loop test run from an initial state fitted to it)",
+                 baseline_label: str = "current model") -> Path:  # fmt: skip
+    """Horizontal bars of one value per candidate (``xlabel``), ``baseline`` as a dashed line."""
     fig, ax = plt.subplots(figsize=(6.5, 0.35 * len(labels) + 1.2))
     y = np.arange(len(labels))
     ax.barh(y, values, color=["C2" if i == 0 else "C0" for i in range(len(labels))])
-    ax.axvline(baseline, color="k", ls="--", lw=1, label="current model")
+    ax.axvline(baseline, color="k", ls="--", lw=1, label=baseline_label)
     ax.set_yticks(y, labels, fontsize=8)
     ax.invert_yaxis()
-    ax.set_xlabel("test NRMSE, x0 fitted (each open-loop test run from an initial state fitted to it)")
+    ax.set_xlabel(xlabel)
     ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, Path(path))
+
+
+def plot_rounds(labels: Sequence[str], values: Sequence[float], path: str | Path, *, ylabel: str) -> Path:
+    """The error of each round's model (``labels``: the input first), on a log axis."""
+    fig, ax = plt.subplots(figsize=(6.5, 3.2))
+    x = np.arange(len(values))
+    ax.plot(x, values, "o-", color="C0")
+    for xi, v in zip(x, values, strict=True):
+        ax.annotate(f"{v:.4f}", (xi, v), textcoords="offset points", xytext=(0, 6), ha="center", fontsize=8)
+    ax.set_xticks(x, labels, fontsize=8, rotation=15)
+    ax.set_yscale("log")
+    ax.set_ylabel(ylabel, fontsize=9)
+    ax.grid(True, which="both", lw=0.4, color="0.85")
     fig.tight_layout()
     return _save(fig, Path(path))

@@ -264,11 +264,11 @@ def exercised(effect: str, joint: str, group: str) -> bool:
 def effect_coordinates(spec: mujoco.MjSpec, group: str) -> list[FitParameter]:
     """A FitParameter ``effect@joint`` for the size of every effect present in ``spec`` that stage
     ``group``'s experiments exercise (bounds from the effect's typical range, see
-    identification.candidates), starting at its current size."""
-    from identification.candidates import _effect_parameter
+    identification.diagnosis.candidate), starting at its current size."""
+    from identification.diagnosis.candidate import effect_parameter
 
     return [
-        _effect_parameter(name, joint, value, name=f"{name}@{joint}", typical=EFFECTS[name].typical_range(joint, spec))
+        effect_parameter(name, joint, value, name=f"{name}@{joint}", typical=EFFECTS[name].typical_range(joint, spec))
         for name, joint, value in effects_present(spec)
         if exercised(name, joint, group)
     ]
@@ -866,11 +866,11 @@ def identify_rig(
     offsets, axis inertias, hinge damping, filtered motors' gain and lag; a torque source has none)
     under Gaussian priors centred on ``reference``'s values (default ``spec``'s own: the published
     ones), plus the size of every effect in the model. The data residuals are divided by each
-    joint's noise sd (identification.candidates.noise_floor) so that data and priors weigh as a
+    joint's noise sd (identification.diagnosis.noise.noise_floor) so that data and priors weigh as a
     posterior does. The rotpend's stages need its held-joint experiments and combinations; here
     the priors fix what the data leave open (the (m, c, I) split of a link) and say so
     (:func:`identification.rig_parameters.not_separable`)."""
-    from identification.candidates import noise_floor
+    from identification.diagnosis.noise import noise_floor
 
     t_start = time.perf_counter()
     train = _fit_runs(experiments, "train")

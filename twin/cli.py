@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "identification.add_effect",
         "add a physical effect to the MJCF, refit, show the error fall",
     ),
+    "improve": ("identification.improve", "add the missing effects round by round, refitting everything"),
     "demo": ("identification.demo", "the whole workflow end to end on the built-in defaults"),
 }
 

@@ -1,0 +1,157 @@
+"""``improve``: diagnose, add the missing effect, refit everything, and again, until nothing is missing.
+
+Each round is a diagnosis (identification.diagnosis.search). When it names a missing effect:
+
+1. joint refit: every parameter and every effect found so far, from two starts (the accepted
+   candidate's refit, and the reference model's values with the effects at their refitted sizes);
+   the lower MAP cost is kept. A greedy addition from a biased fit leaves the earlier effects and the
+   parameters where the missing one had pushed them; refitting them all together undoes that.
+2. backward step: every earlier effect is tested again by the same likelihood-ratio test, now that
+   the later ones are in, and dropped if the model without it is as good.
+3. the refitted model is written to ``out/model_<k>_<effect>.xml`` and is the next round's model
+   under test (its joint refit is the next round's null).
+
+The rounds end at a decision other than ``effect_missing`` or after ``max_effects`` effects. Ctrl-C
+keeps every finished round's model and returns what is done (``Improvement.interrupted``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+
+from identification.diagnosis.executor import Executor, LocalExecutor
+from identification.diagnosis.refit import Data, Refit, refit
+from identification.diagnosis.search import Search, diagnosis_data, search
+from identification.diagnosis.select import critical, lr_statistic
+from identification.experiments import Experiment
+from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
+from twin.effects import add_effect
+from twin.parameters import save_model, to_xml
+from twin.progress import say
+
+
+@dataclass(frozen=True)
+class Round:
+    """One round: its ``search``, the joint refit after an accepted effect (None otherwise), the
+    effects the backward step removed, and the model written (None when nothing was added)."""
+
+    index: int
+    search: Search = field(repr=False)
+    joint: Refit | None = field(default=None, repr=False)
+    removed: tuple[tuple[str, str], ...] = ()
+    model: Path | None = None
+
+
+@dataclass(frozen=True)
+class Improvement:
+    """Every finished round, the final model (the last round's model, or the input's path), and
+    whether Ctrl-C stopped it."""
+
+    rounds: tuple[Round, ...]
+    final: Path | None
+    interrupted: bool = False
+    seconds: float = 0.0
+
+    @property
+    def effects(self) -> tuple[tuple[str, str, float], ...]:
+        """The effects of the final model (effect, place, size)."""
+        for r in reversed(self.rounds):
+            if r.joint is not None:
+                return r.joint.effects
+        return self.rounds[0].search.null.effects if self.rounds else ()
+
+
+def joint_task(task: tuple) -> Refit:
+    """A joint refit from plain data (any executor): (start xml, data, reference xml, priors,
+    max_nfev, start label), keeping the Jacobian for the next round's score test."""
+    xml, data, reference_xml, priors, max_nfev, label = task
+    return refit(mujoco.MjSpec.from_string(xml), data, reference=mujoco.MjSpec.from_string(reference_xml),
+                 priors=priors, max_nfev=max_nfev, nthread=1, keep_jacobian=True, start=label)  # fmt: skip
+
+
+def _from_reference(reference: mujoco.MjSpec, fitted: Refit) -> mujoco.MjSpec:
+    out = reference.copy()
+    for name, joint, value in fitted.effects:
+        add_effect(out, name, value, joint=joint)
+    return out
+
+
+def joint_refit(accepted: Refit, data: Data, *, reference: mujoco.MjSpec, priors: PriorWidths | None,
+                max_nfev: int, executor: Executor) -> Refit:  # fmt: skip
+    """The accepted model refitted from two starts (module doc, step 1); the lower MAP cost."""
+    ref_xml = to_xml(reference)
+    tasks = [(accepted.xml, data, ref_xml, priors, max_nfev, "the accepted refit"),
+             (to_xml(_from_reference(reference, accepted)), data, ref_xml, priors, max_nfev, "the reference values")]  # fmt: skip
+    results = executor.map(joint_task, tasks)
+    return min(results, key=lambda r: (r.cost, r.start))
+
+
+def backward(joint: Refit, keep: tuple[str, str], data: Data, *, reference: mujoco.MjSpec,
+             priors: PriorWidths | None, max_nfev: int, executor: Executor) -> tuple[Refit, tuple[tuple[str, str], ...]]:  # fmt: skip
+    """Drop each earlier effect (all but ``keep``) that the test no longer needs (module doc, step 2)."""
+    earlier = [(n, j) for n, j, _ in joint.effects if (n, j) != keep]
+    if not earlier:
+        return joint, ()
+    ref_xml = to_xml(reference)
+    tasks = []
+    for name, place in earlier:
+        spec = joint.spec
+        add_effect(spec, name, 0.0, joint=place)
+        tasks.append((to_xml(spec), data, ref_xml, priors, max_nfev, f"without {name}@{place}"))
+    without = executor.map(joint_task, tasks)
+    # the effect whose removal costs least; dropped if the test does not need it
+    lr, weakest, dropped = min(((lr_statistic(r.train, r.prior_cost, joint.train, joint.prior_cost), r, e)
+                                for r, e in zip(without, earlier, strict=True)), key=lambda t: (t[0], t[2]))  # fmt: skip
+    return (weakest, (dropped,)) if lr <= critical(1) else (joint, ())
+
+
+def improve(
+    spec: mujoco.MjSpec,
+    experiments: Sequence[Experiment],
+    *,
+    out: Path,
+    reference: mujoco.MjSpec | None = None,
+    priors: PriorWidths | None = DEFAULT_PRIORS,
+    effects: Sequence[str] | None = None,
+    max_effects: int = 3,
+    max_nfev: int = 8,
+    executor: Executor | None = None,
+    quiet: bool = False,
+    on_round: Callable[[Round], None] | None = None,
+) -> Improvement:
+    """Rounds of diagnosis and refit (module doc) on ``spec``, models written to ``out``.
+    ``reference``: the priors' centre (default ``spec``); ``on_round`` is called after each round."""
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    reference = reference if reference is not None else spec
+    executor = executor if executor is not None else LocalExecutor(1)
+    data = diagnosis_data(experiments)
+    rounds: list[Round] = []
+    model, null, final = spec, None, None
+    try:
+        for k in range(1, max_effects + 2):
+            say(f"improve: round {k}", quiet=quiet)
+            s = search(model, experiments, reference=reference, priors=priors, effects=effects, executor=executor,
+                       null=null, data=data, max_nfev=max_nfev, quiet=quiet)  # fmt: skip
+            accepted = s.accepted
+            if accepted is None or k > max_effects:
+                rounds.append(Round(k, s))
+                if on_round:
+                    on_round(rounds[-1])
+                break
+            joint = joint_refit(accepted, data, reference=reference, priors=priors, max_nfev=max_nfev, executor=executor)
+            joint, removed = backward(joint, (accepted.added.effect, accepted.added.joint), data,  # type: ignore[union-attr]
+                                      reference=reference, priors=priors, max_nfev=max_nfev, executor=executor)  # fmt: skip
+            final = save_model(joint.spec, out / f"model_{k}_{accepted.added.effect}.xml")  # type: ignore[union-attr]
+            rounds.append(Round(k, s, joint, removed, final))
+            if on_round:
+                on_round(rounds[-1])
+            model, null = joint.spec, joint
+    except KeyboardInterrupt:
+        return Improvement(tuple(rounds), final, interrupted=True, seconds=time.perf_counter() - t0)
+    return Improvement(tuple(rounds), final, seconds=time.perf_counter() - t0)

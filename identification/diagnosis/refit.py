@@ -1,0 +1,178 @@
+"""MAP refits of a model structure on the diagnosis runs: every physical parameter of the rig, the
+size of every effect in the model, and optionally one added candidate effect.
+
+The parameters are the rig's physical ones (identification.rig_parameters: masses, centre-of-mass
+offsets, axis inertias, hinge damping, a filtered motor's gain and lag) under Gaussian priors
+centred on a reference model (the published or measured values), so every fit is the MAP point of
+the same posterior and "parameters only" is the same fit with no effect added. The data are the
+multiple-shooting windows of the open-loop runs (identification.diagnosis.windows), each from
+initial angles and velocities fitted with the parameters, weighted by the noise floor.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from identification.compare import estimated_predictions
+from identification.diagnosis.candidate import Candidate, effect_parameter
+from identification.diagnosis.noise import Scores, score
+from identification.experiments import Experiment
+from identification.fitting import FitParameter, FitResult, fit
+from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths, rig_fit_parameters
+from twin.effects import EFFECTS, add_effect, effect_value, effects_present
+from twin.mjwarnings import collected_warnings
+from twin.parameters import to_xml
+
+
+@dataclass(frozen=True)
+class Refit:
+    """One MAP refit: the fitted model and its scores on the train and test windows.
+
+    ``added``: the candidate this refit adds (None: the model's own structure, "parameters only");
+    ``value`` and ``stderr`` its fitted size and standard error (NaN without one). ``effects``:
+    every effect in the fitted model (effect, place, size). ``parameters``: the fitted physical
+    parameters by name; ``prior_z`` their z-scores against the priors; ``ratio`` each positive
+    one's value over its start. ``cost``: the MAP objective in noise units, the data's chi2
+    (``train.chi2``) plus the priors' sum of squared z-scores. ``initial``: the fitted initial
+    state per train window. ``jacobian``/``residual``: the fit's at its end point, kept for a score
+    test (None unless asked for).
+    """
+
+    added: Candidate | None
+    value: float
+    stderr: float
+    effects: tuple[tuple[str, str, float], ...]
+    parameters: Mapping[str, float]
+    prior_z: Mapping[str, float]
+    ratio: Mapping[str, float]
+    train: Scores
+    test: Scores
+    cost: float
+    xml: str = field(repr=False)
+    initial: tuple[Mapping[str, tuple[float, float]], ...] = field(repr=False, default=())
+    seconds: float = 0.0
+    start: str = ""
+    jacobian: np.ndarray | None = field(default=None, repr=False)
+    residual: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.cost) or self.cost < 0:
+            raise ValueError(f"Refit: cost {self.cost!r} must be finite and >= 0")
+
+    @property
+    def label(self) -> str:
+        return self.added.label if self.added is not None else "parameters only"
+
+    @property
+    def spec(self) -> mujoco.MjSpec:
+        return mujoco.MjSpec.from_string(self.xml)
+
+    @property
+    def prior_cost(self) -> float:
+        return float(sum(z * z for z in self.prior_z.values()))
+
+    def interval(self, z: float = 1.959963984540054) -> tuple[float, float]:
+        """The added effect's (low, high) interval at ``z`` standard errors (NaN without one)."""
+        return (self.value - z * self.stderr, self.value + z * self.stderr)
+
+
+def prior_reference(reference: mujoco.MjSpec, spec: mujoco.MjSpec) -> mujoco.MjSpec:
+    """``reference`` with the structure-changing effects of ``spec`` (a backlash moves a share of
+    its body's inertia into the rotor), so that its bodies compare with ``spec``'s."""
+    out = reference.copy()
+    for name, joint, value in effects_present(spec):
+        if name == "backlash" and effect_value(out, name, joint=joint) == 0:
+            add_effect(out, name, value, joint=joint)
+    return out
+
+
+def fit_parameters(
+    spec: mujoco.MjSpec, *, reference: mujoco.MjSpec, priors: PriorWidths | None = DEFAULT_PRIORS,
+    added: Candidate | None = None, size: float | None = None,
+) -> list[FitParameter]:
+    """The rig's physical parameters (priors centred on ``reference``), every effect in ``spec``
+    at its size, and ``added`` starting at ``size`` (``spec`` must have it at that size already)."""
+    params = rig_fit_parameters(spec, priors=priors, reference=prior_reference(reference, spec))
+    for name, joint, value in effects_present(spec):
+        if added is not None and (name, joint) == (added.effect, added.joint):
+            continue
+        params.append(effect_parameter(name, joint, value, typical=EFFECTS[name].typical_range(joint, spec)))
+    if added is not None:
+        params.append(effect_parameter(added.effect, added.joint, float(size), typical=added.typical))
+    return params
+
+
+@dataclass(frozen=True)
+class Data:
+    """The runs a refit fits and scores: train and test windows, the noise floor per joint (rad)."""
+
+    train: tuple[Experiment, ...]
+    test: tuple[Experiment, ...]
+    floor: Mapping[str, float]
+
+    def __post_init__(self) -> None:
+        if not self.train or not self.test:
+            raise ValueError("refit data: needs train and test windows")
+
+    @property
+    def weights(self) -> dict[str, float]:
+        return {j: 1.0 / s for j, s in self.floor.items()}
+
+
+def refit(
+    spec: mujoco.MjSpec,
+    data: Data,
+    *,
+    reference: mujoco.MjSpec,
+    added: Candidate | None = None,
+    size: float | None = None,
+    priors: PriorWidths | None = DEFAULT_PRIORS,
+    max_nfev: int = 8,
+    nthread: int = 1,
+    keep_jacobian: bool = False,
+    start: str = "",
+) -> Refit:
+    """MAP refit of ``spec`` (plus ``added`` at start size ``size``) on ``data`` (module doc)."""
+    t0 = time.perf_counter()
+    base = spec.copy()
+    if added is not None:
+        add_effect(base, added.effect, float(size), joint=added.joint)
+    params = fit_parameters(base, reference=reference, priors=priors, added=added, size=size)
+    with collected_warnings():
+        result = fit(base, data.train, params, estimate_initial=True, estimate_initial_angles=True,
+                     weights=data.weights, max_nfev=max_nfev, nthread=nthread, keep_jacobian=keep_jacobian)  # fmt: skip
+    return _scored(result, params, data, added=added, nthread=nthread, seconds=time.perf_counter() - t0,
+                   start=start)  # fmt: skip
+
+
+def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, added: Candidate | None,
+            nthread: int, seconds: float, start: str) -> Refit:  # fmt: skip
+    fitted = result.spec
+    with collected_warnings():
+        test_pred = estimated_predictions(fitted, data.test, nthread=nthread)
+    key = added.label if added is not None else None
+    rig = {p.name for p in params if p.name.split("@")[0] not in EFFECTS}
+    return Refit(
+        added=added,
+        value=float(result.values[key]) if key else math.nan,
+        stderr=float(result.stderr[key]) if key else math.nan,
+        effects=tuple((n, j, float(v)) for n, j, v in effects_present(fitted)),
+        parameters={n: float(v) for n, v in result.values.items() if n in rig},
+        prior_z=dict(result.prior_z),
+        ratio={p.name: float(result.values[p.name]) / p.value for p in params if p.name in rig and p.value > 0},
+        train=score(data.train, result.predictions, data.floor),
+        test=score(data.test, test_pred, data.floor),
+        cost=2.0 * result.cost,
+        xml=to_xml(fitted),
+        initial=tuple(result.initial),
+        seconds=seconds,
+        start=start,
+        jacobian=result.jacobian,
+        residual=result.residual,
+    )

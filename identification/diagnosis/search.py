@@ -1,0 +1,176 @@
+"""One diagnosis round: which physical effect is missing from a model, by one algorithm.
+
+1. Cut the open-loop runs into multiple-shooting windows (identification.diagnosis.windows) and
+   estimate the sensor noise (identification.diagnosis.noise).
+2. Refit the model's own structure: every physical parameter under its prior and every effect's
+   size, MAP on the train windows (the null; identification.diagnosis.refit).
+3. Score-test every candidate effect of the library at the null fit (identification.diagnosis.screen).
+4. Refit the :data:`REFIT_TOP` best-scoring candidates to convergence, each with every parameter.
+5. Decide by one likelihood-ratio test (identification.diagnosis.select).
+
+The refits and the screen's probe simulations are independent tasks run by an executor
+(identification.diagnosis.executor): local processes, or a Dask cluster. Each task simulates on
+one thread, so the result does not depend on the executor or the number of workers.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+
+from identification.compare import estimated_predictions, open_loop
+from identification.diagnosis.candidate import Candidate, candidates_for
+from identification.diagnosis.executor import Executor, LocalExecutor
+from identification.diagnosis.noise import Scores, noise_floor, score
+from identification.diagnosis.refit import Data, Refit, fit_parameters, refit
+from identification.diagnosis.screen import Screen, screen
+from identification.diagnosis.select import Decision, decide
+from identification.diagnosis.windows import shooting_windows
+from identification.experiments import Experiment
+from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
+from twin.errors import DatasetError
+from twin.mjwarnings import collected_warnings
+from twin.parameters import to_xml
+from twin.progress import Progress, say
+
+REFIT_TOP = 3
+"""Candidates refitted to convergence, best score first. The score test is one linearized step
+from a fit that the missing effect biased: it puts the missing effect among the first few, not
+always first, and the refits cost one fit each."""
+
+
+@dataclass(frozen=True)
+class Search:
+    """A diagnosis round: the ``decision``, the ``null`` refit, every candidate's screen (best
+    first), the refits (best statistic first), the model under test's test-window scores
+    (``current``), the noise floor (rad per joint) and the wall time."""
+
+    decision: Decision
+    null: Refit = field(repr=False)
+    screens: tuple[Screen, ...]
+    refits: tuple[Refit, ...] = field(repr=False)
+    current: Scores = field(repr=False)
+    floor: dict[str, float]
+    seconds: float = 0.0
+
+    @property
+    def accepted(self) -> Refit | None:
+        """The refit of the missing effect (None unless the decision names one)."""
+        d = self.decision
+        for r in self.refits:
+            if d.missing and r.added is not None and (r.added.effect, r.added.joint) == (d.effect, d.joint):
+                return r
+        return None
+
+
+def diagnosis_data(experiments: Sequence[Experiment]) -> Data:
+    """The train and test windows of the open-loop runs, and the noise floor of every run."""
+    runs = open_loop(experiments)
+    train = [e for e in runs if e.split == "train"]
+    test = [e for e in runs if e.split == "test"]
+    if not train or not test:
+        raise DatasetError("diagnose needs open-loop train and test runs (dataset split)")
+    return Data(tuple(shooting_windows(train)), tuple(shooting_windows(test)), noise_floor(experiments))
+
+
+def refit_task(task: tuple) -> Refit:
+    """One candidate's refit from plain data (any executor): (model xml, candidate, start size,
+    data, reference xml, priors, max_nfev)."""
+    xml, candidate, size, data, reference_xml, priors, max_nfev = task
+    return refit(mujoco.MjSpec.from_string(xml), data, reference=mujoco.MjSpec.from_string(reference_xml),
+                 added=candidate, size=size, priors=priors, max_nfev=max_nfev, nthread=1)  # fmt: skip
+
+
+def start_size(sc: Screen) -> float:
+    """A refit's start size: the screen's, or the middle of the typical range if it found none."""
+    lo, hi = sc.candidate.typical
+    return sc.size if sc.size > 0 else (lo * hi) ** 0.5
+
+
+def current_scores(spec: mujoco.MjSpec, data: Data, *, nthread: int = 2) -> Scores:
+    """The model under test on the test windows, each from its fitted initial state."""
+    with collected_warnings():
+        return score(data.test, estimated_predictions(spec, data.test, nthread=nthread), data.floor)
+
+
+def prior_cost(spec: mujoco.MjSpec, reference: mujoco.MjSpec, priors: PriorWidths | None) -> float:
+    """The sum of squared prior z-scores of ``spec``'s own parameter values."""
+    return float(sum(p.prior.z(p.value) ** 2 for p in fit_parameters(spec, reference=reference, priors=priors)
+                     if p.prior is not None))  # fmt: skip
+
+
+def search(
+    spec: mujoco.MjSpec,
+    experiments: Sequence[Experiment],
+    *,
+    reference: mujoco.MjSpec | None = None,
+    priors: PriorWidths | None = DEFAULT_PRIORS,
+    effects: Sequence[str] | None = None,
+    candidates: Sequence[Candidate] | None = None,
+    executor: Executor | None = None,
+    null: Refit | None = None,
+    data: Data | None = None,
+    max_nfev: int = 8,
+    start_sizes: Mapping[str, float] | None = None,
+    quiet: bool = False,
+) -> Search:
+    """One diagnosis round on ``spec`` (module doc). ``reference``: the model whose values the
+    priors are centred on (default ``spec``); ``null``: the null refit if already made on these
+    data (the previous round's joint refit); ``candidates`` or ``effects`` restrict the search;
+    ``start_sizes`` gives a refit's start size by candidate label instead of the screen's."""
+    t0 = time.perf_counter()
+    reference = reference if reference is not None else spec
+    data = data if data is not None else diagnosis_data(experiments)
+    executor = executor if executor is not None else LocalExecutor(1)
+    cands = list(candidates) if candidates is not None else candidates_for(spec, effects=effects)
+    say(f"diagnose: {len(data.train)} train and {len(data.test)} test windows, {len(cands)} candidates",
+        quiet=quiet)  # fmt: skip
+    current = current_scores(spec, data)
+    if null is None:
+        say("refitting the model's own parameters (MAP, the null) ...", quiet=quiet)
+        null = refit(spec, data, reference=reference, priors=priors, max_nfev=max_nfev, nthread=2,
+                     keep_jacobian=True, start="model under test")  # fmt: skip
+    screens = _screens(null, cands, data, executor, quiet)
+    refits = _refits(null, screens[:REFIT_TOP], data, reference, priors, max_nfev, executor, quiet,
+                     dict(start_sizes or {}))  # fmt: skip
+    decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors))
+    return Search(decision=decision, null=null, screens=tuple(screens), refits=tuple(refits), current=current,
+                  floor=dict(data.floor), seconds=time.perf_counter() - t0)  # fmt: skip
+
+
+def _screens(null: Refit, cands: Sequence[Candidate], data: Data, executor: Executor, quiet: bool) -> list[Screen]:
+    if not cands:
+        return []
+    with Progress("score test", total=3 * len(cands), quiet=quiet, unit="probe") as bar:
+        out = screen(null, cands, data, executor=_Counting(executor, bar))
+    for sc in out:
+        say(f"  score {sc.candidate.label:<28} {sc.statistic:12.1f}", quiet=quiet)
+    return out
+
+
+def _refits(null: Refit, picked: Sequence[Screen], data: Data, reference: mujoco.MjSpec,
+            priors: PriorWidths | None, max_nfev: int, executor: Executor, quiet: bool,
+            sizes: dict[str, float]) -> list[Refit]:  # fmt: skip
+    from identification.diagnosis.select import statistic_of
+
+    tasks = [(null.xml, sc.candidate, sizes.get(sc.candidate.label, start_size(sc)), data, to_xml(reference), priors,
+              max_nfev) for sc in picked]  # fmt: skip
+    with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
+        out = list(_Counting(executor, bar).map(refit_task, tasks))
+    for r in out:
+        say(f"  refit {r.label:<28} size {r.value:.4g} {r.added.unit}  LR {statistic_of(r, null):10.1f}  "  # type: ignore[union-attr]
+            f"test MSE/noise {r.test.mse:.2f}  ({r.seconds:.0f} s)", quiet=quiet)
+    return sorted(out, key=lambda r: (-statistic_of(r, null), r.label))
+
+
+class _Counting:
+    """An executor whose map advances a progress bar as tasks finish."""
+
+    def __init__(self, inner: Executor, bar: Progress) -> None:
+        self.inner, self.bar = inner, bar
+
+    def map(self, fn, tasks):
+        return self.inner.map(fn, tasks, on_done=lambda _i, _r: self.bar.update())

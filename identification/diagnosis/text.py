@@ -1,0 +1,40 @@
+"""Plain-language text of the diagnosis's values, for the CLI and the report (never parsed back)."""
+
+from __future__ import annotations
+
+from identification.diagnosis.select import Decision, Reason
+from twin.effects import EFFECTS
+
+
+def describe(d: Decision) -> str:
+    """One sentence for a decision, with its numbers."""
+    test = f"LR {d.statistic:.1f}, critical {d.threshold:.1f}"
+    if d.reason is Reason.EFFECT_MISSING:
+        card = EFFECTS[d.effect]  # type: ignore[index]
+        lo, hi = d.interval
+        return (f"Missing effect: {card.title} on {d.joint}, size {d.size:.4g} {card.unit} "
+                f"(95% {lo:.4g} to {hi:.4g}; {test}).")  # fmt: skip
+    if d.reason is Reason.PARAMETERS_IMPLAUSIBLE:
+        names = ", ".join([f"{n} at {z:+.1f} sd" for n, z in d.implausible]
+                          + [f"{n} at {q:.3g}x its start" for n, q in d.moved])  # fmt: skip
+        return (f"Parameters implausible: the data need {names}, and no library effect explains the error "
+                "under the priors.")  # fmt: skip
+    if d.reason is Reason.PARAMETERS_OFF:
+        return (f"No missing effect: the parameters were off; refitting them explains the error "
+                f"({test} for every parameter together).")  # fmt: skip
+    if d.reason is Reason.AT_NOISE_FLOOR:
+        return (f"No missing effect: the residual is at the noise floor (test MSE {d.mse:.3g} noise variances, "
+                f"noise reaches {d.floor_band:.3g}).")  # fmt: skip
+    return (f"No missing effect found in the library: the best candidate does not pass the test ({test}); "
+            f"test MSE {d.mse:.3g} noise variances, above the noise floor ({d.floor_band:.3g}). Look at the residual "
+            "tests for a term outside the library.")  # fmt: skip
+
+
+def implausible_note(d: Decision) -> str:
+    """A note on parameters beyond their priors when an effect was still found ('' if none)."""
+    if not d.implausible or d.reason is Reason.PARAMETERS_IMPLAUSIBLE:
+        return ""
+    return "Without the effect the data pull " + ", ".join(f"{n} to {z:+.1f} sd" for n, z in d.implausible) + " from the priors."
+
+
+
