@@ -33,7 +33,6 @@ from identification.diagnosis.search import Search
 from identification.diagnosis.text import describe, implausible_note
 from identification.experiments import Experiment
 from twin.effects import EFFECTS
-from twin.errors import OptionError
 
 
 @dataclass(frozen=True)
@@ -579,46 +578,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--priors", metavar="MJCF", help="model whose values centre the priors (default: --model)")
     parser.add_argument("--sparse", action="store_true", help="also run the sparse (SINDy-style) regression")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")
-
-
-def is_shipped(model: str | Path | None) -> bool:
-    """Whether ``model`` is the shipped model: its file, or an MJCF with the same content."""
-    from twin.model import DEFAULT_MODEL, load_spec
-
-    if model is None or Path(model).resolve() == DEFAULT_MODEL:
-        return True
-    return load_spec(model).to_xml() == load_spec().to_xml()
-
-
-def default_start(model: str | Path | None) -> str:
-    """``--start``'s default: the shipped model's combinations (``twin``) for the shipped model,
-    the model under test's own (``model``) for any other: another rig's, or one fitted to data."""
-    return "twin" if is_shipped(model) else "model"
-
-
-def start_spec(name: str | None, spec: mujoco.MjSpec, *, model: str | Path | None = None) -> mujoco.MjSpec | None:
-    """The start of the candidate refits for ``--start NAME`` (None: :func:`default_start` of the
-    file ``model``) on ``spec``; the result None means the model under test's own combinations.
-    The shipped rig's values (twin, the seed's tables) are refused for a model of another rig
-    (other bodies, joints or actuators)."""
-    from identification.staged import START_TABLES, gap_closed, shipped_rig, start_parameters
-    from twin.model import load_spec
-    from twin.parameters import write_parameters
-
-    name = default_start(model) if name is None else name
-    if name == "model":
-        return None
-    if name not in ("twin", *START_TABLES) and not Path(name).is_file():
-        raise OptionError(f"--start {name!r}: not twin, model, {', '.join(START_TABLES)} or an MJCF file")
-    if name in ("twin", *START_TABLES) and not shipped_rig(spec):
-        raise OptionError(f"--start {name}: the shipped rig's values do not apply to {model or 'this model'}")
-    if name == "twin":
-        return load_spec()
-    if name in START_TABLES:  # the table's rigid-drive values, so written into the model with any gap closed
-        out = gap_closed(spec).copy()
-        write_parameters(out, start_parameters(name, spec))
-        return out
-    return load_spec(name)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -21,7 +21,7 @@ residual at the noise floor, or an error the library does not explain.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 
@@ -167,14 +167,3 @@ def decide(null: Refit, refits: Sequence[Refit], current: Scores, *, current_pri
     if null.test.mse <= band:
         return Decision(Reason.AT_NOISE_FLOOR, null.test.mse, band, **common)  # type: ignore[arg-type]
     return Decision(Reason.UNEXPLAINED, best_lr, critical(1), **common)  # type: ignore[arg-type]
-
-
-def reasons_text() -> Mapping[Reason, str]:
-    """One plain sentence per reason, for the CLI and the report."""
-    return {
-        Reason.EFFECT_MISSING: "an effect is missing",
-        Reason.AT_NOISE_FLOOR: "the residual is at the noise floor",
-        Reason.PARAMETERS_OFF: "the parameters were off: refitting them explains the error",
-        Reason.PARAMETERS_IMPLAUSIBLE: "the data need parameters the priors rule out, and no library effect explains them",
-        Reason.UNEXPLAINED: "no effect of the library explains the error",
-    }
