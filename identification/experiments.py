@@ -33,6 +33,7 @@ from mujoco import rollout
 from twin.effects import command_effects, reading_effects
 from twin.errors import DatasetError, ModelError
 from twin.model import BACKLASH_SUFFIX, compile_spec, fix_joints
+from twin.rig import FILTER_DYNAMICS
 
 # An experiment's simulation reads states, never sensordata, and the rig is one kinematic tree (one
 # constraint island at most): sensor evaluation and island discovery are skipped. The trajectories
@@ -45,6 +46,7 @@ SPLITS = ("train", "test")
 
 
 _REGULAR_RTOL = 1e-6  # relative spread of the steps of a regular grid (text rounding of t)
+_ON_GRID = 1e-6  # physics steps: a sample time this close to a step boundary lies on it (rounding of t)
 
 
 def is_regular(t: np.ndarray) -> bool:
@@ -67,6 +69,11 @@ class Experiment:
     ``resampled_from`` is the median step (s) of the recorded times of a run the loader resampled
     onto its regular grid (None if it was not); ``segment`` is (k, n) for the k-th of the n pieces
     a run with time gaps was split into (None for a whole run).
+
+    ``history`` is (times (M,) s, commands (M, nu)) for a run cut out of a longer one (a window,
+    identification.diagnosis.windows): the commands held before t[0], each from its time until the
+    next, the last until t[0], strictly increasing times before t[0]. Its simulation starts the
+    actuators where these commands leave them (:func:`prime_actuators`); None is a run from rest.
     """
 
     name: str
@@ -83,6 +90,7 @@ class Experiment:
     period: float | None = None
     resampled_from: float | None = None
     segment: tuple[int, int] | None = None
+    history: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     regular: bool = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -103,6 +111,8 @@ class Experiment:
             raise DatasetError(f"{where}: time is not strictly increasing")
         if self.period is not None and not (math.isfinite(self.period) and self.period > 0):
             raise DatasetError(f"{where}: period {self.period!r} must be a positive number of s")
+        if self.history is not None:
+            object.__setattr__(self, "history", _checked_history(self.history, self, where))
         object.__setattr__(self, "regular", is_regular(self.t))
 
     @property
@@ -116,6 +126,26 @@ class Experiment:
     def free_outputs(self) -> tuple[str, ...]:
         """Outputs whose joint moves during the run (not held)."""
         return tuple(name for name in self.outputs if name not in self.fixed)
+
+
+def _checked_history(history: object, exp: Experiment, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """``history`` as float arrays (times (M,), commands (M, nu)); DatasetError unless valid."""
+    if not isinstance(history, tuple) or len(history) != 2:
+        raise DatasetError(f"{where}: history must be a pair (times, commands)")
+    times, commands = (np.asarray(a, dtype=float) for a in history)
+    if times.ndim != 1 or len(times) < 1:
+        raise DatasetError(f"{where}: history times have shape {times.shape}, expected (M,) with M >= 1")
+    if commands.shape != (len(times), len(exp.inputs)):
+        raise DatasetError(
+            f"{where}: history commands have shape {commands.shape}, expected {(len(times), len(exp.inputs))}"
+        )
+    if not (np.all(np.isfinite(times)) and np.all(np.isfinite(commands))):
+        raise DatasetError(f"{where}: history holds a value that is not finite")
+    if not np.all(np.diff(times) > 0):
+        raise DatasetError(f"{where}: history times are not strictly increasing")
+    if not times[-1] < exp.t[0]:
+        raise DatasetError(f"{where}: history ends at {times[-1]:.6g} s, not before the run's start {exp.t[0]:.6g} s")
+    return times, commands
 
 
 def _numeric(model: mujoco.MjModel, name: str) -> np.ndarray | None:
@@ -134,6 +164,92 @@ def apply_input_effects(model: mujoco.MjModel, actuator: str, u: np.ndarray) -> 
 def apply_measurement_effects(model: mujoco.MjModel, joint: str, theta: np.ndarray) -> np.ndarray:
     """Reading of a joint's sensor (dead zone, offset); see :func:`twin.effects.reading_effects`."""
     return reading_effects(model, joint, theta)
+
+
+def prime_actuators(model: mujoco.MjModel, data: mujoco.MjData, exp: Experiment, act: Sequence[int]) -> None:
+    """Leave the actuators of ``data`` as the commands held before ``exp`` (``exp.history``) leave
+    them; nothing for a run without a history (it starts from rest).
+
+    ``data`` is just reset: its time 0 is the run's first sample t[0], so a history time t_i enters
+    as t_i - t[0] < 0. ``act`` holds the actuator id per input (-1: none). The commands pass through
+    the input effects as during the run. An actuator with a history buffer (``actuator_history``
+    nsample > 0: a delay) gets the samples the run's own rollout would have pushed: at the step
+    times -nsample dt ... -dt, each the command held then (0 before the first history time, at
+    rest). A filter-type actuator (:data:`twin.rig.FILTER_DYNAMICS`) gets the activation a first-order
+    filter with its time constant (dynprm[0]) reaches from 0 over the command it acts on
+    (:func:`_seen`, clamped to its ctrlrange), exactly (:func:`_filtered`). Other activations (a
+    dcmotor's LuGre state) start at 0.
+    """
+    if exp.history is None:
+        return
+    times, commands = exp.history
+    start = times - exp.t[0]
+    clamp = not model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL)
+    for j, (name, aid) in enumerate(zip(exp.inputs, act, strict=True)):
+        if aid < 0:
+            continue
+        u = apply_input_effects(model, name, commands[:, j])
+        nsample = int(model.actuator_history[aid, 0])
+        if nsample > 0:
+            steps = -model.opt.timestep * np.arange(nsample, 0, -1, dtype=float)
+            mujoco.mj_initCtrlHistory(model, data, aid, steps, _held_at(start, u, steps, model.opt.timestep)[:, None])
+        if int(model.actuator_dyntype[aid]) in FILTER_DYNAMICS:
+            knots, values = _seen(model, aid, start, u)
+            if clamp and model.actuator_ctrllimited[aid]:
+                values = np.clip(values, *model.actuator_ctrlrange[aid])
+            tau = max(float(model.actuator_dynprm[aid, 0]), mujoco.mjMINVAL)
+            data.act[model.actuator_actadr[aid]] = _filtered(knots, values, tau)
+
+
+def _held_at(start: np.ndarray, u: np.ndarray, at: np.ndarray, dt: float) -> np.ndarray:
+    """The command held at the physics step times ``at``: u[i] from start[i] until the next start,
+    0 before start[0]; a start within 1e-6 steps ``dt`` after a step time counts as on it (rounding)."""
+    held = np.searchsorted(start, at + _ON_GRID * dt, side="right") - 1
+    return np.where(held >= 0, u[np.maximum(held, 0)], 0.0)
+
+
+def _held_knots(start: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Knots up to time 0 of u[i] held from start[i] until the next start (the last until 0)."""
+    a = np.minimum(start, 0.0)
+    b = np.minimum(np.append(start[1:], 0.0), 0.0)
+    return np.column_stack([a, b]).ravel(), np.repeat(u, 2)
+
+
+def _seen(model: mujoco.MjModel, aid: int, start: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The command actuator ``aid`` acts on before time 0, as knots (times (K,) s ending at 0,
+    values (K,)): piecewise linear between them, a jump as two knots at one time.
+
+    Without a delay, the held commands. With one, what MuJoCo reads from the delay buffer at
+    s - delay: the held command sampled at the physics steps -k dt, held from each sample
+    (``interp`` 0) or linearly interpolated between them (cubic interpolation taken as linear).
+    """
+    delay = float(model.actuator_delay[aid])
+    if delay <= 0:
+        return _held_knots(start, u)
+    dt = model.opt.timestep
+    samples = -dt * np.arange(int(np.ceil((delay - start[0]) / dt)) + 2, 0, -1, dtype=float)
+    values = _held_at(start, u, samples, dt)
+    if int(model.actuator_history[aid, 1]) == 0:
+        return _held_knots(samples + delay, values)
+    knots = samples + delay
+    before = knots < 0
+    return np.append(knots[before], 0.0), np.append(values[before], np.interp(0.0, knots, values))
+
+
+def _filtered(knots: np.ndarray, values: np.ndarray, tau: float) -> float:
+    """State at time 0 of x' = (u - x) / tau from x = 0, u piecewise linear through ``knots`` (K,)
+    s <= 0 and ``values`` (K,) (0 before the first knot).
+
+    Exact: x(0) = int e^(s / tau) u(s) ds / tau, and over a segment [a, b] of length L and slope k
+    that is u(a) (E_b - E_a) + k (E_b (L - tau) + E_a tau) with E = e^(s / tau) <= 1 (no overflow;
+    a long past underflows to 0). For held commands (k = 0) it is the composition of the steps
+    x <- u + (x - u) exp(-L / tau) per held interval.
+    """
+    a, b = knots[:-1], knots[1:]
+    length = b - a
+    slope = np.divide(np.diff(values), length, out=np.zeros_like(length), where=length > 0)
+    ea, eb = np.exp(a / tau), np.exp(b / tau)
+    return float(np.sum(values[:-1] * (eb - ea) + slope * (eb * (length - tau) + ea * tau)))
 
 
 @dataclass(frozen=True)
@@ -184,9 +300,6 @@ def on_step_grid(exp: Experiment, timestep: float) -> bool:
         return False
     nsub = exp.h / timestep
     return round(nsub) >= 1 and abs(nsub - round(nsub)) <= 1e-6
-
-
-_ON_GRID = 1e-6  # physics steps: a sample time this close to a step boundary lies on it (rounding of t)
 
 
 @dataclass(frozen=True)
@@ -308,7 +421,8 @@ def _initial_state(
     adr: Addresses,
     init: Mapping[str, tuple[float, float]] | None,
 ) -> np.ndarray:
-    """Full-physics state at rest at the first reading (less the sensor offset), or ``init``."""
+    """Full-physics state at rest at the first reading (less the sensor offset), or ``init``; the
+    actuators as the run's history leaves them (:func:`prime_actuators`)."""
     mujoco.mj_resetData(model, data)
     for k, name in enumerate(exp.free_outputs):
         col = exp.outputs.index(name)
@@ -317,6 +431,7 @@ def _initial_state(
         angle, velocity = (init or {}).get(name, (reading, 0.0))
         data.qpos[adr.qpos[k][0]] = angle
         data.qvel[adr.dof[k]] = velocity
+    prime_actuators(model, data, exp, adr.act)
     state = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
     mujoco.mj_getState(model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
     return state

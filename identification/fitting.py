@@ -48,6 +48,7 @@ from identification.experiments import (
     apply_measurement_effects,
     compile_for,
     on_step_grid,
+    prime_actuators,
     sample_outputs,
     schedule,
     step_controls,
@@ -313,13 +314,17 @@ class _Row:
     init: tuple[tuple[float, float], ...]
 
 
-def _initial_state(row: _Row, where: _Layout | Addresses, data: mujoco.MjData, out: np.ndarray) -> None:
-    """Write ``row``'s initial angles and velocities (at ``where``'s addresses) into ``out`` as a
+def _initial_state(
+    row: _Row, exp: Experiment, where: _Layout | Addresses, data: mujoco.MjData, out: np.ndarray
+) -> None:
+    """Write ``row``'s initial angles and velocities (at ``where``'s addresses) and the actuator
+    state ``exp``'s history leaves (identification.experiments.prime_actuators) into ``out`` as a
     full physics state of ``row.model`` (``data`` is scratch)."""
     mujoco.mj_resetData(row.model, data)
     for k, (angle, velocity) in enumerate(row.init):
         data.qpos[where.qpos[k][0]] = angle
         data.qvel[where.dof[k]] = velocity
+    prime_actuators(row.model, data, exp, where.act)
     mujoco.mj_getState(row.model, data, out, _STATE)
 
 
@@ -387,7 +392,7 @@ class _Simulator:
         controls = np.empty((len(rows), n, first.nu))
         for i, (row, adr, sched) in enumerate(zip(rows, addrs, scheds, strict=True)):
             exp = self.experiments[row.exp]
-            _initial_state(row, adr, datas[0], states0[i])
+            _initial_state(row, exp, adr, datas[0], states0[i])
             controls[i] = step_controls(row.model, exp, adr, sched, n)
         models = [r.model for r in rows]
         t0 = time.perf_counter()
@@ -419,7 +424,7 @@ class _Simulator:
         states0 = np.empty((len(rows), mujoco.mj_stateSize(first, _STATE)))
         controls = np.empty((len(rows), (n - 1) * nsub, first.nu))
         for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
-            _initial_state(row, lay, data, states0[i])
+            _initial_state(row, self.experiments[row.exp], lay, data, states0[i])
             ctrl = self._control(row, lay)
             if len(ctrl) < n - 1:  # pad with the last command; the tail is dropped below
                 last = ctrl[-1:] if len(ctrl) else np.zeros((1, first.nu))
@@ -542,7 +547,8 @@ def fit(
     experiment is fitted too, with ``estimate_initial_angles`` its initial angle as well (otherwise
     the first reading is used). ``initial`` gives per experiment {joint: (angle rad, velocity
     rad/s)} to start from (e.g. a previous ``FitResult.initial``); without it the start is the
-    first reading and the slope of the first samples. The motor's filter state starts at 0.
+    first reading and the slope of the first samples. The motor's filter state starts at 0, or
+    where the run's ``history`` leaves it (a window of a longer run; the delay buffer too).
 
     Solver: bounded Levenberg-Marquardt in the variables divided by their ``scale``; the trial
     point is projected onto the bounds. ``max_nfev`` bounds the number of Jacobians (iterations);

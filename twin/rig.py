@@ -32,7 +32,8 @@ STATIC_FRICTION_PREFIX = "static_friction_"
 CONVENTIONS = ("up", "down", "other", "none")
 ACTUATOR_KINDS = ("torque", "filter", "other")
 _ALIGNED = 1e-9  # |1 - cos| below which the centre of mass is straight above/below the axis
-_FILTERS = (int(mujoco.mjtDyn.mjDYN_FILTER), int(mujoco.mjtDyn.mjDYN_FILTEREXACT))
+FILTER_DYNAMICS = (int(mujoco.mjtDyn.mjDYN_FILTER), int(mujoco.mjtDyn.mjDYN_FILTEREXACT))
+"""Actuator dyntypes of a first-order filter (time constant dynprm[0]): a filtered motor's."""
 
 
 @dataclass(frozen=True)
@@ -221,7 +222,7 @@ def _actuator(model: mujoco.MjModel, a: int, joint_of: dict[int, str]) -> Actuat
     kind = "other"
     if fixed_gain and no_bias and dyn == int(mujoco.mjtDyn.mjDYN_NONE):
         kind = "torque"
-    elif fixed_gain and no_bias and dyn in _FILTERS:
+    elif fixed_gain and no_bias and dyn in FILTER_DYNAMICS:
         kind = "filter"
     limited = bool(model.actuator_ctrllimited[a])
     lo, hi = (float(v) for v in model.actuator_ctrlrange[a])
