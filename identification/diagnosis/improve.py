@@ -68,10 +68,11 @@ class Improvement:
 
 def joint_task(task: tuple) -> Refit:
     """A joint refit from plain data (any executor): (start xml, data, reference xml, priors,
-    max_nfev, start label), keeping the Jacobian for the next round's score test."""
-    xml, data, reference_xml, priors, max_nfev, label = task
+    max_nfev, start label, initial states or None), keeping the Jacobian for the next round's
+    score test."""
+    xml, data, reference_xml, priors, max_nfev, label, initial = task
     return refit(mujoco.MjSpec.from_string(xml), data, reference=mujoco.MjSpec.from_string(reference_xml),
-                 priors=priors, max_nfev=max_nfev, nthread=1, keep_jacobian=True, start=label)  # fmt: skip
+                 priors=priors, max_nfev=max_nfev, nthread=1, keep_jacobian=True, start=label, initial=initial)  # fmt: skip
 
 
 def _from_reference(reference: mujoco.MjSpec, fitted: Refit) -> mujoco.MjSpec:
@@ -85,8 +86,9 @@ def joint_refit(accepted: Refit, data: Data, *, reference: mujoco.MjSpec, priors
                 max_nfev: int, executor: Executor) -> Refit:  # fmt: skip
     """The accepted model refitted from two starts (module doc, step 1); the lower MAP cost."""
     ref_xml = to_xml(reference)
-    tasks = [(accepted.xml, data, ref_xml, priors, max_nfev, "the accepted refit"),
-             (to_xml(_from_reference(reference, accepted)), data, ref_xml, priors, max_nfev, "the reference values")]  # fmt: skip
+    tasks = [(accepted.xml, data, ref_xml, priors, max_nfev, "the accepted refit", accepted.initial),
+             (to_xml(_from_reference(reference, accepted)), data, ref_xml, priors, max_nfev, "the reference values",
+              None)]  # fmt: skip
     results = executor.map(joint_task, tasks)
     return min(results, key=lambda r: (r.cost, r.start))
 
@@ -102,7 +104,7 @@ def backward(joint: Refit, keep: tuple[str, str], data: Data, *, reference: mujo
     for name, place in earlier:
         spec = joint.spec
         add_effect(spec, name, 0.0, joint=place)
-        tasks.append((to_xml(spec), data, ref_xml, priors, max_nfev, f"without {name}@{place}"))
+        tasks.append((to_xml(spec), data, ref_xml, priors, max_nfev, f"without {name}@{place}", joint.initial))
     without = executor.map(joint_task, tasks)
     # the effect whose removal costs least; dropped if the test does not need it
     lr, weakest, dropped = min(((lr_statistic(r.train, r.prior_cost, joint.train, joint.prior_cost), r, e)
@@ -130,7 +132,7 @@ def improve(
     out.mkdir(parents=True, exist_ok=True)
     reference = reference if reference is not None else spec
     executor = executor if executor is not None else LocalExecutor(1)
-    data = diagnosis_data(experiments)
+    data = diagnosis_data(spec, experiments)
     rounds: list[Round] = []
     model, null, final = spec, None, None
     try:

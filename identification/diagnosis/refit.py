@@ -136,19 +136,38 @@ def refit(
     max_nfev: int = 8,
     nthread: int = 1,
     keep_jacobian: bool = False,
+    initial: Sequence[Mapping[str, tuple[float, float]]] | None = None,
     start: str = "",
 ) -> Refit:
-    """MAP refit of ``spec`` (plus ``added`` at start size ``size``) on ``data`` (module doc)."""
+    """MAP refit of ``spec`` (plus ``added`` at start size ``size``) on ``data`` (module doc).
+
+    Every window starts from ``initial`` (per train window {joint: (angle rad, velocity rad/s)}),
+    or from the states fitted to it on ``spec`` with the parameters held: started from its first
+    reading at rest instead, a swing's phase error would drive the parameters' first steps.
+    """
     t0 = time.perf_counter()
     base = spec.copy()
     if added is not None:
         add_effect(base, added.effect, float(size), joint=added.joint)
     params = fit_parameters(base, reference=reference, priors=priors, added=added, size=size)
     with collected_warnings():
+        if initial is None:
+            initial = estimated_initial(spec, data, nthread=nthread)
         result = fit(base, data.train, params, estimate_initial=True, estimate_initial_angles=True,
-                     weights=data.weights, max_nfev=max_nfev, nthread=nthread, keep_jacobian=keep_jacobian)  # fmt: skip
+                     initial=initial, weights=data.weights, max_nfev=max_nfev, nthread=nthread,
+                     keep_jacobian=keep_jacobian)  # fmt: skip
     return _scored(result, params, data, added=added, nthread=nthread, seconds=time.perf_counter() - t0,
                    start=start)  # fmt: skip
+
+
+def estimated_initial(spec: mujoco.MjSpec, data: Data, *, nthread: int = 1) -> tuple[Mapping[str, tuple[float, float]], ...]:
+    """Each train window's initial angles and velocities fitted on ``spec``, its parameters held
+    (identification.compare.INITIAL_ITERATIONS iterations, as every x0-fitted score)."""
+    from identification.compare import INITIAL_ITERATIONS
+
+    res = fit(spec, data.train, [], estimate_initial=True, estimate_initial_angles=True, weights=data.weights,
+              max_nfev=INITIAL_ITERATIONS, nthread=nthread, uncertainties=False)  # fmt: skip
+    return tuple(res.initial)
 
 
 def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, added: Candidate | None,

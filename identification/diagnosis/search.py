@@ -28,7 +28,7 @@ from identification.diagnosis.noise import Scores, noise_floor, score
 from identification.diagnosis.refit import Data, Refit, fit_parameters, refit
 from identification.diagnosis.screen import Screen, screen
 from identification.diagnosis.select import Decision, decide
-from identification.diagnosis.windows import shooting_windows
+from identification.diagnosis.windows import diagnosis_windows
 from identification.experiments import Experiment
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
 from twin.errors import DatasetError
@@ -66,28 +66,30 @@ class Search:
         return None
 
 
-def diagnosis_data(experiments: Sequence[Experiment]) -> Data:
-    """The train and test windows of the open-loop runs, and the noise floor of every run."""
+def diagnosis_data(spec: mujoco.MjSpec, experiments: Sequence[Experiment]) -> Data:
+    """The open-loop train and test runs, those chaotic on ``spec`` cut into multiple-shooting
+    windows (identification.diagnosis.windows.diagnosis_windows), and the noise floor of every run."""
     runs = open_loop(experiments)
     train = [e for e in runs if e.split == "train"]
     test = [e for e in runs if e.split == "test"]
     if not train or not test:
         raise DatasetError("diagnose needs open-loop train and test runs (dataset split)")
-    return Data(tuple(shooting_windows(train)), tuple(shooting_windows(test)), noise_floor(experiments))
+    return Data(tuple(diagnosis_windows(spec, train)), tuple(diagnosis_windows(spec, test)), noise_floor(experiments))
 
 
 def refit_task(task: tuple) -> Refit:
     """One candidate's refit from plain data (any executor): (model xml, candidate, start size,
-    data, reference xml, priors, max_nfev)."""
-    xml, candidate, size, data, reference_xml, priors, max_nfev = task
+    data, reference xml, priors, max_nfev, initial states of the windows)."""
+    xml, candidate, size, data, reference_xml, priors, max_nfev, initial = task
     return refit(mujoco.MjSpec.from_string(xml), data, reference=mujoco.MjSpec.from_string(reference_xml),
-                 added=candidate, size=size, priors=priors, max_nfev=max_nfev, nthread=1)  # fmt: skip
+                 added=candidate, size=size, priors=priors, max_nfev=max_nfev, nthread=1, initial=initial)  # fmt: skip
 
 
 def start_size(sc: Screen) -> float:
-    """A refit's start size: the screen's, or the middle of the typical range if it found none."""
-    lo, hi = sc.candidate.typical
-    return sc.size if sc.size > 0 else (lo * hi) ** 0.5
+    """A refit's start size: the screen's step, or (when the screen found no step that lowers the
+    cost) the effect's smallest size, where the refit starts at the null's cost. The refit's
+    bounds clip it (identification.diagnosis.candidate.effect_parameter)."""
+    return sc.size if sc.size > 0 else sc.candidate.typical[0] / 20.0
 
 
 def current_scores(spec: mujoco.MjSpec, data: Data, *, nthread: int = 2) -> Scores:
@@ -123,11 +125,12 @@ def search(
     ``start_sizes`` gives a refit's start size by candidate label instead of the screen's."""
     t0 = time.perf_counter()
     reference = reference if reference is not None else spec
-    data = data if data is not None else diagnosis_data(experiments)
+    data = data if data is not None else diagnosis_data(spec, experiments)
     executor = executor if executor is not None else LocalExecutor(1)
     cands = list(candidates) if candidates is not None else candidates_for(spec, effects=effects)
-    say(f"diagnose: {len(data.train)} train and {len(data.test)} test windows, {len(cands)} candidates",
-        quiet=quiet)  # fmt: skip
+    cut = sum(1 for e in data.train + data.test if "@" in e.name)
+    say(f"diagnose: {len(data.train)} train and {len(data.test)} test runs ({cut} windows of chaotic runs), "
+        f"{len(cands)} candidates", quiet=quiet)  # fmt: skip
     current = current_scores(spec, data)
     if null is None:
         say("refitting the model's own parameters (MAP, the null) ...", quiet=quiet)
@@ -157,7 +160,7 @@ def _refits(null: Refit, picked: Sequence[Screen], data: Data, reference: mujoco
     from identification.diagnosis.select import statistic_of
 
     tasks = [(null.xml, sc.candidate, sizes.get(sc.candidate.label, start_size(sc)), data, to_xml(reference), priors,
-              max_nfev) for sc in picked]  # fmt: skip
+              max_nfev, null.initial) for sc in picked]  # fmt: skip
     with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
         out = list(_Counting(executor, bar).map(refit_task, tasks))
     for r in out:

@@ -14,7 +14,10 @@ A window is an :class:`identification.experiments.Experiment`: a slice of a run 
 the whole run has them (:func:`identification.experiments.prime_actuators`); the joints' angles
 and velocities are what the fit estimates. Not restored: the play of a backlash (its hinge starts
 centred and at rest; the fit moves the joint's angle and velocity, not how they split between the
-rotor and the play).
+rotor and the play). So a run is cut only where its scores need it: :func:`chaotic_runs` tells,
+on the model under test, which runs amplify an error of their start (more than e-fold over the
+run); the others (every run of the virtual lab, whose links never pass over the top) are scored
+whole, where the play and every other state evolve as they do on the rig.
 """
 
 from __future__ import annotations
@@ -67,6 +70,40 @@ def shooting_windows(experiments: Sequence[Experiment], *, seconds: float = WIND
     out: list[Experiment] = []
     for exp in experiments:
         out.extend(_cut(exp, float(seconds)) if len(exp.free_outputs) >= 2 and replays(exp) else [exp])
+    return out
+
+
+_PERTURBATION = 1e-6  # rad: the start error whose growth chaotic_runs measures (far below any nonlinearity)
+
+
+def growth(spec, exp: Experiment, *, nthread: int = 1) -> float:
+    """How much a small error of the start grows over run ``exp`` on ``spec``: the largest
+    separation of the free joints' simulated angles from two starts 1e-6 rad apart (every free
+    joint moved), over 1e-6. Both start from rest at the first reading."""
+    from identification.compare import simulate_experiments
+
+    if len(exp.free_outputs) < 2 or not replays(exp):
+        return 1.0
+    start = {n: (float(exp.y[0, exp.outputs.index(n)]), 0.0) for n in exp.free_outputs}
+    moved = {n: (a + _PERTURBATION, v) for n, (a, v) in start.items()}
+    base, other = simulate_experiments(spec, [exp, exp], initial=[start, moved], nthread=nthread)
+    cols = [exp.outputs.index(n) for n in exp.free_outputs]
+    sep = np.abs(base[:, cols] - other[:, cols])
+    return float(np.nanmax(sep)) / _PERTURBATION if np.all(np.isfinite(sep)) else math.inf
+
+
+def chaotic_runs(spec, experiments: Sequence[Experiment]) -> list[Experiment]:
+    """The runs of ``experiments`` whose start error grows more than e-fold on ``spec``
+    (:func:`growth`): over such a run the fitted start no longer pins the trajectory to the noise."""
+    return [e for e in experiments if growth(spec, e) > math.e]
+
+
+def diagnosis_windows(spec, experiments: Sequence[Experiment], *, seconds: float = WINDOW_SECONDS) -> list[Experiment]:
+    """``experiments`` with the chaotic runs on ``spec`` (:func:`chaotic_runs`) cut into windows."""
+    cut = {e.name for e in chaotic_runs(spec, experiments)}
+    out: list[Experiment] = []
+    for exp in experiments:
+        out.extend(shooting_windows([exp], seconds=seconds) if exp.name in cut else [exp])
     return out
 
 
