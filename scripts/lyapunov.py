@@ -26,51 +26,20 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-from mujoco import rollout
 
 from identification.compare import replays
 from identification.dataset import load_dataset
-from identification.diagnosis.windows import WINDOW_SECONDS
-from identification.experiments import Experiment, addresses, compile_for, schedule, step_controls
+from identification.diagnosis.windows import SMALL, TRANSIENT, WINDOW_SECONDS, exponent, separation
+from identification.experiments import Experiment
 from identification.lab import DOWN_DOWN, make_lab_dataset
 from twin import signals
 from twin.model import load_spec
-from twin.rig import rig_of
 from twin.sensors import sensor_chain_from_model
 
-PERTURBATION = 1e-6  # rad, on every free angle
-SMALL = 1e-3  # rad: the separation is fitted while below this (the linearized flow)
-TRANSIENT = 0.25  # s: the perturbation turns into the fastest-growing direction first
 SWING_UP_AMPLITUDES = (0.4, 0.5, 0.6, 0.8)  # sine command (normalized)
 SWING_UP_FREQUENCIES = (1.2, 1.3, 1.4, 1.5)  # Hz
 SWING_UP_SECONDS = 8.0
 _STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
-
-
-def separation(spec: mujoco.MjSpec, exp: Experiment) -> tuple[np.ndarray, np.ndarray, float]:
-    """(t (n,) s, separation (n,), excursion rad) at the physics steps of ``exp`` simulated from
-    rest at its first reading and from the free angles moved by PERTURBATION (angles rad +
-    velocities / omega); the excursion is the largest distance of a joint from its start."""
-    model = compile_for(spec, exp)
-    adr = addresses(model, exp)
-    data = mujoco.MjData(model)
-    mujoco.mj_resetData(model, data)
-    for k, name in enumerate(exp.free_outputs):
-        data.qpos[adr.qpos[k][0]] = exp.y[0, exp.outputs.index(name)]
-    start = np.empty(mujoco.mj_stateSize(model, _STATE))
-    mujoco.mj_getState(model, data, start, _STATE)
-    moved = start.copy()
-    moved[1 + np.array([q[0] for q in adr.qpos])] += PERTURBATION
-    sched = schedule(exp.t, model.opt.timestep)
-    ctrl = step_controls(model, exp, adr, sched, sched.nstep)
-    states, _ = rollout.rollout(model, data, np.array([start, moved]), np.array([ctrl, ctrl]))
-    rig = rig_of(model)
-    omega = max(math.sqrt(j.gravity_torque / j.inertia) for j in rig.joints) or 1.0
-    diff = states[1] - states[0]
-    qpos, qvel = diff[:, 1 : 1 + model.nq], diff[:, 1 + model.nq : 1 + model.nq + model.nv]
-    sep = np.sqrt(np.sum(qpos**2, axis=1) + np.sum((qvel / omega) ** 2, axis=1))
-    excursion = float(np.max(np.abs(states[0, :, 1 : 1 + model.nq] - start[1 : 1 + model.nq])))
-    return model.opt.timestep * np.arange(1, sched.nstep + 1), sep, excursion
 
 
 def sensor_noise(model: mujoco.MjModel, joint: str) -> float:
@@ -79,17 +48,6 @@ def sensor_noise(model: mujoco.MjModel, joint: str) -> float:
     chain = sensor_chain_from_model(model, joint)
     lsb = chain.lsb if chain.lsb is not None else 0.0
     return math.hypot(chain.noise, lsb / math.sqrt(12)) / abs(chain.gamma1)
-
-
-def exponent(t: np.ndarray, sep: np.ndarray) -> tuple[float, float]:
-    """(lambda 1/s, seconds fitted): slope of log(sep) after TRANSIENT while sep < SMALL."""
-    large = np.flatnonzero(sep >= SMALL)
-    end = int(large[0]) if len(large) else len(t)
-    sel = slice(int(np.searchsorted(t, TRANSIENT)), end)
-    if sel.stop - sel.start < 10:
-        return float("nan"), 0.0
-    slope = np.polyfit(t[sel], np.log(np.maximum(sep[sel], 1e-300)), 1)[0]
-    return float(slope), float(t[sel.stop - 1] - t[sel.start])
 
 
 def swing_ups() -> list[Experiment]:

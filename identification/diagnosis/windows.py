@@ -15,8 +15,8 @@ the whole run has them (:func:`identification.experiments.prime_actuators`); the
 and velocities are what the fit estimates. Not restored: the play of a backlash (its hinge starts
 centred and at rest; the fit moves the joint's angle and velocity, not how they split between the
 rotor and the play). So a run is cut only where its scores need it: :func:`chaotic_runs` tells,
-on the model under test, which runs amplify an error of their start (more than e-fold over the
-run); the others (every run of the virtual lab, whose links never pass over the top) are scored
+on the model under test, which runs amplify an error of their start exponentially (more than
+e-fold over the run at their largest Lyapunov exponent); the others (every run of the virtual lab, whose links never pass over the top) are scored
 whole, where the play and every other state evolve as they do on the rig.
 """
 
@@ -26,11 +26,14 @@ import math
 from collections.abc import Sequence
 from dataclasses import replace
 
+import mujoco
 import numpy as np
+from mujoco import rollout
 
 from identification.compare import replays
-from identification.experiments import Experiment
+from identification.experiments import Experiment, addresses, compile_for, schedule, step_controls
 from twin.errors import OptionError
+from twin.rig import rig_of
 
 WINDOW_SECONDS = 0.5
 """Length of a shooting window (s): short enough that an initial-state error of the size of the
@@ -73,32 +76,67 @@ def shooting_windows(experiments: Sequence[Experiment], *, seconds: float = WIND
     return out
 
 
-_PERTURBATION = 1e-6  # rad: the start error whose growth chaotic_runs measures (far below any nonlinearity)
+PERTURBATION = 1e-6  # rad, on every free angle
+SMALL = 1e-3  # rad: the separation is fitted while below this (the linearized flow)
+TRANSIENT = 0.25  # s: the perturbation turns into the fastest-growing direction first
+_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
-def growth(spec, exp: Experiment, *, nthread: int = 1) -> float:
-    """How much a small error of the start grows over run ``exp`` on ``spec``: the largest
-    separation of the free joints' simulated angles from two starts 1e-6 rad apart (every free
-    joint moved), over 1e-6. Both start from rest at the first reading."""
-    from identification.compare import simulate_experiments
+def separation(spec: mujoco.MjSpec, exp: Experiment) -> tuple[np.ndarray, np.ndarray, float]:
+    """(t (n,) s, separation (n,), excursion rad) at the physics steps of ``exp`` simulated from
+    rest at its first reading and from the free angles moved by PERTURBATION (angles rad +
+    velocities / omega); the excursion is the largest distance of a joint from its start."""
+    model = compile_for(spec, exp)
+    adr = addresses(model, exp)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetData(model, data)
+    for k, name in enumerate(exp.free_outputs):
+        data.qpos[adr.qpos[k][0]] = exp.y[0, exp.outputs.index(name)]
+    start = np.empty(mujoco.mj_stateSize(model, _STATE))
+    mujoco.mj_getState(model, data, start, _STATE)
+    moved = start.copy()
+    moved[1 + np.array([q[0] for q in adr.qpos])] += PERTURBATION
+    sched = schedule(exp.t, model.opt.timestep)
+    ctrl = step_controls(model, exp, adr, sched, sched.nstep)
+    states, _ = rollout.rollout(model, data, np.array([start, moved]), np.array([ctrl, ctrl]))
+    rig = rig_of(model)
+    omega = max(math.sqrt(j.gravity_torque / j.inertia) for j in rig.joints) or 1.0
+    diff = states[1] - states[0]
+    qpos, qvel = diff[:, 1 : 1 + model.nq], diff[:, 1 + model.nq : 1 + model.nq + model.nv]
+    sep = np.sqrt(np.sum(qpos**2, axis=1) + np.sum((qvel / omega) ** 2, axis=1))
+    excursion = float(np.max(np.abs(states[0, :, 1 : 1 + model.nq] - start[1 : 1 + model.nq])))
+    return model.opt.timestep * np.arange(1, sched.nstep + 1), sep, excursion
 
+
+def exponent(t: np.ndarray, sep: np.ndarray) -> tuple[float, float]:
+    """(lambda 1/s, seconds fitted): slope of log(sep) after TRANSIENT while sep < SMALL."""
+    large = np.flatnonzero(sep >= SMALL)
+    end = int(large[0]) if len(large) else len(t)
+    sel = slice(int(np.searchsorted(t, TRANSIENT)), end)
+    if sel.stop - sel.start < 10:
+        return float("nan"), 0.0
+    slope = np.polyfit(t[sel], np.log(np.maximum(sep[sel], 1e-300)), 1)[0]
+    return float(slope), float(t[sel.stop - 1] - t[sel.start])
+
+
+def lyapunov_exponent(spec: mujoco.MjSpec, exp: Experiment) -> float:
+    """The largest Lyapunov exponent (1/s) of run ``exp`` on ``spec`` (:func:`separation`,
+    :func:`exponent`); 0 for a run with fewer than two free joints or too short to fit it."""
     if len(exp.free_outputs) < 2 or not replays(exp):
-        return 1.0
-    start = {n: (float(exp.y[0, exp.outputs.index(n)]), 0.0) for n in exp.free_outputs}
-    moved = {n: (a + _PERTURBATION, v) for n, (a, v) in start.items()}
-    base, other = simulate_experiments(spec, [exp, exp], initial=[start, moved], nthread=nthread)
-    cols = [exp.outputs.index(n) for n in exp.free_outputs]
-    sep = np.abs(base[:, cols] - other[:, cols])
-    return float(np.nanmax(sep)) / _PERTURBATION if np.all(np.isfinite(sep)) else math.inf
+        return 0.0
+    t, sep, _ = separation(spec, exp)
+    lam, _ = exponent(t, sep)
+    return lam if math.isfinite(lam) else 0.0
 
 
-def chaotic_runs(spec, experiments: Sequence[Experiment]) -> list[Experiment]:
-    """The runs of ``experiments`` whose start error grows more than e-fold on ``spec``
-    (:func:`growth`): over such a run the fitted start no longer pins the trajectory to the noise."""
-    return [e for e in experiments if growth(spec, e) > math.e]
+def chaotic_runs(spec: mujoco.MjSpec, experiments: Sequence[Experiment]) -> list[Experiment]:
+    """The runs of ``experiments`` over which a start error grows more than e-fold on ``spec``
+    (lambda T > 1, :func:`lyapunov_exponent`): on such a run the fitted start no longer pins the
+    simulated trajectory to the measured one within the noise."""
+    return [e for e in experiments if lyapunov_exponent(spec, e) * (e.t[-1] - e.t[0]) > 1.0]
 
 
-def diagnosis_windows(spec, experiments: Sequence[Experiment], *, seconds: float = WINDOW_SECONDS) -> list[Experiment]:
+def diagnosis_windows(spec: mujoco.MjSpec, experiments: Sequence[Experiment], *, seconds: float = WINDOW_SECONDS) -> list[Experiment]:
     """``experiments`` with the chaotic runs on ``spec`` (:func:`chaotic_runs`) cut into windows."""
     cut = {e.name for e in chaotic_runs(spec, experiments)}
     out: list[Experiment] = []
