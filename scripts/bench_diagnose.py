@@ -2,10 +2,10 @@
 
 Usage: python scripts/bench_diagnose.py [--skip-demo] [--seed N] [--quick]
 
-Prints the machine (cores, load), the dataset size, the diagnose time split into its stages, the
-verdict, and the demo's time and before/after table (the README's quickstart output).
-``--quick`` is a smoke run: diagnose screens and refits backlash alone, one refit iteration a
-stage, and the demo runs one round.
+Prints the machine (cores, load), the dataset size, the diagnose time and the search's share of
+it, the verdict, and the demo's time and before/after table (the README's quickstart output).
+``--quick`` is a smoke run: diagnose screens and refits backlash alone with one refit iteration,
+and the demo runs one round.
 """
 
 from __future__ import annotations
@@ -17,12 +17,16 @@ import tempfile
 import time
 from pathlib import Path
 
+WORKERS = 2
+
 
 def run_diagnose(*, seed: int = 0, quick: bool = False) -> dict[str, object]:
-    """Diagnose the true plant of the demo's data with both hidden effects set to zero (``--start twin``)."""
+    """Diagnose the true plant of the demo's data with both hidden effects set to zero, the priors
+    centred on the shipped model as the demo's (``--priors`` the shipped MJCF), on WORKERS workers."""
     from identification import demo
     from identification.dataset import load_dataset
     from identification.diagnose import diagnose
+    from identification.diagnosis.executor import executor_for
     from identification.lab import make_lab_dataset, truth_paths
     from twin.effects import add_effect, effects_present
     from twin.model import load_spec
@@ -34,9 +38,10 @@ def run_diagnose(*, seed: int = 0, quick: bool = False) -> dict[str, object]:
         model = load_spec(truth_xml)
         for name, joint, _ in effects_present(model):
             add_effect(model, name, 0.0, joint=joint)
-        options = {"effects": ["backlash"], "refit_top": 1, "max_nfev": 1} if quick else {}
+        options = {"effects": ["backlash"], "max_nfev": 1} if quick else {}
         t0 = time.perf_counter()
-        d = diagnose(model, experiments, progress=False, start=load_spec(), **options)  # as the CLI: --start twin
+        with executor_for(workers=WORKERS) as ex:
+            d = diagnose(model, experiments, progress=False, reference=load_spec(), executor=ex, **options)
         wall = time.perf_counter() - t0
     return {"diagnosis": d, "wall": wall, "runs": len(experiments),
             "samples": sum(len(e.t) for e in experiments)}
@@ -58,9 +63,9 @@ def run_demo(*, seed: int = 0, quick: bool = False) -> dict[str, object]:
 def measure_diagnose(*, quick: bool = False) -> list[dict[str, str]]:
     """The diagnose figure as a table row."""
     r = run_diagnose(quick=quick)
-    rk = r["diagnosis"].ranking
+    found = r["diagnosis"].search
     return [{"figure": f"diagnose on the demo's data from the true plant without its effects ({r['runs']} runs, "
-                       f"{len(rk.screens)} candidates screened, {len(rk.results)} refitted, 2 workers)",
+                       f"{len(found.screens)} candidates screened, {len(found.refits)} refitted, {WORKERS} workers)",
              "command": "python scripts/bench_diagnose.py --skip-demo" + (" --quick" if quick else ""),
              "value": f"{r['wall']:.1f} s wall", "target": ""}]
 
@@ -89,9 +94,9 @@ def main() -> int:
     print(f"cores {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}")
     r = run_diagnose(seed=args.seed, quick=args.quick)
     print(f"dataset: {r['runs']} runs, {r['samples']} samples ({r['samples'] * 0.005:.0f} s of data)")
-    rk = r["diagnosis"].ranking
-    print(f"diagnose ({len(rk.screens)} candidates screened, {len(rk.results)} refitted, 2 workers): "
-          f"{r['wall']:.1f} s wall, of which candidates {rk.seconds:.1f} s")
+    found = r["diagnosis"].search
+    print(f"diagnose ({len(found.screens)} candidates screened, {len(found.refits)} refitted, {WORKERS} workers): "
+          f"{r['wall']:.1f} s wall, of which the search {found.seconds:.1f} s")
     print(f"  verdict: {r['diagnosis'].verdict}")
     if args.skip_demo:
         return 0

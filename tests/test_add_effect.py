@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 
 import mujoco
 import numpy as np
@@ -52,6 +53,10 @@ def test_dry_friction_is_recovered_and_the_error_falls():
     d = added.as_dict()
     assert d["unit"] == "N m" and len(d["table"]) == 4
     assert effect_value(added.spec, "dry_friction", joint="theta2") == pytest.approx(added.value)
+    # the search on this one candidate decides as diagnose would: the effect passes the LR test
+    assert added.decision is not None and added.decision.missing, added.decision
+    assert (added.decision.effect, added.decision.joint) == ("dry_friction", "theta2")
+    assert added.decision.size == added.value and added.decision.statistic > added.decision.threshold
 
 
 def test_written_model_loads_in_plain_mujoco_and_keeps_sensor_effects(tmp_path):
@@ -103,6 +108,26 @@ def test_cli_writes_model_and_json(tmp_path, capsys):
     assert effect_value(spec2, "dry_friction", joint="theta2") == pytest.approx(doc["value"])
 
 
+def test_cli_prints_the_likelihood_ratio_test_of_the_refitted_effect(tmp_path, capsys):
+    from identification.dataset import write_dataset
+    from twin.cli import main
+    from twin.parameters import save_model
+
+    truth = load_spec()
+    add_effect(truth, "dry_friction", 4e-4, joint="theta2")
+    write_dataset(tmp_path / "data", _swings(truth))
+    save_model(load_spec(), tmp_path / "m.xml")
+    code = main(["add-effect", "dry_friction", "--joint", "theta2", "--model", str(tmp_path / "m.xml"),
+                 "--data", str(tmp_path / "data"), "--out", str(tmp_path / "m2.xml"), "--quiet"])  # fmt: skip
+    assert code == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("likelihood-ratio test")]
+    assert len(lines) == 1, lines
+    found = re.fullmatch(r"likelihood-ratio test against the model without it: LR (\d+\.\d), critical (\d+\.\d): "
+                         r"the data need it", lines[0])  # fmt: skip
+    assert found, lines[0]
+    assert float(found[1]) > float(found[2]) == pytest.approx(9.0, abs=0.05)  # chi2(1) at 1 - ALPHA
+
+
 def test_cli_bad_input_is_one_line_error(tmp_path, capsys):
     from twin.cli import main
 
@@ -134,7 +159,9 @@ def test_cli_no_refit_says_what_it_does(tmp_path, capsys):
     code = main(["add-effect", "quadratic_drag", "--value", "1e-05", "--no-refit", "--model", str(tmp_path / "m.xml"),
                  "--data", str(tmp_path / "data"), "--out", str(out)])  # fmt: skip
     assert code == ae.EXIT_ROSE  # the data has no drag: the error rises
-    err = capsys.readouterr().err
+    captured = capsys.readouterr()
+    err = captured.err
     assert "refit" in err and "refitting" not in err
     assert "quadratic_drag of size 1e-05 as given (no refit)" in err
+    assert "likelihood-ratio" not in captured.out  # nothing refitted, nothing tested
     assert effect_value(load_spec(out), "quadratic_drag", joint="theta2") == 1e-5

@@ -32,5 +32,6 @@ def test_every_command_help_leaves_the_heavy_modules_unloaded():
         out = subprocess.run([sys.executable, "-c", _PROBE, command, json.dumps(HEAVY)],
                              capture_output=True, text=True, check=True)  # fmt: skip
         results[command] = json.loads(out.stdout)
-    assert len(results) == 11
+    assert len(results) == 12
+    assert {"identify", "diagnose", "add-effect", "improve", "demo"} <= set(results)
     assert results == {name: {"code": 0, "usage": True, "loaded": []} for name in COMMANDS}

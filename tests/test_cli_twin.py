@@ -23,7 +23,7 @@ def _csv_rows(path):
 def test_help_lists_the_commands():
     out = subprocess.run([sys.executable, "-m", "twin.cli", "--help"], capture_output=True, text=True, check=False)
     assert out.returncode == 0
-    assert "simulate" in out.stdout and "crosscheck" in out.stdout
+    assert "simulate" in out.stdout and "crosscheck" in out.stdout and "improve" in out.stdout
 
 
 def test_help_imports_no_command():

@@ -62,11 +62,10 @@ def test_compare_diagnose_and_add_effect_print_the_same_test_nrmse(lab, capsys):
         cmp["test_nrmse"]["nrmse"],
         cmp["averages"]["test"]["nrmse"],
         diag["test_nrmse"]["nrmse"],
-        diag["ranking"]["current"]["test_nrmse"],
         added["test_nrmse"]["before"]["nrmse"],
         added["mean_nrmse"]["test"]["before"],
     ]
-    assert numbers == [expected] * 6  # one definition, the same runs fitted alike: the same bits
+    assert numbers == [expected] * 5  # one definition, the same runs fitted alike: the same bits
     labels = {cmp["test_nrmse"]["label"], diag["test_nrmse"]["label"], added["test_nrmse"]["before"]["label"]}
     assert labels == {"test NRMSE, x0 fitted"}
     assert cmp["test_nrmse"]["runs"] == ["swing_1", "swing_3"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 import pytest
@@ -63,29 +64,54 @@ def test_demo_finds_both_suspects_and_the_error_falls(tmp_path):
     assert "report:" in demo.format_summary(r)
 
 
-def test_parameters_off_verdict_keeps_the_refitted_parameters(tmp_path, monkeypatch):
-    """The demo's control flow when diagnose finds nothing missing but the parameters off: the
-    parameters-only refit becomes the final twin (identify and diagnose stubbed, the rest real)."""
+def _stub_search(spec, reason):
+    """A search of ``spec`` that accepts nothing: the null refit is ``spec`` itself, no candidate."""
+    from identification.diagnosis.noise import Scores
+    from identification.diagnosis.refit import Refit
+    from identification.diagnosis.search import Search
+    from identification.diagnosis.select import Decision
+    from twin.parameters import to_xml
+
+    scores = Scores(chi2=2.0e4, n=10_000, tau=3.0, mean_nrmse=0.05, nrmse={})
+    null = Refit(added=None, value=math.nan, stderr=math.nan, effects=(), parameters={}, prior_z={}, ratio={},
+                 train=scores, test=scores, cost=scores.chi2, xml=to_xml(spec))  # fmt: skip
+    decision = Decision(reason, statistic=40.0, threshold=30.0, mse=scores.mse, floor_band=1.05)
+    return Search(decision=decision, null=null, screens=(), refits=(), current=scores, floor={"theta1": 1e-3})
+
+
+def test_a_round_without_an_accepted_effect_keeps_the_identified_model(tmp_path, monkeypatch):
+    """The demo's control flow when the diagnosis accepts no effect (here: parameters off): no
+    model is written, the identified model is the final twin as identified (not the null refit,
+    which has the shipped link-2 damping), and the summary says the decision (identify and improve
+    stubbed, the rest real)."""
     from dataclasses import replace
     from types import SimpleNamespace
 
-    import identification.diagnose as diag
+    import identification.diagnosis.improve as improve_module
     import identification.staged as staged
+    from identification.diagnosis.improve import Improvement, Round
+    from identification.diagnosis.select import Reason
+    from identification.diagnosis.text import describe
     from twin.model import load_spec
-    from twin.parameters import read_identifiable, read_parameters, to_xml, write_parameters
+    from twin.parameters import read_identifiable, read_parameters, write_parameters
 
-    nominal = load_spec()
-    off = nominal.copy()
+    off = load_spec()
     write_parameters(off, replace(read_parameters(off), b2=2 * read_parameters(off).b2))
-    refit = SimpleNamespace(xml=to_xml(nominal), test=SimpleNamespace(mean_nrmse=0.05))
-    ranking = SimpleNamespace(missing=None, result=lambda label: refit, current_test=SimpleNamespace(mean_nrmse=0.1))
-    verdict = demo.PARAMETERS_OFF + " (stub)"
+    calls = []
+
+    def improve(spec, experiments, *, out, **kw):
+        calls.append(out)
+        return Improvement(rounds=(Round(1, _stub_search(load_spec(), Reason.PARAMETERS_OFF)),), final=None)
+
     monkeypatch.setattr(staged, "identify", lambda spec, exps, **kw: SimpleNamespace(spec=off))
-    monkeypatch.setattr(diag, "diagnose", lambda *a, **kw: SimpleNamespace(ranking=ranking, verdict=verdict))
-    monkeypatch.setattr(diag, "report_sections", lambda *a, **kw: [])
+    monkeypatch.setattr(improve_module, "improve", improve)
     r = demo.run_demo(tmp_path / "demo", seed=0, hidden={})
+    assert calls == [r.out]
+    decision = describe(_stub_search(load_spec(), Reason.PARAMETERS_OFF).decision)
     (step,) = r.steps
-    assert step.effect is None and step.model is not None and step.verdict == verdict
-    assert r.final == step.model and r.final.is_file()
-    assert read_identifiable(load_spec(r.final)).b2 == pytest.approx(read_identifiable(nominal).b2)
-    assert "refitted parameters are kept" in demo.format_summary(r)
+    assert step.effect is None and step.model is None and step.verdict == decision
+    assert step.after == step.before  # the model under test is kept: its error is unchanged
+    assert r.final == r.fitted and r.found == ()
+    assert read_identifiable(load_spec(r.final)).b2 == pytest.approx(read_identifiable(off).b2)
+    summary = demo.format_summary(r)
+    assert f"then: {decision}" in summary and "refitted parameters are kept" not in summary

@@ -1,5 +1,6 @@
 """identify's report: a stage with nothing to fit says so once, a parameter that ends on a bound is
-marked in the table and the JSON; the dataset is read against --model; starts of another rig."""
+marked in the table and the JSON; the dataset is read against --model; bad inputs of another rig
+in one line."""
 
 from __future__ import annotations
 
@@ -10,16 +11,13 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-import pytest
 
 from identification import staged
 from identification.dataset import write_dataset
-from identification.diagnose import default_start, start_spec
 from identification.experiments import Experiment, compile_for, predict
 from twin.cli import main
-from twin.errors import OptionError
-from twin.model import DEFAULT_MODEL, load_spec
-from twin.parameters import read_parameters, save_model, write_parameters
+from twin.model import load_spec
+from twin.parameters import read_parameters, write_parameters
 
 H = 0.005
 NOISE = 1.5e-3
@@ -119,26 +117,26 @@ def test_identify_reads_the_dataset_against_its_model(tmp_path):
     assert [e.outputs for e in experiments] == [("q_shoulder", "q_elbow")] * 3
 
 
-def test_start_defaults_to_the_model_under_test_off_the_shipped_model(tmp_path):
-    assert default_start(DEFAULT_MODEL) == "twin"
-    assert default_start(save_model(load_spec(), tmp_path / "copy.xml")) == "twin"  # the same MJCF
-    assert default_start(save_model(_with_b2(1e-3), tmp_path / "fitted.xml")) == "model"
-    assert default_start(ACROBOT) == "model"
-    assert start_spec(None, load_spec(ACROBOT), model=ACROBOT) is None  # the model's own combinations
+def _one_line_error(capsys, argv: list[str]) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
 
 
-@pytest.mark.parametrize("start", ["twin", "table4"])
-def test_the_shipped_rigs_values_are_refused_on_another_rig(start):
-    with pytest.raises(OptionError, match=f"--start {start}: the shipped rig's values do not apply to .*acrobot2"):
-        start_spec(start, load_spec(ACROBOT), model=ACROBOT)
-
-
-def test_cli_refuses_twin_start_on_another_rig_in_one_line(tmp_path, capsys):
+def test_diagnose_and_add_effect_refuse_a_missing_priors_model_in_one_line(tmp_path, capsys):
     data = _acrobot_dataset(tmp_path / "data")
-    for argv in (["diagnose", str(data), "--model", str(ACROBOT), "--start", "twin"],
-                 ["add-effect", "dry_friction", "--model", str(ACROBOT), "--data", str(data), "--start", "twin",
-                  "--out", str(tmp_path / "o.xml")],
-                 ["identify", str(data), "--model", str(ACROBOT), "--start", "table9", "--out", str(tmp_path / "f.xml")]):  # fmt: skip
-        assert main(argv) == 2
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "the shipped rig's values do not apply to" in err[0], err
+    priors = tmp_path / "nowhere.xml"
+    for argv in (["diagnose", str(data), "--model", str(ACROBOT), "--priors", str(priors), "--quiet"],
+                 ["add-effect", "dry_friction", "--joint", "q_elbow", "--model", str(ACROBOT), "--data", str(data),
+                  "--priors", str(priors), "--out", str(tmp_path / "o.xml"), "--quiet"]):  # fmt: skip
+        line = _one_line_error(capsys, argv)
+        assert f"{priors}: model file not found" in line, line
+    assert not (tmp_path / "o.xml").exists()
+
+
+def test_identify_refuses_the_shipped_rigs_tables_on_another_rig_in_one_line(tmp_path, capsys):
+    data = _acrobot_dataset(tmp_path / "data")
+    line = _one_line_error(capsys, ["identify", str(data), "--model", str(ACROBOT), "--start", "table9",
+                                    "--out", str(tmp_path / "f.xml")])  # fmt: skip
+    assert "--start table9: the shipped rig's values do not apply to" in line and "acrobot2" in line, line

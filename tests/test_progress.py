@@ -133,19 +133,26 @@ def test_identify_on_a_terminal_draws_a_bar(tmp_path):
 
 @pytest.mark.parametrize("terminal", [False, True])
 def test_diagnose_refits_show_a_bar_on_a_terminal_and_lines_otherwise(tmp_path, monkeypatch, terminal):
-    from identification.candidates import PARAMETERS_ONLY, Candidate, evaluate_candidates
+    """The search's score test and refits: a tqdm bar for each on a terminal, plain lines in a log;
+    either way one result line per refitted candidate."""
     from identification.dataset import load_dataset
+    from identification.diagnosis.candidate import Candidate
+    from identification.diagnosis.search import search
 
     stream = FakeTerminal() if terminal else io.StringIO()
     monkeypatch.setattr(sys, "stderr", stream)
     exps = list(load_dataset(_swings(tmp_path / "data", n=4)).experiments)
-    cands = [Candidate("dry_friction", "theta2", ("b2",)), Candidate(PARAMETERS_ONLY, "", ("b2",))]
-    rk = evaluate_candidates(load_spec(), exps, candidates=cands, max_nfev=1, polish=1, start=load_spec(),
-                             workers=1, refit_at_floor=True)  # fmt: skip
-    assert len(rk.results) == 2
+    spec = load_spec()
+    cands = [Candidate.on(spec, "dry_friction", "theta2"), Candidate.on(spec, "quadratic_drag", "theta2")]
+    found = search(spec, exps, candidates=cands, max_nfev=1)
+    assert len(found.screens) == 2 and len(found.refits) == 2
     err = stream.getvalue()
-    assert "refitting 2 candidates" in err and "[2/2]" in err
+    assert "2 candidates" in err and "refitting the model's own parameters" in err
+    refit_lines = [ln for ln in err.splitlines() if ln.lstrip().startswith("refit ")]
+    assert len(refit_lines) == 2 and {ln.split()[1] for ln in refit_lines} == {c.label for c in cands}
+    assert all("LR" in ln and "test MSE/noise" in ln for ln in refit_lines), refit_lines
     if terminal:
-        assert re.search(r"diagnose refits: +\d+%\|", err) and "best " in err
+        assert re.search(r"score test: +\d+%\|", err) and re.search(r"refits: +\d+%\|", err), err
     else:
         assert not ESCAPES.search(err)
+        assert "%|" not in err

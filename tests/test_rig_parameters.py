@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import mujoco
@@ -142,27 +143,35 @@ def test_identify_cli_on_another_rig_prints_the_posterior_and_writes_the_fitted_
 
 def test_a_candidate_refit_on_another_rig_fits_the_effect_with_the_chain_parameters():
     """Dry friction hidden on the elbow (0.02 N m, about a tenth of the lower link's gravity torque):
-    the refit with it moves the chain's physical parameters under their priors, not the rotpend's
-    combinations, recovers the size within 3 standard errors and brings the typical test error
-    (mean square over the noise variance, each run counted once) to the floor: the 1.15 of
-    test_generic_identify_recovers_the_damping_and_reaches_the_noise_floor, for the same reason.
-    Without the effect no parameter set gets there."""
-    from identification.candidates import PARAMETERS_ONLY, Candidate, noise_floor, refit_candidate
+    the MAP refit with it moves the chain's physical parameters under their priors, not the
+    rotpend's combinations, recovers the size within 3 standard errors and brings the test windows'
+    mean squared residual (in noise variances, each window from its fitted initial state) to the
+    floor: 4 initial-state values fitted per window of >= 100 samples of two signals leave E[MSE]
+    >= 0.98, its sampling sd over the 1600 test residuals is sqrt(2 / 1600) = 3.5 %, and the floor
+    estimated from the data adds a few %: 1.15 is beyond all three. Without the effect no parameter
+    set gets there: the friction decelerates the elbow by 0.02 / 0.003 = 6.7 rad/s^2 (its inertia
+    about the hinge), switching sign at each velocity reversal, which no initial state of a window
+    absorbs: errors of centiradians against a noise of 1e-3 rad, far above 10 noise variances."""
+    from identification.diagnosis.candidate import Candidate
+    from identification.diagnosis.refit import refit
+    from identification.diagnosis.search import diagnosis_data
     from twin.effects import add_effect
 
     plant = _plant()
     add_effect(plant, "dry_friction", 0.02, joint="q_elbow")
-    runs = _runs(plant)
-    train = [e for e in runs if e.split == "train"]
-    test = [e for e in runs if e.split == "test"]
+    data = diagnosis_data(_runs(plant))
     spec = mujoco.MjSpec.from_file(str(ACROBOT))
-    floor = noise_floor(train)
-    with_effect = refit_candidate(spec, Candidate("dry_friction", "q_elbow", ()), train, test, floor=floor, nthread=2)
+    added = Candidate.on(spec, "dry_friction", "q_elbow")
+    lo, hi = added.typical
+    start = math.sqrt(lo * hi)  # the search's start when the score test finds no size
+    with_effect = refit(spec, data, reference=spec, added=added, size=start, nthread=2)
     assert abs(with_effect.value - 0.02) < 3 * with_effect.stderr
     assert set(with_effect.parameters) == {p.name for p in rig_fit_parameters(spec)}
-    assert with_effect.test.typical < 1.15
-    without = refit_candidate(spec, Candidate(PARAMETERS_ONLY, "", ()), train, test, floor=floor, nthread=2)
-    assert without.test.typical > 10.0
+    assert with_effect.effects == (("dry_friction", "q_elbow", with_effect.value),)
+    assert with_effect.test.mse < 1.15
+    without = refit(spec, data, reference=spec, nthread=2)
+    assert without.added is None and without.effects == ()
+    assert without.test.mse > 10.0
 
 
 SPATIAL = """<mujoco model="spatial3">
