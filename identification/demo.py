@@ -99,7 +99,7 @@ def run_demo(
     """Run the demo into folder ``out`` (created; files in it are overwritten). See module doc.
     Progress goes to stderr (a bar over the steps on a terminal) unless ``quiet``."""
     from identification import plots
-    from identification.compare import compare, comparison_section
+    from identification.compare import compare, comparison_section, held_out_nrmse
     from identification.dataset import load_dataset
     from identification.diagnosis.executor import LocalExecutor
     from identification.diagnosis.improve import improve
@@ -164,7 +164,7 @@ def run_demo(
                          executor=ex, quiet=quiet)  # fmt: skip
     bar.update()
     steps, comparisons, spec, model_path = _rounds(result, experiments, first, out, sections, fitted)
-    first_x0 = result.rounds[0].search.current.mean_nrmse if result.rounds else math.nan
+    first_x0 = held_out_nrmse(load_spec(fitted), experiments).nrmse
     seconds["diagnose"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -244,7 +244,7 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path)
     """Steps, report sections (appended to ``sections``), comparisons, the final spec and its path
     from the rounds of identification.diagnosis.improve."""
     from identification import plots
-    from identification.compare import compare
+    from identification.compare import compare, held_out_nrmse
     from identification.diagnose import search_section
     from identification.diagnosis.text import describe
     from identification.report import TEST_FROM_REST, Section, effect_place
@@ -253,7 +253,8 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path)
 
     steps, comparisons, current, spec, path = [], [first], first, load_spec(fitted), fitted
     for r in result.rounds:
-        sections.append(search_section(r.search, out, prefix=f"round{r.index}"))
+        sections.append(search_section(r.search, out, prefix=f"round{r.index}",
+                                       heading=f"Round {r.index}: which physical effect is missing"))  # fmt: skip
         d = r.search.decision
         if r.joint is None:
             steps.append(Step(None, "", 0.0, current.mean_nrmse("test"), current.mean_nrmse("test"), describe(d), None,
@@ -263,7 +264,7 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path)
         after = compare(new, experiments, model_name=f"+{d.effect}@{d.joint}", initial="rest")
         size = dict(((n, j), v) for n, j, v in r.joint.effects).get((d.effect, d.joint), d.size)
         steps.append(Step(d.effect, d.joint, size, current.mean_nrmse("test"), after.mean_nrmse("test"), describe(d),
-                          r.model, after.mean_nrmse("train"), r.joint.test.mean_nrmse))  # fmt: skip
+                          r.model, after.mean_nrmse("train"), held_out_nrmse(new, experiments).nrmse))  # fmt: skip
         sections.append(Section(
             heading=f"Round {r.index}: adding {effect_place(d.effect, d.joint)}",
             text=[f"{EFFECTS[d.effect].title}: size {size:.4g} {EFFECTS[d.effect].unit} after the joint refit of every "

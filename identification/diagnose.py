@@ -533,7 +533,8 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
     return sections
 
 
-def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose"):
+def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose",
+                   heading: str = "Which physical effect is missing"):  # fmt: skip
     """The report section of a search: the decision, the refits and a card for the accepted effect."""
     from identification import plots
     from identification.diagnosis.select import statistic_of
@@ -561,7 +562,7 @@ def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose"):
             "their priors on the multiple-shooting windows of the train runs), the best ones refitted with every "
             "parameter, and one likelihood-ratio test decided. Noise floor (from third differences of the data): "
             + ", ".join(f"{j} {1000 * sd:.2f} mrad" for j, sd in found.floor.items()) + "."]  # fmt: skip
-    return Section(heading="Which physical effect is missing", verdict=describe(found.decision), text=text,
+    return Section(heading=heading, verdict=describe(found.decision), text=text,
                    tables=[Table(["candidate", "size", "LR", MSE_NOISE], rows)], cards=cards, images=images)  # fmt: skip
 
 

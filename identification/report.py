@@ -81,8 +81,9 @@ MEASURES: dict[str, str] = {
     TRAIN_FROM_REST: "mean NRMSE over the signals of the train runs, " + _FROM_REST + ".",
     TEST_X0_FITTED: "mean NRMSE over the signals of the test runs, " + _X0_FITTED + ".",
     TRAIN_X0_FITTED: "mean NRMSE over the signals of the train runs, " + _X0_FITTED + ".",
-    MSE_NOISE: "the typical test mean squared error in units of the sensor noise variance (geometric mean "
-    "over the test signals, " + _X0_FITTED + "; 1 = at the noise floor).",
+    MSE_NOISE: "the mean squared residual of the test runs in units of the sensor noise variance (every "
+    "sample of every test signal, " + _X0_FITTED + "; a chaotic run cut into multiple-shooting windows, each "
+    "from its own fitted state; 1 = at the noise floor).",
 }
 """Every model-error label the pages use, with what it measures."""
 

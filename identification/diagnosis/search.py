@@ -27,10 +27,11 @@ from identification.diagnosis.executor import Executor, LocalExecutor
 from identification.diagnosis.noise import Scores, noise_floor, score
 from identification.diagnosis.refit import Data, Refit, fit_parameters, refit
 from identification.diagnosis.screen import Screen, screen
-from identification.diagnosis.select import Decision, decide
+from identification.diagnosis.select import Decision, critical, decide
 from identification.diagnosis.windows import diagnosis_windows
 from identification.experiments import Experiment
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
+from twin.effects import EFFECTS
 from twin.errors import DatasetError
 from twin.mjwarnings import collected_warnings
 from twin.parameters import to_xml
@@ -85,6 +86,22 @@ def refit_task(task: tuple) -> Refit:
                  added=candidate, size=size, priors=priors, max_nfev=max_nfev, nthread=1, initial=initial)  # fmt: skip
 
 
+def to_refit(screens: Sequence[Screen]) -> list[Screen]:
+    """The screens to refit, best first: the best one, and the next of the :data:`REFIT_TOP` best
+    whose score statistic passes the level the refit's likelihood ratio must pass (at the null the
+    two statistics agree to first order, so a score below the level predicts a refit that the test
+    rejects); and for each effect among them that contains a simpler one on the same place (static
+    friction contains dry friction) the simpler one's screen, because the decision compares the
+    two by the same test."""
+    level = critical(1)
+    picked = [sc for k, sc in enumerate(screens[:REFIT_TOP]) if k == 0 or sc.statistic > level]
+    for sc in list(picked):
+        simpler = EFFECTS[sc.candidate.effect].generalizes
+        picked += [o for o in screens if (o.candidate.effect, o.candidate.joint) == (simpler, sc.candidate.joint)
+                   and o not in picked]  # fmt: skip
+    return picked
+
+
 def start_size(sc: Screen) -> float:
     """A refit's start size: the screen's step, or (when the screen found no step that lowers the
     cost) the effect's smallest size, where the refit starts at the null's cost. The refit's
@@ -137,7 +154,7 @@ def search(
         null = refit(spec, data, reference=reference, priors=priors, max_nfev=max_nfev, nthread=2,
                      keep_jacobian=True, start="model under test")  # fmt: skip
     screens = _screens(null, cands, data, executor, quiet)
-    refits = _refits(null, screens[:REFIT_TOP], data, reference, priors, max_nfev, executor, quiet,
+    refits = _refits(null, to_refit(screens), data, reference, priors, max_nfev, executor, quiet,
                      dict(start_sizes or {}))  # fmt: skip
     decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors))
     return Search(decision=decision, null=null, screens=tuple(screens), refits=tuple(refits), current=current,

@@ -25,8 +25,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 
-from scipy.stats import chi2, norm
-
 from identification.diagnosis.noise import Scores
 from identification.diagnosis.refit import Refit
 from twin.effects import EFFECTS
@@ -93,11 +91,15 @@ def lr_statistic(null: Scores, null_prior: float, other: Scores, other_prior: fl
 
 def critical(df: int) -> float:
     """chi2 critical value at 1 - ALPHA with ``df`` degrees of freedom."""
+    from scipy.stats import chi2
+
     return float(chi2.ppf(1.0 - ALPHA, df))
 
 
 def z_limit() -> float:
     """|z| beyond which a parameter is implausible: the two-sided ALPHA quantile (3.0)."""
+    from scipy.stats import norm
+
     return float(norm.ppf(1.0 - ALPHA / 2.0))
 
 
@@ -123,6 +125,8 @@ def _simplest(best: Refit, refits: Sequence[Refit]) -> Refit:
 def floor_band(test: Scores) -> float:
     """The largest test mean squared residual (noise variances) that is still noise: 1 plus the
     ALPHA quantile of its sampling spread sqrt(2 / n_eff)."""
+    from scipy.stats import norm
+
     return 1.0 + float(norm.ppf(1.0 - ALPHA)) * math.sqrt(2.0 / test.n_eff)
 
 
