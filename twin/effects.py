@@ -502,33 +502,6 @@ def _backlash_rotor(spec: mujoco.MjSpec, joint: mujoco.MjsJoint) -> float:
     return rotor
 
 
-def backlash_rotor(spec: mujoco.MjSpec, name: str) -> float:
-    """The rotor inertia (kg m^2) of the backlash on joint ``name``: the share of the drive's
-    inertia that moves with the motor inside the play (0 without a backlash there)."""
-    numeric = _numeric_spec(spec, BACKLASH_ROTOR_PREFIX + name)
-    return float(numeric.data[0]) if numeric is not None else 0.0
-
-
-def least_backlash_rotor(spec: mujoco.MjSpec, name: str) -> float:
-    """The smallest rotor inertia (kg m^2) that RK4 integrates stably on joint ``name`` at the
-    model's timestep: the joint's damping acting on the rotor alone is a pole -b / r, and the real
-    axis of RK4's stability region ends at 2.785 (margin :data:`_RK4_MARGIN`)."""
-    joint = _hinge(spec, name, "backlash")
-    return float(joint.damping[0]) * float(spec.option.timestep) / _RK4_MARGIN
-
-
-def set_backlash_rotor(spec: mujoco.MjSpec, name: str, rotor: float) -> None:
-    """Give the backlash on joint ``name`` the rotor inertia ``rotor`` (kg m^2): the rotor's
-    armature changes, the link's inertia stays (the drive's total inertia changes by the difference)."""
-    if not math.isfinite(rotor) or rotor <= 0:
-        raise ModelError(f"effect backlash on {name!r}: rotor inertia {show(rotor)} must be > 0 (kg m^2)")
-    if effect_value(spec, "backlash", joint=name) == 0:
-        raise ModelError(f"effect backlash on {name!r}: the model has no backlash there")
-    joint = _hinge(spec, name, "backlash")
-    joint.armature = max(0.0, float(joint.armature) - backlash_rotor(spec, name)) + float(rotor)
-    _set_numeric(spec, BACKLASH_ROTOR_PREFIX + name, [float(rotor)])
-
-
 def _triangle(inertia: list[float], index: int) -> list[float]:
     """``inertia`` (principal moments) with the two moments off the hinge axis ``index`` raised to
     their larger one when the link share left on the axis breaks A + B >= C (a slender link whose

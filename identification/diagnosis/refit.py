@@ -25,15 +25,7 @@ from identification.diagnosis.noise import Scores, score
 from identification.experiments import Experiment
 from identification.fitting import FitParameter, FitResult, fit
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths, rig_fit_parameters
-from twin.effects import (
-    EFFECTS,
-    add_effect,
-    backlash_rotor,
-    effect_value,
-    effects_present,
-    least_backlash_rotor,
-    set_backlash_rotor,
-)
+from twin.effects import EFFECTS, add_effect, effect_value, effects_present
 from twin.mjwarnings import collected_warnings
 from twin.parameters import to_xml
 
@@ -113,30 +105,7 @@ def fit_parameters(
         params.append(effect_parameter(name, joint, value, typical=EFFECTS[name].typical_range(joint, spec)))
     if added is not None:
         params.append(effect_parameter(added.effect, added.joint, float(size), typical=added.typical))
-    return params + shape_parameters(spec)
-
-
-def shape_parameters(spec: mujoco.MjSpec) -> list[FitParameter]:
-    """The shape parameters of the effects in ``spec`` that the data can tell: a backlash's rotor
-    inertia ``rotor@J`` (the share of the drive inside the play; the link keeps the rest). Bounded
-    below by what RK4 integrates stably at the joint's damping, above by ten times its start."""
-    out = []
-    for name, joint, _ in effects_present(spec):
-        if name != "backlash":
-            continue
-        start = backlash_rotor(spec, joint)
-        lower = min(least_backlash_rotor(spec, joint), 0.5 * start)
-        out.append(FitParameter(name=f"rotor@{joint}", value=start, lower=lower, upper=10.0 * start, scale=start,
-                                unit="kg m^2", apply=_rotor_setter(joint)))  # fmt: skip
-    return out
-
-
-def _rotor_setter(joint: str):
-    def apply(spec: mujoco.MjSpec, value: float) -> None:
-        set_backlash_rotor(spec, joint, value)
-
-    apply.__name__ = f"apply_rotor_{joint}"
-    return apply
+    return params
 
 
 @dataclass(frozen=True)
@@ -207,7 +176,7 @@ def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, ad
     with collected_warnings():
         test_pred = estimated_predictions(fitted, data.test, nthread=nthread)
     key = added.label if added is not None else None
-    rig = {p.name for p in params if p.name.split("@")[0] not in EFFECTS}  # the rig's and the effects' shapes
+    rig = {p.name for p in params if p.name.split("@")[0] not in EFFECTS}
     return Refit(
         added=added,
         value=float(result.values[key]) if key else math.nan,
