@@ -147,11 +147,11 @@ def decide(null: Refit, refits: Sequence[Refit], current: Scores, *, current_pri
     """The round's decision (module doc). ``current``: the model under test's test-window scores
     and ``current_prior`` its parameters' sum of squared prior z-scores (the parameters-off test
     compares it with the null refit on the held-out windows); ``moved``: the ratio that flags a
-    parameter without a prior."""
+    parameter of a fit without priors."""
     band = floor_band(null.test)
     flags = implausible_parameters(null)
     common = {"mse": null.test.mse, "floor_band": band, "implausible": flags,
-              "moved": moved_parameters(null, moved) if moved is not None else ()}  # fmt: skip
+              "moved": moved_parameters(null, moved) if moved is not None and not null.prior_z else ()}  # fmt: skip
     tried = sorted((r for r in refits if r.added is not None and not negligible(r)),
                    key=lambda r: (-statistic_of(r, null), r.label))  # fmt: skip
     if tried and statistic_of(tried[0], null) > critical(1):
