@@ -3,8 +3,8 @@
 Each round is a diagnosis (identification.diagnosis.search). When it names a missing effect:
 
 1. joint refit: every parameter and every effect found so far, from two starts (the accepted
-   candidate's refit, and the reference model's values with the effects at their refitted sizes);
-   the lower MAP cost is kept. A greedy addition from a biased fit leaves the earlier effects and the
+   candidate's refit, and the reference model's values with each effect's size searched within a
+   factor 2 of its refitted one); the lower MAP cost is kept. A greedy addition from a biased fit leaves the earlier effects and the
    parameters where the missing one had pushed them; refitting them all together undoes that.
 2. backward step: every earlier effect is tested again by the same likelihood-ratio test, now that
    the later ones are in, and dropped if the model without it is as good.
@@ -68,11 +68,12 @@ class Improvement:
 
 def joint_task(task: tuple) -> Refit:
     """A joint refit from plain data (any executor): (start xml, data, reference xml, priors,
-    max_nfev, start label, initial states or None), keeping the Jacobian for the next round's
-    score test."""
-    xml, data, reference_xml, priors, max_nfev, label, initial = task
+    max_nfev, start label, initial states or None, line searches as in refit), keeping the
+    Jacobian for the next round's score test."""
+    xml, data, reference_xml, priors, max_nfev, label, initial, search = task
     return refit(mujoco.MjSpec.from_string(xml), data, reference=mujoco.MjSpec.from_string(reference_xml),
-                 priors=priors, max_nfev=max_nfev, nthread=1, keep_jacobian=True, start=label, initial=initial)  # fmt: skip
+                 priors=priors, max_nfev=max_nfev, nthread=1, keep_jacobian=True, start=label, initial=initial,
+                 search=search)  # fmt: skip
 
 
 def _from_reference(reference: mujoco.MjSpec, fitted: Refit) -> mujoco.MjSpec:
@@ -86,9 +87,10 @@ def joint_refit(accepted: Refit, data: Data, *, reference: mujoco.MjSpec, priors
                 max_nfev: int, executor: Executor) -> Refit:  # fmt: skip
     """The accepted model refitted from two starts (module doc, step 1); the lower MAP cost."""
     ref_xml = to_xml(reference)
-    tasks = [(accepted.xml, data, ref_xml, priors, max_nfev, "the accepted refit", accepted.initial),
+    search = tuple((n, j, v / 2.0, 2.0 * v) for n, j, v in accepted.effects)
+    tasks = [(accepted.xml, data, ref_xml, priors, max_nfev, "the accepted refit", accepted.initial, ()),
              (to_xml(_from_reference(reference, accepted)), data, ref_xml, priors, max_nfev, "the reference values",
-              None)]  # fmt: skip
+              None, search)]  # fmt: skip
     results = executor.map(joint_task, tasks)
     return min(results, key=lambda r: (r.cost, r.start))
 
@@ -104,7 +106,7 @@ def backward(joint: Refit, keep: tuple[str, str], data: Data, *, reference: mujo
     for name, place in earlier:
         spec = joint.spec
         add_effect(spec, name, 0.0, joint=place)
-        tasks.append((to_xml(spec), data, ref_xml, priors, max_nfev, f"without {name}@{place}", joint.initial))
+        tasks.append((to_xml(spec), data, ref_xml, priors, max_nfev, f"without {name}@{place}", joint.initial, ()))
     without = executor.map(joint_task, tasks)
     # the effect whose removal costs least; dropped if the test does not need it
     lr, weakest, dropped = min(((lr_statistic(r.train, r.prior_cost, joint.train, joint.prior_cost), r, e)

@@ -137,6 +137,7 @@ def refit(
     nthread: int = 1,
     keep_jacobian: bool = False,
     initial: Sequence[Mapping[str, tuple[float, float]]] | None = None,
+    search: Sequence[tuple[str, str, float, float]] = (),
     start: str = "",
 ) -> Refit:
     """MAP refit of ``spec`` (plus ``added`` at start size ``size``) on ``data`` (module doc).
@@ -144,20 +145,72 @@ def refit(
     Every window starts from ``initial`` (per train window {joint: (angle rad, velocity rad/s)}),
     or from the states fitted to it on ``spec`` with the parameters held: started from its first
     reading at rest instead, a swing's phase error would drive the parameters' first steps.
+
+    Effects switch (a backlash's contacts, dry friction's sticking), so the cost is rough in their
+    sizes at the scale of a finite-difference step, and least squares needs a start near the
+    minimum: before it, the size of ``added`` is searched over [low / 2, 2 high] of its typical
+    range, and each (effect, place, low, high) of ``search`` over its bracket, by golden section
+    (:func:`line_search`), the other parameters held; a search that does not beat its start keeps it.
     """
     t0 = time.perf_counter()
     base = spec.copy()
-    if added is not None:
-        add_effect(base, added.effect, float(size), joint=added.joint)
-    params = fit_parameters(base, reference=reference, priors=priors, added=added, size=size)
     with collected_warnings():
         if initial is None:
             initial = estimated_initial(spec, data, nthread=nthread)
+        brackets = list(search)
+        if added is not None:
+            lo, hi = added.typical
+            brackets.append((added.effect, added.joint, lo / 2.0, 2.0 * hi))
+            add_effect(base, added.effect, float(size), joint=added.joint)
+        for effect, joint, lo, hi in brackets:
+            if EFFECTS[effect].signed:  # a sensor offset is smooth in its size: least squares alone
+                continue
+            best = line_search(base, data, effect, joint, lo, hi, initial=initial, nthread=nthread)
+            add_effect(base, effect, best, joint=joint)
+        if added is not None:
+            size = effect_value(base, added.effect, joint=added.joint)
+        params = fit_parameters(base, reference=reference, priors=priors, added=added, size=size)
         result = fit(base, data.train, params, estimate_initial=True, estimate_initial_angles=True,
                      initial=initial, weights=data.weights, max_nfev=max_nfev, nthread=nthread,
                      keep_jacobian=keep_jacobian)  # fmt: skip
     return _scored(result, params, data, added=added, nthread=nthread, seconds=time.perf_counter() - t0,
                    start=start)  # fmt: skip
+
+
+LINE_EVALUATIONS = 10  # golden-section steps: a bracket 120x wide in log size shrinks to +-2 %
+
+
+def line_search(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, lo: float, hi: float, *,
+                initial: Sequence[Mapping[str, tuple[float, float]]], nthread: int = 1) -> float:  # fmt: skip
+    """The size of ``effect`` on ``joint`` in [lo, hi] (log scale, golden section) that lowers the
+    train chi2 of ``spec`` most, every window from ``initial``, the rest of the model held; the
+    current size if nothing in the bracket beats it."""
+    from identification.compare import simulate_experiments
+    from identification.diagnosis.screen import data_residual
+
+    def cost(v: float) -> float:
+        s = spec.copy()
+        add_effect(s, effect, float(v), joint=joint)
+        r = data_residual(data.train, simulate_experiments(s, data.train, initial=initial, nthread=nthread),
+                          data.floor)  # fmt: skip
+        return float(r @ r)
+
+    current = effect_value(spec, effect, joint=joint)
+    a, b = math.log(lo), math.log(hi)
+    ratio = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - ratio * (b - a), a + ratio * (b - a)
+    fc, fd = cost(math.exp(c)), cost(math.exp(d))
+    for _ in range(LINE_EVALUATIONS - 2):
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - ratio * (b - a)
+            fc = cost(math.exp(c))
+        else:
+            a, c, fc = c, d, fd
+            d = a + ratio * (b - a)
+            fd = cost(math.exp(d))
+    x, fx = (c, fc) if fc < fd else (d, fd)
+    return float(math.exp(x)) if current <= 0 or fx < cost(current) else current
 
 
 def estimated_initial(spec: mujoco.MjSpec, data: Data, *, nthread: int = 1) -> tuple[Mapping[str, tuple[float, float]], ...]:
