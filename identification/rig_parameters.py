@@ -3,6 +3,8 @@
 The rotpend's nine combinations (twin.parameters) need its layout and names. For any other tree of
 hinges this module reads, by element name, what a rig's MJCF states and what angle data can move:
 
+- per body with an explicit ``<inertial>``, a hinge of its own and a child body along the link: the
+  link's length ``length@B`` (the distance from its hinge to the child's, along the link);
 - per body with an explicit ``<inertial>`` and a hinge of its own: its mass ``mass@B``, the offset
   of its centre of mass along the body's link direction ``com@B`` (from its hinge towards its first
   child, or towards the centre of mass on an end link) and its inertia about the hinge axis through
@@ -33,6 +35,7 @@ from identification.fitting import FitParameter, FitResult, Prior
 from twin.errors import ModelError, ParameterError
 from twin.model import BACKLASH_SUFFIX, compile_spec
 
+LENGTH_SD = 0.02  # relative: a link length measured with a rule or from CAD is good to about 2 % (1-2 mm)
 MASS_SD = 0.10  # relative: a CAD or published link mass is good to about 10 % (fasteners, cables, paint)
 COM_SD = 0.10  # of the link length: CAD puts the centre of mass within a tenth of the link
 INERTIA_SD = 0.10  # relative: CAD inertias carry the mass error and the shape simplification, ~10 %
@@ -48,6 +51,7 @@ _DAMPING_TIME = 1.0  # s: scale of a damping that is 0 in the MJCF, b = (inertia
 class PriorWidths:
     """Prior standard deviations, relative to each value (``com``: relative to the link length)."""
 
+    length: float = LENGTH_SD
     mass: float = MASS_SD
     com: float = COM_SD
     inertia: float = INERTIA_SD
@@ -160,6 +164,26 @@ def _set_com(name: str, direction: np.ndarray) -> Callable[[mujoco.MjSpec, float
     return apply
 
 
+def _child(body: mujoco.MjsBody) -> mujoco.MjsBody | None:
+    """The first child body off the body's first hinge: the next link of the chain."""
+    anchor = np.asarray(_hinges(body)[0].pos, dtype=float)
+    for child in body.bodies:
+        if np.linalg.norm(np.asarray(child.pos, dtype=float) - anchor) > 0:
+            return child
+    return None
+
+
+def _set_length(name: str) -> Callable[[mujoco.MjSpec, float], None]:
+    def apply(spec: mujoco.MjSpec, value: float) -> None:
+        body = _body(spec, name)
+        anchor = np.asarray(_hinges(body)[0].pos, dtype=float)
+        child = _child(body)
+        v = np.asarray(child.pos, dtype=float) - anchor
+        child.pos = anchor + v * (float(value) / float(np.linalg.norm(v)))
+
+    return apply
+
+
 def _set_inertia(name: str) -> Callable[[mujoco.MjSpec, float], None]:
     def apply(spec: mujoco.MjSpec, value: float) -> None:
         body = _body(spec, name)
@@ -212,6 +236,12 @@ def _body_parameters(body: mujoco.MjsBody, ref: mujoco.MjsBody, widths: PriorWid
     out = [_positive(f"mass@{name}", float(body.mass), float(ref.mass), widths and widths.mass, "kg",
                      _set_mass(name))]  # fmt: skip
     link = _direction(ref)
+    child, ref_child = _child(body), _child(ref)
+    if child is not None and ref_child is not None and child.name and child.name == ref_child.name:
+        anchor, ref_anchor = (np.asarray(_hinges(b)[0].pos, dtype=float) for b in (body, ref))
+        own = float(np.linalg.norm(np.asarray(child.pos, dtype=float) - anchor))
+        published = float(np.linalg.norm(np.asarray(ref_child.pos, dtype=float) - ref_anchor))
+        out.append(_positive(f"length@{name}", own, published, widths and widths.length, "m", _set_length(name)))
     if link is not None:
         d, length = link
         c, c_ref = _com(body, d), _com(ref, d)
