@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
@@ -152,21 +152,16 @@ def refit(
     range, and each (effect, place, low, high) of ``search`` over its bracket, by golden section
     (:func:`line_search`), the other parameters held; a search that does not beat its start keeps it.
     """
+    from identification.rig_parameters import in_rotpend_form
+
+    if in_rotpend_form(spec):
+        return staged_refit(spec, data, reference=reference, added=added, size=size, max_nfev=max_nfev,
+                            nthread=nthread, keep_jacobian=keep_jacobian, search=search, start=start)  # fmt: skip
     t0 = time.perf_counter()
-    base = spec.copy()
     with collected_warnings():
         if initial is None:
             initial = estimated_initial(spec, data, nthread=nthread)
-        brackets = list(search)
-        if added is not None:
-            lo, hi = added.typical
-            brackets.append((added.effect, added.joint, lo / 2.0, 2.0 * hi))
-            add_effect(base, added.effect, float(size), joint=added.joint)
-        for effect, joint, lo, hi in brackets:
-            if EFFECTS[effect].signed:  # a sensor offset is smooth in its size: least squares alone
-                continue
-            best = line_search(base, data, effect, joint, lo, hi, initial=initial, nthread=nthread)
-            add_effect(base, effect, best, joint=joint)
+        base = searched(spec, data, added=added, size=size, search=search, initial=initial, nthread=nthread)
         if added is not None:
             size = effect_value(base, added.effect, joint=added.joint)
         params = fit_parameters(base, reference=reference, priors=priors, added=added, size=size)
@@ -175,6 +170,24 @@ def refit(
                      keep_jacobian=keep_jacobian)  # fmt: skip
     return _scored(result, params, data, added=added, nthread=nthread, seconds=time.perf_counter() - t0,
                    start=start)  # fmt: skip
+
+
+def searched(spec: mujoco.MjSpec, data: Data, *, added: Candidate | None, size: float | None,
+             search: Sequence[tuple[str, str, float, float]], initial, nthread: int) -> mujoco.MjSpec:  # fmt: skip
+    """A copy of ``spec`` with ``added`` (at ``size``) and every size of ``search`` and of ``added``
+    line-searched (:func:`refit`'s docstring)."""
+    base = spec.copy()
+    brackets = list(search)
+    if added is not None:
+        lo, hi = added.typical
+        brackets.append((added.effect, added.joint, lo / 2.0, 2.0 * hi))
+        add_effect(base, added.effect, float(size), joint=added.joint)
+    for effect, joint, lo, hi in brackets:
+        if EFFECTS[effect].signed:  # a sensor offset is smooth in its size: least squares alone
+            continue
+        best = line_search(base, data, effect, joint, lo, hi, initial=initial, nthread=nthread)
+        add_effect(base, effect, best, joint=joint)
+    return base
 
 
 LINE_EVALUATIONS = 10  # golden-section steps: a bracket 120x wide in log size shrinks to +-2 %
@@ -213,6 +226,82 @@ def line_search(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, lo: fl
     return float(math.exp(x)) if current <= 0 or fx < cost(current) else current
 
 
+def start_combinations(spec: mujoco.MjSpec, start: mujoco.MjSpec) -> mujoco.MjSpec:
+    """Copy of ``spec`` (its structure and effects) with the identifiable combinations of ``start``,
+    the reference km kept at ``spec``'s value, compared with any backlash gap closed
+    (identification.staged.gap_closed) as a fit of a rigid drive sees them."""
+    from dataclasses import replace as with_values
+
+    from identification.fitting import write_identifiable
+    from identification.staged import gap_closed
+    from twin.parameters import read_identifiable, read_parameters
+
+    out = gap_closed(spec).copy()
+    combos = with_values(read_identifiable(gap_closed(start)), km=read_identifiable(out).km)
+    write_identifiable(out, combos, read_parameters(out))
+    for name, joint, value in effects_present(spec):
+        if name == "backlash":
+            add_effect(out, name, value, joint=joint)
+    return out
+
+
+STAGED_POLISH = 4
+"""Iterations of the staged identification's last stage (every combination and effect on every run)
+after its stages 1-3 (identification.staged.identify): the stages give the polish its start."""
+
+
+def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, added: Candidate | None = None,
+                 size: float | None = None, max_nfev: int = 8, nthread: int = 1, keep_jacobian: bool = False,
+                 search: Sequence[tuple[str, str, float, float]] = (), start: str = "") -> Refit:  # fmt: skip
+    """The refit of a model in the rotpend form (twin.parameters: the nine identifiable
+    combinations): its staged identification from ``reference``'s combinations with ``spec``'s
+    effects (and ``added``, its size line-searched first, see :func:`refit`), stages 1-3 then
+    :data:`STAGED_POLISH` iterations of the polish. The stages fit the free swings (link 2's
+    combinations), the motor steps (link 1's and the motor's) and the first second of the other
+    runs before all together: from a model that a missing effect biased (with backlash hidden the
+    nominal fit had P1 2x), a fit of everything at once stays in that basin; the stages decouple
+    the combinations again. No priors: the combinations' moves from ``spec`` are in ``ratio``."""
+    from identification.staged import identify
+    from twin.parameters import read_identifiable
+
+    t0 = time.perf_counter()
+    start_spec = start_combinations(spec, reference)
+    with collected_warnings():
+        initial = estimated_initial(start_spec, data, nthread=nthread) if added is not None or search else None
+        base = searched(start_spec, data, added=added, size=size, search=search, initial=initial, nthread=nthread)
+        res = identify(base, list(data.train), initialize=False, groups=("swing", "step", "free", "polish"),
+                       mirror=False, max_nfev=max_nfev, polish_nfev=STAGED_POLISH, nthread=nthread, quiet=True,
+                       tables=False, stage_intervals=False, fresh_intervals=False)  # fmt: skip
+        result = _staged_result(res, data, nthread=nthread, keep_jacobian=keep_jacobian)
+    out = _scored(result, [], data, added=added, nthread=nthread, seconds=time.perf_counter() - t0, start=start)
+    before, after = read_identifiable(spec).as_dict(), read_identifiable(res.spec).as_dict()
+    key = added.label if added is not None else None
+    fitted_in = [st.fit for st in res.stages if key in st.fit.stderr] if key else []
+    return replace(out, parameters=after, ratio={n: v / before[n] for n, v in after.items() if before.get(n, 0) > 0},
+                   value=effect_value(res.spec, added.effect, joint=added.joint) if added else math.nan,
+                   stderr=float(fitted_in[-1].stderr[key]) if fitted_in else math.nan)  # fmt: skip
+
+
+def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool) -> FitResult:
+    """The fit to score a staged identification by: its last stage when that fitted every train
+    run, else the runs' states fitted on its model; with ``keep_jacobian`` the Jacobian of every
+    combination but the reference km, every effect and every state at its end point."""
+    from identification.fitting import IDENTIFIABLE, identifiable_parameters
+    from twin.parameters import read_identifiable, read_parameters
+
+    last = res.stages[-1].fit if res.stages else None
+    whole = res.stages and res.stages[-1].experiments == tuple(e.name for e in data.train)
+    if not keep_jacobian and whole:
+        return last
+    ident = read_identifiable(res.spec)
+    params = list(identifiable_parameters([n for n in IDENTIFIABLE if n != "km" and getattr(ident, n) > 0], ident,
+                                          prior=read_parameters(res.spec)))  # fmt: skip
+    params += [effect_parameter(n, j, v, typical=EFFECTS[n].typical_range(j, res.spec)) for n, j, v in effects_present(res.spec)]
+    return fit(res.spec, data.train, params if keep_jacobian else [], estimate_initial=True,
+               estimate_initial_angles=True, initial=last.initial if whole else None, weights=data.weights,
+               max_nfev=0 if whole else 5, nthread=nthread, keep_jacobian=keep_jacobian)  # fmt: skip
+
+
 def estimated_initial(spec: mujoco.MjSpec, data: Data, *, nthread: int = 1) -> tuple[Mapping[str, tuple[float, float]], ...]:
     """Each train window's initial angles and velocities fitted on ``spec``, its parameters held
     (identification.compare.INITIAL_ITERATIONS iterations, as every x0-fitted score)."""
@@ -230,17 +319,18 @@ def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, ad
         test_pred = estimated_predictions(fitted, data.test, nthread=nthread)
     key = added.label if added is not None else None
     rig = {p.name for p in params if p.name.split("@")[0] not in EFFECTS}
+    train = score(data.train, result.predictions, data.floor)
     return Refit(
         added=added,
-        value=float(result.values[key]) if key else math.nan,
-        stderr=float(result.stderr[key]) if key else math.nan,
+        value=float(result.values.get(key, math.nan)) if key else math.nan,
+        stderr=float(result.stderr.get(key, math.nan)) if key else math.nan,
         effects=tuple((n, j, float(v)) for n, j, v in effects_present(fitted)),
         parameters={n: float(v) for n, v in result.values.items() if n in rig},
         prior_z=dict(result.prior_z),
         ratio={p.name: float(result.values[p.name]) / p.value for p in params if p.name in rig and p.value > 0},
-        train=score(data.train, result.predictions, data.floor),
+        train=train,
         test=score(data.test, test_pred, data.floor),
-        cost=2.0 * result.cost,
+        cost=train.chi2 + sum(z * z for z in result.prior_z.values()),
         xml=to_xml(fitted),
         initial=tuple(result.initial),
         seconds=seconds,

@@ -102,6 +102,18 @@ def to_refit(screens: Sequence[Screen]) -> list[Screen]:
     return picked
 
 
+def with_effects(reference: mujoco.MjSpec, effects: Sequence[tuple[str, str, float]]) -> mujoco.MjSpec:
+    """``reference`` (the priors' centre) with ``effects`` (effect, place, size) added: the neutral
+    start of a refit. A model fitted without the missing effect is biased by its absence, and a
+    refit started there stays in that basin; from the priors' centre it does not."""
+    from twin.effects import add_effect
+
+    out = reference.copy()
+    for name, joint, value in effects:
+        add_effect(out, name, value, joint=joint)
+    return out
+
+
 def start_size(sc: Screen) -> float:
     """A refit's start size: the screen's step, or (when the screen found no step that lowers the
     cost) the effect's smallest size, where the refit starts at the null's cost. The refit's
@@ -176,8 +188,9 @@ def _refits(null: Refit, picked: Sequence[Screen], data: Data, reference: mujoco
             sizes: dict[str, float]) -> list[Refit]:  # fmt: skip
     from identification.diagnosis.select import statistic_of
 
-    tasks = [(null.xml, sc.candidate, sizes.get(sc.candidate.label, start_size(sc)), data, to_xml(reference), priors,
-              max_nfev, null.initial) for sc in picked]  # fmt: skip
+    neutral = to_xml(with_effects(reference, null.effects))
+    tasks = [(neutral, sc.candidate, sizes.get(sc.candidate.label, start_size(sc)), data, to_xml(reference), priors,
+              max_nfev, None) for sc in picked]  # fmt: skip
     with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
         out = list(_Counting(executor, bar).map(refit_task, tasks))
     for r in out:
