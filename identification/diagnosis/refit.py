@@ -26,6 +26,7 @@ from identification.experiments import Experiment
 from identification.fitting import FitParameter, FitResult, fit
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths, rig_fit_parameters
 from twin.effects import EFFECTS, add_effect, effect_value, effects_present
+from twin.errors import ParameterError
 from twin.mjwarnings import collected_warnings
 from twin.parameters import to_xml
 
@@ -148,15 +149,18 @@ def refit(
 
     Effects switch (a backlash's contacts, dry friction's sticking), so the cost is rough in their
     sizes at the scale of a finite-difference step, and least squares needs a start near the
-    minimum: before it, the size of ``added`` is searched over [low / 2, 2 high] of its typical
-    range, and each (effect, place, low, high) of ``search`` over its bracket, by golden section
+    minimum: before it, the size of ``added`` is searched within a factor 2 of ``size`` (over
+    [low / 2, 2 high] of its typical range if ``size`` lies outside it), and each (effect, place, low, high) of ``search`` over its bracket, by golden section
     (:func:`line_search`), the other parameters held; a search that does not beat its start keeps it.
     """
     from identification.rig_parameters import in_rotpend_form
 
     if in_rotpend_form(spec):
-        return staged_refit(spec, data, reference=reference, added=added, size=size, max_nfev=max_nfev,
-                            nthread=nthread, keep_jacobian=keep_jacobian, search=search, start=start)  # fmt: skip
+        try:
+            return staged_refit(spec, data, reference=reference, added=added, size=size, max_nfev=max_nfev,
+                                nthread=nthread, keep_jacobian=keep_jacobian, search=search, start=start)  # fmt: skip
+        except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
+            start = f"{start}: MAP from the model (the staged refit failed: {err})"
     t0 = time.perf_counter()
     with collected_warnings():
         if initial is None:
@@ -180,7 +184,8 @@ def searched(spec: mujoco.MjSpec, data: Data, *, added: Candidate | None, size: 
     brackets = list(search)
     if added is not None:
         lo, hi = added.typical
-        brackets.append((added.effect, added.joint, lo / 2.0, 2.0 * hi))
+        inside = lo / 2.0 < size < 2.0 * hi
+        brackets.append((added.effect, added.joint, *((size / 2.0, 2.0 * size) if inside else (lo / 2.0, 2.0 * hi))))
         add_effect(base, added.effect, float(size), joint=added.joint)
     for effect, joint, lo, hi in brackets:
         if EFFECTS[effect].signed:  # a sensor offset is smooth in its size: least squares alone
@@ -261,7 +266,7 @@ def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, a
     runs before all together: from a model that a missing effect biased (with backlash hidden the
     nominal fit had P1 2x), a fit of everything at once stays in that basin; the stages decouple
     the combinations again. No priors: the combinations' moves from ``spec`` are in ``ratio``."""
-    from identification.staged import identify
+    from identification.staged import gap_closed, identify
     from twin.parameters import read_identifiable
 
     t0 = time.perf_counter()
@@ -274,7 +279,7 @@ def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, a
                        tables=False, stage_intervals=False, fresh_intervals=False)  # fmt: skip
         result = _staged_result(res, data, nthread=nthread, keep_jacobian=keep_jacobian)
     out = _scored(result, [], data, added=added, nthread=nthread, seconds=time.perf_counter() - t0, start=start)
-    before, after = read_identifiable(spec).as_dict(), read_identifiable(res.spec).as_dict()
+    before, after = read_identifiable(gap_closed(start_spec)).as_dict(), read_identifiable(gap_closed(res.spec)).as_dict()
     key = added.label if added is not None else None
     fitted_in = [st.fit for st in res.stages if key in st.fit.stderr] if key else []
     return replace(out, parameters=after, ratio={n: v / before[n] for n, v in after.items() if before.get(n, 0) > 0},
