@@ -71,9 +71,10 @@ def joint_task(task: tuple) -> Refit:
     max_nfev, start label, initial states or None, line searches as in refit), keeping the
     Jacobian for the next round's score test."""
     xml, data, reference_xml, priors, max_nfev, label, initial, search = task
-    return refit(mujoco.MjSpec.from_string(xml), data, reference=mujoco.MjSpec.from_string(reference_xml),
-                 priors=priors, max_nfev=max_nfev, nthread=1, keep_jacobian=True, start=label, initial=initial,
-                 search=search)  # fmt: skip
+    spec = mujoco.MjSpec.from_string(xml)
+    return refit(spec, data, reference=mujoco.MjSpec.from_string(reference_xml), priors=priors, max_nfev=max_nfev,
+                 nthread=1, keep_jacobian=True, start=label, initial=initial, search=search,
+                 start_from=spec)  # fmt: skip
 
 
 def _from_reference(reference: mujoco.MjSpec, fitted: Refit) -> mujoco.MjSpec:

@@ -139,6 +139,7 @@ def refit(
     keep_jacobian: bool = False,
     initial: Sequence[Mapping[str, tuple[float, float]]] | None = None,
     search: Sequence[tuple[str, str, float, float]] = (),
+    start_from: mujoco.MjSpec | None = None,
     start: str = "",
 ) -> Refit:
     """MAP refit of ``spec`` (plus ``added`` at start size ``size``) on ``data`` (module doc).
@@ -152,13 +153,17 @@ def refit(
     minimum: before it, the size of ``added`` is searched within a factor 2 of ``size`` (over
     [low / 2, 2 high] of its typical range if ``size`` lies outside it), and each (effect, place, low, high) of ``search`` over its bracket, by golden section
     (:func:`line_search`), the other parameters held; a search that does not beat its start keeps it.
+
+    A model in the rotpend form is refitted by :func:`staged_refit` from the combinations of
+    ``start_from`` (default ``reference``); if a stage leaves the physical region, by the MAP fit.
     """
     from identification.rig_parameters import in_rotpend_form
 
     if in_rotpend_form(spec):
         try:
-            return staged_refit(spec, data, reference=reference, added=added, size=size, max_nfev=max_nfev,
-                                nthread=nthread, keep_jacobian=keep_jacobian, search=search, start=start)  # fmt: skip
+            return staged_refit(spec, data, reference=start_from if start_from is not None else reference,
+                                added=added, size=size, max_nfev=max_nfev, nthread=nthread,
+                                keep_jacobian=keep_jacobian, search=search, start=start)  # fmt: skip
         except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
             start = f"{start}: MAP from the model (the staged refit failed: {err})"
     t0 = time.perf_counter()

@@ -82,8 +82,9 @@ def refit_task(task: tuple) -> Refit:
     """One candidate's refit from plain data (any executor): (model xml, candidate, start size,
     data, reference xml, priors, max_nfev, initial states of the windows)."""
     xml, candidate, size, data, reference_xml, priors, max_nfev, initial = task
-    return refit(mujoco.MjSpec.from_string(xml), data, reference=mujoco.MjSpec.from_string(reference_xml),
-                 added=candidate, size=size, priors=priors, max_nfev=max_nfev, nthread=1, initial=initial)  # fmt: skip
+    spec = mujoco.MjSpec.from_string(xml)
+    return refit(spec, data, reference=mujoco.MjSpec.from_string(reference_xml), added=candidate, size=size,
+                 priors=priors, max_nfev=max_nfev, nthread=1, initial=initial, start_from=spec)  # fmt: skip
 
 
 def to_refit(screens: Sequence[Screen]) -> list[Screen]:
@@ -100,18 +101,6 @@ def to_refit(screens: Sequence[Screen]) -> list[Screen]:
         picked += [o for o in screens if (o.candidate.effect, o.candidate.joint) == (simpler, sc.candidate.joint)
                    and o not in picked]  # fmt: skip
     return picked
-
-
-def with_effects(reference: mujoco.MjSpec, effects: Sequence[tuple[str, str, float]]) -> mujoco.MjSpec:
-    """``reference`` (the priors' centre) with ``effects`` (effect, place, size) added: the neutral
-    start of a refit. A model fitted without the missing effect is biased by its absence, and a
-    refit started there stays in that basin; from the priors' centre it does not."""
-    from twin.effects import add_effect
-
-    out = reference.copy()
-    for name, joint, value in effects:
-        add_effect(out, name, value, joint=joint)
-    return out
 
 
 def start_size(sc: Screen) -> float:
@@ -188,9 +177,8 @@ def _refits(null: Refit, picked: Sequence[Screen], data: Data, reference: mujoco
             sizes: dict[str, float]) -> list[Refit]:  # fmt: skip
     from identification.diagnosis.select import statistic_of
 
-    neutral = to_xml(with_effects(reference, null.effects))
-    tasks = [(neutral, sc.candidate, sizes.get(sc.candidate.label, start_size(sc)), data, to_xml(reference), priors,
-              max_nfev, None) for sc in picked]  # fmt: skip
+    tasks = [(null.xml, sc.candidate, sizes.get(sc.candidate.label, start_size(sc)), data, to_xml(reference), priors,
+              max_nfev, null.initial) for sc in picked]  # fmt: skip
     with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
         out = list(_Counting(executor, bar).map(refit_task, tasks))
     for r in out:
