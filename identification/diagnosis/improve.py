@@ -9,7 +9,8 @@ Each round is a diagnosis (identification.diagnosis.search). When it names a mis
 2. backward step: every earlier effect is tested again by the same likelihood-ratio test, now that
    the later ones are in, and dropped if the model without it is as good.
 3. the refitted model is written to ``out/model_<k>_<effect>.xml`` and is the next round's model
-   under test (its joint refit is the next round's null).
+   under test (its joint refit is the next round's null, unless the runs that are chaotic on it,
+   and so its windows, changed: then the null is refitted on the new windows).
 
 The rounds end at a decision other than ``effect_missing`` or after ``max_effects`` effects. Ctrl-C
 keeps every finished round's model and returns what is done (``Improvement.interrupted``).
@@ -141,6 +142,9 @@ def improve(
     try:
         for k in range(1, max_effects + 2):
             say(f"improve: round {k}", quiet=quiet)
+            runs = diagnosis_data(model, experiments)  # which runs are chaotic depends on the model
+            if [e.name for e in runs.train] != [e.name for e in data.train]:
+                data, null = runs, None  # the null was fitted on other windows: refit it
             s = search(model, experiments, reference=reference, priors=priors, effects=effects, executor=executor,
                        null=null, data=data, max_nfev=max_nfev, quiet=quiet)  # fmt: skip
             accepted = s.accepted
