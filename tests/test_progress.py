@@ -137,7 +137,7 @@ def test_diagnose_refits_show_a_bar_on_a_terminal_and_lines_otherwise(tmp_path, 
     either way one result line per refitted candidate."""
     from identification.dataset import load_dataset
     from identification.diagnosis.candidate import Candidate
-    from identification.diagnosis.search import search
+    from identification.diagnosis.search import search, to_refit
 
     stream = FakeTerminal() if terminal else io.StringIO()
     monkeypatch.setattr(sys, "stderr", stream)
@@ -145,11 +145,12 @@ def test_diagnose_refits_show_a_bar_on_a_terminal_and_lines_otherwise(tmp_path, 
     spec = load_spec()
     cands = [Candidate.on(spec, "dry_friction", "theta2"), Candidate.on(spec, "quadratic_drag", "theta2")]
     found = search(spec, exps, candidates=cands, max_nfev=1)
-    assert len(found.screens) == 2 and len(found.refits) == 2
+    assert len(found.screens) == 2 and len(found.refits) == len(to_refit(found.screens)) >= 1
     err = stream.getvalue()
     assert "2 candidates" in err and "refitting the model's own parameters" in err
     refit_lines = [ln for ln in err.splitlines() if ln.lstrip().startswith("refit ")]
-    assert len(refit_lines) == 2 and {ln.split()[1] for ln in refit_lines} == {c.label for c in cands}
+    assert len(refit_lines) == len(found.refits)
+    assert {ln.split()[1] for ln in refit_lines} == {r.label for r in found.refits}
     assert all("LR" in ln and "test MSE/noise" in ln for ln in refit_lines), refit_lines
     if terminal:
         assert re.search(r"score test: +\d+%\|", err) and re.search(r"refits: +\d+%\|", err), err

@@ -200,9 +200,14 @@ def test_one_model_one_value_under_one_label(page):
                     values.setdefault((label, files[0]), []).append(cell)
     fitted = {k[1]: v for k, v in values.items() if k[0] == TEST_X0_FITTED}
     assert len(fitted) == 2
-    assert fitted == {"fitted.xml": [f"{first.search.current.mean_nrmse:.4f}"],
-                      "model_1_delay.xml": [f"{first.joint.test.mean_nrmse:.4f}"]}  # fmt: skip
-    assert second.search.current.mean_nrmse == first.joint.test.mean_nrmse
+    from identification.compare import held_out_nrmse
+    from identification.dataset import load_dataset
+    from twin.model import load_spec
+
+    out = page.result.out
+    exps = list(load_dataset(out / "data").experiments)
+    assert fitted == {name: [f"{held_out_nrmse(load_spec(out / name), exps).nrmse:.4f}"]
+                      for name in ("fitted.xml", "model_1_delay.xml")}  # fmt: skip
     assert all(len(set(v)) == 1 for v in values.values()), {k: v for k, v in values.items() if len(set(v)) > 1}
     tables = _score_tables(page)
     assert len(tables) == 2  # one per round
@@ -220,8 +225,9 @@ def test_one_model_one_value_under_one_label(page):
 def test_headings_name_each_place_once(page):
     places = ("theta1", "theta2", "motor")
     headings = page.parsed.headings
-    assert [h for h in headings if h.startswith("Round ")] == ["Round 1: adding delay on actuator motor"]
-    assert headings.count("Which physical effect is missing") == 2  # one search per round
+    assert [h for h in headings if h.startswith("Round ")] == [
+        "Round 1: which physical effect is missing", "Round 1: adding delay on actuator motor",
+        "Round 2: which physical effect is missing"]  # one search per round, one section per effect added
     for h in headings:
         words = re.findall(r"[a-z0-9_]+", h.lower())
         assert all(words.count(p) <= 1 for p in places), h

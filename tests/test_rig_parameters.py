@@ -74,7 +74,7 @@ def test_the_chain_parameters_of_another_rig_are_read_by_name_with_priors_from_i
     assert [actuator_kind(a) for a in spec.actuators] == ["torque", "torque"]  # measured torques: nothing to fit
     params = {p.name: p for p in rig_fit_parameters(spec)}
     assert sorted(params) == sorted(
-        ["mass@upper", "com@upper", "inertia@upper", "mass@lower", "com@lower", "inertia@lower",
+        ["mass@upper", "length@upper", "com@upper", "inertia@upper", "mass@lower", "com@lower", "inertia@lower",
          "damping@q_shoulder", "damping@q_elbow"])  # fmt: skip
     assert params["com@upper"].value == pytest.approx(0.1)  # along the link, towards the elbow (-z)
     assert params["mass@upper"].prior.sd == pytest.approx(DEFAULT_PRIORS.mass * 0.3)
@@ -129,7 +129,7 @@ def test_identify_cli_on_another_rig_prints_the_posterior_and_writes_the_fitted_
     assert main(["identify", str(tmp_path), "--model", str(ACROBOT), "--out", str(out), "--json", "--quiet"]) == 0
     doc = json.loads(capsys.readouterr().out)
     rows = {r["name"]: r for r in doc["parameters"]}
-    assert len(rows) == 8
+    assert len(rows) == 9  # the upper link's length, mass, com, inertia; the lower's three; two dampings
     assert all(r["at_bound"] is None for r in rows.values())
     assert all(r["prior_mean"] is not None and r["z"] is not None for r in rows.values())
     # the (m, c, I) of a link: the data fix combinations, the prior the split
@@ -159,8 +159,8 @@ def test_a_candidate_refit_on_another_rig_fits_the_effect_with_the_chain_paramet
 
     plant = _plant()
     add_effect(plant, "dry_friction", 0.02, joint="q_elbow")
-    data = diagnosis_data(_runs(plant))
     spec = mujoco.MjSpec.from_file(str(ACROBOT))
+    data = diagnosis_data(spec, _runs(plant))
     added = Candidate.on(spec, "dry_friction", "q_elbow")
     lo, hi = added.typical
     start = math.sqrt(lo * hi)  # the search's start when the score test finds no size
