@@ -80,7 +80,8 @@ class Scores:
 
     ``chi2``: the sum of squared residuals; ``n``: their count; ``tau``: their correlation time
     (samples, :func:`correlation_time`); ``nrmse``: NRMSE per (experiment, joint);
-    ``mean_nrmse``: their mean over finite values.
+    ``mean_nrmse``: their mean over finite values; ``signal_mse``: the mean squared residual per
+    (experiment, joint).
     """
 
     chi2: float
@@ -88,6 +89,7 @@ class Scores:
     tau: float
     mean_nrmse: float
     nrmse: Mapping[tuple[str, str], float] = field(repr=False)
+    signal_mse: Mapping[tuple[str, str], float] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         if not (self.n > 0 and self.chi2 >= 0 and self.tau >= 1):
@@ -97,6 +99,12 @@ class Scores:
     def mse(self) -> float:
         """Mean squared residual in noise variances (1 at the noise floor)."""
         return self.chi2 / self.n
+
+    @property
+    def median_mse(self) -> float:
+        """The median over signals of each one's mean squared residual (noise variances): the
+        typical signal's error, which one run that the model cannot start right does not decide."""
+        return float(np.median(list(self.signal_mse.values()))) if self.signal_mse else self.mse
 
     @property
     def n_eff(self) -> float:
@@ -126,4 +134,5 @@ def score(
         tau=correlation_time([r for _, _, r in parts]),
         mean_nrmse=float(np.mean(finite)) if finite else float("nan"),
         nrmse=nrmses,
+        signal_mse={(e, j): float(r @ r) / len(r) for e, j, r in parts},
     )

@@ -157,7 +157,8 @@ def search(
     screens = _screens(null, cands, data, executor, quiet)
     refits = _refits(null, to_refit(screens), data, reference, priors, max_nfev, executor, quiet,
                      dict(start_sizes or {}))  # fmt: skip
-    decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors))
+    # the same prior terms on both sides: a staged refit (rotpend form) has none
+    decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors) if null.prior_z else 0.0)
     return Search(decision=decision, null=null, screens=tuple(screens), refits=tuple(refits), current=current,
                   floor=dict(data.floor), seconds=time.perf_counter() - t0)  # fmt: skip
 

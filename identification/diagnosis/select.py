@@ -59,7 +59,7 @@ class Decision:
     ``threshold`` its critical value; ``implausible`` the parameters of the null refit beyond the
     prior level (name, z), ``moved`` those without a prior that moved beyond the flagging ratio
     from their start (name, fitted / start); ``mse`` the null refit's test mean squared residual in noise
-    variances and ``floor_band`` the largest a noise-floor residual reaches at the test level."""
+    variances (the median over its signals) and ``floor_band`` the largest that noise reaches at the test level."""
 
     reason: Reason
     statistic: float
@@ -123,11 +123,13 @@ def _simplest(best: Refit, refits: Sequence[Refit]) -> Refit:
 
 
 def floor_band(test: Scores) -> float:
-    """The largest test mean squared residual (noise variances) that is still noise: 1 plus the
-    ALPHA quantile of its sampling spread sqrt(2 / n_eff)."""
+    """The largest median per-signal mean squared residual (noise variances, Scores.median_mse)
+    that is still noise: 1 plus the ALPHA quantile of one signal's sampling spread sqrt(2 / n_eff)
+    (n_eff of one signal: the test's effective count over its number of signals)."""
     from scipy.stats import norm
 
-    return 1.0 + float(norm.ppf(1.0 - ALPHA)) * math.sqrt(2.0 / test.n_eff)
+    per_signal = test.n_eff / max(1, len(test.signal_mse))
+    return 1.0 + float(norm.ppf(1.0 - ALPHA)) * math.sqrt(2.0 / per_signal)
 
 
 def implausible_parameters(refit: Refit) -> tuple[tuple[str, float], ...]:
@@ -150,7 +152,7 @@ def decide(null: Refit, refits: Sequence[Refit], current: Scores, *, current_pri
     parameter of a fit without priors."""
     band = floor_band(null.test)
     flags = implausible_parameters(null)
-    common = {"mse": null.test.mse, "floor_band": band, "implausible": flags,
+    common = {"mse": null.test.median_mse, "floor_band": band, "implausible": flags,
               "moved": moved_parameters(null, moved) if moved is not None and not null.prior_z else ()}  # fmt: skip
     tried = sorted((r for r in refits if r.added is not None and not negligible(r)),
                    key=lambda r: (-statistic_of(r, null), r.label))  # fmt: skip
@@ -168,6 +170,6 @@ def decide(null: Refit, refits: Sequence[Refit], current: Scores, *, current_pri
     off = lr_statistic(current, current_prior, null.test, null.prior_cost)
     if off > critical(max(k, 1)):
         return Decision(Reason.PARAMETERS_OFF, off, critical(max(k, 1)), **common)  # type: ignore[arg-type]
-    if null.test.mse <= band:
-        return Decision(Reason.AT_NOISE_FLOOR, null.test.mse, band, **common)  # type: ignore[arg-type]
+    if null.test.median_mse <= band:
+        return Decision(Reason.AT_NOISE_FLOOR, null.test.median_mse, band, **common)  # type: ignore[arg-type]
     return Decision(Reason.UNEXPLAINED, best_lr, critical(1), **common)  # type: ignore[arg-type]
