@@ -48,6 +48,7 @@ from identification.experiments import (
     apply_measurement_effects,
     compile_for,
     on_step_grid,
+    prime_actuators,
     sample_outputs,
     schedule,
     step_controls,
@@ -149,7 +150,10 @@ class FitResult:
     Jacobian columns) MuJoCo warned were unstable: their residuals got the penalty, the solver
     rejected them, and the warnings were collected (twin.mjwarnings), not printed. ``prior_z``
     holds (value - mean) / sd for each parameter with a prior; ``cost`` then includes the prior
-    residuals and ``sigma`` is the data residuals' alone.
+    residuals and ``sigma`` is the data residuals' alone. With ``keep_jacobian``, ``residual``
+    (n_data + n_prior,) holds the weighted residuals at the returned point (data, then priors) and
+    ``jacobian`` (n_data + n_prior, n_parameters + n_initial) their derivatives with respect to
+    the parameters (in ``names`` order), then the initial-state variables.
     """
 
     spec: mujoco.MjSpec = field(repr=False)
@@ -171,6 +175,8 @@ class FitResult:
     physics_seconds: float = 0.0
     diverged: int = 0
     prior_z: Mapping[str, float] = field(default_factory=dict)
+    jacobian: np.ndarray | None = field(default=None, repr=False)
+    residual: np.ndarray | None = field(default=None, repr=False)
 
     def strong_correlations(self, threshold: float = 0.9) -> list[tuple[str, str, float]]:
         """Pairs of fitted parameters with |rho| > threshold."""
@@ -313,13 +319,17 @@ class _Row:
     init: tuple[tuple[float, float], ...]
 
 
-def _initial_state(row: _Row, where: _Layout | Addresses, data: mujoco.MjData, out: np.ndarray) -> None:
-    """Write ``row``'s initial angles and velocities (at ``where``'s addresses) into ``out`` as a
+def _initial_state(
+    row: _Row, exp: Experiment, where: _Layout | Addresses, data: mujoco.MjData, out: np.ndarray
+) -> None:
+    """Write ``row``'s initial angles and velocities (at ``where``'s addresses) and the actuator
+    state ``exp``'s history leaves (identification.experiments.prime_actuators) into ``out`` as a
     full physics state of ``row.model`` (``data`` is scratch)."""
     mujoco.mj_resetData(row.model, data)
     for k, (angle, velocity) in enumerate(row.init):
         data.qpos[where.qpos[k][0]] = angle
         data.qvel[where.dof[k]] = velocity
+    prime_actuators(row.model, data, exp, where.act)
     mujoco.mj_getState(row.model, data, out, _STATE)
 
 
@@ -387,7 +397,7 @@ class _Simulator:
         controls = np.empty((len(rows), n, first.nu))
         for i, (row, adr, sched) in enumerate(zip(rows, addrs, scheds, strict=True)):
             exp = self.experiments[row.exp]
-            _initial_state(row, adr, datas[0], states0[i])
+            _initial_state(row, exp, adr, datas[0], states0[i])
             controls[i] = step_controls(row.model, exp, adr, sched, n)
         models = [r.model for r in rows]
         t0 = time.perf_counter()
@@ -419,7 +429,7 @@ class _Simulator:
         states0 = np.empty((len(rows), mujoco.mj_stateSize(first, _STATE)))
         controls = np.empty((len(rows), (n - 1) * nsub, first.nu))
         for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
-            _initial_state(row, lay, data, states0[i])
+            _initial_state(row, self.experiments[row.exp], lay, data, states0[i])
             ctrl = self._control(row, lay)
             if len(ctrl) < n - 1:  # pad with the last command; the tail is dropped below
                 last = ctrl[-1:] if len(ctrl) else np.zeros((1, first.nu))
@@ -532,6 +542,7 @@ def fit(
     uncertainties: bool = True,
     jacobian_every: int = 3,
     fresh_jacobian: bool = True,
+    keep_jacobian: bool = False,
 ) -> FitResult:
     """Least-squares fit of ``parameters`` (and initial states) to the experiments' measured angles.
 
@@ -542,7 +553,8 @@ def fit(
     experiment is fitted too, with ``estimate_initial_angles`` its initial angle as well (otherwise
     the first reading is used). ``initial`` gives per experiment {joint: (angle rad, velocity
     rad/s)} to start from (e.g. a previous ``FitResult.initial``); without it the start is the
-    first reading and the slope of the first samples. The motor's filter state starts at 0.
+    first reading and the slope of the first samples. The motor's filter state starts at 0, or
+    where the run's ``history`` leaves it (a window of a longer run; the delay buffer too).
 
     Solver: bounded Levenberg-Marquardt in the variables divided by their ``scale``; the trial
     point is projected onto the bounds. ``max_nfev`` bounds the number of Jacobians (iterations);
@@ -572,6 +584,9 @@ def fit(
     data residuals: with the data weighted by the noise (``weights`` = 1 / noise sd) the fit is the
     MAP point under Gaussian priors, its intervals the Laplace posterior's (:func:`_posterior`), and
     ``FitResult.prior_z`` gives each such parameter's z-score. Without priors nothing is added.
+
+    ``keep_jacobian`` returns the residuals and the Jacobian at the end point (:class:`FitResult`;
+    it needs ``uncertainties``), for a score test of a parameter the fit did not have.
 
     Ctrl-C during the fit stops it and returns the best point evaluated so far with
     ``interrupted=True`` (uncertainties NaN). ``spec`` itself is not modified.
@@ -620,6 +635,8 @@ def fit(
         raise DatasetError(f"fit: {n_data + len(with_prior)} residuals cannot determine {nvar} unknowns")
     if jacobian_every < 1:
         raise ParameterError(f"fit: jacobian_every = {show(jacobian_every)} must be >= 1")
+    if keep_jacobian and not uncertainties:
+        raise ParameterError("fit: keep_jacobian needs uncertainties (the end point's Jacobian)")
 
     def spec_at(theta: np.ndarray) -> mujoco.MjSpec:
         s = spec.copy()
@@ -818,7 +835,7 @@ def fit(
     stderr = dict.fromkeys(names, nan)
     intervals = {n: (nan, nan) for n in names}
     correlation = np.full((npar, npar), nan)
-    if uncertainties and not interrupted and npar:
+    if uncertainties and not interrupted and (npar or keep_jacobian):
         if J_last is None:
             J_last = computed[0] if computed else jac(x_best)
         Js = J_last * scale  # in units of each variable's scale: J^T J is then well conditioned
@@ -860,6 +877,8 @@ def fit(
         physics_seconds=sim.seconds,
         diverged=sim.diverged,
         prior_z={parameters[k].name: parameters[k].prior.z(x_best[k]) for k in with_prior},  # type: ignore[union-attr]
+        jacobian=J_last if keep_jacobian and not interrupted else None,
+        residual=r.copy() if keep_jacobian and not interrupted else None,
     )
 
 

@@ -1,0 +1,350 @@
+"""MAP refits of a model structure on the diagnosis runs: every physical parameter of the rig, the
+size of every effect in the model, and optionally one added candidate effect.
+
+The parameters are the rig's physical ones (identification.rig_parameters: masses, centre-of-mass
+offsets, axis inertias, hinge damping, a filtered motor's gain and lag) under Gaussian priors
+centred on a reference model (the published or measured values), so every fit is the MAP point of
+the same posterior and "parameters only" is the same fit with no effect added. The data are the
+multiple-shooting windows of the open-loop runs (identification.diagnosis.windows), each from
+initial angles and velocities fitted with the parameters, weighted by the noise floor.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import mujoco
+import numpy as np
+
+from identification.compare import estimated_predictions
+from identification.diagnosis.candidate import Candidate, effect_parameter
+from identification.diagnosis.noise import Scores, score
+from identification.experiments import Experiment
+from identification.fitting import FitParameter, FitResult, fit
+from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths, rig_fit_parameters
+from twin.effects import EFFECTS, add_effect, effect_value, effects_present
+from twin.errors import ParameterError
+from twin.mjwarnings import collected_warnings
+from twin.parameters import to_xml
+
+
+@dataclass(frozen=True)
+class Refit:
+    """One MAP refit: the fitted model and its scores on the train and test windows.
+
+    ``added``: the candidate this refit adds (None: the model's own structure, "parameters only");
+    ``value`` and ``stderr`` its fitted size and standard error (NaN without one). ``effects``:
+    every effect in the fitted model (effect, place, size). ``parameters``: the fitted physical
+    parameters by name; ``prior_z`` their z-scores against the priors; ``ratio`` each positive
+    one's value over its start. ``cost``: the MAP objective in noise units, the data's chi2
+    (``train.chi2``) plus the priors' sum of squared z-scores. ``initial``: the fitted initial
+    state per train window. ``jacobian``/``residual``: the fit's at its end point, kept for a score
+    test (None unless asked for).
+    """
+
+    added: Candidate | None
+    value: float
+    stderr: float
+    effects: tuple[tuple[str, str, float], ...]
+    parameters: Mapping[str, float]
+    prior_z: Mapping[str, float]
+    ratio: Mapping[str, float]
+    train: Scores
+    test: Scores
+    cost: float
+    xml: str = field(repr=False)
+    initial: tuple[Mapping[str, tuple[float, float]], ...] = field(repr=False, default=())
+    seconds: float = 0.0
+    start: str = ""
+    jacobian: np.ndarray | None = field(default=None, repr=False)
+    residual: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.cost) or self.cost < 0:
+            raise ValueError(f"Refit: cost {self.cost!r} must be finite and >= 0")
+
+    @property
+    def label(self) -> str:
+        return self.added.label if self.added is not None else "parameters only"
+
+    @property
+    def spec(self) -> mujoco.MjSpec:
+        return mujoco.MjSpec.from_string(self.xml)
+
+    @property
+    def prior_cost(self) -> float:
+        return float(sum(z * z for z in self.prior_z.values()))
+
+    def interval(self, z: float = 1.959963984540054) -> tuple[float, float]:
+        """The added effect's (low, high) interval at ``z`` standard errors (NaN without one)."""
+        return (self.value - z * self.stderr, self.value + z * self.stderr)
+
+
+def prior_reference(reference: mujoco.MjSpec, spec: mujoco.MjSpec) -> mujoco.MjSpec:
+    """``reference`` with the structure-changing effects of ``spec`` (a backlash moves a share of
+    its body's inertia into the rotor), so that its bodies compare with ``spec``'s."""
+    out = reference.copy()
+    for name, joint, value in effects_present(spec):
+        if name == "backlash" and effect_value(out, name, joint=joint) == 0:
+            add_effect(out, name, value, joint=joint)
+    return out
+
+
+def fit_parameters(
+    spec: mujoco.MjSpec, *, reference: mujoco.MjSpec, priors: PriorWidths | None = DEFAULT_PRIORS,
+    added: Candidate | None = None, size: float | None = None,
+) -> list[FitParameter]:
+    """The rig's physical parameters (priors centred on ``reference``), every effect in ``spec``
+    at its size, and ``added`` starting at ``size`` (``spec`` must have it at that size already)."""
+    params = rig_fit_parameters(spec, priors=priors, reference=prior_reference(reference, spec))
+    for name, joint, value in effects_present(spec):
+        if added is not None and (name, joint) == (added.effect, added.joint):
+            continue
+        params.append(effect_parameter(name, joint, value, typical=EFFECTS[name].typical_range(joint, spec)))
+    if added is not None:
+        params.append(effect_parameter(added.effect, added.joint, float(size), typical=added.typical))
+    return params
+
+
+@dataclass(frozen=True)
+class Data:
+    """The runs a refit fits and scores: train and test windows, the noise floor per joint (rad)."""
+
+    train: tuple[Experiment, ...]
+    test: tuple[Experiment, ...]
+    floor: Mapping[str, float]
+
+    def __post_init__(self) -> None:
+        if not self.train or not self.test:
+            raise ValueError("refit data: needs train and test windows")
+
+    @property
+    def weights(self) -> dict[str, float]:
+        return {j: 1.0 / s for j, s in self.floor.items()}
+
+
+def refit(
+    spec: mujoco.MjSpec,
+    data: Data,
+    *,
+    reference: mujoco.MjSpec,
+    added: Candidate | None = None,
+    size: float | None = None,
+    priors: PriorWidths | None = DEFAULT_PRIORS,
+    max_nfev: int = 8,
+    nthread: int = 1,
+    keep_jacobian: bool = False,
+    initial: Sequence[Mapping[str, tuple[float, float]]] | None = None,
+    search: Sequence[tuple[str, str, float, float]] = (),
+    start_from: mujoco.MjSpec | None = None,
+    start: str = "",
+) -> Refit:
+    """MAP refit of ``spec`` (plus ``added`` at start size ``size``) on ``data`` (module doc).
+
+    Every window starts from ``initial`` (per train window {joint: (angle rad, velocity rad/s)}),
+    or from the states fitted to it on ``spec`` with the parameters held: started from its first
+    reading at rest instead, a swing's phase error would drive the parameters' first steps.
+
+    Effects switch (a backlash's contacts, dry friction's sticking), so the cost is rough in their
+    sizes at the scale of a finite-difference step, and least squares needs a start near the
+    minimum: before it, the size of ``added`` is searched within a factor 2 of ``size`` (over
+    [low / 2, 2 high] of its typical range if ``size`` lies outside it), and each (effect, place, low, high) of ``search`` over its bracket, by golden section
+    (:func:`line_search`), the other parameters held; a search that does not beat its start keeps it.
+
+    A model in the rotpend form is refitted by :func:`staged_refit` from the combinations of
+    ``start_from`` (default ``reference``); if a stage leaves the physical region, by the MAP fit.
+    """
+    from identification.rig_parameters import in_rotpend_form
+
+    if in_rotpend_form(spec):
+        try:
+            return staged_refit(spec, data, reference=start_from if start_from is not None else reference,
+                                added=added, size=size, max_nfev=max_nfev, nthread=nthread,
+                                keep_jacobian=keep_jacobian, search=search, start=start)  # fmt: skip
+        except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
+            start = f"{start}: MAP from the model (the staged refit failed: {err})"
+    t0 = time.perf_counter()
+    with collected_warnings():
+        if initial is None:
+            initial = estimated_initial(spec, data, nthread=nthread)
+        base = searched(spec, data, added=added, size=size, search=search, initial=initial, nthread=nthread)
+        if added is not None:
+            size = effect_value(base, added.effect, joint=added.joint)
+        params = fit_parameters(base, reference=reference, priors=priors, added=added, size=size)
+        result = fit(base, data.train, params, estimate_initial=True, estimate_initial_angles=True,
+                     initial=initial, weights=data.weights, max_nfev=max_nfev, nthread=nthread,
+                     keep_jacobian=keep_jacobian)  # fmt: skip
+    return _scored(result, params, data, added=added, nthread=nthread, seconds=time.perf_counter() - t0,
+                   start=start)  # fmt: skip
+
+
+def searched(spec: mujoco.MjSpec, data: Data, *, added: Candidate | None, size: float | None,
+             search: Sequence[tuple[str, str, float, float]], initial, nthread: int) -> mujoco.MjSpec:  # fmt: skip
+    """A copy of ``spec`` with ``added`` (at ``size``) and every size of ``search`` and of ``added``
+    line-searched (:func:`refit`'s docstring)."""
+    base = spec.copy()
+    brackets = list(search)
+    if added is not None:
+        lo, hi = added.typical
+        inside = lo / 2.0 < size < 2.0 * hi
+        brackets.append((added.effect, added.joint, *((size / 2.0, 2.0 * size) if inside else (lo / 2.0, 2.0 * hi))))
+        add_effect(base, added.effect, float(size), joint=added.joint)
+    for effect, joint, lo, hi in brackets:
+        if EFFECTS[effect].signed:  # a sensor offset is smooth in its size: least squares alone
+            continue
+        best = line_search(base, data, effect, joint, lo, hi, initial=initial, nthread=nthread)
+        add_effect(base, effect, best, joint=joint)
+    return base
+
+
+LINE_EVALUATIONS = 10  # golden-section steps: a bracket 120x wide in log size shrinks to +-2 %
+
+
+def line_search(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, lo: float, hi: float, *,
+                initial: Sequence[Mapping[str, tuple[float, float]]], nthread: int = 1) -> float:  # fmt: skip
+    """The size of ``effect`` on ``joint`` in [lo, hi] (log scale, golden section) that lowers the
+    train chi2 of ``spec`` most, every window from ``initial``, the rest of the model held; the
+    current size if nothing in the bracket beats it."""
+    from identification.compare import simulate_experiments
+    from identification.diagnosis.screen import data_residual
+
+    def cost(v: float) -> float:
+        s = spec.copy()
+        add_effect(s, effect, float(v), joint=joint)
+        r = data_residual(data.train, simulate_experiments(s, data.train, initial=initial, nthread=nthread),
+                          data.floor)  # fmt: skip
+        return float(r @ r)
+
+    current = effect_value(spec, effect, joint=joint)
+    a, b = math.log(lo), math.log(hi)
+    ratio = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - ratio * (b - a), a + ratio * (b - a)
+    fc, fd = cost(math.exp(c)), cost(math.exp(d))
+    for _ in range(LINE_EVALUATIONS - 2):
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - ratio * (b - a)
+            fc = cost(math.exp(c))
+        else:
+            a, c, fc = c, d, fd
+            d = a + ratio * (b - a)
+            fd = cost(math.exp(d))
+    x, fx = (c, fc) if fc < fd else (d, fd)
+    return float(math.exp(x)) if current <= 0 or fx < cost(current) else current
+
+
+def start_combinations(spec: mujoco.MjSpec, start: mujoco.MjSpec) -> mujoco.MjSpec:
+    """Copy of ``spec`` (its structure and effects) with the identifiable combinations of ``start``,
+    the reference km kept at ``spec``'s value, compared with any backlash gap closed
+    (identification.staged.gap_closed) as a fit of a rigid drive sees them."""
+    from dataclasses import replace as with_values
+
+    from identification.fitting import write_identifiable
+    from identification.staged import gap_closed
+    from twin.parameters import read_identifiable, read_parameters
+
+    out = gap_closed(spec).copy()
+    combos = with_values(read_identifiable(gap_closed(start)), km=read_identifiable(out).km)
+    write_identifiable(out, combos, read_parameters(out))
+    for name, joint, value in effects_present(spec):
+        if name == "backlash":
+            add_effect(out, name, value, joint=joint)
+    return out
+
+
+STAGED_POLISH = 4
+"""Iterations of the staged identification's last stage (every combination and effect on every run)
+after its stages 1-3 (identification.staged.identify): the stages give the polish its start."""
+
+
+def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, added: Candidate | None = None,
+                 size: float | None = None, max_nfev: int = 8, nthread: int = 1, keep_jacobian: bool = False,
+                 search: Sequence[tuple[str, str, float, float]] = (), start: str = "") -> Refit:  # fmt: skip
+    """The refit of a model in the rotpend form (twin.parameters: the nine identifiable
+    combinations): its staged identification from ``reference``'s combinations with ``spec``'s
+    effects (and ``added``, its size line-searched first, see :func:`refit`), stages 1-3 then
+    :data:`STAGED_POLISH` iterations of the polish. The stages fit the free swings (link 2's
+    combinations), the motor steps (link 1's and the motor's) and the first second of the other
+    runs before all together: from a model that a missing effect biased (with backlash hidden the
+    nominal fit had P1 2x), a fit of everything at once stays in that basin; the stages decouple
+    the combinations again. No priors: the combinations' moves from ``spec`` are in ``ratio``."""
+    from identification.staged import gap_closed, identify
+    from twin.parameters import read_identifiable
+
+    t0 = time.perf_counter()
+    start_spec = start_combinations(spec, reference)
+    with collected_warnings():
+        initial = estimated_initial(start_spec, data, nthread=nthread) if added is not None or search else None
+        base = searched(start_spec, data, added=added, size=size, search=search, initial=initial, nthread=nthread)
+        res = identify(base, list(data.train), initialize=False, groups=("swing", "step", "free", "polish"),
+                       mirror=False, max_nfev=max_nfev, polish_nfev=STAGED_POLISH, nthread=nthread, quiet=True,
+                       tables=False, stage_intervals=False, fresh_intervals=False)  # fmt: skip
+        result = _staged_result(res, data, nthread=nthread, keep_jacobian=keep_jacobian)
+    out = _scored(result, [], data, added=added, nthread=nthread, seconds=time.perf_counter() - t0, start=start)
+    before, after = read_identifiable(gap_closed(start_spec)).as_dict(), read_identifiable(gap_closed(res.spec)).as_dict()
+    key = added.label if added is not None else None
+    fitted_in = [st.fit for st in res.stages if key in st.fit.stderr] if key else []
+    return replace(out, parameters=after, ratio={n: v / before[n] for n, v in after.items() if before.get(n, 0) > 0},
+                   value=effect_value(res.spec, added.effect, joint=added.joint) if added else math.nan,
+                   stderr=float(fitted_in[-1].stderr[key]) if fitted_in else math.nan)  # fmt: skip
+
+
+def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool) -> FitResult:
+    """The fit to score a staged identification by: its last stage when that fitted every train
+    run, else the runs' states fitted on its model; with ``keep_jacobian`` the Jacobian of every
+    combination but the reference km, every effect and every state at its end point."""
+    from identification.fitting import IDENTIFIABLE, identifiable_parameters
+    from twin.parameters import read_identifiable, read_parameters
+
+    last = res.stages[-1].fit if res.stages else None
+    whole = res.stages and res.stages[-1].experiments == tuple(e.name for e in data.train)
+    if not keep_jacobian and whole:
+        return last
+    ident = read_identifiable(res.spec)
+    params = list(identifiable_parameters([n for n in IDENTIFIABLE if n != "km" and getattr(ident, n) > 0], ident,
+                                          prior=read_parameters(res.spec)))  # fmt: skip
+    params += [effect_parameter(n, j, v, typical=EFFECTS[n].typical_range(j, res.spec)) for n, j, v in effects_present(res.spec)]
+    return fit(res.spec, data.train, params if keep_jacobian else [], estimate_initial=True,
+               estimate_initial_angles=True, initial=last.initial if whole else None, weights=data.weights,
+               max_nfev=0 if whole else 5, nthread=nthread, keep_jacobian=keep_jacobian)  # fmt: skip
+
+
+def estimated_initial(spec: mujoco.MjSpec, data: Data, *, nthread: int = 1) -> tuple[Mapping[str, tuple[float, float]], ...]:
+    """Each train window's initial angles and velocities fitted on ``spec``, its parameters held
+    (identification.compare.INITIAL_ITERATIONS iterations, as every x0-fitted score)."""
+    from identification.compare import INITIAL_ITERATIONS
+
+    res = fit(spec, data.train, [], estimate_initial=True, estimate_initial_angles=True, weights=data.weights,
+              max_nfev=INITIAL_ITERATIONS, nthread=nthread, uncertainties=False)  # fmt: skip
+    return tuple(res.initial)
+
+
+def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, added: Candidate | None,
+            nthread: int, seconds: float, start: str) -> Refit:  # fmt: skip
+    fitted = result.spec
+    with collected_warnings():
+        test_pred = estimated_predictions(fitted, data.test, nthread=nthread)
+    key = added.label if added is not None else None
+    rig = {p.name for p in params if p.name.split("@")[0] not in EFFECTS}
+    train = score(data.train, result.predictions, data.floor)
+    return Refit(
+        added=added,
+        value=float(result.values.get(key, math.nan)) if key else math.nan,
+        stderr=float(result.stderr.get(key, math.nan)) if key else math.nan,
+        effects=tuple((n, j, float(v)) for n, j, v in effects_present(fitted)),
+        parameters={n: float(v) for n, v in result.values.items() if n in rig},
+        prior_z=dict(result.prior_z),
+        ratio={p.name: float(result.values[p.name]) / p.value for p in params if p.name in rig and p.value > 0},
+        train=train,
+        test=score(data.test, test_pred, data.floor),
+        cost=train.chi2 + sum(z * z for z in result.prior_z.values()),
+        xml=to_xml(fitted),
+        initial=tuple(result.initial),
+        seconds=seconds,
+        start=start,
+        jacobian=result.jacobian,
+        residual=result.residual,
+    )
