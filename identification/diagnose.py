@@ -583,11 +583,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from identification.compare import load_inputs
+    from identification.diagnosis.candidate import parse_effects
     from identification.diagnosis.executor import executor_for
     from twin.model import load_spec
 
+    effects = parse_effects(args.effects)  # before any work: the option is part of the input
     spec, experiments = load_inputs(args.data, args.model)
-    effects = [e.strip() for e in args.effects.split(",")] if args.effects else None
     reference = load_spec(args.priors) if args.priors else None
     with executor_for(workers=args.workers, scheduler=args.scheduler) as ex:
         d = diagnose(spec, experiments, model_name=str(args.model), effects=effects, reference=reference,

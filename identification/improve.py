@@ -102,9 +102,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise OptionError(f"--out {out}: exists and is not a folder")
+    from identification.diagnosis.candidate import parse_effects
+
+    effects = parse_effects(args.effects)  # before any work: the option is part of the input
     spec, experiments = load_inputs(args.data, args.model)
     reference = load_spec(args.priors) if args.priors else spec
-    effects = [e.strip() for e in args.effects.split(",")] if args.effects else None
     with executor_for(workers=args.workers, scheduler=args.scheduler) as ex:
         result = improve(spec, experiments, out=out, reference=reference, effects=effects,
                          max_effects=args.max_effects, executor=ex, quiet=args.quiet)  # fmt: skip

@@ -141,6 +141,8 @@ def _dataset(tmp_path: Path) -> Path:
         (["diagnose", "{data}", "--model", "{model}", "--priors", "{tmp}/none.xml"], "none.xml: model file not found"),
         (["improve", "{data}", "--model", "{model}", "--out", "{tmp}/r", "--max-effects", "-1"], "--max-effects -1"),
         (["improve", "{data}", "--model", "{model}", "--out", "{model}"], "not a folder"),
+        (["improve", "{data}", "--model", "{model}", "--out", "{tmp}/r", "--effects", "dry,backlash"], "unknown effect 'dry'"),
+        (["diagnose", "{data}", "--model", "{model}", "--effects", "friction"], "unknown effect 'friction'"),
         (["add-effect", "dry_friction", "--value", "nan", "--model", "{model}", "--data", "{data}",
           "--out", "{tmp}/o.xml"], "--value nan"),
         (["lab", "--out", "{tmp}/lab", "--effect", "dry_friction"], "expected NAME=VALUE"),

@@ -81,6 +81,20 @@ def candidates_for(spec: mujoco.MjSpec, *, effects: Sequence[str] | None = None)
     return out
 
 
+def parse_effects(text: str | None) -> list[str] | None:
+    """The effect names of a comma-separated ``--effects`` option (None: the whole library)."""
+    if not text:
+        return None
+    from twin.errors import OptionError
+
+    names = [e.strip() for e in text.split(",") if e.strip()]
+    unknown = [n for n in names if n not in EFFECTS]
+    if unknown or not names:
+        raise OptionError(f"--effects {text!r}: unknown effect {unknown[0] if unknown else '(none given)'!r}; "
+                          f"known are {', '.join(EFFECTS)}")  # fmt: skip
+    return names
+
+
 def effect_parameter(
     effect: str, joint: str, start: float, *, typical: tuple[float, float], name: str | None = None
 ) -> FitParameter:
