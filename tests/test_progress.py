@@ -147,7 +147,7 @@ def test_diagnose_refits_show_a_bar_on_a_terminal_and_lines_otherwise(tmp_path, 
     found = search(spec, exps, candidates=cands, max_nfev=1)
     assert len(found.screens) == 2 and len(found.refits) == len(to_refit(found.screens)) >= 1
     err = stream.getvalue()
-    assert "2 candidates" in err and "refitting the model's own parameters" in err
+    assert "2 candidates" in err and "refitting the model's own structure" in err
     refit_lines = [ln for ln in err.splitlines() if ln.lstrip().startswith("refit ")]
     assert len(refit_lines) == len(found.refits)
     assert {ln.split()[1] for ln in refit_lines} == {r.label for r in found.refits}

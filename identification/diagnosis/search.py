@@ -2,8 +2,9 @@
 
 1. Cut the open-loop runs into multiple-shooting windows (identification.diagnosis.windows) and
    estimate the sensor noise (identification.diagnosis.noise).
-2. Refit the model's own structure: every physical parameter under its prior and every effect's
-   size, MAP on the train windows (the null; identification.diagnosis.refit).
+2. Refit the model's own structure: every parameter and every effect's size on the train runs
+   (the null; identification.diagnosis.refit: the staged identification for a model in the
+   rotpend form, a MAP fit under priors for any other rig).
 3. Score-test every candidate effect of the library at the null fit (identification.diagnosis.screen).
 4. Refit the :data:`REFIT_TOP` best-scoring candidates to convergence, each with every parameter.
 5. Decide by one likelihood-ratio test (identification.diagnosis.select).
@@ -152,7 +153,7 @@ def search(
         f"{len(cands)} candidates", quiet=quiet)  # fmt: skip
     current = current_scores(spec, data)
     if null is None:
-        say("refitting the model's own parameters (MAP, the null) ...", quiet=quiet)
+        say("refitting the model's own structure (the null) ...", quiet=quiet)
         null = refit(spec, data, reference=reference, priors=priors, max_nfev=max_nfev, nthread=2,
                      keep_jacobian=True, start="model under test")  # fmt: skip
     screens = _screens(null, cands, data, executor, quiet)
