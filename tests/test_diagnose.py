@@ -287,3 +287,62 @@ def test_hidden_effects_are_found_by_improve(tmp_path, hidden):
     for (name, joint), v in found.items():
         assert v == pytest.approx(effect_value(truth, name, joint=joint), rel=0.15), (name, v)
     assert result.rounds[-1].search.decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].search.decision
+
+
+_ROUNDS_SCRIPT = """
+import json, sys
+from pathlib import Path
+from identification.dataset import load_dataset
+from identification.diagnosis.executor import LocalExecutor
+from identification.diagnosis.improve import improve
+from twin.model import load_spec
+
+def main():
+    data, model, out, workers = sys.argv[1], sys.argv[2], Path(sys.argv[3]), int(sys.argv[4])
+    exps = list(load_dataset(data).experiments)
+    with LocalExecutor(workers) as ex:
+        result = improve(load_spec(model), exps, out=out, reference=load_spec(), executor=ex, quiet=True)
+    print(json.dumps([[r.search.decision.reason.value, r.search.decision.effect, r.search.decision.joint,
+                       r.search.decision.size, r.search.decision.interval] for r in result.rounds]))
+
+if __name__ == "__main__":
+    main()
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hidden", [{"dry_friction": 5e-4, "backlash": 0.03}, {"delay": 0.02, "sensor_offset": 0.03}],
+                         ids=["demo", "delay+sensor_offset"])  # fmt: skip
+def test_the_decisions_do_not_depend_on_blas_threads_or_workers(tmp_path, hidden):
+    """improve on one dataset three ways: the default BLAS with 2 workers, one BLAS thread with 2
+    workers, one BLAS thread with 1 worker. The decisions, their order and the sizes (within 1 % of
+    each interval's half-width) must agree."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    joints = {"sensor_offset": "theta1"} if "sensor_offset" in hidden else None
+    _, _, model = _lab(tmp_path, hidden, seed=31, joints=joints)
+    from twin.parameters import save_model
+
+    model_path = save_model(model, tmp_path / "model.xml")
+    script = tmp_path / "rounds.py"
+    script.write_text(_ROUNDS_SCRIPT)
+    runs = []
+    for k, (threads, workers) in enumerate([(None, 2), ("1", 2), ("1", 1)]):
+        env = dict(os.environ)
+        if threads:
+            env["OPENBLAS_NUM_THREADS"] = threads
+        out = subprocess.run([sys.executable, str(script), str(tmp_path / "data"), str(model_path),
+                              str(tmp_path / f"r{k}"), str(workers)], env=env, capture_output=True, text=True,
+                             check=True)  # fmt: skip
+        runs.append(json.loads(out.stdout))
+    first = runs[0]
+    assert len(first) >= 2
+    for other in runs[1:]:
+        assert [r[:3] for r in other] == [r[:3] for r in first]
+        for a, b in zip(first, other, strict=True):
+            if a[0] == "effect_missing":
+                half = (a[4][1] - a[4][0]) / 2
+                assert abs(a[3] - b[3]) <= 0.01 * half, (a, b)
