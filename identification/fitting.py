@@ -654,7 +654,14 @@ def fit(
         for e in experiments:
             key = tuple(sorted(e.fixed.items()))
             if key not in cache:
-                cache[key] = compile_for(s, e)
+                try:
+                    cache[key] = compile_for(s, e)
+                except ModelError:
+                    # a trial point MuJoCo cannot compile (a link too short for its geom): infeasible
+                    # too, unless it is the start, which is the caller's model
+                    if np.array_equal(theta, x0[:npar]):
+                        raise
+                    return None
             out.append(cache[key])
         return out
 

@@ -346,3 +346,29 @@ def test_the_decisions_do_not_depend_on_blas_threads_or_workers(tmp_path, hidden
             if a[0] == "effect_missing":
                 half = (a[4][1] - a[4][0]) / 2
                 assert abs(a[3] - b[3]) <= 0.01 * half, (a, b)
+
+
+def test_improve_writes_each_round_and_ctrl_c_keeps_the_finished_ones(tmp_path):
+    """improve on the free swings and steps with dry friction hidden: round 1 names it, refits it
+    jointly and writes its MJCF; a Ctrl-C after that round (raised from the round callback, as
+    the terminal's SIGINT would) returns the finished round, interrupted, with its model on disk."""
+    from identification.diagnosis.improve import improve
+
+    exps, truth, model = _lab(tmp_path, {"dry_friction": 5e-4}, seed=1)
+    runs = [e for e in exps if e.kind in ("free_swing", "step")]
+    seen = []
+
+    def stop(r):
+        seen.append(r)
+        raise KeyboardInterrupt
+
+    result = improve(model, runs, out=tmp_path / "rounds", effects=["dry_friction", "quadratic_drag"],
+                     max_effects=2, max_nfev=5, quiet=True, on_round=stop)  # fmt: skip
+    assert result.interrupted and len(result.rounds) == 1 and seen == list(result.rounds)
+    (first,) = result.rounds
+    assert first.search.decision.missing and first.search.decision.effect == "dry_friction"
+    assert first.model is not None and first.model.is_file() and result.final == first.model
+    assert first.model.name == "model_1_dry_friction.xml"
+    size = dict(((n, j), v) for n, j, v in result.effects)[("dry_friction", "theta2")]
+    assert size == pytest.approx(effect_value(truth, "dry_friction", joint="theta2"), rel=0.15)
+    assert effect_value(load_spec(first.model), "dry_friction", joint="theta2") == pytest.approx(size)
