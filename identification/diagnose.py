@@ -467,14 +467,6 @@ def search_dict(found: Search) -> dict[str, object]:
     }  # fmt: skip
 
 
-def labelled_verdict(verdict: str) -> str:
-    """The verdict with its NRMSE named for what it is: the candidates' score, each test run from
-    an initial state fitted to it (identification.report.TEST_X0_FITTED)."""
-    from identification.report import TEST_X0_FITTED
-
-    return verdict.replace("test NRMSE ", f"{TEST_X0_FITTED}: ")
-
-
 def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
     """Report sections (with plots written to ``out_dir``) for a diagnosis."""
     from identification import plots
