@@ -14,6 +14,7 @@ import sys
 from collections.abc import Sequence
 
 from twin.errors import InputError, one_line
+from twin.reproducible import one_blas_thread, pin_kernels
 
 # name -> (module, one-line help). Only the chosen command's module is imported (build_parser), so
 # `rotpend --help` does not load scipy, mujoco and matplotlib for eleven commands.
@@ -83,6 +84,7 @@ def _command_of(argv: Sequence[str]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    pin_kernels()  # before numpy loads: the same BLAS and SIMD kernels on every CPU (twin.reproducible)
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
@@ -91,7 +93,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     module = importlib.import_module(args._module)
     try:
-        return int(module.run(args) or 0)
+        with one_blas_thread():
+            return int(module.run(args) or 0)
     except KeyboardInterrupt:
         print(f"rotpend {args.command}: interrupted", file=sys.stderr)
         return 130

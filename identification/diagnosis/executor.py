@@ -14,7 +14,8 @@ calling ``on_done(index, result)`` as each one finishes (a progress bar's hook):
   is the optional extra ``rotpend[dask]``, imported only here.
 
 A task that simulates on one thread gives bitwise the same result wherever it runs, so the
-results do not depend on the executor or the number of workers.
+results do not depend on the executor or the number of workers; every task runs with one BLAS
+thread (twin.reproducible.one_blas_thread).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from types import ModuleType, TracebackType
 from typing import Any, Self, TypeVar
 
 from twin.errors import OptionError, one_line, show
+from twin.reproducible import OnOneBlasThread
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -104,7 +106,7 @@ class LocalExecutor(Executor):
     def map(
         self, fn: Callable[[T], R], tasks: Iterable[T], *, on_done: Callable[[int, R], None] | None = None
     ) -> list[R]:
-        tasks = list(tasks)
+        tasks, fn = list(tasks), OnOneBlasThread(fn)
         if self._workers == 1:
             return _in_task_order(((i, fn(t)) for i, t in enumerate(tasks)), len(tasks), on_done)
         if self._pool is None:
@@ -172,7 +174,7 @@ class DaskExecutor(Executor):
         tasks = list(tasks)
         if not tasks:
             return []
-        futures = self._client.map(fn, tasks, pure=False)
+        futures = self._client.map(OnOneBlasThread(fn), tasks, pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
         try:
             finished = (
