@@ -81,6 +81,7 @@ from twin.files import atomic_write
 from twin.model import load_spec
 from twin.parameters import IdentifiableParameters, PhysicalParameters, read_identifiable, read_parameters
 from twin.progress import Progress, say
+from twin.reproducible import on_one_blas_thread
 
 # The seed's parameter tables (SC42045 report): Table 4 "Estimated" and Table 9 "Theoretical".
 # Table 9's I1 = 0.074 kg m^2 is implausible for a 0.125 kg, 0.1 m link (NOTES erratum 4).
@@ -562,6 +563,7 @@ def _fit_with_bar(title: str, quiet: bool, *args: object, max_nfev: int, **kw: o
     return result, where
 
 
+@on_one_blas_thread
 def identify(
     spec: mujoco.MjSpec,
     experiments: Sequence[Experiment],
@@ -848,6 +850,7 @@ def _rig_tables(spec: mujoco.MjSpec, experiments: Sequence[Experiment], known: d
     return tables, steps, physics
 
 
+@on_one_blas_thread
 def identify_rig(
     spec: mujoco.MjSpec,
     experiments: Sequence[Experiment],

@@ -23,6 +23,7 @@ for one instruction set and needs none of this.
 
 from __future__ import annotations
 
+import functools
 import os
 import platform
 import sys
@@ -97,6 +98,17 @@ def one_blas_thread() -> AbstractContextManager:
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(limits=1, user_api="blas")
+
+
+def on_one_blas_thread(fn: Callable[..., R]) -> Callable[..., R]:
+    """Decorator: ``fn`` runs under :func:`one_blas_thread` (the library's entry points that fit)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs) -> R:
+        with one_blas_thread():
+            return fn(*args, **kwargs)
+
+    return wrapper
 
 
 class OnOneBlasThread(Generic[T, R]):

@@ -34,6 +34,7 @@ from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
 from twin.effects import add_effect
 from twin.parameters import save_model, to_xml
 from twin.progress import say
+from twin.reproducible import on_one_blas_thread
 
 
 @dataclass(frozen=True)
@@ -116,6 +117,7 @@ def backward(joint: Refit, keep: tuple[str, str], data: Data, *, reference: mujo
     return (weakest, (dropped,)) if lr <= critical(1) else (joint, ())
 
 
+@on_one_blas_thread
 def improve(
     spec: mujoco.MjSpec,
     experiments: Sequence[Experiment],

@@ -37,6 +37,7 @@ from twin.errors import DatasetError
 from twin.mjwarnings import collected_warnings
 from twin.parameters import to_xml
 from twin.progress import Progress, say
+from twin.reproducible import on_one_blas_thread
 
 REFIT_TOP = 3
 """Candidates refitted to convergence, best score first. The score test is one linearized step
@@ -124,6 +125,7 @@ def prior_cost(spec: mujoco.MjSpec, reference: mujoco.MjSpec, priors: PriorWidth
                      if p.prior is not None))  # fmt: skip
 
 
+@on_one_blas_thread
 def search(
     spec: mujoco.MjSpec,
     experiments: Sequence[Experiment],
