@@ -372,3 +372,34 @@ def test_improve_writes_each_round_and_ctrl_c_keeps_the_finished_ones(tmp_path):
     size = dict(((n, j), v) for n, j, v in result.effects)[("dry_friction", "theta2")]
     assert size == pytest.approx(effect_value(truth, "dry_friction", joint="theta2"), rel=0.15)
     assert effect_value(load_spec(first.model), "dry_friction", joint="theta2") == pytest.approx(size)
+
+
+def test_stated_priors_add_the_map_fit_to_a_rotpend_form_refit():
+    """The staged identification alone without stated priors; with them the MAP fit too (it pulls a
+    combination that absorbed a missing effect back under the priors); another rig: the MAP fit."""
+    from pathlib import Path
+
+    from identification.diagnosis.refit import Estimator, estimators
+
+    shipped = load_spec()
+    assert estimators(shipped, stated_priors=False) == (Estimator.STAGED,)
+    assert estimators(shipped, stated_priors=True) == (Estimator.STAGED, Estimator.MAP)
+    other = load_spec(Path(__file__).parent / "data" / "torque_pendulum.xml")
+    assert estimators(other, stated_priors=True) == estimators(other, stated_priors=False) == (Estimator.MAP,)
+
+
+def test_a_staged_refit_under_stated_priors_pays_for_an_inertia_far_from_its_prior():
+    """with_prior_terms: link 1's inertia at 3x its prior centre is 20 prior sd (10 % width) off,
+    so the refit's MAP cost rises by at least 20^2 over its data chi2."""
+    from identification.diagnosis.refit import with_prior_terms
+    from identification.rig_parameters import PriorWidths
+    from twin.parameters import to_xml
+
+    shipped = load_spec()
+    heavy = shipped.copy()
+    body = heavy.body("link1")
+    body.inertia = [3 * v for v in body.inertia]
+    null = _refit(None, None, train=1.0)
+    scored = with_prior_terms(replace(null, xml=to_xml(heavy)), reference=shipped, priors=PriorWidths())
+    assert scored.prior_z["inertia@link1"] == pytest.approx(20.0, rel=1e-6)
+    assert scored.cost >= null.train.chi2 + 400.0

@@ -26,7 +26,7 @@ from pathlib import Path
 import mujoco
 
 from identification.diagnosis.executor import Executor, LocalExecutor
-from identification.diagnosis.refit import Data, Refit, refit
+from identification.diagnosis.refit import Data, Refit, RefitTask, best_of, estimators, run_refit
 from identification.diagnosis.search import Search, diagnosis_data, search
 from identification.diagnosis.select import critical, lr_statistic
 from identification.experiments import Experiment
@@ -68,17 +68,6 @@ class Improvement:
         return self.rounds[0].search.null.effects if self.rounds else ()
 
 
-def joint_task(task: tuple) -> Refit:
-    """A joint refit from plain data (any executor): (start xml, data, reference xml, priors,
-    max_nfev, start label, initial states or None, line searches as in refit), keeping the
-    Jacobian for the next round's score test."""
-    xml, data, reference_xml, priors, max_nfev, label, initial, search = task
-    spec = mujoco.MjSpec.from_string(xml)
-    return refit(spec, data, reference=mujoco.MjSpec.from_string(reference_xml), priors=priors, max_nfev=max_nfev,
-                 nthread=1, keep_jacobian=True, start=label, initial=initial, search=search,
-                 start_from=spec)  # fmt: skip
-
-
 def _from_reference(reference: mujoco.MjSpec, fitted: Refit) -> mujoco.MjSpec:
     out = reference.copy()
     for name, joint, value in fitted.effects:
@@ -87,30 +76,36 @@ def _from_reference(reference: mujoco.MjSpec, fitted: Refit) -> mujoco.MjSpec:
 
 
 def joint_refit(accepted: Refit, data: Data, *, reference: mujoco.MjSpec, priors: PriorWidths | None,
-                max_nfev: int, executor: Executor) -> Refit:  # fmt: skip
-    """The accepted model refitted from two starts (module doc, step 1); the lower MAP cost."""
+                max_nfev: int, executor: Executor, stated_priors: bool) -> Refit:  # fmt: skip
+    """The accepted model refitted from two starts (module doc, step 1) by each estimator
+    (identification.diagnosis.refit.estimators); the lower MAP cost."""
     ref_xml = to_xml(reference)
     search = tuple((n, j, v / 2.0, 2.0 * v) for n, j, v in accepted.effects)
-    tasks = [(accepted.xml, data, ref_xml, priors, max_nfev, "the accepted refit", accepted.initial, ()),
-             (to_xml(_from_reference(reference, accepted)), data, ref_xml, priors, max_nfev, "the reference values",
-              None, search)]  # fmt: skip
-    results = executor.map(joint_task, tasks)
-    return min(results, key=lambda r: (r.cost, r.start))
+    starts = [(accepted.xml, "the accepted refit", accepted.initial, ()),
+              (to_xml(_from_reference(reference, accepted)), "the reference values", None, search)]  # fmt: skip
+    tasks = [RefitTask(xml, data, ref_xml, priors, max_nfev, e, stated_priors, initial=initial, search=lines,
+                       keep_jacobian=True, start=f"{label}, {e.value}")
+             for xml, label, initial, lines in starts for e in estimators(accepted.spec, stated_priors=stated_priors)]  # fmt: skip
+    return best_of(executor.map(run_refit, tasks))
 
 
 def backward(joint: Refit, keep: tuple[str, str], data: Data, *, reference: mujoco.MjSpec,
-             priors: PriorWidths | None, max_nfev: int, executor: Executor) -> tuple[Refit, tuple[tuple[str, str], ...]]:  # fmt: skip
+             priors: PriorWidths | None, max_nfev: int, executor: Executor,
+             stated_priors: bool) -> tuple[Refit, tuple[tuple[str, str], ...]]:  # fmt: skip
     """Drop each earlier effect (all but ``keep``) that the test no longer needs (module doc, step 2)."""
     earlier = [(n, j) for n, j, _ in joint.effects if (n, j) != keep]
     if not earlier:
         return joint, ()
     ref_xml = to_xml(reference)
+    ests = estimators(joint.spec, stated_priors=stated_priors)
     tasks = []
     for name, place in earlier:
         spec = joint.spec
         add_effect(spec, name, 0.0, joint=place)
-        tasks.append((to_xml(spec), data, ref_xml, priors, max_nfev, f"without {name}@{place}", joint.initial, ()))
-    without = executor.map(joint_task, tasks)
+        tasks += [RefitTask(to_xml(spec), data, ref_xml, priors, max_nfev, e, stated_priors, initial=joint.initial,
+                            keep_jacobian=True, start=f"without {name}@{place}, {e.value}") for e in ests]  # fmt: skip
+    done = executor.map(run_refit, tasks)
+    without = [best_of(done[k:k + len(ests)]) for k in range(0, len(done), len(ests))]
     # the effect whose removal costs least; dropped if the test does not need it
     lr, weakest, dropped = min(((lr_statistic(r.train, r.prior_cost, joint.train, joint.prior_cost), r, e)
                                 for r, e in zip(without, earlier, strict=True)), key=lambda t: (t[0], t[2]))  # fmt: skip
@@ -136,6 +131,7 @@ def improve(
     ``reference``: the priors' centre (default ``spec``); ``on_round`` is called after each round."""
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
+    stated = reference is not None
     reference = reference if reference is not None else spec
     executor = executor if executor is not None else LocalExecutor(1)
     data = diagnosis_data(spec, experiments)
@@ -148,16 +144,18 @@ def improve(
             if [e.name for e in runs.train] != [e.name for e in data.train]:
                 data, null = runs, None  # the null was fitted on other windows: refit it
             s = search(model, experiments, reference=reference, priors=priors, effects=effects, executor=executor,
-                       null=null, data=data, max_nfev=max_nfev, quiet=quiet)  # fmt: skip
+                       null=null, data=data, max_nfev=max_nfev, stated_priors=stated, quiet=quiet)  # fmt: skip
             accepted = s.accepted
             if accepted is None or k > max_effects:
                 rounds.append(Round(k, s))
                 if on_round:
                     on_round(rounds[-1])
                 break
-            joint = joint_refit(accepted, data, reference=reference, priors=priors, max_nfev=max_nfev, executor=executor)
+            joint = joint_refit(accepted, data, reference=reference, priors=priors, max_nfev=max_nfev, executor=executor,
+                                stated_priors=stated)  # fmt: skip
             joint, removed = backward(joint, (accepted.added.effect, accepted.added.joint), data,  # type: ignore[union-attr]
-                                      reference=reference, priors=priors, max_nfev=max_nfev, executor=executor)  # fmt: skip
+                                      reference=reference, priors=priors, max_nfev=max_nfev, executor=executor,
+                                      stated_priors=stated)  # fmt: skip
             final = save_model(joint.spec, out / f"model_{k}_{accepted.added.effect}.xml")  # type: ignore[union-attr]
             rounds.append(Round(k, s, joint, removed, final))
             if on_round:

@@ -7,10 +7,18 @@ centred on a reference model (the published or measured values), so every fit is
 the same posterior and "parameters only" is the same fit with no effect added. The data are the
 multiple-shooting windows of the open-loop runs (identification.diagnosis.windows), each from
 initial angles and velocities fitted with the parameters, weighted by the noise floor.
+
+Two estimators find the point (:class:`Estimator`, :func:`estimators`): the MAP fit itself, and for
+a model in the rotpend form the staged identification, whose stages decouple combinations that a
+missing effect biased. Under priors the user stated (``--priors``) a rotpend-form refit runs both
+and keeps the lower MAP cost; the staged fit's cost then carries the priors' terms too
+(:func:`with_prior_terms`). Without stated priors its refits are staged only, and a combination
+that moved far from its start is flagged instead (identification.diagnosis.select).
 """
 
 from __future__ import annotations
 
+import enum
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -126,6 +134,69 @@ class Data:
         return {j: 1.0 / s for j, s in self.floor.items()}
 
 
+class Estimator(enum.Enum):
+    """How a refit finds its point of the posterior."""
+
+    STAGED = "staged"  # the staged identification from the start model's combinations (rotpend form)
+    MAP = "map"  # one MAP fit of the rig's physical parameters under the priors (any rig)
+
+
+def estimators(spec: mujoco.MjSpec, *, stated_priors: bool) -> tuple[Estimator, ...]:
+    """The estimators a refit of ``spec`` runs, the lower MAP cost kept: the staged identification
+    for a model in the rotpend form, the MAP fit for any other; both for the rotpend form under
+    stated priors. The staged stages decouple the combinations that a missing effect biased
+    (with backlash hidden P1 went to 2x, and a MAP fit from there stayed in that basin); under
+    priors stated by the user (published masses, a datasheet) the MAP fit is what pulls a
+    combination that absorbed a missing effect (P1 taking up a transport delay) back to where the
+    priors allow, and so lets the effect explain the data."""
+    from identification.rig_parameters import in_rotpend_form
+
+    if not in_rotpend_form(spec):
+        return (Estimator.MAP,)
+    return (Estimator.STAGED, Estimator.MAP) if stated_priors else (Estimator.STAGED,)
+
+
+@dataclass(frozen=True)
+class RefitTask:
+    """One refit as plain data for an executor (:func:`run_refit`): the start model's MJCF, the
+    runs, the priors' centre (MJCF) and widths, the estimator, the candidate added at start size
+    ``size`` (None: the model's own structure), the windows' initial states, the line searches
+    (see :func:`refit`), whether to keep the Jacobian, and a label for the start. ``from_model``:
+    a staged refit starts from the combinations of the start model (else of the priors' centre)."""
+
+    xml: str
+    data: Data
+    reference_xml: str
+    priors: PriorWidths | None
+    max_nfev: int
+    estimator: Estimator
+    stated_priors: bool = False
+    added: Candidate | None = None
+    size: float | None = None
+    initial: tuple[Mapping[str, tuple[float, float]], ...] | None = None
+    search: tuple[tuple[str, str, float, float], ...] = ()
+    keep_jacobian: bool = False
+    start: str = ""
+    from_model: bool = True
+    nthread: int = 1
+
+
+def run_refit(task: RefitTask) -> Refit:
+    """:func:`refit` of a :class:`RefitTask` (any executor; its simulations on ``task.nthread``
+    threads, which does not change a bit of the result)."""
+    spec = mujoco.MjSpec.from_string(task.xml)
+    reference = mujoco.MjSpec.from_string(task.reference_xml)
+    return refit(spec, task.data, reference=reference, added=task.added, size=task.size, priors=task.priors,
+                 max_nfev=task.max_nfev, nthread=task.nthread, keep_jacobian=task.keep_jacobian, initial=task.initial,
+                 search=task.search, start_from=spec if task.from_model else None, start=task.start,
+                 estimator=task.estimator, stated_priors=task.stated_priors)  # fmt: skip
+
+
+def best_of(refits: Sequence[Refit]) -> Refit:
+    """The refit of lowest MAP cost (ties: by start label, so the choice is the same everywhere)."""
+    return min(refits, key=lambda r: (r.cost, r.start))
+
+
 def refit(
     spec: mujoco.MjSpec,
     data: Data,
@@ -141,6 +212,8 @@ def refit(
     search: Sequence[tuple[str, str, float, float]] = (),
     start_from: mujoco.MjSpec | None = None,
     start: str = "",
+    estimator: Estimator | None = None,
+    stated_priors: bool = False,
 ) -> Refit:
     """MAP refit of ``spec`` (plus ``added`` at start size ``size``) on ``data`` (module doc).
 
@@ -154,16 +227,19 @@ def refit(
     [low / 2, 2 high] of its typical range if ``size`` lies outside it), and each (effect, place, low, high) of ``search`` over its bracket, by golden section
     (:func:`line_search`), the other parameters held; a search that does not beat its start keeps it.
 
-    A model in the rotpend form is refitted by :func:`staged_refit` from the combinations of
-    ``start_from`` (default ``reference``); if a stage leaves the physical region, by the MAP fit.
+    ``estimator`` (default: the first of :func:`estimators`): :attr:`Estimator.STAGED` is
+    :func:`staged_refit` from the combinations of ``start_from`` (default ``reference``), its cost
+    with the priors' terms when ``stated_priors``; if a stage leaves the physical region, the MAP
+    fit instead. :attr:`Estimator.MAP` is the MAP fit from ``spec``'s values.
     """
-    from identification.rig_parameters import in_rotpend_form
-
-    if in_rotpend_form(spec):
+    estimator = estimator if estimator is not None else estimators(spec, stated_priors=False)[0]
+    start = start or estimator.value
+    if estimator is Estimator.STAGED:
         try:
-            return staged_refit(spec, data, reference=start_from if start_from is not None else reference,
-                                added=added, size=size, max_nfev=max_nfev, nthread=nthread,
-                                keep_jacobian=keep_jacobian, search=search, start=start)  # fmt: skip
+            out = staged_refit(spec, data, reference=start_from if start_from is not None else reference,
+                               added=added, size=size, max_nfev=max_nfev, nthread=nthread,
+                               keep_jacobian=keep_jacobian, search=search, start=start)  # fmt: skip
+            return with_prior_terms(out, reference=reference, priors=priors) if stated_priors else out
         except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
             start = f"{start}: MAP from the model (the staged refit failed: {err})"
     t0 = time.perf_counter()
@@ -179,6 +255,15 @@ def refit(
                      keep_jacobian=keep_jacobian)  # fmt: skip
     return _scored(result, params, data, added=added, nthread=nthread, seconds=time.perf_counter() - t0,
                    start=start)  # fmt: skip
+
+
+def with_prior_terms(result: Refit, *, reference: mujoco.MjSpec, priors: PriorWidths | None) -> Refit:
+    """``result`` scored on the posterior of the MAP fits: the z-score of each of its physical
+    parameters against the priors centred on ``reference``, and its cost with their squares."""
+    fitted = result.spec
+    z = {p.name: p.prior.z(p.value) for p in fit_parameters(fitted, reference=reference, priors=priors)
+         if p.prior is not None and p.name.split("@")[0] not in EFFECTS}  # fmt: skip
+    return replace(result, prior_z=z, cost=result.train.chi2 + sum(v * v for v in z.values()))
 
 
 def searched(spec: mujoco.MjSpec, data: Data, *, added: Candidate | None, size: float | None,

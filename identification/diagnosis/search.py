@@ -4,7 +4,8 @@
    estimate the sensor noise (identification.diagnosis.noise).
 2. Refit the model's own structure: every parameter and every effect's size on the train runs
    (the null; identification.diagnosis.refit: the staged identification for a model in the
-   rotpend form, a MAP fit under priors for any other rig).
+   rotpend form, a MAP fit under priors for any other rig, both for the rotpend form when the
+   priors are stated, the lower MAP cost kept).
 3. Score-test every candidate effect of the library at the null fit (identification.diagnosis.screen).
 4. Refit the :data:`REFIT_TOP` best-scoring candidates to convergence, each with every parameter.
 5. Decide by one likelihood-ratio test (identification.diagnosis.select).
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 
@@ -26,7 +27,15 @@ from identification.compare import estimated_predictions, open_loop
 from identification.diagnosis.candidate import Candidate, candidates_for
 from identification.diagnosis.executor import Executor, LocalExecutor
 from identification.diagnosis.noise import Scores, noise_floor, score
-from identification.diagnosis.refit import Data, Refit, fit_parameters, refit
+from identification.diagnosis.refit import (
+    Data,
+    Refit,
+    RefitTask,
+    best_of,
+    estimators,
+    fit_parameters,
+    run_refit,
+)
 from identification.diagnosis.screen import Screen, screen
 from identification.diagnosis.select import Decision, critical, decide
 from identification.diagnosis.windows import diagnosis_windows
@@ -80,15 +89,6 @@ def diagnosis_data(spec: mujoco.MjSpec, experiments: Sequence[Experiment]) -> Da
     return Data(tuple(diagnosis_windows(spec, train)), tuple(diagnosis_windows(spec, test)), noise_floor(experiments))
 
 
-def refit_task(task: tuple) -> Refit:
-    """One candidate's refit from plain data (any executor): (model xml, candidate, start size,
-    data, reference xml, priors, max_nfev, initial states of the windows)."""
-    xml, candidate, size, data, reference_xml, priors, max_nfev, initial = task
-    spec = mujoco.MjSpec.from_string(xml)
-    return refit(spec, data, reference=mujoco.MjSpec.from_string(reference_xml), added=candidate, size=size,
-                 priors=priors, max_nfev=max_nfev, nthread=1, initial=initial, start_from=spec)  # fmt: skip
-
-
 def to_refit(screens: Sequence[Screen]) -> list[Screen]:
     """The screens to refit, best first: the best one, and the next of the :data:`REFIT_TOP` best
     whose score statistic passes the level the refit's likelihood ratio must pass (at the null the
@@ -139,13 +139,17 @@ def search(
     data: Data | None = None,
     max_nfev: int = 8,
     start_sizes: Mapping[str, float] | None = None,
+    stated_priors: bool | None = None,
     quiet: bool = False,
 ) -> Search:
     """One diagnosis round on ``spec`` (module doc). ``reference``: the model whose values the
     priors are centred on (default ``spec``); ``null``: the null refit if already made on these
     data (the previous round's joint refit); ``candidates`` or ``effects`` restrict the search;
-    ``start_sizes`` gives a refit's start size by candidate label instead of the screen's."""
+    ``start_sizes`` gives a refit's start size by candidate label instead of the screen's;
+    ``stated_priors`` (default: whether ``reference`` is given) selects the estimators
+    (identification.diagnosis.refit.estimators)."""
     t0 = time.perf_counter()
+    stated = reference is not None if stated_priors is None else stated_priors
     reference = reference if reference is not None else spec
     data = data if data is not None else diagnosis_data(spec, experiments)
     executor = executor if executor is not None else LocalExecutor(1)
@@ -154,13 +158,19 @@ def search(
     say(f"diagnose: {len(data.train)} train and {len(data.test)} test runs ({cut} windows of chaotic runs), "
         f"{len(cands)} candidates", quiet=quiet)  # fmt: skip
     current = current_scores(spec, data)
+    ests = estimators(spec, stated_priors=stated)
+    ref_xml = to_xml(reference)
     if null is None:
         say("refitting the model's own structure (the null) ...", quiet=quiet)
-        null = refit(spec, data, reference=reference, priors=priors, max_nfev=max_nfev, nthread=2,
-                     keep_jacobian=True, start="model under test")  # fmt: skip
+        tasks = [RefitTask(to_xml(spec), data, ref_xml, priors, max_nfev, e, stated, keep_jacobian=True,
+                           from_model=False, start=f"model under test, {e.value}") for e in ests]  # fmt: skip
+        # one task: here, its simulations on two threads
+        null = best_of(executor.map(run_refit, tasks) if len(tasks) > 1 else [run_refit(replace(tasks[0], nthread=2))])
     screens = _screens(null, cands, data, executor, quiet)
-    refits = _refits(null, to_refit(screens), data, reference, priors, max_nfev, executor, quiet,
-                     dict(start_sizes or {}))  # fmt: skip
+    tasks = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, added=sc.candidate,
+                       size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)), initial=null.initial)
+             for sc in to_refit(screens) for e in ests]  # fmt: skip
+    refits = _refits(null, tasks, len(ests), executor, quiet)
     # the same prior terms on both sides: a staged refit (rotpend form) has none
     decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors) if null.prior_z else 0.0)
     return Search(decision=decision, null=null, screens=tuple(screens), refits=tuple(refits), current=current,
@@ -177,18 +187,17 @@ def _screens(null: Refit, cands: Sequence[Candidate], data: Data, executor: Exec
     return out
 
 
-def _refits(null: Refit, picked: Sequence[Screen], data: Data, reference: mujoco.MjSpec,
-            priors: PriorWidths | None, max_nfev: int, executor: Executor, quiet: bool,
-            sizes: dict[str, float]) -> list[Refit]:  # fmt: skip
+def _refits(null: Refit, tasks: Sequence[RefitTask], per: int, executor: Executor, quiet: bool) -> list[Refit]:
+    """The candidates' refits (``per`` consecutive tasks per candidate, one per estimator, the
+    lower MAP cost kept), best statistic first."""
     from identification.diagnosis.select import statistic_of
 
-    tasks = [(null.xml, sc.candidate, sizes.get(sc.candidate.label, start_size(sc)), data, to_xml(reference), priors,
-              max_nfev, null.initial) for sc in picked]  # fmt: skip
     with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
-        out = list(_Counting(executor, bar).map(refit_task, tasks))
+        done = list(_Counting(executor, bar).map(run_refit, tasks))
+    out = [best_of(done[k:k + per]) for k in range(0, len(done), per)]
     for r in out:
         say(f"  refit {r.label:<28} size {r.value:.4g} {r.added.unit}  LR {statistic_of(r, null):10.1f}  "  # type: ignore[union-attr]
-            f"test MSE/noise {r.test.mse:.2f}  ({r.seconds:.0f} s)", quiet=quiet)
+            f"test MSE/noise {r.test.mse:.2f}  ({r.seconds:.0f} s, {r.start})", quiet=quiet)
     return sorted(out, key=lambda r: (-statistic_of(r, null), r.label))
 
 
