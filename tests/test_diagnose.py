@@ -403,3 +403,24 @@ def test_a_staged_refit_under_stated_priors_pays_for_an_inertia_far_from_its_pri
     scored = with_prior_terms(replace(null, xml=to_xml(heavy)), reference=shipped, priors=PriorWidths())
     assert scored.prior_z["inertia@link1"] == pytest.approx(20.0, rel=1e-6)
     assert scored.cost >= null.train.chi2 + 400.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("delay", "seed"), [(0.012, 41), (0.022, 42)])
+def test_a_delay_the_identification_absorbs_is_named_under_the_published_priors(tmp_path, delay, seed):
+    """Seed-like runs only (no full-scale PRBS): the staged identification takes a motor transport
+    delay into link 1's inertia (P1 several times its published value) and fits to near the noise.
+    improve under the published model's priors (the shipped MJCF) flags the inertia as
+    implausible and names the delay, its size within 15 %."""
+    from identification.diagnosis.improve import improve
+    from identification.staged import identify
+
+    out = make_lab_dataset(tmp_path / "data", effects={"delay": delay}, seed=seed)
+    exps = [e for e in load_dataset(out).experiments if e.name != "waveform_04"]
+    assert len(exps) == 29
+    fitted = identify(load_spec(), exps, quiet=True, tables=False).spec
+    result = improve(fitted, exps, out=tmp_path / "rounds", reference=load_spec(), max_effects=1, quiet=True)
+    first = result.rounds[0].search.decision
+    assert (first.reason, first.effect, first.joint) == (Reason.EFFECT_MISSING, "delay", "motor"), first
+    assert first.size == pytest.approx(delay, rel=0.15)
+    assert "inertia@link1" in dict(first.implausible), first.implausible
