@@ -159,9 +159,11 @@ def run_demo(
         )
     ]
     step("[4/6] improve: diagnose, add the missing effect, refit, again", "improve")
+    # the shipped model is the joint refits' second start; the staged refits alone find backlash
+    # (docs/diagnosis.md, stated priors)
     with LocalExecutor(workers) as ex:
-        result = improve(spec, experiments, out=out, reference=load_spec(), max_effects=rounds, max_nfev=max_nfev,
-                         executor=ex, quiet=quiet)  # fmt: skip
+        result = improve(spec, experiments, out=out, reference=load_spec(), stated_priors=False, max_effects=rounds,
+                         max_nfev=max_nfev, executor=ex, quiet=quiet)  # fmt: skip
     bar.update()
     steps, comparisons, spec, model_path = _rounds(result, experiments, first, out, sections, fitted)
     first_x0 = held_out_nrmse(load_spec(fitted), experiments).nrmse

@@ -301,7 +301,8 @@ def main():
     data, model, out, workers = sys.argv[1], sys.argv[2], Path(sys.argv[3]), int(sys.argv[4])
     exps = list(load_dataset(data).experiments)
     with LocalExecutor(workers) as ex:
-        result = improve(load_spec(model), exps, out=out, reference=load_spec(), executor=ex, quiet=True)
+        result = improve(load_spec(model), exps, out=out, reference=load_spec(), stated_priors=False, executor=ex,
+                         quiet=True)
     print(json.dumps([[r.search.decision.reason.value, r.search.decision.effect, r.search.decision.joint,
                        r.search.decision.size, r.search.decision.interval] for r in result.rounds]))
 

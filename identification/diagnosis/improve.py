@@ -126,12 +126,15 @@ def improve(
     executor: Executor | None = None,
     quiet: bool = False,
     on_round: Callable[[Round], None] | None = None,
+    stated_priors: bool | None = None,
 ) -> Improvement:
     """Rounds of diagnosis and refit (module doc) on ``spec``, models written to ``out``.
-    ``reference``: the priors' centre (default ``spec``); ``on_round`` is called after each round."""
+    ``reference``: the priors' centre and the joint refit's second start (default ``spec``);
+    ``stated_priors`` (default: whether ``reference`` is given) selects the refits' estimators
+    (identification.diagnosis.refit.estimators); ``on_round`` is called after each round."""
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    stated = reference is not None
+    stated = reference is not None if stated_priors is None else stated_priors
     reference = reference if reference is not None else spec
     executor = executor if executor is not None else LocalExecutor(1)
     data = diagnosis_data(spec, experiments)
