@@ -216,3 +216,30 @@ def test_rotpend_lab_with_a_torque_rig_model_writes_the_rig_lab_dataset(tmp_path
     assert _truth(out)["truth"]["seed"] == 3
     assert main(["lab", "--model", str(ACROBOT), "--out", str(out), "--effect", "dry_friction=0.01"]) == 2
     assert "--effect" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_improve_names_the_torque_rigs_frictions_and_rotor_inertia_under_its_published_priors(jittered, tmp_path):
+    """The worked "your own rig" example end to end: the jittered logger's runs, the MAP
+    identification of the published MJCF, then improve under the published values as priors. Dry
+    friction on both joints and the elbow's rotor inertia are named; the elbow's friction and
+    rotor inertia come back within 15 %, the shoulder's friction within 15 % of the Coulomb
+    torque its frictionloss and smooth (atan) law give together at speed (``coulomb_equivalent``),
+    and the held-out error ends at the noise floor."""
+    from identification.diagnosis.improve import improve
+    from identification.diagnosis.select import Reason
+    from identification.staged import identify_rig
+
+    published = load_spec(PENDULUM)
+    exps = list(load_dataset(jittered, model_spec=published).experiments)
+    fitted = identify_rig(published, exps, quiet=True, tables=False).spec
+    result = improve(fitted, exps, out=tmp_path / "rounds", reference=published, max_effects=4, quiet=True)
+    found = {(n, j): v for n, j, v in result.effects}
+    truth = _truth(jittered)
+    expected = {("dry_friction", "elbow"): truth["coulomb_equivalent"]["elbow"],
+                ("dry_friction", "shoulder"): truth["coulomb_equivalent"]["shoulder"],
+                ("armature", "elbow"): next(e["value"] for e in truth["effect"] if e["name"] == "armature")}  # fmt: skip
+    assert set(expected) <= set(found), [r.search.decision for r in result.rounds]
+    for key, value in expected.items():
+        assert found[key] == pytest.approx(value, rel=0.15), (key, found[key])
+    assert result.rounds[-1].search.decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].search.decision
