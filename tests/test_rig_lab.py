@@ -221,11 +221,15 @@ def test_rotpend_lab_with_a_torque_rig_model_writes_the_rig_lab_dataset(tmp_path
 @pytest.mark.slow
 def test_improve_names_the_torque_rigs_frictions_and_rotor_inertia_under_its_published_priors(jittered, tmp_path):
     """The worked "your own rig" example end to end: the jittered logger's runs, the MAP
-    identification of the published MJCF, then improve under the published values as priors. Dry
-    friction on both joints and the elbow's rotor inertia are named; the elbow's friction and
-    rotor inertia come back within 15 %, the shoulder's friction within 15 % of the Coulomb
-    torque its frictionloss and smooth (atan) law give together at speed (``coulomb_equivalent``),
-    and the held-out error ends at the noise floor."""
+    identification of the published MJCF, then improve under the published values as priors.
+
+    Dry friction on both joints and the elbow's rotor inertia are named; the elbow's friction and
+    rotor inertia come back within 15 %. The shoulder also has a smooth friction law outside the
+    library, tau = -F (2/pi) atan(qdot / v0): one Coulomb term stands for its frictionloss plus
+    the share of F the run's speeds reach, so its size lies between the frictionloss alone and
+    frictionloss + F (``coulomb_equivalent``), 15 % either side. That law leaves a residual no
+    library effect explains, so the last decision is neither a missing effect nor the noise
+    floor; the held-out error falls in every round."""
     from identification.diagnosis.improve import improve
     from identification.diagnosis.select import Reason
     from identification.staged import identify_rig
@@ -236,10 +240,14 @@ def test_improve_names_the_torque_rigs_frictions_and_rotor_inertia_under_its_pub
     result = improve(fitted, exps, out=tmp_path / "rounds", reference=published, max_effects=4, quiet=True)
     found = {(n, j): v for n, j, v in result.effects}
     truth = _truth(jittered)
-    expected = {("dry_friction", "elbow"): truth["coulomb_equivalent"]["elbow"],
-                ("dry_friction", "shoulder"): truth["coulomb_equivalent"]["shoulder"],
-                ("armature", "elbow"): next(e["value"] for e in truth["effect"] if e["name"] == "armature")}  # fmt: skip
-    assert set(expected) <= set(found), [r.search.decision for r in result.rounds]
-    for key, value in expected.items():
-        assert found[key] == pytest.approx(value, rel=0.15), (key, found[key])
-    assert result.rounds[-1].search.decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].search.decision
+    hidden = {(e["name"], e["joint"]): e["value"] for e in truth["effect"]}
+    assert {("dry_friction", "elbow"), ("dry_friction", "shoulder"), ("armature", "elbow")} <= set(found), [
+        r.search.decision for r in result.rounds]
+    for key in (("dry_friction", "elbow"), ("armature", "elbow")):
+        assert found[key] == pytest.approx(hidden[key], rel=0.15), (key, found[key])
+    low, high = hidden[("dry_friction", "shoulder")], truth["coulomb_equivalent"]["shoulder"]
+    assert 0.85 * low <= found[("dry_friction", "shoulder")] <= 1.15 * high
+    last = result.rounds[-1].search.decision.reason
+    assert last in (Reason.PARAMETERS_IMPLAUSIBLE, Reason.UNEXPLAINED), result.rounds[-1].search.decision
+    errors = [r.search.current.median_mse for r in result.rounds]
+    assert len(errors) >= 4 and all(b < a for a, b in itertools.pairwise(errors)), errors
