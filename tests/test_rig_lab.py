@@ -229,7 +229,10 @@ def test_improve_names_the_torque_rigs_frictions_and_rotor_inertia_under_its_pub
     the share of F the run's speeds reach, so its size lies between the frictionloss alone and
     frictionloss + F (``coulomb_equivalent``), 15 % either side. That law leaves a residual no
     library effect explains, so the last decision is neither a missing effect nor the noise
-    floor; the held-out error falls in every round."""
+    floor. The held-out error of the final model is below the identified model's (round by round
+    it need not fall: each round's test is on the train runs, and with the atan law unexplained the
+    armature's joint refit raised the median held-out residual from 15.0 to 17.7 noise variances
+    while the test NRMSE from rest fell)."""
     from identification.diagnosis.improve import improve
     from identification.diagnosis.select import Reason
     from identification.staged import identify_rig
@@ -250,4 +253,4 @@ def test_improve_names_the_torque_rigs_frictions_and_rotor_inertia_under_its_pub
     last = result.rounds[-1].search.decision.reason
     assert last in (Reason.PARAMETERS_IMPLAUSIBLE, Reason.UNEXPLAINED), result.rounds[-1].search.decision
     errors = [r.search.current.median_mse for r in result.rounds]
-    assert len(errors) >= 4 and all(b < a for a, b in itertools.pairwise(errors)), errors
+    assert len(errors) == 4 and errors[-1] < errors[0], errors
