@@ -113,18 +113,6 @@ def test_a_negligible_size_is_not_an_effect_whatever_it_gains():
     assert decide(null, [small], _scores(1.5)).reason is not Reason.EFFECT_MISSING
 
 
-def test_a_size_within_three_standard_errors_of_zero_is_not_an_effect():
-    """The refit's LR passes (20000 ln(1.10 / 1.05) = 930), but its size, 1.6e-4 +- 1.75e-4, is not
-    told from zero at the 3-sigma level: the gain came from elsewhere. The same size with a tenth of
-    that error is named."""
-    null = _refit(None, "", train=1.10)
-    vague = replace(_refit("dry_friction", "theta1", train=1.05, value=1.6e-4, typical=(2e-4, 4e-3)), stderr=1.75e-4)
-    assert decide(null, [vague], _scores(1.10)).reason is not Reason.EFFECT_MISSING
-    sharp = replace(vague, stderr=1.75e-5)
-    d = decide(null, [sharp], _scores(1.10))
-    assert (d.reason, d.effect, d.joint) == (Reason.EFFECT_MISSING, "dry_friction", "theta1")
-
-
 def test_correlated_residuals_need_a_larger_drop():
     """The same drop of the chi2 that passes on white residuals fails when they are 100 samples correlated."""
     null_white = _refit(None, "", train=1.10)

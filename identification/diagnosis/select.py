@@ -10,9 +10,7 @@ null (identification.diagnosis.noise.correlation_time), Z the priors' sum of squ
 -2 ln of the likelihood ratio with the residual variance profiled out and the residuals' correlation
 counted, plus the priors' share of the posterior ratio. An effect adds one parameter, so under "no
 effect missing" LR is chi-square with one degree of freedom. The best refit is accepted when its LR
-passes the test at level :data:`ALPHA`, its size is not negligible (:data:`NEGLIGIBLE`) and it is
-told apart from zero at the same level (:func:`indistinct`: the LR is only the effect's when the
-null was at its own optimum, and the size's interval checks that the gain is the effect's). Of two
+passes the test at level :data:`ALPHA` and its size is not negligible (:data:`NEGLIGIBLE`). Of two
 nested effects (static friction contains dry friction) the general one is kept only if the same
 test prefers it to the simpler one. Without an accepted effect, the decision says why, in this
 order: parameters the priors rule out (|z| beyond the same level), parameters that were off (the
@@ -113,14 +111,6 @@ def negligible(refit: Refit) -> bool:
     return refit.added is not None and abs(refit.value) < refit.added.negligible_below(NEGLIGIBLE)
 
 
-def indistinct(refit: Refit) -> bool:
-    """The refit's size lies within :func:`z_limit` standard errors of zero (the Wald test at the
-    same level): what such a refit gains over the null comes from the parameters it moved, where the
-    null's own fit had stopped short, not from the effect. A size without a standard error (NaN) is
-    judged by the likelihood ratio alone."""
-    return refit.added is not None and math.isfinite(refit.stderr) and abs(refit.value) <= z_limit() * refit.stderr
-
-
 def _simplest(best: Refit, refits: Sequence[Refit]) -> Refit:
     """``best``, or the simpler effect it contains on the same place unless the test prefers
     ``best`` to it (module doc)."""
@@ -164,7 +154,7 @@ def decide(null: Refit, refits: Sequence[Refit], current: Scores, *, current_pri
     flags = implausible_parameters(null)
     common = {"mse": null.test.median_mse, "floor_band": band, "implausible": flags,
               "moved": moved_parameters(null, moved) if moved is not None and not null.prior_z else ()}  # fmt: skip
-    tried = sorted((r for r in refits if r.added is not None and not negligible(r) and not indistinct(r)),
+    tried = sorted((r for r in refits if r.added is not None and not negligible(r)),
                    key=lambda r: (-statistic_of(r, null), r.label))  # fmt: skip
     if tried and statistic_of(tried[0], null) > critical(1):
         best = _simplest(tried[0], tried)
