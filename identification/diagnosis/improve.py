@@ -26,7 +26,7 @@ from pathlib import Path
 import mujoco
 
 from identification.diagnosis.executor import Executor, LocalExecutor
-from identification.diagnosis.refit import Data, Refit, RefitTask, best_of, estimators, run_refit
+from identification.diagnosis.refit import Data, Refit, RefitTask, best_of, best_per, estimators, run_refit
 from identification.diagnosis.search import Search, diagnosis_data, search
 from identification.diagnosis.select import critical, lr_statistic
 from identification.experiments import Experiment
@@ -105,7 +105,7 @@ def backward(joint: Refit, keep: tuple[str, str], data: Data, *, reference: mujo
         tasks += [RefitTask(to_xml(spec), data, ref_xml, priors, max_nfev, e, stated_priors, initial=joint.initial,
                             keep_jacobian=True, start=f"without {name}@{place}, {e.value}") for e in ests]  # fmt: skip
     done = executor.map(run_refit, tasks)
-    without = [best_of(done[k:k + len(ests)]) for k in range(0, len(done), len(ests))]
+    without = best_per(done, len(ests))
     # the effect whose removal costs least; dropped if the test does not need it
     lr, weakest, dropped = min(((lr_statistic(r.train, r.prior_cost, joint.train, joint.prior_cost), r, e)
                                 for r, e in zip(without, earlier, strict=True)), key=lambda t: (t[0], t[2]))  # fmt: skip
@@ -137,14 +137,14 @@ def improve(
     stated = reference is not None if stated_priors is None else stated_priors
     reference = reference if reference is not None else spec
     executor = executor if executor is not None else LocalExecutor(1)
-    data = diagnosis_data(spec, experiments)
+    data: Data | None = None
     rounds: list[Round] = []
     model, null, final = spec, None, None
     try:
         for k in range(1, max_effects + 2):
             say(f"improve: round {k}", quiet=quiet)
             runs = diagnosis_data(model, experiments)  # which runs are chaotic depends on the model
-            if [e.name for e in runs.train] != [e.name for e in data.train]:
+            if data is None or [e.name for e in runs.train] != [e.name for e in data.train]:
                 data, null = runs, None  # the null was fitted on other windows: refit it
             s = search(model, experiments, reference=reference, priors=priors, effects=effects, executor=executor,
                        null=null, data=data, max_nfev=max_nfev, stated_priors=stated, quiet=quiet)  # fmt: skip

@@ -197,6 +197,11 @@ def best_of(refits: Sequence[Refit]) -> Refit:
     return min(refits, key=lambda r: (r.cost, r.start))
 
 
+def best_per(refits: Sequence[Refit], per: int) -> list[Refit]:
+    """:func:`best_of` each run of ``per`` consecutive refits (one per estimator of one start)."""
+    return [best_of(refits[k:k + per]) for k in range(0, len(refits), per)]
+
+
 def refit(
     spec: mujoco.MjSpec,
     data: Data,

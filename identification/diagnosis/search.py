@@ -32,6 +32,7 @@ from identification.diagnosis.refit import (
     Refit,
     RefitTask,
     best_of,
+    best_per,
     estimators,
     fit_parameters,
     run_refit,
@@ -194,7 +195,7 @@ def _refits(null: Refit, tasks: Sequence[RefitTask], per: int, executor: Executo
 
     with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
         done = list(_Counting(executor, bar).map(run_refit, tasks))
-    out = [best_of(done[k:k + per]) for k in range(0, len(done), per)]
+    out = best_per(done, per)
     for r in out:
         say(f"  refit {r.label:<28} size {r.value:.4g} {r.added.unit}  LR {statistic_of(r, null):10.1f}  "  # type: ignore[union-attr]
             f"test MSE/noise {r.test.mse:.2f}  ({r.seconds:.0f} s, {r.start})", quiet=quiet)
