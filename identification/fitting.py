@@ -72,7 +72,7 @@ _VELOCITY_SCALE = 1.0  # rad/s, typical initial velocity
 _VELOCITY_BOUND = 50.0  # rad/s
 _ANGLE_SCALE = 0.01  # rad, typical error of a first reading (noise, quantization, release)
 _ANGLE_BOUND = 0.5  # rad around the first reading
-_PENALTY = 10.0  # rad: residual of an infeasible or diverged sample, far beyond any simulated error
+_PENALTY = 10.0  # rad (times the output's weight): an infeasible or diverged sample, far beyond any simulated error
 
 
 @dataclass(frozen=True)
@@ -687,7 +687,8 @@ def fit(
 
     def run_residual(i: int, y_hat: np.ndarray) -> np.ndarray:
         r = residual_of(i, y_hat)
-        return np.where(np.isfinite(r), r, _PENALTY)
+        penalty = _PENALTY * np.broadcast_to(wcols[i], y_hat[:, free_cols[i]].shape).ravel()
+        return np.where(np.isfinite(r), r, penalty)
 
     def prior_residual(x: np.ndarray) -> np.ndarray:
         return (x[with_prior] - prior_mean) / prior_sd

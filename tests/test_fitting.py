@@ -232,6 +232,32 @@ def test_a_rejected_trial_stops_simulating_without_changing_the_steps_taken(monk
     assert cut.steps < whole.steps, (cut.steps, whole.steps)
 
 
+def test_an_infeasible_trial_is_never_accepted_in_a_weighted_fit():
+    """Residuals in noise units (weights 1/SIGMA) of a start far from the data exceed any penalty in
+    radians: an infeasible trial point (no physical model there) must cost more than every point
+    the solver could accept, whatever the weights, so the fit ends on a feasible point."""
+    from twin.model import load_spec
+
+    spec = load_spec()
+    nominal = _b2(spec)
+    truth = spec.copy()
+    _set_b2(truth, TRUTH_FACTOR * nominal)
+    experiments = _swings(truth, [(a, 0.0) for a in np.linspace(-2.5, 2.5, 4)], seed=3)
+    floor = 3.0 * nominal  # below it there is no model: the descent towards the truth crosses it
+
+    def apply(s, v: float) -> None:
+        if v < floor:
+            raise ParameterError(f"b2 = {v}: below {floor}")
+        _set_b2(s, v)
+
+    b2 = FitParameter(name="b2", value=5.0 * nominal, lower=0.0, upper=100 * nominal, scale=nominal, apply=apply)
+    start = fit(spec, experiments, [b2], weights={"theta2": 1.0 / SIGMA}, max_nfev=0, nthread=1, uncertainties=False)
+    result = fit(spec, experiments, [b2], weights={"theta2": 1.0 / SIGMA}, max_nfev=10, nthread=1, uncertainties=False)
+    n_data = sum(len(e.t) for e in experiments)  # one free output per swing
+    assert start.cost > 0.5 * n_data * 10.0**2  # beyond a penalty of 10 rad unweighted
+    assert floor <= result.values["b2"] < 5.0 * nominal and result.cost < start.cost
+
+
 def test_the_sparse_broyden_update_meets_each_block_secant_and_keeps_the_zeros():
     """Schubert's update: each block of rows reproduces its own residual change over the step,
     columns a block does not depend on stay exactly zero, and a block the step did not move is

@@ -80,7 +80,7 @@ def data_residual(runs: Sequence[Experiment], preds: Sequence[np.ndarray], floor
         cols = [exp.outputs.index(n) for n in exp.free_outputs]
         w = np.array([1.0 / floor.get(n, 1.0) for n in exp.free_outputs])
         r = (exp.y[:, cols] - pred[:, cols]) * w
-        parts.append(np.where(np.isfinite(r), r, 10.0).ravel())  # identification.fitting._PENALTY
+        parts.append(np.where(np.isfinite(r), r, 10.0 * w).ravel())  # identification.fitting._PENALTY
     return np.concatenate(parts)
 
 
