@@ -32,29 +32,17 @@ Jacobian at the optimum (eigen-decomposition of J^T J, s^2 = r^T r / (n - p), St
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
-from mujoco import rollout
 
 from identification.experiments import (
-    Addresses,
     Experiment,
-    addresses,
-    apply_input_effects,
-    apply_measurement_effects,
-    compile_for,
-    on_step_grid,
-    prime_actuators,
-    sample_outputs,
-    schedule,
-    step_controls,
 )
-from twin.errors import DatasetError, ModelError, ParameterError, show
-from twin.mjwarnings import collected_warnings
+from identification.objective import Objective, init_vars
+from twin.errors import DatasetError, ParameterError, show
 from twin.parameters import (
     IdentifiableParameters,
     PhysicalParameters,
@@ -66,13 +54,6 @@ from twin.parameters import (
 ApplyFn = Callable[[mujoco.MjSpec, float], None]
 ProgressFn = Callable[[int, float], None]
 
-_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
-_FD_STEP = 1e-6  # forward-difference step, relative to each variable's scale
-_VELOCITY_SCALE = 1.0  # rad/s, typical initial velocity
-_VELOCITY_BOUND = 50.0  # rad/s
-_ANGLE_SCALE = 0.01  # rad, typical error of a first reading (noise, quantization, release)
-_ANGLE_BOUND = 0.5  # rad around the first reading
-_PENALTY = 10.0  # rad (times the output's weight): an infeasible or diverged sample, far beyond any simulated error
 
 
 @dataclass(frozen=True)
@@ -287,242 +268,13 @@ def identifiable_parameters(
     return tuple(identifiable_parameter(n, values[n], prior=prior, span=span) for n in names)
 
 
-# -- batched simulation --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _Layout:
-    """Where one experiment's free joints live in its compiled model."""
-
-    qpos: tuple[tuple[int, ...], ...]  # per free output: the hinge's qpos address (+ its backlash's)
-    dof: tuple[int, ...]
-    act: tuple[int, ...]
-    nsub: int
-
-
-def _layout(model: mujoco.MjModel, exp: Experiment) -> _Layout:
-    where = exp.source or exp.name
-    adr = addresses(model, exp)
-    nsub_f = exp.h / model.opt.timestep
-    nsub = round(nsub_f)
-    if abs(nsub_f - nsub) > 1e-6 or nsub < 1:
-        raise ModelError(f"{where}: timestep {model.opt.timestep} s does not divide the sample period {exp.h} s")
-    return _Layout(adr.qpos, adr.dof, adr.act, nsub)
-
-
-@dataclass(frozen=True)
-class _Row:
-    """One rollout: experiment index, model, initial (angle, velocity) per free output."""
-
-    exp: int
-    model: mujoco.MjModel
-    init: tuple[tuple[float, float], ...]
-
-
-def _initial_state(
-    row: _Row, exp: Experiment, where: _Layout | Addresses, data: mujoco.MjData, out: np.ndarray
-) -> None:
-    """Write ``row``'s initial angles and velocities (at ``where``'s addresses) and the actuator
-    state ``exp``'s history leaves (identification.experiments.prime_actuators) into ``out`` as a
-    full physics state of ``row.model`` (``data`` is scratch)."""
-    mujoco.mj_resetData(row.model, data)
-    for k, (angle, velocity) in enumerate(row.init):
-        data.qpos[where.qpos[k][0]] = angle
-        data.qvel[where.dof[k]] = velocity
-    prime_actuators(row.model, data, exp, where.act)
-    mujoco.mj_getState(row.model, data, out, _STATE)
-
-
-class _Simulator:
-    """Runs batches of (experiment, model, initial state) rows, one rollout call per model structure.
-
-    Rows whose models share a size signature (same held joints and sizes) go into one
-    ``mujoco.rollout`` call, shorter runs padded with their last command (the padded tail is
-    simulated and dropped), so the ``nthread`` native threads share all of them.
-    """
-
-    def __init__(self, experiments: Sequence[Experiment], nthread: int) -> None:
-        self.experiments = tuple(experiments)
-        self.nthread = max(1, int(nthread))
-        self.steps = 0
-        self.seconds = 0.0  # wall time inside mujoco.rollout
-        self.diverged = 0  # runs MuJoCo warned were unstable (twin.mjwarnings)
-        self._datas: dict[tuple, list[mujoco.MjData]] = {}
-        self._controls: dict[tuple, np.ndarray] = {}
-
-    def group_key(self, row: _Row) -> tuple:
-        exp = self.experiments[row.exp]
-        m = row.model
-        # the state size too: an actuator delay's history buffer grows by one sample when the delay
-        # crosses a whole number of timesteps (a finite-difference step from exactly 0.02 s does)
-        return (tuple(sorted(exp.fixed)), m.nq, m.nv, m.nu, m.na, m.nbody, m.njnt, m.nnumeric,
-                mujoco.mj_stateSize(m, _STATE))
-
-    def _control(self, row: _Row, lay: _Layout) -> np.ndarray:
-        """Commands (N - 1, nu) as the motor sees them (input effects live in the numeric data)."""
-        key = (row.exp, row.model.nu, lay.act, row.model.numeric_data.tobytes())
-        if key not in self._controls:
-            exp = self.experiments[row.exp]
-            ctrl = np.zeros((len(exp.t) - 1, row.model.nu))
-            for j, (name, aid) in enumerate(zip(exp.inputs, lay.act, strict=True)):
-                if aid >= 0:
-                    ctrl[:, aid] = apply_input_effects(row.model, name, exp.u[:-1, j])
-            self._controls[key] = ctrl
-        return self._controls[key]
-
-    def run(self, rows: Sequence[_Row]) -> list[np.ndarray]:
-        """Predicted y (N, ny) per row."""
-        out: list[np.ndarray | None] = [None] * len(rows)
-        groups: dict[tuple, list[int]] = {}
-        for k, row in enumerate(rows):
-            fast = on_step_grid(self.experiments[row.exp], row.model.opt.timestep)
-            groups.setdefault((self.group_key(row), fast), []).append(k)
-        for (key, regular), members in groups.items():
-            run_group = self._run_group if regular else self._run_irregular
-            for k, y in zip(members, run_group([rows[k] for k in members], key), strict=True):
-                out[k] = y
-        return out  # type: ignore[return-value]
-
-    def _run_irregular(self, rows: Sequence[_Row], key: tuple) -> list[np.ndarray]:
-        """Rows of irregular runs (or of a period that is no multiple of the timestep): simulated at their sample times on the model's own timestep
-        (identification.experiments.schedule: inputs held, outputs read by Hermite interpolation)."""
-        first = rows[0].model
-        scheds = [schedule(self.experiments[r.exp].t, r.model.opt.timestep) for r in rows]
-        addrs = [addresses(r.model, self.experiments[r.exp]) for r in rows]
-        n = max(s.nstep for s in scheds)
-        if key not in self._datas:
-            self._datas[key] = [mujoco.MjData(first) for _ in range(self.nthread)]
-        datas = self._datas[key]
-        states0 = np.empty((len(rows), mujoco.mj_stateSize(first, _STATE)))
-        controls = np.empty((len(rows), n, first.nu))
-        for i, (row, adr, sched) in enumerate(zip(rows, addrs, scheds, strict=True)):
-            exp = self.experiments[row.exp]
-            _initial_state(row, exp, adr, datas[0], states0[i])
-            controls[i] = step_controls(row.model, exp, adr, sched, n)
-        models = [r.model for r in rows]
-        t0 = time.perf_counter()
-        with collected_warnings() as warned:
-            if first.nu:
-                states, _ = rollout.rollout(models, datas, states0, controls)
-            else:
-                states, _ = rollout.rollout(models, datas, states0, nstep=n)
-        self.diverged += len(warned)
-        self.seconds += time.perf_counter() - t0
-        self.steps += len(rows) * n
-        return [
-            sample_outputs(r.model, self.experiments[r.exp], adr, sched,
-                           np.vstack([states0[i][None], states[i, : sched.nstep]]))
-            for i, (r, adr, sched) in enumerate(zip(rows, addrs, scheds, strict=True))
-        ]  # fmt: skip
-
-    def _run_group(self, rows: Sequence[_Row], key: tuple) -> list[np.ndarray]:
-        first = rows[0].model
-        layouts = [_layout(r.model, self.experiments[r.exp]) for r in rows]
-        nsub = layouts[0].nsub
-        if any(lay.nsub != nsub for lay in layouts):
-            raise ModelError("fit: experiments of one model structure have different sample periods")
-        n = max(len(self.experiments[r.exp].t) for r in rows)
-        if key not in self._datas:
-            self._datas[key] = [mujoco.MjData(first) for _ in range(self.nthread)]
-        datas = self._datas[key]
-        data = datas[0]
-        states0 = np.empty((len(rows), mujoco.mj_stateSize(first, _STATE)))
-        controls = np.empty((len(rows), (n - 1) * nsub, first.nu))
-        for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
-            _initial_state(row, self.experiments[row.exp], lay, data, states0[i])
-            ctrl = self._control(row, lay)
-            if len(ctrl) < n - 1:  # pad with the last command; the tail is dropped below
-                last = ctrl[-1:] if len(ctrl) else np.zeros((1, first.nu))
-                ctrl = np.vstack([ctrl, np.repeat(last, n - 1 - len(ctrl), axis=0)])
-            controls[i] = np.repeat(ctrl, nsub, axis=0)
-        if n > 1:
-            models = [r.model for r in rows]
-            t0 = time.perf_counter()
-            with collected_warnings() as warned:
-                if first.nu:
-                    states, _ = rollout.rollout(models, datas, states0, controls)
-                else:
-                    states, _ = rollout.rollout(models, datas, states0, nstep=(n - 1) * nsub)
-            self.diverged += len(warned)
-            self.seconds += time.perf_counter() - t0
-            self.steps += len(rows) * (n - 1) * nsub
-        out = []
-        for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
-            exp = self.experiments[row.exp]
-            ni = len(exp.t)
-            traj = np.vstack([states0[i][None], states[i, nsub - 1 :: nsub][: ni - 1]]) if ni > 1 else states0[i][None]
-            y = np.empty((ni, len(exp.outputs)))
-            free = exp.free_outputs
-            for col, name in enumerate(exp.outputs):
-                if name in exp.fixed:
-                    y[:, col] = exp.fixed[name]
-                    continue
-                angle = traj[:, 1 + np.array(lay.qpos[free.index(name)])].sum(axis=1)
-                y[:, col] = apply_measurement_effects(row.model, name, angle)
-            out.append(y)
-        return out
-
-
-def _fingerprint(model: mujoco.MjModel) -> bytes:
-    """The compiled model as MJB bytes: equal bytes simulate bitwise equal trajectories."""
-    buf = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
-    mujoco.mj_saveModel(model, None, buf)
-    return buf.tobytes()
-
-
 # -- the fit -------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _InitVar:
-    """An initial-state decision variable: experiment, free output index, angle or velocity."""
-
-    exp: int
-    joint: int
-    kind: str  # "angle" | "velocity"
-    value: float
-    lower: float
-    upper: float
-    scale: float
-
-
-def _initial_guess(exp: Experiment, col: int) -> tuple[float, float]:
-    """First angle and velocity of a measured signal from a quadratic fit over its first 10 samples."""
-    k = min(10, len(exp.t))
-    t = exp.t[:k] - exp.t[0]
-    y = exp.y[:k, col]
-    if k >= 3:
-        c = np.polyfit(t, y, 2)
-        return float(c[2]), float(c[1])
-    return float(y[0]), float((y[-1] - y[0]) / max(t[-1], 1e-12))
-
-
-def _init_vars(
-    experiments: Sequence[Experiment],
-    velocity: bool,
-    angle: bool,
-    start: Sequence[Mapping[str, tuple[float, float]] | None],
-) -> list[_InitVar]:
-    out = []
-    for i, exp in enumerate(experiments):
-        for k, name in enumerate(exp.free_outputs):
-            a_data, v0 = _initial_guess(exp, exp.outputs.index(name))
-            given = (start[i] or {}).get(name)
-            a0 = a_data if given is None else float(given[0])
-            v0 = v0 if given is None else float(given[1])
-            if angle:
-                out.append(_InitVar(i, k, "angle", a0, a_data - _ANGLE_BOUND, a_data + _ANGLE_BOUND, _ANGLE_SCALE))
-            if velocity:
-                v0 = float(np.clip(v0, -0.9 * _VELOCITY_BOUND, 0.9 * _VELOCITY_BOUND))
-                out.append(_InitVar(i, k, "velocity", v0, -_VELOCITY_BOUND, _VELOCITY_BOUND, _VELOCITY_SCALE))
-    return out
 
 
 _LAMBDA0 = 1e-8  # initial Marquardt damping, relative to diag(J^T J): start at Gauss-Newton
 _MAX_REJECTS = 12  # rejected trial steps in a row before giving up
 _MAX_REJECTS_UPDATED = 2  # ... on a Broyden-updated Jacobian, before computing the true one
 _RHO_MIN = 1e-4  # a trial is accepted when it achieves more than this share of its predicted decrease
-_TRIAL_CHUNKS = 6  # a trial's runs are simulated in up to this many chunks, stopping once it is rejected
 
 
 def fit(
@@ -591,8 +343,38 @@ def fit(
     Ctrl-C during the fit stops it and returns the best point evaluated so far with
     ``interrupted=True`` (uncertainties NaN). ``spec`` itself is not modified.
     """
-    experiments = tuple(experiments)
-    parameters = tuple(parameters)
+    experiments, parameters = tuple(experiments), tuple(parameters)
+    weights = _checked(experiments, parameters, weights)
+    start_init = list(initial) if initial is not None else [None] * len(experiments)
+    if len(start_init) != len(experiments):
+        raise ValueError(f"fit: initial has {len(start_init)} entries for {len(experiments)} experiments")
+    ivars = init_vars(experiments, estimate_initial, estimate_initial_angles, start_init)
+    problem = Objective(spec, experiments, parameters, ivars, start_init, weights, nthread)
+    if jacobian_every < 1:
+        raise ParameterError(f"fit: jacobian_every = {show(jacobian_every)} must be >= 1")
+    if keep_jacobian and not uncertainties:
+        raise ParameterError("fit: keep_jacobian needs uncertainties (the end point's Jacobian)")
+    x, J_last, message, interrupted, computed = _solve(problem, progress, max_nfev=max_nfev, ftol=ftol, xtol=xtol,
+                                                       jacobian_every=jacobian_every, fresh_jacobian=fresh_jacobian)  # fmt: skip
+    x_best = problem.best_x if interrupted else x  # the solver only accepts steps that lower the cost
+    if not np.array_equal(problem.last["x"], x_best):
+        problem.evaluate(x_best)
+    r = np.asarray(problem.last["r"])
+    if uncertainties and not interrupted and (problem.npar or keep_jacobian):
+        if J_last is None:
+            J_last = computed[0] if computed else problem.jac(x_best)
+        stderr, intervals, correlation, sigma = _uncertainty(problem, x_best, r, J_last)
+    else:
+        stderr, intervals, correlation, sigma = _no_uncertainty(problem, r)
+    return _result(problem, x_best, r, stderr=stderr, intervals=intervals, correlation=correlation, sigma=sigma,
+                   interrupted=interrupted, message=message,
+                   J=J_last if keep_jacobian and not interrupted else None)  # fmt: skip
+
+
+def _checked(experiments: Sequence[Experiment], parameters: Sequence[FitParameter],
+             weights: Mapping[str, float] | None) -> dict[str, float]:  # fmt: skip
+    """:func:`fit`'s experiments and parameters checked (some, unique names), its weights (each
+    finite and >= 0) as a dict."""
     if not experiments:
         raise DatasetError("fit: no experiments")
     names = [p.name for p in parameters]
@@ -602,6 +384,14 @@ def fit(
     for name, w in weights.items():
         if not math.isfinite(w) or w < 0:
             raise ParameterError(f"fit: weight of {name} = {show(w)} must be finite and >= 0")
+    return weights
+
+
+def _solve(problem: Objective, progress: ProgressFn | bool | None, *, max_nfev: int, ftol: float, xtol: float,
+           jacobian_every: int, fresh_jacobian: bool) -> tuple[np.ndarray, np.ndarray | None, str, bool, list[np.ndarray]]:  # fmt: skip
+    """Levenberg-Marquardt on ``problem`` from its start (:func:`fit`): the end point, the Jacobian
+    valid there (converged) or None, the message, whether Ctrl-C stopped it, and the last
+    finite-difference Jacobian (``fresh_jacobian=False``)."""
     bar = None
     if progress is True:
         from twin.progress import Progress
@@ -610,283 +400,95 @@ def fit(
         progress = lambda _k, cost: bar.update(status=f"cost {cost:.4e}")  # noqa: E731
     elif progress is False:
         progress = None
-    start_init = list(initial) if initial is not None else [None] * len(experiments)
-    if len(start_init) != len(experiments):
-        raise ValueError(f"fit: initial has {len(start_init)} entries for {len(experiments)} experiments")
-
-    ivars = _init_vars(experiments, estimate_initial, estimate_initial_angles, start_init)
-    npar, nvar = len(parameters), len(parameters) + len(ivars)
-    x0 = np.array([p.value for p in parameters] + [v.value for v in ivars], dtype=float)
-    lower = np.array([p.lower for p in parameters] + [v.lower for v in ivars])
-    upper = np.array([p.upper for p in parameters] + [v.upper for v in ivars])
-    scale = np.array([p.scale for p in parameters] + [v.scale for v in ivars])
-    sim = _Simulator(experiments, nthread)
-    wcols = [
-        np.array([weights.get(n, 1.0) for n in e.outputs if n not in e.fixed], dtype=float) for e in experiments
-    ]
-    free_cols = [[e.outputs.index(n) for n in e.free_outputs] for e in experiments]
-    sizes = [len(e.t) * len(fc) for e, fc in zip(experiments, free_cols, strict=True)]
-    offsets = np.concatenate([[0], np.cumsum(sizes)])
-    with_prior = [k for k, p in enumerate(parameters) if p.prior is not None]
-    prior_mean = np.array([parameters[k].prior.mean for k in with_prior])  # type: ignore[union-attr]
-    prior_sd = np.array([parameters[k].prior.sd for k in with_prior])  # type: ignore[union-attr]
-    n_data = int(offsets[-1])
-    if n_data + len(with_prior) <= nvar:
-        raise DatasetError(f"fit: {n_data + len(with_prior)} residuals cannot determine {nvar} unknowns")
-    if jacobian_every < 1:
-        raise ParameterError(f"fit: jacobian_every = {show(jacobian_every)} must be >= 1")
-    if keep_jacobian and not uncertainties:
-        raise ParameterError("fit: keep_jacobian needs uncertainties (the end point's Jacobian)")
-
-    def spec_at(theta: np.ndarray) -> mujoco.MjSpec:
-        s = spec.copy()
-        for p, v in zip(parameters, theta, strict=True):
-            p.apply(s, float(v))
-        return s
-
-    def models_at(theta: np.ndarray) -> list[mujoco.MjModel] | None:
-        try:
-            s = spec_at(theta)
-        except ParameterError:
-            return None  # combination with no physical split (e.g. negative inertia): infeasible
-        cache: dict[tuple, mujoco.MjModel] = {}
-        out = []
-        for e in experiments:
-            key = tuple(sorted(e.fixed.items()))
-            if key not in cache:
-                try:
-                    cache[key] = compile_for(s, e)
-                except ModelError:
-                    # a trial point MuJoCo cannot compile (a link too short for its geom): infeasible
-                    # too, unless it is the start, which is the caller's model
-                    if np.array_equal(theta, x0[:npar]):
-                        raise
-                    return None
-            out.append(cache[key])
-        return out
-
-    def initial_at(x: np.ndarray) -> list[list[tuple[float, float]]]:
-        init = []
-        for i, e in enumerate(experiments):
-            given = start_init[i] or {}
-            init.append([tuple(map(float, given.get(n, (e.y[0, c], 0.0)))) for n, c in
-                         zip(e.free_outputs, free_cols[i], strict=True)])  # fmt: skip
-        for v, val in zip(ivars, x[npar:], strict=True):
-            a, w = init[v.exp][v.joint]
-            init[v.exp][v.joint] = (val, w) if v.kind == "angle" else (a, val)
-        return init
-
-    def residual_of(i: int, y_hat: np.ndarray) -> np.ndarray:
-        e = experiments[i]
-        c = free_cols[i]
-        return ((e.y[:, c] - y_hat[:, c]) * wcols[i]).ravel()
-
-    best = {"cost": math.inf, "x": x0.copy()}
-    last: dict[str, object] = {"x": None, "run_cost": np.zeros(len(experiments))}
-    counters = {"nfev": 0, "njev": 0}
-
-    def run_residual(i: int, y_hat: np.ndarray) -> np.ndarray:
-        r = residual_of(i, y_hat)
-        penalty = _PENALTY * np.broadcast_to(wcols[i], y_hat[:, free_cols[i]].shape).ravel()
-        return np.where(np.isfinite(r), r, penalty)
-
-    def prior_residual(x: np.ndarray) -> np.ndarray:
-        return (x[with_prior] - prior_mean) / prior_sd
-
-    def simulated(models: list[mujoco.MjModel], init: list, bound: float,
-                  total: float = 0.0) -> list[np.ndarray] | None:  # fmt: skip
-        """Predictions of every run, or None once the runs simulated so far (in chunks, the ones the
-        last full evaluation fitted worst first) cost more than ``bound``: each residual adds a
-        square, so the whole cost can only be higher (``total``: the prior residuals' cost, counted
-        from the start). On one thread a chunk is a sixth of the runs;
-        on more, the runs of one model structure, which one rollout call shares among the threads
-        as it would without a bound."""
-        rows = [_Row(i, models[i], tuple(init[i])) for i in range(len(experiments))]
-        if not math.isfinite(bound):
-            return sim.run(rows)
-        cost = np.asarray(last["run_cost"])
-        if sim.nthread > 1:
-            groups: dict[tuple, list[int]] = {}
-            for i, row in enumerate(rows):
-                groups.setdefault(sim.group_key(row), []).append(i)
-            chunks = sorted(groups.values(), key=lambda g: -float(cost[g].sum()))
-        else:
-            order = np.argsort(-cost, kind="stable").tolist()
-            size = -(-len(rows) // _TRIAL_CHUNKS)
-            chunks = [order[lo : lo + size] for lo in range(0, len(rows), size)]
-        preds: list[np.ndarray] = [None] * len(rows)  # type: ignore[list-item]
-        for k, idx in enumerate(chunks):
-            for i, y in zip(idx, sim.run([rows[i] for i in idx]), strict=True):
-                preds[i] = y
-                ri = run_residual(i, y)
-                total += 0.5 * float(ri @ ri)
-            if k + 1 < len(chunks) and total > bound:
-                return None
-        return preds
-
-    def evaluate(
-        x: np.ndarray, bound: float = math.inf
-    ) -> tuple[np.ndarray, list[np.ndarray], list[mujoco.MjModel] | None] | None:
-        """Residuals, predictions and models at ``x``; None (and nothing kept) when the cost of a
-        trial exceeds ``bound`` before every run is simulated."""
-        models = models_at(x[:npar])
-        init = initial_at(x)
-        counters["nfev"] += 1
-        r_prior = prior_residual(x) if with_prior else None
-        if models is None:
-            preds = [np.full_like(e.y, np.nan) for e in experiments]
-        else:
-            preds = simulated(models, init, bound, 0.0 if r_prior is None else 0.5 * float(r_prior @ r_prior))
-            if preds is None:
-                return None
-        parts = [run_residual(i, p) for i, p in enumerate(preds)]
-        r = np.concatenate(parts if r_prior is None else [*parts, r_prior])
-        cost = 0.5 * float(r @ r)
-        if cost < best["cost"]:
-            best["cost"], best["x"] = cost, x.copy()
-        last.update(x=x.copy(), r=r, preds=preds, models=models, init=init,
-                    run_cost=np.array([0.5 * float(p @ p) for p in parts]))  # fmt: skip
-        return r, preds, models
-
-    def trial(x: np.ndarray, bound: float) -> np.ndarray | None:
-        out = evaluate(x, bound)
-        return None if out is None else out[0]
-
-    def jac(x: np.ndarray) -> np.ndarray:
-        if last["x"] is None or not np.array_equal(last["x"], x):
-            evaluate(x)
-        r0 = last["r"]
-        base_models = last["models"]
-        init = last["init"]
-        J = np.zeros((len(r0), nvar))  # type: ignore[arg-type]
-        if base_models is None:
-            return J  # infeasible point: no information (the solver never accepts one)
-        base_prints = {id(m): _fingerprint(m) for m in base_models}  # type: ignore[union-attr]
-        steps = _FD_STEP * scale
-        steps = np.where(x + steps > upper, -steps, steps)
-        rows: list[_Row] = []
-        tags: list[tuple[int, int]] = []  # (variable, experiment)
-        for j in range(npar):
-            theta = x[:npar].copy()
-            theta[j] += steps[j]
-            models = models_at(theta)
-            if models is None:
-                steps[j] = -steps[j]
-                theta[j] = x[j] + steps[j]
-                models = models_at(theta)
-            if models is None:
-                continue  # infeasible on both sides: the column stays 0
-            prints: dict[int, bytes] = {}
-            for i in range(len(experiments)):
-                m = models[i]
-                if id(m) not in prints:
-                    prints[id(m)] = _fingerprint(m)
-                if prints[id(m)] == base_prints[id(base_models[i])]:  # type: ignore[index]
-                    continue  # the parameter does not reach this experiment's model: column 0
-                rows.append(_Row(i, m, tuple(init[i])))  # type: ignore[index]
-                tags.append((j, i))
-        for k, v in enumerate(ivars):
-            pert = list(init[v.exp])  # type: ignore[index]
-            a, w = pert[v.joint]
-            pert[v.joint] = (a + steps[npar + k], w) if v.kind == "angle" else (a, w + steps[npar + k])
-            rows.append(_Row(v.exp, base_models[v.exp], tuple(pert)))  # type: ignore[index]
-            tags.append((npar + k, v.exp))
-        preds = sim.run(rows) if rows else []
-        reach.clear()
-        for j, i in tags:
-            reach.setdefault(i, []).append(j)
-        for (j, i), p in zip(tags, preds, strict=True):
-            sl = slice(offsets[i], offsets[i + 1])
-            col = (residual_of(i, p) - r0[sl]) / steps[j]  # type: ignore[index]
-            J[sl, j] = np.where(np.isfinite(col), col, 0.0)
-        for k, j in enumerate(with_prior):
-            J[n_data + k, j] = 1.0 / prior_sd[k]
-        counters["njev"] += 1
-        return J
-
-    reach: dict[int, list[int]] = {}  # experiment -> the variables its residuals depend on (last Jacobian)
-
-    def broyden(J: np.ndarray, dz: np.ndarray, r_old: np.ndarray, r_new: np.ndarray) -> np.ndarray:
-        blocks = [(slice(offsets[i], offsets[i + 1]), np.array(cols)) for i, cols in reach.items()]
-        return _sparse_broyden(J, dz, r_new - r_old, blocks)
-
-    interrupted = False
-    message = ""
-    x = np.clip(x0, lower, upper)
-    J_last: np.ndarray | None = None  # Jacobian valid at the returned point (converged) or None
-    computed: list[np.ndarray] = []  # the last finite-difference Jacobian (fresh_jacobian=False)
+    computed: list[np.ndarray] = []
 
     def jac_kept(x: np.ndarray) -> np.ndarray:
-        J = jac(x)
+        J = problem.jac(x)
         computed[:] = [J]
         return J
 
+    x = np.clip(problem.x0, problem.lower, problem.upper)
     try:
         x, J_last, message = _levenberg_marquardt(
-            x, trial, jac if fresh_jacobian else jac_kept, lower, upper, scale, max_iter=max_nfev, ftol=ftol,
-            xtol=xtol, update=broyden if jacobian_every > 1 else None, jacobian_every=jacobian_every,
-            on_iteration=progress,  # type: ignore[arg-type]
-        )
+            x, problem.trial, problem.jac if fresh_jacobian else jac_kept, problem.lower, problem.upper, problem.scale,
+            max_iter=max_nfev, ftol=ftol, xtol=xtol, update=problem.broyden if jacobian_every > 1 else None,
+            jacobian_every=jacobian_every, on_iteration=progress,  # type: ignore[arg-type]
+        )  # fmt: skip
     except KeyboardInterrupt:
-        interrupted = True
-        message = "interrupted: best point so far"
+        return x, None, "interrupted: best point so far", True, computed
     finally:
         if bar is not None:
             bar.close()
-    x_best = best["x"] if interrupted else x  # the solver only accepts steps that lower the cost
-    if not np.array_equal(last["x"], x_best):
-        evaluate(x_best)
-    r, preds = np.asarray(last["r"]), last["preds"]
-    dof = max(1, n_data - nvar)
-    sigma = math.sqrt(float(r[:n_data] @ r[:n_data]) / dof)
-    nan = float("nan")
-    stderr = dict.fromkeys(names, nan)
-    intervals = {n: (nan, nan) for n in names}
-    correlation = np.full((npar, npar), nan)
-    if uncertainties and not interrupted and (npar or keep_jacobian):
-        if J_last is None:
-            J_last = computed[0] if computed else jac(x_best)
-        Js = J_last * scale  # in units of each variable's scale: J^T J is then well conditioned
-        if with_prior:
-            Sigma, half = _posterior(Js, n_data, sigma, scale)
-        else:
-            from mujoco.sysid import calculate_intervals  # loads matplotlib and scipy.optimize
+    return x, J_last, message, False, computed
 
-            _, half = calculate_intervals([r], Js)
-            half = half * scale
-            Sigma = np.linalg.pinv(Js.T @ Js) * sigma**2 * np.outer(scale, scale)
-        sd = np.sqrt(np.clip(np.diag(Sigma)[:npar], 0, None))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            correlation = Sigma[:npar, :npar] / np.outer(sd, sd)
-        for k, n in enumerate(names):
-            stderr[n] = float(sd[k])
-            intervals[n] = (float(x_best[k] - half[k]), float(x_best[k] + half[k]))
-    init = initial_at(x_best)
-    initial_out = tuple(
-        {n: init[i][k] for k, n in enumerate(e.free_outputs)} for i, e in enumerate(experiments)
-    )
+
+def _no_uncertainty(problem: Objective, r: np.ndarray) -> tuple[dict, dict, np.ndarray, float]:
+    """NaN standard errors, intervals and correlations, and the residual sd."""
+    names = [p.name for p in problem.parameters]
+    nan = float("nan")
+    return (dict.fromkeys(names, nan), {n: (nan, nan) for n in names}, np.full((problem.npar, problem.npar), nan),
+            _sigma(problem, r))  # fmt: skip
+
+
+def _sigma(problem: Objective, r: np.ndarray) -> float:
+    dof = max(1, problem.n_data - problem.nvar)
+    return math.sqrt(float(r[: problem.n_data] @ r[: problem.n_data]) / dof)
+
+
+def _uncertainty(problem: Objective, x_best: np.ndarray, r: np.ndarray,
+                 J: np.ndarray) -> tuple[dict, dict, np.ndarray, float]:  # fmt: skip
+    """Standard errors, 95 % intervals and correlations of the parameters from the Jacobian ``J``
+    at ``x_best`` (the Laplace posterior under priors, else the least-squares covariance), and
+    the residual sd."""
+    sigma, scale = _sigma(problem, r), problem.scale
+    Js = J * scale  # in units of each variable's scale: J^T J is then well conditioned
+    if problem.with_prior:
+        Sigma, half = _posterior(Js, problem.n_data, sigma, scale)
+    else:
+        from mujoco.sysid import calculate_intervals  # loads matplotlib and scipy.optimize
+
+        _, half = calculate_intervals([r], Js)
+        half = half * scale
+        Sigma = np.linalg.pinv(Js.T @ Js) * sigma**2 * np.outer(scale, scale)
+    npar = problem.npar
+    sd = np.sqrt(np.clip(np.diag(Sigma)[:npar], 0, None))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        correlation = Sigma[:npar, :npar] / np.outer(sd, sd)
+    names = [p.name for p in problem.parameters]
+    stderr = {n: float(sd[k]) for k, n in enumerate(names)}
+    intervals = {n: (float(x_best[k] - half[k]), float(x_best[k] + half[k])) for k, n in enumerate(names)}
+    return stderr, intervals, correlation, sigma
+
+
+def _result(problem: Objective, x_best: np.ndarray, r: np.ndarray, *, stderr: dict, intervals: dict,
+            correlation: np.ndarray, sigma: float, interrupted: bool, message: str,
+            J: np.ndarray | None) -> FitResult:  # fmt: skip
+    """The :class:`FitResult` of ``problem`` at ``x_best`` (its last evaluated point)."""
+    params, npar = problem.parameters, problem.npar
+    init = problem.initial_at(x_best)
+    initial_out = tuple({n: init[i][k] for k, n in enumerate(e.free_outputs)} for i, e in enumerate(problem.experiments))
     return FitResult(
-        spec=spec_at(x_best[:npar]),
-        names=tuple(names),
-        values={n: float(v) for n, v in zip(names, x_best[:npar], strict=True)},
-        start={p.name: p.value for p in parameters},
+        spec=problem.spec_at(x_best[:npar]),
+        names=tuple(p.name for p in params),
+        values={p.name: float(v) for p, v in zip(params, x_best[:npar], strict=True)},
+        start={p.name: p.value for p in params},
         stderr=stderr,
         intervals=intervals,
         correlation=correlation,
         cost=0.5 * float(r @ r),
         sigma=sigma,
-        nfev=counters["nfev"],
-        njev=counters["njev"],
-        steps=sim.steps,
-        predictions=tuple(preds),  # type: ignore[arg-type]
+        nfev=problem.nfev,
+        njev=problem.njev,
+        steps=problem.sim.steps,
+        predictions=tuple(problem.last["preds"]),  # type: ignore[arg-type]
         initial=initial_out,
         interrupted=interrupted,
         message=message,
-        physics_seconds=sim.seconds,
-        diverged=sim.diverged,
-        prior_z={parameters[k].name: parameters[k].prior.z(x_best[k]) for k in with_prior},  # type: ignore[union-attr]
-        jacobian=J_last if keep_jacobian and not interrupted else None,
-        residual=r.copy() if keep_jacobian and not interrupted else None,
+        physics_seconds=problem.sim.seconds,
+        diverged=problem.sim.diverged,
+        prior_z={params[k].name: params[k].prior.z(x_best[k]) for k in problem.with_prior},  # type: ignore[union-attr]
+        jacobian=J,
+        residual=r.copy() if J is not None else None,
     )
 
 
@@ -906,24 +508,6 @@ def _posterior(Js: np.ndarray, n_data: int, sigma: float, scale: np.ndarray) -> 
     Sigma = np.linalg.pinv(info) * np.outer(scale, scale)
     half = _Z95 * np.sqrt(np.clip(np.diag(Sigma), 0, None))
     return Sigma, half
-
-
-def _sparse_broyden(
-    J: np.ndarray, dz: np.ndarray, dr: np.ndarray, blocks: Sequence[tuple[slice, np.ndarray]]
-) -> np.ndarray:
-    """Schubert's sparse Broyden update: a copy of J (n, p) in which each block of rows (a slice,
-    and the column indices it depends on) takes the least change that makes J[rows, cols] dz[cols]
-    equal dr[rows], the observed residual change over the step dz (p,). Columns outside a block's
-    list keep their exact zeros; a block whose columns did not move is left as it was."""
-    J = J.copy()
-    for rows, cols in blocks:
-        s = dz[cols]
-        ss = float(s @ s)
-        if ss <= 0.0:
-            continue
-        block = J[rows][:, cols]
-        J[rows, cols] = block + np.outer(dr[rows] - block @ s, s / ss)
-    return J
 
 
 def _levenberg_marquardt(

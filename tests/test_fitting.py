@@ -208,7 +208,7 @@ def test_a_rejected_trial_stops_simulating_without_changing_the_steps_taken(monk
     """A trial whose cost passes the acceptance bound on the runs simulated so far is rejected
     there: every run adds a square, so the rest cannot bring it back. The fit must take exactly
     the steps it takes when every trial is simulated to the end, on fewer simulated steps."""
-    import identification.fitting as fitting
+    import identification.objective as objective
     from twin.model import load_spec
 
     spec = load_spec()
@@ -223,7 +223,7 @@ def test_a_rejected_trial_stops_simulating_without_changing_the_steps_taken(monk
                    uncertainties=False)  # fmt: skip
 
     cut = run()
-    monkeypatch.setattr(fitting, "_TRIAL_CHUNKS", 1)  # one chunk: every trial simulated to the end
+    monkeypatch.setattr(objective, "TRIAL_CHUNKS", 1)  # one chunk: every trial simulated to the end
     whole = run()
     assert cut.message.startswith("converged") and cut.nfev > cut.njev + 1  # trials were rejected
     assert cut.values == whole.values and cut.cost == whole.cost and cut.njev == whole.njev
@@ -262,7 +262,7 @@ def test_the_sparse_broyden_update_meets_each_block_secant_and_keeps_the_zeros()
     """Schubert's update: each block of rows reproduces its own residual change over the step,
     columns a block does not depend on stay exactly zero, and a block the step did not move is
     untouched."""
-    from identification.fitting import _sparse_broyden
+    from identification.objective import sparse_broyden as _sparse_broyden
 
     rng = np.random.default_rng(3)
     J = np.zeros((7, 4))

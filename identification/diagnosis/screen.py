@@ -29,6 +29,7 @@ from identification.compare import simulate_experiments
 from identification.diagnosis.candidate import Candidate
 from identification.diagnosis.refit import Data, Refit
 from identification.experiments import Experiment
+from identification.objective import PENALTY
 from twin.effects import add_effect
 from twin.errors import ModelError
 from twin.mjwarnings import collected_warnings
@@ -80,7 +81,7 @@ def data_residual(runs: Sequence[Experiment], preds: Sequence[np.ndarray], floor
         cols = [exp.outputs.index(n) for n in exp.free_outputs]
         w = np.array([1.0 / floor.get(n, 1.0) for n in exp.free_outputs])
         r = (exp.y[:, cols] - pred[:, cols]) * w
-        parts.append(np.where(np.isfinite(r), r, 10.0 * w).ravel())  # identification.fitting._PENALTY
+        parts.append(np.where(np.isfinite(r), r, PENALTY * w).ravel())
     return np.concatenate(parts)
 
 
