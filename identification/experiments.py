@@ -260,11 +260,12 @@ class Addresses:
     dof: tuple[int, ...]
     act: tuple[int, ...]  # per input: actuator id
     vel: tuple[tuple[int, ...], ...] = ()  # per output joint: its dof address and its backlash's
+    play: tuple[int, ...] = ()  # per output joint: its backlash hinge's joint id (-1: none)
 
 
 def addresses(model: mujoco.MjModel, exp: Experiment) -> Addresses:
     """Resolve, by name, the qpos/dof addresses of ``exp``'s free outputs and its actuator ids."""
-    qpos, dof, vel = [], [], []
+    qpos, dof, vel, play = [], [], [], []
     for name in exp.free_outputs:
         jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
         if jid < 0:
@@ -273,6 +274,7 @@ def addresses(model: mujoco.MjModel, exp: Experiment) -> Addresses:
         bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name + BACKLASH_SUFFIX)
         if bid >= 0:
             joints.append(bid)
+        play.append(int(bid))
         qpos.append(tuple(int(model.jnt_qposadr[j]) for j in joints))
         vel.append(tuple(int(model.jnt_dofadr[j]) for j in joints))
         dof.append(int(model.jnt_dofadr[jid]))
@@ -280,7 +282,26 @@ def addresses(model: mujoco.MjModel, exp: Experiment) -> Addresses:
     for name in exp.inputs:
         aid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
         acts.append(aid)  # -1: actuator removed with a held joint; its command is ignored
-    return Addresses(tuple(qpos), tuple(dof), tuple(acts), tuple(vel))
+    return Addresses(tuple(qpos), tuple(dof), tuple(acts), tuple(vel), tuple(play))
+
+
+def set_output_state(model: mujoco.MjModel, data: mujoco.MjData, adr: Addresses, k: int,
+                     state: Sequence[float]) -> None:  # fmt: skip
+    """Write free output ``k``'s initial ``state`` into ``data``: (angle rad, velocity rad/s), or
+    (angle, velocity, play) for a joint with a backlash. ``angle`` is the link's, what its sensor
+    reads; ``play`` in [-1, 1] is where the link sits in the gap as a fraction of the gap (0:
+    centred, +-1: against a stop), the rotor at angle - play * gap; rotor and link move at
+    ``velocity``."""
+    angle, velocity = float(state[0]), float(state[1])
+    play = float(state[2]) if len(state) > 2 else 0.0
+    q = adr.qpos[k]
+    if play and len(q) > 1:
+        offset = play * float(model.jnt_range[adr.play[k], 1])
+        data.qpos[q[0]] = angle - offset
+        data.qpos[q[1]] = offset
+    else:
+        data.qpos[q[0]] = angle
+    data.qvel[adr.dof[k]] = velocity
 
 
 def compile_for(spec: mujoco.MjSpec, exp: Experiment) -> mujoco.MjModel:
@@ -428,9 +449,7 @@ def _initial_state(
         col = exp.outputs.index(name)
         offset = _numeric(model, f"effect_offset_{name}")
         reading = float(exp.y[0, col]) - (float(offset[0]) if offset is not None else 0.0)
-        angle, velocity = (init or {}).get(name, (reading, 0.0))
-        data.qpos[adr.qpos[k][0]] = angle
-        data.qvel[adr.dof[k]] = velocity
+        set_output_state(model, data, adr, k, (init or {}).get(name, (reading, 0.0)))
     prime_actuators(model, data, exp, adr.act)
     state = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS))
     mujoco.mj_getState(model, data, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)

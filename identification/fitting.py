@@ -50,6 +50,7 @@ from twin.parameters import (
     read_parameters,
     write_parameters,
 )
+from twin.rig import BACKLASH_SUFFIX
 
 ApplyFn = Callable[[mujoco.MjSpec, float], None]
 ProgressFn = Callable[[int, float], None]
@@ -348,7 +349,7 @@ def fit(
     start_init = list(initial) if initial is not None else [None] * len(experiments)
     if len(start_init) != len(experiments):
         raise ValueError(f"fit: initial has {len(start_init)} entries for {len(experiments)} experiments")
-    ivars = init_vars(experiments, estimate_initial, estimate_initial_angles, start_init)
+    ivars = init_vars(experiments, estimate_initial, estimate_initial_angles, start_init, play=backlash_joints(spec))
     problem = Objective(spec, experiments, parameters, ivars, start_init, weights, nthread)
     if jacobian_every < 1:
         raise ParameterError(f"fit: jacobian_every = {show(jacobian_every)} must be >= 1")
@@ -369,6 +370,12 @@ def fit(
     return _result(problem, x_best, r, stderr=stderr, intervals=intervals, correlation=correlation, sigma=sigma,
                    interrupted=interrupted, message=message,
                    J=J_last if keep_jacobian and not interrupted else None)  # fmt: skip
+
+
+def backlash_joints(spec: mujoco.MjSpec) -> frozenset[str]:
+    """The joints of ``spec`` with a backlash (twin.effects: a second hinge ``<joint>_backlash``)."""
+    n = len(BACKLASH_SUFFIX)
+    return frozenset(j.name[:-n] for j in spec.joints if j.name.endswith(BACKLASH_SUFFIX))
 
 
 def _checked(experiments: Sequence[Experiment], parameters: Sequence[FitParameter],

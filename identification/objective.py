@@ -26,6 +26,7 @@ from identification.experiments import (
     prime_actuators,
     sample_outputs,
     schedule,
+    set_output_state,
     step_controls,
 )
 from twin.errors import DatasetError, ModelError, ParameterError
@@ -40,6 +41,7 @@ _VELOCITY_SCALE = 1.0  # rad/s, typical initial velocity
 _VELOCITY_BOUND = 50.0  # rad/s
 _ANGLE_SCALE = 0.01  # rad, typical error of a first reading (noise, quantization, release)
 _ANGLE_BOUND = 0.5  # rad around the first reading
+_PLAY_SCALE = 0.1  # fraction of a backlash's gap: where the link sits in it at a run's start
 PENALTY = 10.0  # rad (times the output's weight): an infeasible or diverged sample, far beyond any simulated error
 TRIAL_CHUNKS = 6  # a trial's runs are simulated in up to this many chunks, stopping once it is rejected
 
@@ -52,6 +54,7 @@ class _Layout:
     dof: tuple[int, ...]
     act: tuple[int, ...]
     nsub: int
+    play: tuple[int, ...] = ()  # per free output: its backlash hinge's joint id (-1: none)
 
 
 def _layout(model: mujoco.MjModel, exp: Experiment) -> _Layout:
@@ -61,7 +64,7 @@ def _layout(model: mujoco.MjModel, exp: Experiment) -> _Layout:
     nsub = round(nsub_f)
     if abs(nsub_f - nsub) > 1e-6 or nsub < 1:
         raise ModelError(f"{where}: timestep {model.opt.timestep} s does not divide the sample period {exp.h} s")
-    return _Layout(adr.qpos, adr.dof, adr.act, nsub)
+    return _Layout(adr.qpos, adr.dof, adr.act, nsub, adr.play)
 
 
 @dataclass(frozen=True)
@@ -80,9 +83,8 @@ def _initial_state(
     state ``exp``'s history leaves (identification.experiments.prime_actuators) into ``out`` as a
     full physics state of ``row.model`` (``data`` is scratch)."""
     mujoco.mj_resetData(row.model, data)
-    for k, (angle, velocity) in enumerate(row.init):
-        data.qpos[where.qpos[k][0]] = angle
-        data.qvel[where.dof[k]] = velocity
+    for k, state in enumerate(row.init):
+        set_output_state(row.model, data, where, k, state)
     prime_actuators(row.model, data, exp, where.act)
     mujoco.mj_getState(row.model, data, out, _STATE)
 
@@ -230,7 +232,7 @@ class InitVar:
 
     exp: int
     joint: int
-    kind: str  # "angle" | "velocity"
+    kind: str  # "angle" | "velocity" | "play"
     value: float
     lower: float
     upper: float
@@ -252,8 +254,13 @@ def init_vars(
     experiments: Sequence[Experiment],
     velocity: bool,
     angle: bool,
-    start: Sequence[Mapping[str, tuple[float, float]] | None],
+    start: Sequence[Mapping[str, tuple[float, ...]] | None],
+    play: frozenset[str] = frozenset(),
 ) -> list[InitVar]:
+    """The initial-state variables: per experiment and free output its velocity (``velocity``),
+    its angle (``angle``) and, with ``angle``, for an output in ``play`` (a joint with a backlash)
+    where the link sits in the gap (identification.experiments.set_output_state); each from
+    ``start`` when given, else from the first readings (the play centred)."""
     out = []
     for i, exp in enumerate(experiments):
         for k, name in enumerate(exp.free_outputs):
@@ -266,7 +273,20 @@ def init_vars(
             if velocity:
                 v0 = float(np.clip(v0, -0.9 * _VELOCITY_BOUND, 0.9 * _VELOCITY_BOUND))
                 out.append(InitVar(i, k, "velocity", v0, -_VELOCITY_BOUND, _VELOCITY_BOUND, _VELOCITY_SCALE))
+            if angle and name in play:
+                p0 = float(given[2]) if given is not None and len(given) > 2 else 0.0
+                out.append(InitVar(i, k, "play", p0, -1.0, 1.0, _PLAY_SCALE))
     return out
+
+
+_SLOT = {"angle": 0, "velocity": 1, "play": 2}
+
+
+def with_state(state: tuple[float, ...], kind: str, value: float) -> tuple[float, ...]:
+    """``state`` (angle, velocity[, play]) with its ``kind`` entry set to ``value``."""
+    out = list(state) + [0.0] * (_SLOT[kind] + 1 - len(state))
+    out[_SLOT[kind]] = value
+    return tuple(out)
 
 
 class Objective:
@@ -346,8 +366,7 @@ class Objective:
             init.append([tuple(map(float, given.get(n, (e.y[0, c], 0.0)))) for n, c in
                          zip(e.free_outputs, self.free_cols[i], strict=True)])  # fmt: skip
         for v, val in zip(self.ivars, x[self.npar :], strict=True):
-            a, w = init[v.exp][v.joint]
-            init[v.exp][v.joint] = (val, w) if v.kind == "angle" else (a, val)
+            init[v.exp][v.joint] = with_state(init[v.exp][v.joint], v.kind, float(val))
         return init
 
     def residual_of(self, i: int, y_hat: np.ndarray) -> np.ndarray:
@@ -453,8 +472,8 @@ class Objective:
                 tags.append((j, i))
         for k, v in enumerate(self.ivars):
             pert = list(init[v.exp])  # type: ignore[index]
-            a, w = pert[v.joint]
-            pert[v.joint] = (a + steps[npar + k], w) if v.kind == "angle" else (a, w + steps[npar + k])
+            value = pert[v.joint][_SLOT[v.kind]] if len(pert[v.joint]) > _SLOT[v.kind] else 0.0
+            pert[v.joint] = with_state(pert[v.joint], v.kind, value + steps[npar + k])
             rows.append(Row(v.exp, base_models[v.exp], tuple(pert)))  # type: ignore[index]
             tags.append((npar + k, v.exp))
         return rows, tags

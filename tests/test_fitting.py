@@ -329,3 +329,28 @@ def test_uncertainties_from_the_last_jacobian_cost_no_simulation_and_match_a_fre
     assert last.njev == fresh.njev - 1 and last.steps < fresh.steps
     assert math.isfinite(last.stderr["b2"]) and last.stderr["b2"] > 0
     assert last.stderr["b2"] == pytest.approx(fresh.stderr["b2"], rel=0.1)
+
+
+def test_a_backlash_play_at_a_stop_is_fitted_as_part_of_the_initial_state():
+    """A run that starts with link 1 against one stop of its backlash (as a window cut from a
+    driven run does) is fitted as such: the play is a state of the drive, so with the initial
+    angles it is estimated too (a fraction of the gap in [-1, 1], started centred), and the fit
+    ends at the noise. The sensor reads the link's angle whatever the play."""
+    from identification.experiments import compile_for
+    from twin.effects import add_effect
+    from twin.model import load_spec
+
+    spec = load_spec()
+    add_effect(spec, "backlash", 0.04, joint="theta1")
+    t = time_grid(0.5)
+    u = np.full((len(t), 1), 0.2)
+    blank = Experiment(name="step", kind="step", t=t, u=u, y=np.zeros((len(t), 2)))
+    (y,) = predict(compile_for(spec, blank), [blank], initial=[{"theta1": (0.2, 0.0, 1.0), "theta2": (0.1, 0.0)}])
+    assert y[0, 0] == pytest.approx(0.2, abs=1e-9)
+    run = Experiment(name="step", kind="step", t=t, u=u, y=y + SIGMA * np.random.default_rng(2).standard_normal(y.shape))
+    result = fit(spec, [run], [], estimate_initial=True, estimate_initial_angles=True,
+                 weights={"theta1": 1 / SIGMA, "theta2": 1 / SIGMA}, max_nfev=15, nthread=1, uncertainties=False)  # fmt: skip
+    assert result.initial[0]["theta1"][2] > 0.9  # against the upper stop
+    n = y.size
+    # white noise: chi2 = n within 3 sigma of its sampling spread sqrt(2 n), plus one per fitted state (5)
+    assert 2 * result.cost < n + 3 * math.sqrt(2 * n) + 5

@@ -26,7 +26,7 @@ from pathlib import Path
 import mujoco
 
 from identification.diagnosis.executor import Executor, LocalExecutor
-from identification.diagnosis.refit import Data, Refit, RefitTask, best_of, best_per, estimators, run_refit
+from identification.diagnosis.refit import Data, Refit, RefitTask, best_of, best_per, estimators, run_refits
 from identification.diagnosis.search import Search, diagnosis_data, search
 from identification.diagnosis.select import critical, lr_statistic
 from identification.experiments import Experiment
@@ -86,7 +86,7 @@ def joint_refit(accepted: Refit, data: Data, *, reference: mujoco.MjSpec, priors
     tasks = [RefitTask(xml, data, ref_xml, priors, max_nfev, e, stated_priors, initial=initial, search=lines,
                        keep_jacobian=True, start=f"{label}, {e.value}")
              for xml, label, initial, lines in starts for e in estimators(accepted.spec, stated_priors=stated_priors)]  # fmt: skip
-    return best_of(executor.map(run_refit, tasks))
+    return best_of(run_refits(executor, tasks))
 
 
 def backward(joint: Refit, keep: tuple[str, str], data: Data, *, reference: mujoco.MjSpec,
@@ -104,7 +104,7 @@ def backward(joint: Refit, keep: tuple[str, str], data: Data, *, reference: mujo
         add_effect(spec, name, 0.0, joint=place)
         tasks += [RefitTask(to_xml(spec), data, ref_xml, priors, max_nfev, e, stated_priors, initial=joint.initial,
                             keep_jacobian=True, start=f"without {name}@{place}, {e.value}") for e in ests]  # fmt: skip
-    done = executor.map(run_refit, tasks)
+    done = run_refits(executor, tasks)
     without = best_per(done, len(ests))
     # the effect whose removal costs least; dropped if the test does not need it
     lr, weakest, dropped = min(((lr_statistic(r.train, r.prior_cost, joint.train, joint.prior_cost), r, e)

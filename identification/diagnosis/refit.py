@@ -192,6 +192,18 @@ def run_refit(task: RefitTask) -> Refit:
                  estimator=task.estimator, stated_priors=task.stated_priors)  # fmt: skip
 
 
+def run_refits(executor, tasks: Sequence[RefitTask], *, on_done=None) -> list[Refit]:
+    """Every task's refit (:func:`run_refit`) in task order: through ``executor``, or a lone task
+    here with its simulations on two threads, where it would leave a worker idle (the thread
+    count changes no bit of a refit)."""
+    if len(tasks) == 1:
+        out = [run_refit(replace(tasks[0], nthread=2))]
+        if on_done is not None:
+            on_done(0, out[0])
+        return out
+    return list(executor.map(run_refit, tasks, on_done=on_done))
+
+
 def best_of(refits: Sequence[Refit]) -> Refit:
     """The refit of lowest MAP cost (ties: by start label, so the choice is the same everywhere)."""
     return min(refits, key=lambda r: (r.cost, r.start))

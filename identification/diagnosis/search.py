@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import mujoco
 
@@ -35,7 +35,7 @@ from identification.diagnosis.refit import (
     best_per,
     estimators,
     fit_parameters,
-    run_refit,
+    run_refits,
 )
 from identification.diagnosis.screen import Screen, screen
 from identification.diagnosis.select import Decision, critical, decide
@@ -165,8 +165,7 @@ def search(
         say("refitting the model's own structure (the null) ...", quiet=quiet)
         tasks = [RefitTask(to_xml(spec), data, ref_xml, priors, max_nfev, e, stated, keep_jacobian=True,
                            from_model=False, start=f"model under test, {e.value}") for e in ests]  # fmt: skip
-        # one task: here, its simulations on two threads
-        null = best_of(executor.map(run_refit, tasks) if len(tasks) > 1 else [run_refit(replace(tasks[0], nthread=2))])
+        null = best_of(run_refits(executor, tasks))
     screens = _screens(null, cands, data, executor, quiet)
     tasks = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, added=sc.candidate,
                        size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)), initial=null.initial)
@@ -194,7 +193,7 @@ def _refits(null: Refit, tasks: Sequence[RefitTask], per: int, executor: Executo
     from identification.diagnosis.select import statistic_of
 
     with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
-        done = list(_Counting(executor, bar).map(run_refit, tasks))
+        done = run_refits(executor, tasks, on_done=lambda _i, _r: bar.update())
     out = best_per(done, per)
     for r in out:
         say(f"  refit {r.label:<28} size {r.value:.4g} {r.added.unit}  LR {statistic_of(r, null):10.1f}  "  # type: ignore[union-attr]
