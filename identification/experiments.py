@@ -524,16 +524,24 @@ def _predict_regular(
         traj = (
             np.vstack([states0[i][None], states[i, nsub - 1 :: nsub][: n - 1]]) if n > 1 else states0[i][None]
         )
-        y = np.empty((n, len(exp.outputs)))
-        free = exp.free_outputs
-        for col, name in enumerate(exp.outputs):
-            if name in exp.fixed:
-                y[:, col] = exp.fixed[name]
-                continue
-            angle = traj[:, 1 + np.array(adr.qpos[free.index(name)])].sum(axis=1)
-            y[:, col] = apply_measurement_effects(model, name, angle)
-        out.append(y)
+        out.append(readings_along(model, exp, adr.qpos, traj))
     return out
+
+
+def readings_along(model: mujoco.MjModel, exp: Experiment, qpos: Sequence[Sequence[int]],
+                   traj: np.ndarray) -> np.ndarray:  # fmt: skip
+    """``exp``'s outputs (len(traj), len(outputs)) along ``traj`` (full physics states, one per
+    sample): a free output reads the sum of its hinge's and its backlash's angle (``qpos``
+    addresses per free output) through the measurement effects, a held one its held angle."""
+    y = np.empty((len(traj), len(exp.outputs)))
+    free = exp.free_outputs
+    for col, name in enumerate(exp.outputs):
+        if name in exp.fixed:
+            y[:, col] = exp.fixed[name]
+            continue
+        angle = traj[:, 1 + np.array(qpos[free.index(name)])].sum(axis=1)
+        y[:, col] = apply_measurement_effects(model, name, angle)
+    return y
 
 
 def _predict_irregular(

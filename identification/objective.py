@@ -20,10 +20,10 @@ from identification.experiments import (
     Experiment,
     addresses,
     apply_input_effects,
-    apply_measurement_effects,
     compile_for,
     on_step_grid,
     prime_actuators,
+    readings_along,
     sample_outputs,
     schedule,
     set_output_state,
@@ -155,21 +155,27 @@ class Simulator:
             exp = self.experiments[row.exp]
             _initial_state(row, exp, adr, datas[0], states0[i])
             controls[i] = step_controls(row.model, exp, adr, sched, n)
-        models = [r.model for r in rows]
-        t0 = time.perf_counter()
-        with collected_warnings() as warned:
-            if first.nu:
-                states, _ = rollout.rollout(models, datas, states0, controls)
-            else:
-                states, _ = rollout.rollout(models, datas, states0, nstep=n)
-        self.diverged += len(warned)
-        self.seconds += time.perf_counter() - t0
-        self.steps += len(rows) * n
+        states = self._rollout([r.model for r in rows], datas, states0, controls, n)
         return [
             sample_outputs(r.model, self.experiments[r.exp], adr, sched,
                            np.vstack([states0[i][None], states[i, : sched.nstep]]))
             for i, (r, adr, sched) in enumerate(zip(rows, addrs, scheds, strict=True))
         ]  # fmt: skip
+
+    def _rollout(self, models: list[mujoco.MjModel], datas: list[mujoco.MjData], states0: np.ndarray,
+                 controls: np.ndarray, nstep: int) -> np.ndarray:  # fmt: skip
+        """One ``mujoco.rollout`` call of ``nstep`` steps (the controls unused by a model without
+        actuators), counted: its wall time, steps and the runs MuJoCo warned were unstable."""
+        t0 = time.perf_counter()
+        with collected_warnings() as warned:
+            if models[0].nu:
+                states, _ = rollout.rollout(models, datas, states0, controls)
+            else:
+                states, _ = rollout.rollout(models, datas, states0, nstep=nstep)
+        self.diverged += len(warned)
+        self.seconds += time.perf_counter() - t0
+        self.steps += len(models) * nstep
+        return states
 
     def _run_group(self, rows: Sequence[Row], key: tuple) -> list[np.ndarray]:
         first = rows[0].model
@@ -192,30 +198,13 @@ class Simulator:
                 ctrl = np.vstack([ctrl, np.repeat(last, n - 1 - len(ctrl), axis=0)])
             controls[i] = np.repeat(ctrl, nsub, axis=0)
         if n > 1:
-            models = [r.model for r in rows]
-            t0 = time.perf_counter()
-            with collected_warnings() as warned:
-                if first.nu:
-                    states, _ = rollout.rollout(models, datas, states0, controls)
-                else:
-                    states, _ = rollout.rollout(models, datas, states0, nstep=(n - 1) * nsub)
-            self.diverged += len(warned)
-            self.seconds += time.perf_counter() - t0
-            self.steps += len(rows) * (n - 1) * nsub
+            states = self._rollout([r.model for r in rows], datas, states0, controls, (n - 1) * nsub)
         out = []
         for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
             exp = self.experiments[row.exp]
             ni = len(exp.t)
             traj = np.vstack([states0[i][None], states[i, nsub - 1 :: nsub][: ni - 1]]) if ni > 1 else states0[i][None]
-            y = np.empty((ni, len(exp.outputs)))
-            free = exp.free_outputs
-            for col, name in enumerate(exp.outputs):
-                if name in exp.fixed:
-                    y[:, col] = exp.fixed[name]
-                    continue
-                angle = traj[:, 1 + np.array(lay.qpos[free.index(name)])].sum(axis=1)
-                y[:, col] = apply_measurement_effects(row.model, name, angle)
-            out.append(y)
+            out.append(readings_along(row.model, exp, lay.qpos, traj))
         return out
 
 
