@@ -304,9 +304,11 @@ def fit(
     (1/rad, default 1). Each experiment compiles its own model (held joints removed) from the
     candidate spec. With ``estimate_initial`` the initial velocity of each free joint of each
     experiment is fitted too, with ``estimate_initial_angles`` its initial angle as well (otherwise
-    the first reading is used). ``initial`` gives per experiment {joint: (angle rad, velocity
-    rad/s)} to start from (e.g. a previous ``FitResult.initial``); without it the start is the
-    first reading and the slope of the first samples. The motor's filter state starts at 0, or
+    the first reading is used); with the angles, for a joint with a backlash, where the link sits
+    in the gap too (identification.experiments.set_output_state). ``initial`` gives per
+    experiment {joint: (angle rad, velocity rad/s[, play])} to start from (e.g. a previous
+    ``FitResult.initial``); without it the start is the first reading, the slope of the first
+    samples and the play centred. The motor's filter state starts at 0, or
     where the run's ``history`` leaves it (a window of a longer run; the delay buffer too).
 
     Solver: bounded Levenberg-Marquardt in the variables divided by their ``scale``; the trial
