@@ -47,14 +47,10 @@ TRIAL_CHUNKS = 6  # a trial's runs are simulated in up to this many chunks, stop
 
 
 @dataclass(frozen=True)
-class _Layout:
-    """Where one experiment's free joints live in its compiled model."""
+class _Layout(Addresses):
+    """Where one experiment's free joints live in its compiled model, and the timesteps per sample."""
 
-    qpos: tuple[tuple[int, ...], ...]  # per free output: the hinge's qpos address (+ its backlash's)
-    dof: tuple[int, ...]
-    act: tuple[int, ...]
-    nsub: int
-    play: tuple[int, ...] = ()  # per free output: its backlash hinge's joint id (-1: none)
+    nsub: int = 1
 
 
 def _layout(model: mujoco.MjModel, exp: Experiment) -> _Layout:
@@ -64,22 +60,23 @@ def _layout(model: mujoco.MjModel, exp: Experiment) -> _Layout:
     nsub = round(nsub_f)
     if abs(nsub_f - nsub) > 1e-6 or nsub < 1:
         raise ModelError(f"{where}: timestep {model.opt.timestep} s does not divide the sample period {exp.h} s")
-    return _Layout(adr.qpos, adr.dof, adr.act, nsub, adr.play)
+    return _Layout(adr.qpos, adr.dof, adr.act, adr.vel, adr.play, nsub=nsub)
 
 
 @dataclass(frozen=True)
 class Row:
-    """One rollout: experiment index, model, initial (angle, velocity) per free output."""
+    """One rollout: experiment index, model, initial (angle, velocity[, play]) per free output."""
 
     exp: int
     model: mujoco.MjModel
-    init: tuple[tuple[float, float], ...]
+    init: tuple[tuple[float, ...], ...]
 
 
 def _initial_state(
-    row: Row, exp: Experiment, where: _Layout | Addresses, data: mujoco.MjData, out: np.ndarray
+    row: Row, exp: Experiment, where: Addresses, data: mujoco.MjData, out: np.ndarray
 ) -> None:
-    """Write ``row``'s initial angles and velocities (at ``where``'s addresses) and the actuator
+    """Write ``row``'s initial output states (at ``where``'s addresses, the play of a backlash
+    included: identification.experiments.set_output_state) and the actuator
     state ``exp``'s history leaves (identification.experiments.prime_actuators) into ``out`` as a
     full physics state of ``row.model`` (``data`` is scratch)."""
     mujoco.mj_resetData(row.model, data)
