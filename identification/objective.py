@@ -236,6 +236,17 @@ def _initial_guess(exp: Experiment, col: int) -> tuple[float, float]:
     return float(y[0]), float((y[-1] - y[0]) / max(t[-1], 1e-12))
 
 
+def started_velocity(v: float) -> float:
+    """An initial velocity (rad/s) as a fit starts from it: inside 0.9 of its bound, where the
+    solver can still move it both ways."""
+    return float(np.clip(v, -0.9 * _VELOCITY_BOUND, 0.9 * _VELOCITY_BOUND))
+
+
+def started_state(state: tuple[float, ...]) -> tuple[float, ...]:
+    """An initial state (angle, velocity[, play]) as a fit starts from it (:func:`started_velocity`)."""
+    return with_state(state, "velocity", started_velocity(state[1])) if len(state) > 1 else state
+
+
 def init_vars(
     experiments: Sequence[Experiment],
     velocity: bool,
@@ -257,7 +268,7 @@ def init_vars(
             if angle:
                 out.append(InitVar(i, k, "angle", a0, a_data - _ANGLE_BOUND, a_data + _ANGLE_BOUND, _ANGLE_SCALE))
             if velocity:
-                v0 = float(np.clip(v0, -0.9 * _VELOCITY_BOUND, 0.9 * _VELOCITY_BOUND))
+                v0 = started_velocity(v0)
                 out.append(InitVar(i, k, "velocity", v0, -_VELOCITY_BOUND, _VELOCITY_BOUND, _VELOCITY_SCALE))
             if angle and name in play:
                 p0 = float(given[2]) if given is not None and len(given) > 2 else 0.0

@@ -64,6 +64,7 @@ from identification.fitting import (
     split_identifiable,
     write_identifiable,
 )
+from identification.objective import started_state
 from identification.rig_parameters import (
     DEFAULT_PRIORS,
     NOT_SEPARABLE,
@@ -435,16 +436,34 @@ def initial_guess(
     return p
 
 
-def _start_cost(spec: mujoco.MjSpec, runs: Sequence[Experiment], nthread: int) -> float:
-    """Sum of squared angle residuals (rad^2) of ``runs`` simulated on ``spec`` from their first
-    readings at rest: the cheap comparison of two start points (one rollout of the train runs)."""
+def _start_cost(spec: mujoco.MjSpec, runs: Sequence[Experiment], nthread: int,
+                initial: Mapping[str, Mapping[str, tuple[float, ...]]] | None = None) -> float:  # fmt: skip
+    """Sum of squared angle residuals (rad^2) of ``runs`` simulated on ``spec`` from ``initial``
+    (per run name, identification.compare.predict's states; default and missing: the first
+    readings at rest): the cheap comparison of two start points (one rollout of the train runs)."""
     runs = [e for e in runs if _group(e) in _TITLES]
+    states = [(initial or {}).get(e.name) for e in runs]
     total = 0.0
-    for e, y in zip(runs, simulate_experiments(spec, runs, nthread=nthread), strict=True):
+    for e, y in zip(runs, simulate_experiments(spec, runs, initial=states, nthread=nthread), strict=True):
         cols = [e.outputs.index(n) for n in e.free_outputs]
         r = e.y[:, cols] - y[:, cols]
         total += float(np.sum(np.where(np.isfinite(r), r, 10.0) ** 2))
     return total
+
+
+def _better_start(current: mujoco.MjSpec, known: dict, other: tuple[mujoco.MjSpec, Mapping] | None,
+                  runs: Sequence[Experiment], nthread: int) -> tuple[mujoco.MjSpec, dict, bool]:  # fmt: skip
+    """(spec, initial states per run, whether ``other`` was taken): of the stages' end
+    (``current`` with the ``known`` states) and ``other`` (a model and its runs' states) the one of
+    lower cost on ``runs``."""
+    if other is None:
+        return current, known, False
+    spec, states = other
+    theirs = {n: {j: started_state(x) for j, x in v.items()} for n, v in states.items()}
+    mine = {n: {j: started_state(x) for j, x in v.items()} for n, v in known.items()}
+    if _start_cost(spec, runs, nthread, theirs) < _start_cost(current, runs, nthread, mine):
+        return spec.copy(), {**known, **theirs}, True
+    return current, known, False
 
 
 def _prior_for(p: IdentifiableParameters) -> PhysicalParameters:
@@ -581,6 +600,7 @@ def identify(
     polish_nfev: int | None = None,
     stage_intervals: bool = True,
     fresh_intervals: bool = True,
+    polish_start: tuple[mujoco.MjSpec, Mapping[str, Mapping[str, tuple[float, ...]]]] | None = None,
 ) -> IdentifyResult:
     """Staged identification of ``spec``'s nine combinations from the dataset's train runs.
 
@@ -600,7 +620,10 @@ def identify(
     ``stage_intervals=False`` computes uncertainties in the last stage only (a candidate refit
     reads its effect's from there; the others would cost a Jacobian each); ``fresh_intervals=False``
     takes them from the last Jacobian the solver computed, not a fresh one at the end point
-    (identification.fitting.fit ``fresh_jacobian``).
+    (identification.fitting.fit ``fresh_jacobian``). ``polish_start``: a second start for the
+    polish, a model of ``spec``'s structure and its runs' initial states (by run name); the polish
+    starts from whichever of it and the stages' end has the lower cost on the polish runs, so a
+    refit of a fitted model never ends above that model.
 
     Stage 3 first fits the first ``_HORIZON`` s of each unconstrained run, then the whole runs
     from there: a swing-up is chaotic, and from start values a few percent off the whole run's
@@ -696,6 +719,10 @@ def identify(
                 interrupted = True
                 _say("identify: interrupted, keeping the best model so far", quiet)
                 break
+        if group == "polish":
+            current, known, taken = _better_start(current, known, polish_start, exps, nthread)
+            if taken:
+                _say("identify:   the polish starts from the given model (lower cost than the stages' end)", quiet)
         q = read_identifiable(current)
         params = coords(q, current)
         result, interrupted_at = _fit_with_bar(

@@ -425,3 +425,25 @@ def test_a_delay_the_identification_absorbs_is_named_under_the_published_priors(
     assert (first.reason, first.effect, first.joint) == (Reason.EFFECT_MISSING, "delay", "motor"), first
     assert first.size == pytest.approx(delay, rel=0.15)
     assert "inertia@link1" in dict(first.implausible), first.implausible
+
+
+def test_a_candidates_second_start_is_never_far_above_the_model_it_extends(tmp_path):
+    """own_start: the refitted model itself with the candidate at its searched size or at a
+    negligible one, whichever fits better; with the searched size far too large the negligible one
+    is taken, so the polish can start at the null's cost (a nested refit's LR stays >= 0)."""
+    from identification.diagnosis.refit import Data, estimated_initial, line_cost, own_start
+
+    exps, truth, _ = _lab(tmp_path, {"dry_friction": 5e-4}, seed=2)
+    runs = [e for e in exps if e.kind == "free_swing"]
+    data = Data(tuple(e for e in runs if e.split == "train"), tuple(e for e in runs if e.split == "test"),
+                noise_floor(exps))  # fmt: skip
+    cand = Candidate.on(truth, "quadratic_drag", "theta2")
+    base = truth.copy()
+    add_effect(base, "quadratic_drag", 4.0 * cand.typical[1], joint="theta2")  # far too large
+    initial = estimated_initial(truth, data)
+    own, states = own_start(truth, base, data, added=cand, initial=initial)
+    assert effect_value(own, "quadratic_drag", joint="theta2") == pytest.approx(cand.typical[0] / 20.0)
+    assert effect_value(own, "dry_friction", joint="theta2") == effect_value(truth, "dry_friction", joint="theta2")
+    assert set(states) == {e.name for e in data.train}
+    cost = line_cost(truth, data, "quadratic_drag", "theta2", initial=initial)
+    assert cost(cand.typical[0] / 20.0) < cost(4.0 * cand.typical[1])

@@ -95,3 +95,24 @@ def test_free_swing_stage_recovers_dry_friction_relative_to_link_2_inertia():
     json.dumps(d)
     assert d["effects"][0]["effect"] == "dry_friction" and d["effects"][0]["interval95"][0] == pytest.approx(lo)
     assert "dry_friction@theta2" in format_result(r)
+
+
+def test_the_polish_starts_from_the_given_model_when_the_stages_end_above_it():
+    """identify's ``polish_start``: of the stages' end and the given model (with its runs' states)
+    the polish starts from the one of lower cost on its runs. A refit of a fitted model then never
+    starts its polish above that model, whatever its stages did (the nested alternative of the
+    likelihood-ratio test)."""
+    from identification.staged import _better_start, _start_cost
+
+    tspec, _ = truth_spec()
+    exps, _ = synthetic_experiments(tspec, seed=3, scale=0.5)
+    runs = [e for e in exps if e.kind == "free_swing"][:3]
+    states = {e.name: {"theta2": (float(e.y[0, 1]), 0.0)} for e in runs}
+    off = tspec.copy()
+    off.joint("theta2").damping = 5.0 * tspec.joint("theta2").damping
+    assert _start_cost(off, runs, 1, states) > _start_cost(tspec, runs, 1, states)  # the test's premise
+    spec, known, taken = _better_start(off, dict(states), (tspec, states), runs, 1)
+    assert taken and spec.to_xml() == tspec.to_xml() and known == states
+    spec, known, taken = _better_start(tspec, dict(states), (off, states), runs, 1)
+    assert not taken and spec is tspec
+    assert _better_start(off, dict(states), None, runs, 1)[2] is False

@@ -21,7 +21,7 @@ from __future__ import annotations
 import enum
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import mujoco
@@ -255,7 +255,7 @@ def refit(
         try:
             out = staged_refit(spec, data, reference=start_from if start_from is not None else reference,
                                added=added, size=size, max_nfev=max_nfev, nthread=nthread,
-                               keep_jacobian=keep_jacobian, search=search, start=start)  # fmt: skip
+                               keep_jacobian=keep_jacobian, search=search, start=start, initial=initial)  # fmt: skip
             return with_prior_terms(out, reference=reference, priors=priors) if stated_priors else out
         except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
             start = f"{start}: MAP from the model (the staged refit failed: {err})"
@@ -305,11 +305,10 @@ def searched(spec: mujoco.MjSpec, data: Data, *, added: Candidate | None, size: 
 LINE_EVALUATIONS = 10  # golden-section steps: a bracket 120x wide in log size shrinks to +-2 %
 
 
-def line_search(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, lo: float, hi: float, *,
-                initial: Sequence[Mapping[str, tuple[float, float]]], nthread: int = 1) -> float:  # fmt: skip
-    """The size of ``effect`` on ``joint`` in [lo, hi] (log scale, golden section) that lowers the
-    train chi2 of ``spec`` most, every window from ``initial``, the rest of the model held; the
-    current size if nothing in the bracket beats it."""
+def line_cost(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, *,
+              initial: Sequence[Mapping[str, tuple[float, ...]]], nthread: int = 1) -> Callable[[float], float]:  # fmt: skip
+    """The train chi2 of ``spec`` with ``effect`` on ``joint`` at a size (a function of it), every
+    window from ``initial``, the rest of the model held."""
     from identification.compare import simulate_experiments
     from identification.diagnosis.screen import data_residual
 
@@ -320,6 +319,15 @@ def line_search(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, lo: fl
                           data.floor)  # fmt: skip
         return float(r @ r)
 
+    return cost
+
+
+def line_search(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, lo: float, hi: float, *,
+                initial: Sequence[Mapping[str, tuple[float, float]]], nthread: int = 1) -> float:  # fmt: skip
+    """The size of ``effect`` on ``joint`` in [lo, hi] (log scale, golden section) that lowers the
+    train chi2 of ``spec`` most, every window from ``initial``, the rest of the model held; the
+    current size if nothing in the bracket beats it."""
+    cost = line_cost(spec, data, effect, joint, initial=initial, nthread=nthread)
     current = effect_value(spec, effect, joint=joint)
     a, b = math.log(lo), math.log(hi)
     ratio = (math.sqrt(5.0) - 1.0) / 2.0
@@ -364,7 +372,8 @@ after its stages 1-3 (identification.staged.identify): the stages give the polis
 
 def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, added: Candidate | None = None,
                  size: float | None = None, max_nfev: int = 8, nthread: int = 1, keep_jacobian: bool = False,
-                 search: Sequence[tuple[str, str, float, float]] = (), start: str = "") -> Refit:  # fmt: skip
+                 search: Sequence[tuple[str, str, float, float]] = (), start: str = "",
+                 initial: Sequence[Mapping[str, tuple[float, ...]]] | None = None) -> Refit:  # fmt: skip
     """The refit of a model in the rotpend form (twin.parameters: the nine identifiable
     combinations): its staged identification from ``reference``'s combinations with ``spec``'s
     effects (and ``added``, its size line-searched first, see :func:`refit`), stages 1-3 then
@@ -372,18 +381,24 @@ def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, a
     combinations), the motor steps (link 1's and the motor's) and the first second of the other
     runs before all together: from a model that a missing effect biased (with backlash hidden the
     nominal fit had P1 2x), a fit of everything at once stays in that basin; the stages decouple
-    the combinations again. No priors: the combinations' moves from ``spec`` are in ``ratio``."""
+    the combinations again. The polish starts from the better of the stages' end and ``spec``
+    itself with the effects' searched sizes (:func:`own_start`). ``initial``: the train windows'
+    states fitted on ``spec`` (a candidate's refit passes the null's), for the line search and
+    that second start; default: fitted here. No priors: the combinations' moves from ``spec`` are
+    in ``ratio``."""
     from identification.staged import gap_closed, identify
     from twin.parameters import read_identifiable
 
     t0 = time.perf_counter()
     start_spec = start_combinations(spec, reference)
     with collected_warnings():
-        initial = estimated_initial(start_spec, data, nthread=nthread) if added is not None or search else None
+        if initial is None:
+            initial = estimated_initial(spec, data, nthread=nthread)
         base = searched(start_spec, data, added=added, size=size, search=search, initial=initial, nthread=nthread)
+        own = own_start(spec, base, data, added=added, initial=initial, nthread=nthread)
         res = identify(base, list(data.train), initialize=False, groups=("swing", "step", "free", "polish"),
                        mirror=False, max_nfev=max_nfev, polish_nfev=STAGED_POLISH, nthread=nthread, quiet=True,
-                       tables=False, stage_intervals=False, fresh_intervals=False)  # fmt: skip
+                       tables=False, stage_intervals=False, fresh_intervals=False, polish_start=own)  # fmt: skip
         result = _staged_result(res, data, nthread=nthread, keep_jacobian=keep_jacobian)
     out = _scored(result, [], data, added=added, nthread=nthread, seconds=time.perf_counter() - t0, start=start)
     before, after = read_identifiable(gap_closed(start_spec)).as_dict(), read_identifiable(gap_closed(res.spec)).as_dict()
@@ -392,6 +407,26 @@ def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, a
     return replace(out, parameters=after, ratio={n: v / before[n] for n, v in after.items() if before.get(n, 0) > 0},
                    value=effect_value(res.spec, added.effect, joint=added.joint) if added else math.nan,
                    stderr=float(fitted_in[-1].stderr[key]) if fitted_in else math.nan)  # fmt: skip
+
+
+def own_start(spec: mujoco.MjSpec, base: mujoco.MjSpec, data: Data, *, added: Candidate | None,
+              initial: Sequence[Mapping[str, tuple[float, ...]]], nthread: int = 1,
+              ) -> tuple[mujoco.MjSpec, dict[str, Mapping]]:  # fmt: skip
+    """The staged refit's second start for its polish (identification.staged.identify
+    ``polish_start``): ``spec`` itself with every effect at ``base``'s (searched) size, ``added``
+    at that size or at the smallest of its range's twentieth (whichever fits the train windows
+    better), and the train windows' states ``initial`` fitted on ``spec``. The polish then never
+    starts above ``spec`` by more than what the added effect costs at a negligible size, so a
+    candidate's refit does not end far above the null it extends."""
+    own = spec.copy()
+    for name, joint, value in effects_present(base):
+        if added is None or (name, joint) != (added.effect, added.joint):
+            add_effect(own, name, value, joint=joint)
+    if added is not None:
+        sizes = (effect_value(base, added.effect, joint=added.joint), added.typical[0] / 20.0)
+        best = line_cost(own, data, added.effect, added.joint, initial=initial, nthread=nthread)
+        add_effect(own, added.effect, min(sizes, key=best), joint=added.joint)
+    return own, {e.name: dict(x) for e, x in zip(data.train, initial, strict=True)}
 
 
 def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool) -> FitResult:
