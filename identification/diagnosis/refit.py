@@ -414,7 +414,7 @@ def own_start(spec: mujoco.MjSpec, base: mujoco.MjSpec, data: Data, *, added: Ca
               ) -> tuple[mujoco.MjSpec, dict[str, Mapping]]:  # fmt: skip
     """The staged refit's second start for its polish (identification.staged.identify
     ``polish_start``): ``spec`` itself with every effect at ``base``'s (searched) size, ``added``
-    at that size or at the smallest of its range's twentieth (whichever fits the train windows
+    at that size or at a twentieth of its range's low end (whichever fits the train windows
     better), and the train windows' states ``initial`` fitted on ``spec``. The polish then never
     starts above ``spec`` by more than what the added effect costs at a negligible size, so a
     candidate's refit does not end far above the null it extends."""
