@@ -9,8 +9,10 @@ Each round is a diagnosis (identification.diagnosis.search). When it names a mis
 2. backward step: every earlier effect is tested again by the same likelihood-ratio test, now that
    the later ones are in, and dropped if the model without it is as good.
 3. the refitted model is written to ``out/model_<k>_<effect>.xml`` and is the next round's model
-   under test (its joint refit is the next round's null, unless the runs that are chaotic on it,
-   and so its windows, changed: then the null is refitted on the new windows).
+   under test, its joint refit the next round's null. The joint refit, the backward step and the
+   next round run on the windows of the runs chaotic on the accepted refit (which runs are chaotic
+   depends on the structure: a backlash makes more of them so; the joint refit has that structure
+   and differs from the accepted refit by a refit's step, which can tip a run near the line).
 
 The rounds end at a decision other than ``effect_missing`` or after ``max_effects`` effects. Ctrl-C
 keeps every finished round's model and returns what is done (``Improvement.interrupted``).
@@ -76,12 +78,13 @@ def _from_reference(reference: mujoco.MjSpec, fitted: Refit) -> mujoco.MjSpec:
 
 
 def joint_refit(accepted: Refit, data: Data, *, reference: mujoco.MjSpec, priors: PriorWidths | None,
-                max_nfev: int, executor: Executor, stated_priors: bool) -> Refit:  # fmt: skip
-    """The accepted model refitted from two starts (module doc, step 1) by each estimator
-    (identification.diagnosis.refit.estimators); the lower MAP cost."""
+                max_nfev: int, executor: Executor, stated_priors: bool, same_windows: bool = True) -> Refit:  # fmt: skip
+    """The accepted model refitted on ``data`` from two starts (module doc, step 1) by each
+    estimator (identification.diagnosis.refit.estimators); the lower MAP cost. ``same_windows``:
+    ``data`` has the windows the accepted refit was fitted on, so its states start them."""
     ref_xml = to_xml(reference)
     search = tuple((n, j, v / 2.0, 2.0 * v) for n, j, v in accepted.effects)
-    starts = [(accepted.xml, "the accepted refit", accepted.initial, ()),
+    starts = [(accepted.xml, "the accepted refit", accepted.initial if same_windows else None, ()),
               (to_xml(_from_reference(reference, accepted)), "the reference values", None, search)]  # fmt: skip
     tasks = [RefitTask(xml, data, ref_xml, priors, max_nfev, e, stated_priors, initial=initial, search=lines,
                        keep_jacobian=True, start=f"{label}, {e.value}")
@@ -110,6 +113,10 @@ def backward(joint: Refit, keep: tuple[str, str], data: Data, *, reference: mujo
     lr, weakest, dropped = min(((lr_statistic(r.train, r.prior_cost, joint.train, joint.prior_cost), r, e)
                                 for r, e in zip(without, earlier, strict=True)), key=lambda t: (t[0], t[2]))  # fmt: skip
     return (weakest, (dropped,)) if lr <= critical(1) else (joint, ())
+
+
+def _names(data: Data) -> list[str]:
+    return [e.name for e in data.train]
 
 
 @on_one_blas_thread
@@ -143,9 +150,8 @@ def improve(
     try:
         for k in range(1, max_effects + 2):
             say(f"improve: round {k}", quiet=quiet)
-            runs = diagnosis_data(model, experiments)  # which runs are chaotic depends on the model
-            if data is None or [e.name for e in runs.train] != [e.name for e in data.train]:
-                data, null = runs, None  # the null was fitted on other windows: refit it
+            if data is None:
+                data = diagnosis_data(model, experiments)  # which runs are chaotic depends on the model
             s = search(model, experiments, reference=reference, priors=priors, effects=effects, executor=executor,
                        null=null, data=data, max_nfev=max_nfev, stated_priors=stated, quiet=quiet)  # fmt: skip
             accepted = s.accepted
@@ -154,8 +160,11 @@ def improve(
                 if on_round:
                     on_round(rounds[-1])
                 break
+            ahead = diagnosis_data(accepted.spec, experiments)  # the runs chaotic on the new structure
+            same = _names(ahead) == _names(data)
+            data = ahead
             joint = joint_refit(accepted, data, reference=reference, priors=priors, max_nfev=max_nfev, executor=executor,
-                                stated_priors=stated)  # fmt: skip
+                                stated_priors=stated, same_windows=same)  # fmt: skip
             joint, removed = backward(joint, (accepted.added.effect, accepted.added.joint), data,  # type: ignore[union-attr]
                                       reference=reference, priors=priors, max_nfev=max_nfev, executor=executor,
                                       stated_priors=stated)  # fmt: skip

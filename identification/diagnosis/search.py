@@ -113,9 +113,9 @@ def start_size(sc: Screen) -> float:
     return sc.size if sc.size > 0 else sc.candidate.typical[0] / 20.0
 
 
-def current_scores(spec: mujoco.MjSpec, data: Data, *, nthread: int = 1) -> Scores:
-    """The model under test on the test windows, each from its fitted initial state (on one
-    thread, as every refit's test scores in the executor's tasks)."""
+def current_scores(spec: mujoco.MjSpec, data: Data, *, nthread: int = 2) -> Scores:
+    """The model under test on the test windows, each from its fitted initial state (the thread
+    count changes no bit of a simulation, identification.compare.simulate_experiments)."""
     with collected_warnings():
         return score(data.test, estimated_predictions(spec, data.test, nthread=nthread), data.floor)
 
