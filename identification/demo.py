@@ -248,7 +248,7 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path)
     from identification import plots
     from identification.compare import compare, held_out_nrmse
     from identification.diagnose import search_section
-    from identification.diagnosis.text import describe
+    from identification.diagnosis.text import describe, shape_note
     from identification.report import TEST_FROM_REST, Section, effect_place
     from twin.effects import EFFECTS
     from twin.model import load_spec
@@ -272,7 +272,8 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path)
             text=[f"{EFFECTS[d.effect].title}: size {size:.4g} {EFFECTS[d.effect].unit} after the joint refit of every "
                   f"parameter and effect. {TEST_FROM_REST} {current.mean_nrmse('test'):.4f} -> "
                   f"{after.mean_nrmse('test'):.4f} ({r.model.name})."
-                  + (f" The backward step removed {', '.join(f'{n}@{j}' for n, j in r.removed)}." if r.removed else "")],
+                  + (f" The backward step removed {', '.join(f'{n}@{j}' for n, j in r.removed)}." if r.removed else "")
+                  + (f" {shape_note(r.shapes)}" if r.shapes else "")],
             images=plots.plot_before_after(current, after, out, prefix=f"round{r.index}_before_after", max_plots=3),
         ))  # fmt: skip
         comparisons.append(after)

@@ -441,17 +441,14 @@ def as_dict(d: Diagnosis) -> dict[str, object]:
 
 def search_dict(found: Search) -> dict[str, object]:
     """The search's decision, screens and refits as JSON-ready values."""
-    from identification.diagnosis.select import statistic_of
+    from identification.diagnosis.select import decision_dict, statistic_of
 
     def num(x: float) -> float | None:
         return float(x) if x is not None and math.isfinite(x) else None
 
     dec = found.decision
     return {
-        "decision": {"reason": dec.reason.value, "effect": dec.effect, "joint": dec.joint, "size": num(dec.size),
-                     "interval": [num(v) for v in dec.interval], "statistic": num(dec.statistic),
-                     "threshold": num(dec.threshold), "test_mse_over_noise": num(dec.mse),
-                     "floor_band": num(dec.floor_band), "implausible": dict(dec.implausible), "moved": dict(dec.moved)},
+        "decision": decision_dict(dec),
         "missing": None if not dec.missing else {"effect": dec.effect, "joint": dec.joint, "value": dec.size,
                                                   "interval": [num(v) for v in dec.interval]},
         "noise_floor_rad": found.floor,

@@ -19,7 +19,8 @@ from pathlib import Path
 import mujoco
 
 from identification.diagnosis.improve import Improvement, Round
-from identification.diagnosis.text import describe, implausible_note
+from identification.diagnosis.select import decision_dict
+from identification.diagnosis.text import describe, implausible_note, shape_note
 from twin.errors import OptionError
 
 EXIT_INTERRUPTED = 130
@@ -46,7 +47,7 @@ def round_lines(result: Improvement, spec: mujoco.MjSpec, experiments) -> list[R
     out = []
     for r in result.rounds:
         after = held_out_nrmse(r.joint.spec, experiments).nrmse if r.joint is not None else math.nan
-        note = implausible_note(r.search.decision)
+        note = " ".join(n for n in (implausible_note(r.search.decision), shape_note(r.shapes)) if n)
         out.append(RoundLine(r.index, describe(r.search.decision) + (f" {note}" if note else ""),
                              str(r.model) if r.model else "", before, after,
                              tuple(f"{n}@{j}" for n, j in r.removed)))  # fmt: skip
@@ -59,16 +60,15 @@ def round_dict(r: Round, line: RoundLine) -> dict[str, object]:
     num = lambda x: float(x) if math.isfinite(x) else None  # noqa: E731
     return {
         "round": r.index,
-        "decision": {"reason": d.reason.value, "effect": d.effect, "joint": d.joint, "size": num(d.size),
-                     "interval": [num(v) for v in d.interval], "statistic": num(d.statistic),
-                     "threshold": num(d.threshold), "test_mse_over_noise": num(d.mse),
-                     "floor_band": num(d.floor_band), "implausible": dict(d.implausible), "moved": dict(d.moved)},
+        "decision": decision_dict(d),
         "screens": [{"candidate": s.candidate.label, "statistic": num(s.statistic), "size": num(s.size)}
                     for s in r.search.screens],
         "refits": [{"candidate": f.label, "size": num(f.value), "stderr": num(f.stderr),
                     "train_mse_over_noise": num(f.train.mse), "test_mse_over_noise": num(f.test.mse)}
                    for f in r.search.refits],
         "effects": [{"effect": n, "joint": j, "size": v} for n, j, v in (r.joint.effects if r.joint else ())],
+        "shapes": [{"shape": f.label, "value": f.value, "statistic": num(f.statistic), "kept": f.kept,
+                    "timestep": f.timestep, "on_bound": f.on_bound} for f in r.shapes],
         "removed": list(line.removed),
         "model": line.model or None,
         "test_nrmse_before": num(line.before),
@@ -86,6 +86,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--effects", help="comma-separated effect names to try (default: the whole library)")
     parser.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
     parser.add_argument("--scheduler", metavar="ADDRESS", help="run the refits on a Dask scheduler (pip install -e \".[dask]\")")
+    parser.add_argument("--shapes", action="store_true",
+                        help="fit each accepted effect's shape too (a backlash's rotor inertia, at a finer timestep "
+                        "if it needs one; two to four more refits a round)")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the rounds as JSON")
     parser.add_argument("--report", metavar="DIR", help="write an HTML report with the error by round to DIR")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")
@@ -109,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     reference = load_spec(args.priors) if args.priors else spec
     with executor_for(workers=args.workers, scheduler=args.scheduler) as ex:
         result = improve(spec, experiments, out=out, reference=reference, effects=effects,
-                         max_effects=args.max_effects, executor=ex, quiet=args.quiet)  # fmt: skip
+                         max_effects=args.max_effects, executor=ex, quiet=args.quiet, shapes=args.shapes)  # fmt: skip
     lines = round_lines(result, spec, experiments)
     if args.report:
         page = write_improve_report(Path(args.report), result, lines, model=args.model)

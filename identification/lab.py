@@ -43,7 +43,7 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -267,6 +267,28 @@ def _parse_effects(
     return out
 
 
+def _hide_shapes(plant: mujoco.MjSpec, shapes: Mapping[str, float] | None,
+                 hidden: list[tuple[str, str, float]]) -> list[tuple[str, str, float]]:  # fmt: skip
+    """Set each shape "effect.name" of ``shapes`` on its hidden effect's place in ``plant`` (at a
+    finer timestep when the value needs one); the (label, place, value) set."""
+    from twin.shapes import set_shape, shape_of, timestep_for, with_timestep
+
+    out = []
+    places = {n: j for n, j, _ in hidden}
+    for label, value in (shapes or {}).items():
+        effect, _, name = label.partition(".")
+        shape = shape_of(effect, name)
+        if effect not in places:
+            raise ModelError(f"--shape {label}: no --effect {effect}=VALUE hidden")
+        joint = places[effect]
+        h = timestep_for(plant, shape, float(value), joint=joint)
+        if h < float(plant.option.timestep):
+            with_timestep(plant, h)
+        set_shape(plant, shape, float(value), joint=joint)
+        out.append((label, joint, float(value)))
+    return out
+
+
 def truth_paths(out: str | Path) -> tuple[Path, Path]:
     """(truth TOML, truth MJCF) beside the dataset folder ``out``: ``<out>_truth.toml``/``.xml``."""
     out = Path(out).resolve()
@@ -281,12 +303,15 @@ def make_lab_dataset(
     seed: int = 0,
     model: str | Path | None = None,
     progress: bool = False,
+    shapes: Mapping[str, float] | None = None,
 ) -> Path:
     """Write a virtual-lab dataset to folder ``out`` and its truth beside it; returns ``out``.
 
     ``effects`` maps effect names (twin.effects.EFFECTS) to their size, ``effect_joints`` names
-    the joint (or actuator) of an effect when not its default. ``seed`` fixes the plant and the
-    noise: the same arguments give byte-identical files. ``model`` is the nominal MJCF.
+    the joint (or actuator) of an effect when not its default, ``shapes`` maps a hidden effect's
+    shape ("backlash.rotor", twin.shapes) to its value (the plant then runs at the timestep the
+    shape needs, twin.shapes.timestep_for). ``seed`` fixes the plant and the noise: the same
+    arguments give byte-identical files. ``model`` is the nominal MJCF.
     """
     out = Path(out)
     nominal = load_spec(model)
@@ -295,6 +320,7 @@ def make_lab_dataset(
     design = plant.copy()
     for name, joint, value in hidden:
         add_effect(plant, name, value, joint=joint)
+    shaped = _hide_shapes(plant, shapes, hidden)
     rng = np.random.default_rng([seed, 1])
     runs = _plan()
     _progress(f"true plant (seed {seed}); {len(runs) + 1} experiments; effects: "
@@ -328,7 +354,7 @@ def make_lab_dataset(
     write_dataset(
         out, experiments, metadata={"name": out.name, "source": "rotpend lab (virtual lab)", "h": H}
     )
-    _write_truth(out, plant, nominal, seed=seed, hidden=hidden, chains=chains)
+    _write_truth(out, plant, nominal, seed=seed, hidden=hidden, chains=chains, shapes=shaped)
     _progress(
         f"wrote {len(experiments)} experiments to {out}; truth beside it: {truth_paths(out)[0].name}",
         progress,
@@ -350,6 +376,7 @@ def _write_truth(
     seed: int,
     hidden: list[tuple[str, str, float]],
     chains: Mapping[str, SensorChain],
+    shapes: Sequence[tuple[str, str, float]] = (),
 ) -> None:
     toml_path, xml_path = truth_paths(out)
     rigid = plant.copy()  # the backlash rotor's inertia back on link 1: the combinations a fit sees
@@ -374,6 +401,9 @@ def _write_truth(
         },
     }
     rows = [{"name": n, "joint": j, "value": v, "unit": EFFECTS[n].unit} for n, j, v in hidden]
+    if shapes:
+        tables["truth"]["shapes"] = {f"{label}@{j}": v for label, j, v in shapes}
+        tables["truth"]["timestep"] = float(plant.option.timestep)
     if any(n == "backlash" for n, _, _ in hidden):
         tables["truth"]["note"] = (
             "backlash moves a rotor share of I1 into armature on theta1 (twin.effects); [parameters] and "
@@ -412,6 +442,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--effect-joint", action="append", metavar="NAME=JOINT", help="put effect NAME on JOINT (or actuator)"
     )
+    parser.add_argument("--shape", action="append", metavar="EFFECT.NAME=VALUE",
+                        help="a hidden effect's shape (repeatable; twin.shapes): backlash.rotor=KG_M2, the "
+                        "inertia on the motor side of the play")  # fmt: skip
     parser.add_argument("--seed", type=random_seed, default=0, help="plant and noise seed (default 0)")
     parser.add_argument("--model", type=Path, default=None,
                         help="nominal MJCF (default: the shipped twin); a rig driven by torque sources only "
@@ -436,8 +469,14 @@ def run(args: argparse.Namespace) -> int:
         except ValueError:
             raise OptionError(f"--effect {name}={text}: value must be a number") from None
     joints = _pairs(args.effect_joint, "--effect-joint")
+    shapes = {}
+    for name, text in _pairs(args.shape, "--shape").items():
+        try:
+            shapes[name] = float(text)
+        except ValueError:
+            raise OptionError(f"--shape {name}={text}: value must be a number") from None
     out = make_lab_dataset(args.out, effects=effects, effect_joints=joints, seed=args.seed, model=args.model,
-                           progress=True)  # fmt: skip
+                           progress=True, shapes=shapes)  # fmt: skip
     toml_path, xml_path = truth_paths(out)
     summary = {"dataset": str(out), "truth": str(toml_path), "truth_model": str(xml_path), "seed": args.seed,
                "effects": effects}  # fmt: skip

@@ -276,6 +276,14 @@ def effect_coordinates(spec: mujoco.MjSpec, group: str) -> list[FitParameter]:
     ]
 
 
+def shape_coordinates(spec: mujoco.MjSpec, labels: Sequence[str]) -> list[FitParameter]:
+    """A FitParameter for each effect shape of ``labels`` ("backlash.rotor@theta1", twin.shapes),
+    bounded by what ``spec`` can simulate (identification.diagnosis.candidate.shape_parameter)."""
+    from identification.diagnosis.candidate import shape_parameter
+
+    return [shape_parameter(spec, label) for label in labels]
+
+
 def _follow_link2(spec: mujoco.MjSpec, k: float) -> None:
     """Scale the torque-like effects on theta2 (twin.effects.size_scale "g2": friction, drag,
     armature) by k, as a stage coordinate scales link 2 (P2, g2, b2 by k): the free swings'
@@ -601,6 +609,7 @@ def identify(
     stage_intervals: bool = True,
     fresh_intervals: bool = True,
     polish_start: tuple[mujoco.MjSpec, Mapping[str, Mapping[str, tuple[float, ...]]]] | None = None,
+    shapes: Sequence[str] = (),
 ) -> IdentifyResult:
     """Staged identification of ``spec``'s nine combinations from the dataset's train runs.
 
@@ -623,7 +632,8 @@ def identify(
     (identification.fitting.fit ``fresh_jacobian``). ``polish_start``: a second start for the
     polish, a model of ``spec``'s structure and its runs' initial states (by run name); the polish
     starts from whichever of it and the stages' end has the lower cost on the polish runs, so a
-    refit of a fitted model never ends above that model.
+    refit of a fitted model never ends above that model. ``shapes``: effect shapes
+    ("backlash.rotor@theta1", twin.shapes) the polish fits as well.
 
     Stage 3 first fits the first ``_HORIZON`` s of each unconstrained run, then the whole runs
     from there: a swing-up is chaotic, and from start values a few percent off the whole run's
@@ -698,7 +708,7 @@ def identify(
             continue
 
         def coords(q: IdentifiableParameters, s: mujoco.MjSpec, base_coords=base_coords, group=group) -> list[FitParameter]:
-            return base_coords(q) + effect_coordinates(s, group)
+            return base_coords(q) + effect_coordinates(s, group) + (shape_coordinates(s, shapes) if group == "polish" else [])
 
         _say(f"identify: {title} ({len(exps)} runs)", quiet)
         t0 = time.perf_counter()

@@ -73,6 +73,7 @@ def measure_diagnose(*, quick: bool = False) -> list[dict[str, str]]:
 def measure_demo(*, quick: bool = False) -> list[dict[str, str]]:
     """The demo's end-to-end time and its final test NRMSE as table rows."""
     r = run_demo(quick=quick)
+    print(r["summary"], file=sys.stderr)  # the README's quickstart output, from this run
     res = r["result"]
     steps = [s for s in res.steps if s.model is not None]
     command = "python scripts/bench_diagnose.py" + (" --quick" if quick else "")

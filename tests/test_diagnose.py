@@ -86,6 +86,26 @@ def _refit(effect, joint, *, train, test=None, value=1e-3, typical=(2e-4, 4e-3),
                  cost=_scores(train).chi2, xml="")  # fmt: skip
 
 
+def test_a_decision_says_when_the_accepted_effect_leaves_the_residual_above_the_floor():
+    from identification.diagnosis.select import floor_band
+    from identification.diagnosis.text import describe
+
+    null = _refit(None, "", train=1.50)
+    # 20000 white samples of one signal: noise reaches 1 + 2.78 sqrt(2 / 20000) = 1.028
+    band = floor_band(_scores(1.0))
+    assert band == pytest.approx(1.0 + 2.7822 * math.sqrt(2 / 20000), rel=1e-4)
+    partial = decide(null, [_refit("backlash", "theta1", train=1.20, test=1.20, value=0.03, typical=(5e-3, 0.1))],
+                     _scores(1.5))  # fmt: skip
+    assert partial.missing and partial.above_floor_after
+    assert partial.after_mse == pytest.approx(1.20) and partial.after_band == pytest.approx(band)
+    assert "still above the noise floor" in describe(partial)
+    whole = decide(null, [_refit("backlash", "theta1", train=1.01, test=1.01, value=0.03, typical=(5e-3, 0.1))],
+                   _scores(1.5))  # fmt: skip
+    assert whole.missing and not whole.above_floor_after
+    assert "still above" not in describe(whole)
+    assert not decide(null, [], _scores(1.5)).above_floor_after  # no effect accepted: nothing to say
+
+
 def test_one_test_names_the_effect_that_passes_it():
     null = _refit(None, "", train=1.10)
     # LR = n ln(1.10 / 1.05) = 930 for the friction, well past the 9.0 of ALPHA; the drag's 97 too, but less
@@ -286,6 +306,32 @@ def test_hidden_effects_are_found_by_improve(tmp_path, hidden):
     assert set(found) == {(k, j) for k, (j, _) in hidden.items()}, [r.search.decision for r in result.rounds]
     for (name, joint), v in found.items():
         assert v == pytest.approx(effect_value(truth, name, joint=joint), rel=0.15), (name, v)
+    assert result.rounds[-1].search.decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].search.decision
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("rotor", "seed"), [(0.003, 3), (0.0045, 14)])
+def test_a_light_rotor_behind_a_backlash_is_fitted_at_the_timestep_it_needs(tmp_path, rotor, seed):
+    """Backlash hidden behind a rotor lighter than the library's (28 % and 42 % of the drive's
+    axis inertia against 62 %; RK4 at the twin's 2.5 ms cannot simulate either under the motor's
+    damping): improve names the backlash, its shape step fits the rotor at a finer timestep, both
+    within 15 %, and the next round is at the noise floor."""
+    from identification.diagnosis.improve import improve
+    from twin.shapes import shape_of, shape_value
+
+    out = make_lab_dataset(tmp_path / "data", effects={"backlash": 0.03}, shapes={"backlash.rotor": rotor}, seed=seed)
+    truth = load_spec(truth_paths(out)[1])
+    model = truth.copy()
+    add_effect(model, "backlash", 0.0, joint="theta1")
+    model.option.timestep = load_spec().option.timestep  # the twin's own integrator step
+    result = improve(model, list(load_dataset(out).experiments), out=tmp_path / "rounds", max_effects=1, quiet=True,
+                     shapes=True)  # fmt: skip
+    first = result.rounds[0]
+    assert (first.search.decision.effect, first.search.decision.joint) == ("backlash", "theta1"), first.search.decision
+    assert dict(((n, j), v) for n, j, v in result.effects)[("backlash", "theta1")] == pytest.approx(0.03, rel=0.15)
+    fit = first.shapes[0]
+    assert fit.kept and fit.timestep <= 0.0025 / 2 * (1 + 1e-9), fit  # 0.0045 needs h / 2, 0.003 h / 3
+    assert shape_value(first.joint.spec, shape_of("backlash", "rotor"), joint="theta1") == pytest.approx(rotor, rel=0.15)
     assert result.rounds[-1].search.decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].search.decision
 
 

@@ -123,3 +123,43 @@ def _applier(effect: str, joint: str):
 
     apply.__name__ = f"apply_{effect}_{joint}"
     return apply
+
+
+def shape_parameter(spec: mujoco.MjSpec, label: str) -> FitParameter:
+    """The shape ``label`` ("effect.name@joint", twin.shapes) of ``spec`` as a fit parameter
+    bounded by what ``spec`` can simulate (twin.shapes.shape_range), starting at its value. A trial
+    outside what the trial's own model can simulate (a fitted damping that moved the RK4 bound) is
+    an infeasible point of the fit."""
+    from twin.shapes import shape_range, shape_value
+
+    shape, joint = parse_shape(label)
+    lo, hi = shape_range(spec, shape, joint=joint)
+    return FitParameter(name=label, value=min(max(shape_value(spec, shape, joint=joint), lo), hi), lower=lo,
+                        upper=hi, scale=math.sqrt(lo * hi), unit=shape.unit, apply=_shape_applier(label))  # fmt: skip
+
+
+def parse_shape(label: str):
+    """(twin.shapes.Shape, joint) of a label "effect.name@joint"; ModelError naming it otherwise."""
+    from twin.shapes import shape_of
+
+    head, sep, joint = label.partition("@")
+    effect, dot, name = head.partition(".")
+    if not (sep and dot and joint):
+        raise ModelError(f"shape {label!r}: expected EFFECT.NAME@JOINT")
+    return shape_of(effect, name), joint
+
+
+def _shape_applier(label: str):
+    from twin.errors import ParameterError
+    from twin.shapes import set_shape
+
+    shape, joint = parse_shape(label)
+
+    def apply(spec: mujoco.MjSpec, value: float) -> None:
+        try:
+            set_shape(spec, shape, value, joint=joint)
+        except ModelError as err:
+            raise ParameterError(str(err)) from None
+
+    apply.__name__ = f"apply_{shape.effect}_{shape.name}_{joint}"
+    return apply

@@ -8,6 +8,9 @@ Each round is a diagnosis (identification.diagnosis.search). When it names a mis
    parameters where the missing one had pushed them; refitting them all together undoes that.
 2. backward step: every earlier effect is tested again by the same likelihood-ratio test, now that
    the later ones are in, and dropped if the model without it is as good.
+   Then, when asked for (``shapes``), the shape step: the accepted effect's shape parameters (a
+   backlash's rotor inertia) freed and kept by the same test, at a finer timestep when the shape
+   needs one (identification.diagnosis.shape_step).
 3. the refitted model is written to ``out/model_<k>_<effect>.xml`` and is the next round's model
    under test, its joint refit the next round's null. The joint refit, the backward step and the
    next round run on the windows of the runs chaotic on the accepted refit (which runs are chaotic
@@ -31,24 +34,28 @@ from identification.diagnosis.executor import Executor, LocalExecutor
 from identification.diagnosis.refit import Data, Refit, RefitTask, best_of, best_per, estimators, run_refits
 from identification.diagnosis.search import Search, diagnosis_data, search
 from identification.diagnosis.select import critical, lr_statistic
+from identification.diagnosis.shape_step import ShapeFit, shape_step
 from identification.experiments import Experiment
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
 from twin.effects import add_effect
 from twin.parameters import save_model, to_xml
 from twin.progress import say
 from twin.reproducible import on_one_blas_thread
+from twin.shapes import copy_shapes
 
 
 @dataclass(frozen=True)
 class Round:
     """One round: its ``search``, the joint refit after an accepted effect (None otherwise), the
-    effects the backward step removed, and the model written (None when nothing was added)."""
+    effects the backward step removed, the model written (None when nothing was added) and the
+    accepted effect's shape step (identification.diagnosis.shape_step)."""
 
     index: int
     search: Search = field(repr=False)
     joint: Refit | None = field(default=None, repr=False)
     removed: tuple[tuple[str, str], ...] = ()
     model: Path | None = None
+    shapes: tuple[ShapeFit, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -74,6 +81,7 @@ def _from_reference(reference: mujoco.MjSpec, fitted: Refit) -> mujoco.MjSpec:
     out = reference.copy()
     for name, joint, value in fitted.effects:
         add_effect(out, name, value, joint=joint)
+    copy_shapes(fitted.spec, out)
     return out
 
 
@@ -134,11 +142,14 @@ def improve(
     quiet: bool = False,
     on_round: Callable[[Round], None] | None = None,
     stated_priors: bool | None = None,
+    shapes: bool = False,
 ) -> Improvement:
     """Rounds of diagnosis and refit (module doc) on ``spec``, models written to ``out``.
     ``reference``: the priors' centre and the joint refit's second start (default ``spec``);
     ``stated_priors`` (default: whether ``reference`` is given) selects the refits' estimators
-    (identification.diagnosis.refit.estimators); ``on_round`` is called after each round."""
+    (identification.diagnosis.refit.estimators); ``on_round`` is called after each round;
+    ``shapes`` runs the shape step after each accepted effect (its refits cost two to four more a
+    round, some at a finer timestep)."""
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     stated = reference is not None if stated_priors is None else stated_priors
@@ -168,8 +179,13 @@ def improve(
             joint, removed = backward(joint, (accepted.added.effect, accepted.added.joint), data,  # type: ignore[union-attr]
                                       reference=reference, priors=priors, max_nfev=max_nfev, executor=executor,
                                       stated_priors=stated)  # fmt: skip
+            shaped: tuple[ShapeFit, ...] = ()
+            if shapes:
+                joint, shaped = shape_step(joint, (accepted.added.effect, accepted.added.joint), data,  # type: ignore[union-attr]
+                                           reference=reference, priors=priors, max_nfev=max_nfev, executor=executor,
+                                           stated_priors=stated)  # fmt: skip
             final = save_model(joint.spec, out / f"model_{k}_{accepted.added.effect}.xml")  # type: ignore[union-attr]
-            rounds.append(Round(k, s, joint, removed, final))
+            rounds.append(Round(k, s, joint, removed, final, shaped))
             if on_round:
                 on_round(rounds[-1])
             model, null = joint.spec, joint

@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 from identification.compare import estimated_predictions
-from identification.diagnosis.candidate import Candidate, effect_parameter
+from identification.diagnosis.candidate import Candidate, effect_parameter, shape_parameter
 from identification.diagnosis.noise import Scores, score
 from identification.experiments import Experiment
 from identification.fitting import FitParameter, FitResult, fit
@@ -37,6 +37,7 @@ from twin.effects import EFFECTS, add_effect, effect_value, effects_present
 from twin.errors import ParameterError
 from twin.mjwarnings import collected_warnings
 from twin.parameters import to_xml
+from twin.shapes import copy_shapes, shapes_present
 
 
 @dataclass(frozen=True)
@@ -50,7 +51,8 @@ class Refit:
     one's value over its start. ``cost``: the MAP objective in noise units, the data's chi2
     (``train.chi2``) plus the priors' sum of squared z-scores. ``initial``: the fitted initial
     state per train window. ``jacobian``/``residual``: the fit's at its end point, kept for a score
-    test (None unless asked for).
+    test (None unless asked for). ``shapes``: every effect shape in the fitted model (label
+    "effect.name@joint", value; twin.shapes) and ``timestep`` its integrator's step (s).
     """
 
     added: Candidate | None
@@ -69,6 +71,8 @@ class Refit:
     start: str = ""
     jacobian: np.ndarray | None = field(default=None, repr=False)
     residual: np.ndarray | None = field(default=None, repr=False)
+    shapes: tuple[tuple[str, float], ...] = ()
+    timestep: float = math.nan
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.cost) or self.cost < 0:
@@ -103,10 +107,11 @@ def prior_reference(reference: mujoco.MjSpec, spec: mujoco.MjSpec) -> mujoco.MjS
 
 def fit_parameters(
     spec: mujoco.MjSpec, *, reference: mujoco.MjSpec, priors: PriorWidths | None = DEFAULT_PRIORS,
-    added: Candidate | None = None, size: float | None = None,
+    added: Candidate | None = None, size: float | None = None, shapes: Sequence[str] = (),
 ) -> list[FitParameter]:
     """The rig's physical parameters (priors centred on ``reference``), every effect in ``spec``
-    at its size, and ``added`` starting at ``size`` (``spec`` must have it at that size already)."""
+    at its size, ``added`` starting at ``size`` (``spec`` must have it at that size already), and
+    the effect shapes ``shapes`` (labels, twin.shapes) at their values."""
     params = rig_fit_parameters(spec, priors=priors, reference=prior_reference(reference, spec))
     for name, joint, value in effects_present(spec):
         if added is not None and (name, joint) == (added.effect, added.joint):
@@ -114,7 +119,7 @@ def fit_parameters(
         params.append(effect_parameter(name, joint, value, typical=EFFECTS[name].typical_range(joint, spec)))
     if added is not None:
         params.append(effect_parameter(added.effect, added.joint, float(size), typical=added.typical))
-    return params
+    return params + [shape_parameter(spec, label) for label in shapes]
 
 
 @dataclass(frozen=True)
@@ -162,7 +167,8 @@ class RefitTask:
     runs, the priors' centre (MJCF) and widths, the estimator, the candidate added at start size
     ``size`` (None: the model's own structure), the windows' initial states, the line searches
     (see :func:`refit`), whether to keep the Jacobian, and a label for the start. ``from_model``:
-    a staged refit starts from the combinations of the start model (else of the priors' centre)."""
+    a staged refit starts from the combinations of the start model (else of the priors' centre);
+    ``shapes``: effect shapes fitted too (labels, twin.shapes)."""
 
     xml: str
     data: Data
@@ -179,6 +185,7 @@ class RefitTask:
     start: str = ""
     from_model: bool = True
     nthread: int = 1
+    shapes: tuple[str, ...] = ()
 
 
 def run_refit(task: RefitTask) -> Refit:
@@ -189,7 +196,7 @@ def run_refit(task: RefitTask) -> Refit:
     return refit(spec, task.data, reference=reference, added=task.added, size=task.size, priors=task.priors,
                  max_nfev=task.max_nfev, nthread=task.nthread, keep_jacobian=task.keep_jacobian, initial=task.initial,
                  search=task.search, start_from=spec if task.from_model else None, start=task.start,
-                 estimator=task.estimator, stated_priors=task.stated_priors)  # fmt: skip
+                 estimator=task.estimator, stated_priors=task.stated_priors, shapes=task.shapes)  # fmt: skip
 
 
 def run_refits(executor, tasks: Sequence[RefitTask], *, on_done=None) -> list[Refit]:
@@ -231,8 +238,10 @@ def refit(
     start: str = "",
     estimator: Estimator | None = None,
     stated_priors: bool = False,
+    shapes: Sequence[str] = (),
 ) -> Refit:
-    """MAP refit of ``spec`` (plus ``added`` at start size ``size``) on ``data`` (module doc).
+    """MAP refit of ``spec`` (plus ``added`` at start size ``size``, and with the effect shapes
+    ``shapes`` free: labels, twin.shapes) on ``data`` (module doc).
 
     Every window starts from ``initial`` (per train window {joint: (angle rad, velocity rad/s)}),
     or from the states fitted to it on ``spec`` with the parameters held: started from its first
@@ -255,7 +264,8 @@ def refit(
         try:
             out = staged_refit(spec, data, reference=start_from if start_from is not None else reference,
                                added=added, size=size, max_nfev=max_nfev, nthread=nthread,
-                               keep_jacobian=keep_jacobian, search=search, start=start, initial=initial)  # fmt: skip
+                               keep_jacobian=keep_jacobian, search=search, start=start, initial=initial,
+                               shapes=shapes)  # fmt: skip
             return with_prior_terms(out, reference=reference, priors=priors) if stated_priors else out
         except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
             start = f"{start}: MAP from the model (the staged refit failed: {err})"
@@ -266,7 +276,7 @@ def refit(
         base = searched(spec, data, added=added, size=size, search=search, initial=initial, nthread=nthread)
         if added is not None:
             size = effect_value(base, added.effect, joint=added.joint)
-        params = fit_parameters(base, reference=reference, priors=priors, added=added, size=size)
+        params = fit_parameters(base, reference=reference, priors=priors, added=added, size=size, shapes=shapes)
         result = fit(base, data.train, params, estimate_initial=True, estimate_initial_angles=True,
                      initial=initial, weights=data.weights, max_nfev=max_nfev, nthread=nthread,
                      keep_jacobian=keep_jacobian)  # fmt: skip
@@ -349,7 +359,8 @@ def line_search(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, lo: fl
 def start_combinations(spec: mujoco.MjSpec, start: mujoco.MjSpec) -> mujoco.MjSpec:
     """Copy of ``spec`` (its structure and effects) with the identifiable combinations of ``start``,
     the reference km kept at ``spec``'s value, compared with any backlash gap closed
-    (identification.staged.gap_closed) as a fit of a rigid drive sees them."""
+    (identification.staged.gap_closed) as a fit of a rigid drive sees them; ``spec``'s timestep and
+    effect shapes are kept (twin.shapes.copy_shapes)."""
     from dataclasses import replace as with_values
 
     from identification.fitting import write_identifiable
@@ -362,6 +373,7 @@ def start_combinations(spec: mujoco.MjSpec, start: mujoco.MjSpec) -> mujoco.MjSp
     for name, joint, value in effects_present(spec):
         if name == "backlash":
             add_effect(out, name, value, joint=joint)
+    copy_shapes(spec, out)
     return out
 
 
@@ -373,7 +385,7 @@ after its stages 1-3 (identification.staged.identify): the stages give the polis
 def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, added: Candidate | None = None,
                  size: float | None = None, max_nfev: int = 8, nthread: int = 1, keep_jacobian: bool = False,
                  search: Sequence[tuple[str, str, float, float]] = (), start: str = "",
-                 initial: Sequence[Mapping[str, tuple[float, ...]]] | None = None) -> Refit:  # fmt: skip
+                 initial: Sequence[Mapping[str, tuple[float, ...]]] | None = None, shapes: Sequence[str] = ()) -> Refit:  # fmt: skip
     """The refit of a model in the rotpend form (twin.parameters: the nine identifiable
     combinations): its staged identification from ``reference``'s combinations with ``spec``'s
     effects (and ``added``, its size line-searched first, see :func:`refit`), stages 1-3 then
@@ -384,8 +396,8 @@ def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, a
     the combinations again. The polish starts from the better of the stages' end and ``spec``
     itself with the effects' searched sizes (:func:`own_start`). ``initial``: the train windows'
     states fitted on ``spec`` (a candidate's refit passes the null's), for the line search and
-    that second start; default: fitted here. No priors: the combinations' moves from ``spec`` are
-    in ``ratio``."""
+    that second start; default: fitted here. ``shapes``: effect shapes the polish fits too. No
+    priors: the combinations' moves from ``spec`` are in ``ratio``."""
     from identification.staged import gap_closed, identify
     from twin.parameters import read_identifiable
 
@@ -398,8 +410,9 @@ def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, a
         own = own_start(spec, base, data, added=added, initial=initial, nthread=nthread)
         res = identify(base, list(data.train), initialize=False, groups=("swing", "step", "free", "polish"),
                        mirror=False, max_nfev=max_nfev, polish_nfev=STAGED_POLISH, nthread=nthread, quiet=True,
-                       tables=False, stage_intervals=False, fresh_intervals=False, polish_start=own)  # fmt: skip
-        result = _staged_result(res, data, nthread=nthread, keep_jacobian=keep_jacobian)
+                       tables=False, stage_intervals=False, fresh_intervals=False, polish_start=own,
+                       shapes=shapes)  # fmt: skip
+        result = _staged_result(res, data, nthread=nthread, keep_jacobian=keep_jacobian, shapes=shapes)
     out = _scored(result, [], data, added=added, nthread=nthread, seconds=time.perf_counter() - t0, start=start)
     before, after = read_identifiable(gap_closed(start_spec)).as_dict(), read_identifiable(gap_closed(res.spec)).as_dict()
     key = added.label if added is not None else None
@@ -429,7 +442,7 @@ def own_start(spec: mujoco.MjSpec, base: mujoco.MjSpec, data: Data, *, added: Ca
     return own, {e.name: dict(x) for e, x in zip(data.train, initial, strict=True)}
 
 
-def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool) -> FitResult:
+def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool, shapes: Sequence[str] = ()) -> FitResult:
     """The fit to score a staged identification by: its last stage when that fitted every train
     run, else the runs' states fitted on its model; with ``keep_jacobian`` the Jacobian of every
     combination but the reference km, every effect and every state at its end point."""
@@ -444,6 +457,7 @@ def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool) -> Fit
     params = list(identifiable_parameters([n for n in IDENTIFIABLE if n != "km" and getattr(ident, n) > 0], ident,
                                           prior=read_parameters(res.spec)))  # fmt: skip
     params += [effect_parameter(n, j, v, typical=EFFECTS[n].typical_range(j, res.spec)) for n, j, v in effects_present(res.spec)]
+    params += [shape_parameter(res.spec, label) for label in shapes]
     return fit(res.spec, data.train, params if keep_jacobian else [], estimate_initial=True,
                estimate_initial_angles=True, initial=last.initial if whole else None, weights=data.weights,
                max_nfev=0 if whole else 5, nthread=nthread, keep_jacobian=keep_jacobian)  # fmt: skip
@@ -484,4 +498,6 @@ def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, ad
         start=start,
         jacobian=result.jacobian,
         residual=result.residual,
+        shapes=tuple((shape.label(joint), float(v)) for shape, joint, v in shapes_present(fitted)),
+        timestep=float(fitted.option.timestep),
     )

@@ -59,7 +59,10 @@ class Decision:
     ``threshold`` its critical value; ``implausible`` the parameters of the null refit beyond the
     prior level (name, z), ``moved`` those without a prior that moved beyond the flagging ratio
     from their start (name, fitted / start); ``mse`` the null refit's test mean squared residual in noise
-    variances (the median over its signals) and ``floor_band`` the largest that noise reaches at the test level."""
+    variances (the median over its signals) and ``floor_band`` the largest that noise reaches at the test level;
+    ``after_mse`` and ``after_band`` the same two of the accepted effect's refit (NaN unless an
+    effect is missing): an effect can be the right one and still leave an error above the floor
+    (its shape not the library's, or a second effect missing), and the next round looks again."""
 
     reason: Reason
     statistic: float
@@ -72,6 +75,8 @@ class Decision:
     interval: tuple[float, float] = (math.nan, math.nan)
     implausible: tuple[tuple[str, float], ...] = ()
     moved: tuple[tuple[str, float], ...] = ()
+    after_mse: float = math.nan
+    after_band: float = math.nan
 
     def __post_init__(self) -> None:
         if not isinstance(self.reason, Reason):
@@ -82,6 +87,23 @@ class Decision:
     @property
     def missing(self) -> bool:
         return self.reason is Reason.EFFECT_MISSING
+
+    @property
+    def above_floor_after(self) -> bool:
+        """Whether the accepted effect's refit leaves the held-out residual above the noise floor."""
+        return self.missing and self.after_mse > self.after_band
+
+
+def decision_dict(d: Decision) -> dict[str, object]:
+    """``d`` as JSON-ready values (NaN as None)."""
+    def num(x: float) -> float | None:
+        return float(x) if math.isfinite(x) else None
+
+    return {"reason": d.reason.value, "effect": d.effect, "joint": d.joint, "size": num(d.size),
+            "interval": [num(v) for v in d.interval], "statistic": num(d.statistic), "threshold": num(d.threshold),
+            "test_mse_over_noise": num(d.mse), "floor_band": num(d.floor_band), "implausible": dict(d.implausible),
+            "moved": dict(d.moved), "after_test_mse_over_noise": num(d.after_mse), "after_floor_band": num(d.after_band),
+            "above_floor_after": d.above_floor_after}  # fmt: skip
 
 
 def lr_statistic(null: Scores, null_prior: float, other: Scores, other_prior: float) -> float:
@@ -159,7 +181,8 @@ def decide(null: Refit, refits: Sequence[Refit], current: Scores, *, current_pri
     if tried and statistic_of(tried[0], null) > critical(1):
         best = _simplest(tried[0], tried)
         return Decision(Reason.EFFECT_MISSING, statistic_of(best, null), critical(1), effect=best.added.effect,  # type: ignore[union-attr]
-                        joint=best.added.joint, size=best.value, interval=best.interval(), **common)  # type: ignore[union-attr, arg-type]
+                        joint=best.added.joint, size=best.value, interval=best.interval(),  # type: ignore[union-attr]
+                        after_mse=best.test.median_mse, after_band=floor_band(best.test), **common)  # type: ignore[arg-type]
     best_lr = statistic_of(tried[0], null) if tried else 0.0
     if flags:
         return Decision(Reason.PARAMETERS_IMPLAUSIBLE, max(abs(z) for _, z in flags), z_limit(), **common)  # type: ignore[arg-type]

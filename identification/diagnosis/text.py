@@ -12,8 +12,11 @@ def describe(d: Decision) -> str:
     if d.reason is Reason.EFFECT_MISSING:
         card = EFFECTS[d.effect]  # type: ignore[index]
         lo, hi = d.interval
+        left = (f" With it the held-out residual is still above the noise floor (test MSE {d.after_mse:.3g} noise "
+                f"variances, noise reaches {d.after_band:.3g}): its shape may not be the library's, or another effect "
+                "is missing." if d.above_floor_after else "")  # fmt: skip
         return (f"Missing effect: {card.title} on {d.joint}, size {d.size:.4g} {card.unit} "
-                f"(95% {lo:.4g} to {hi:.4g}; {test}).")  # fmt: skip
+                f"(95% {lo:.4g} to {hi:.4g}; {test}).{left}")  # fmt: skip
     if d.reason is Reason.PARAMETERS_IMPLAUSIBLE:
         names = ", ".join([f"{n} at {z:+.1f} sd" for n, z in d.implausible]
                           + [f"{n} at {q:.3g}x its start" for n, q in d.moved])  # fmt: skip
@@ -38,3 +41,20 @@ def implausible_note(d: Decision) -> str:
 
 
 
+
+
+def shape_note(fits) -> str:
+    """A note on the accepted effect's shape step (identification.diagnosis.shape_step.ShapeFit
+    values; '' when none ran)."""
+    from twin.shapes import shape_of
+
+    parts = []
+    for f in fits:
+        shape = shape_of(*f.label.split("@")[0].split("."))
+        if not f.kept:
+            parts.append(f"its shape {f.label} stays the library's (LR {f.statistic:.1f})")
+            continue
+        bound = ", on the least that timestep can simulate" if f.on_bound else ""
+        parts.append(f"its shape {f.label} fitted at {f.value:.4g} {shape.unit} (LR {f.statistic:.1f}; "
+                     f"timestep {f.timestep * 1e3:.4g} ms{bound})")  # fmt: skip
+    return ("The effect's " + "; ".join(parts).removeprefix("its ") + ".") if parts else ""
