@@ -34,8 +34,9 @@ quarter of the least RK4 allows at the model's own step) is below the inertia of
 shaft and coupling on a drive of this size; the fit then ends on that bound and says so."""
 
 AT_BOUND = 1.02
-"""A shape within 2 % of its lower bound is on it: the golden-section and least-squares tolerances
-of a refit are finer than that (identification.diagnosis.refit.LINE_EVALUATIONS: +-2 %)."""
+"""A shape within 2 % of its lower bound is on it: a bounded least-squares step that wants to go
+below the bound ends on it, and the refit's own resolution of a size is about that
+(identification.diagnosis.refit.LINE_EVALUATIONS: +-2 %)."""
 
 
 @dataclass(frozen=True)
