@@ -86,6 +86,32 @@ def _refit(effect, joint, *, train, test=None, value=1e-3, typical=(2e-4, 4e-3),
                  cost=_scores(train).chi2, xml="")  # fmt: skip
 
 
+def test_the_screen_statistic_is_the_likelihood_ratio_of_the_refit_it_predicts():
+    """On a linear problem the screen's step is the refit: its statistic must be that refit's LR
+    (select.lr_statistic), however far from the noise floor the null sits (here 40 noise variances
+    per sample, where the chi2 drop over tau alone would be 40 times the LR)."""
+    from identification.diagnosis.screen import projector, screen_one
+    from identification.diagnosis.select import lr_statistic
+
+    rng = np.random.default_rng(4)
+    n = 4000
+    J = rng.standard_normal((n, 3))
+    signature = rng.standard_normal(n)
+    r = np.sqrt(40.0) * rng.standard_normal(n) + 0.3 * signature
+    Q = projector(J)
+    r -= Q @ (Q.T @ r)  # the null at its least-squares optimum: r orthogonal to its Jacobian
+    null = Scores(chi2=float(r @ r), n=n, tau=1.0, mean_nrmse=0.1, nrmse={})
+    cand = Candidate("dry_friction", "theta2", (1e-4, 1e-3))
+    probes = [(v, r - (v / 1e-3) * signature) for v in (2e-4, 5e-4, 8e-4)]  # r(v) = r - (v / v0) g
+    sc = screen_one(cand, probes, r, Q, null)
+    g = signature - Q @ (Q.T @ signature)
+    best = r - (float(g @ r) / float(g @ g)) * g  # the exact refit: the null's columns and the effect's
+    refit_scores = Scores(chi2=float(best @ best), n=n, tau=1.0, mean_nrmse=0.1, nrmse={})
+    assert sc.statistic == pytest.approx(lr_statistic(null, 0.0, refit_scores, 0.0), rel=1e-9)
+    assert sc.statistic < sc.drop / 30  # the drop in noise units is not the statistic
+    assert sc.size == pytest.approx(1e-3 * float(g @ r) / float(g @ g), rel=1e-9)
+
+
 def test_a_decision_says_when_the_accepted_effect_leaves_the_residual_above_the_floor():
     from identification.diagnosis.select import floor_band
     from identification.diagnosis.text import describe
@@ -117,6 +143,24 @@ def test_one_test_names_the_effect_that_passes_it():
     assert d.statistic == pytest.approx(20000 * math.log(1.10 / 1.05), rel=1e-9)
     assert d.threshold == pytest.approx(critical(1)) and critical(1) == pytest.approx(9.0, abs=0.01)
     assert d.interval[0] < d.size < d.interval[1]
+
+
+def test_a_candidate_is_credited_only_with_what_it_adds_to_a_refit_of_the_same_budget():
+    """The search refits the null's structure as it refits the candidates; the test's null is the
+    better of the two, so what the refit's iterations gain without any effect is not the effect's."""
+    from identification.diagnosis.search import _refits
+
+    class Canned:
+        def map(self, fn, tasks, on_done=None):
+            return [again, friction]
+
+    null = _refit(None, "", train=1.10)
+    again = _refit(None, "", train=1.0990)  # LR 18.2 over the null: iterations, no effect
+    friction = _refit("dry_friction", "theta2", train=1.0988)  # LR 21.8 over the null, 3.6 over again
+    test_null, refits = _refits(null, ["null again", "friction"], 1, Canned(), quiet=True)
+    assert test_null is again and refits == [friction]
+    assert decide(null, refits, _scores(1.10)).missing  # against the null it started from it would pass
+    assert not decide(test_null, refits, _scores(1.10)).missing
 
 
 def test_an_improvement_within_the_noise_is_not_an_effect():

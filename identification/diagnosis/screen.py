@@ -11,9 +11,17 @@ along d at a size s >= 0 is the Lagrange-multiplier (score) statistic
     drop = (P d . P r)^2 / (P d . P d)      (0 when the best s would be negative),
 
 and the probe itself, simulated in full, drops the cost by |P r|^2 - |P r(v)|^2 with the
-parameters re-linearized; the screen keeps the larger over the probes. Dividing by the residual's
-correlation time (identification.diagnosis.noise.correlation_time) makes it a chi-square-1
-statistic in effective samples. It ranks the candidates; only the refits decide.
+parameters re-linearized; the screen keeps the larger over the probes. Its statistic is the
+likelihood ratio the refit's test computes (identification.diagnosis.select.lr_statistic) for that
+drop,
+
+    statistic = n_eff ln(S / (S - drop)),
+
+S the null's train chi2 and n_eff its effective sample count (n over the residual's correlation
+time, identification.diagnosis.noise.correlation_time): chi-square with one degree of freedom, on
+the scale of the refit's LR whatever the residual's size in noise units (drop / tau alone would be
+that LR times S / n, hundreds of times it far from the floor). It ranks the candidates; only the
+refits decide.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ import numpy as np
 
 from identification.compare import simulate_experiments
 from identification.diagnosis.candidate import Candidate
+from identification.diagnosis.noise import Scores
 from identification.diagnosis.refit import Data, Refit
 from identification.experiments import Experiment
 from identification.objective import PENALTY
@@ -42,14 +51,21 @@ below the torques, change nothing)."""
 
 @dataclass(frozen=True)
 class Screen:
-    """A candidate's score test: the predicted drop of the null cost (chi2, noise units),
-    ``statistic`` = drop / tau (chi-square with one degree of freedom), and the size the step
-    reaches (the effect's unit)."""
+    """A candidate's score test: the predicted drop of the null cost (chi2, noise units), its
+    ``statistic`` (:func:`lr_of_drop`: chi-square with one degree of freedom, the refit test's
+    scale), and the size the step reaches (the effect's unit)."""
 
     candidate: Candidate
     drop: float
     statistic: float
     size: float
+
+
+def lr_of_drop(drop: float, null: Scores) -> float:
+    """The likelihood ratio n_eff ln(S / (S - drop)) of a drop of the null's train chi2 S (module
+    doc); infinite for a drop that reaches S."""
+    rest = null.chi2 - drop
+    return null.n_eff * math.log(null.chi2 / rest) if rest > 0 else math.inf
 
 
 def probe_sizes(candidate: Candidate) -> tuple[float, ...]:
@@ -93,8 +109,9 @@ def projector(jacobian: np.ndarray) -> np.ndarray:
 
 
 def screen_one(candidate: Candidate, probes: Sequence[tuple[float, np.ndarray | None]], r: np.ndarray,
-               Q: np.ndarray, tau: float) -> Screen:  # fmt: skip
-    """The score test of ``candidate`` (module doc) from its probes' data residuals."""
+               Q: np.ndarray, null: Scores) -> Screen:  # fmt: skip
+    """The score test of ``candidate`` (module doc) from its probes' data residuals; ``null``:
+    the null's train scores."""
     def perp(v: np.ndarray) -> np.ndarray:
         return v - Q @ (Q.T @ v)
 
@@ -113,7 +130,7 @@ def screen_one(candidate: Candidate, probes: Sequence[tuple[float, np.ndarray | 
         simulated = float(r_p @ r_p) - float(perp(rv_full) @ perp(rv_full))
         for drop, reached in ((linear, step), (simulated, size)):
             if drop > best.drop:
-                best = Screen(candidate, drop, drop / tau, reached)
+                best = Screen(candidate, drop, lr_of_drop(drop, null), reached)
     return best
 
 
@@ -131,5 +148,5 @@ def screen(null: Refit, candidates: Sequence[Candidate], data: Data, *, executor
     out = []
     for c in candidates:
         probes = [(v, rv) for (owner, v), rv in zip(owners, results, strict=True) if owner is c]
-        out.append(screen_one(c, probes, null.residual, Q, null.train.tau))
+        out.append(screen_one(c, probes, null.residual, Q, null.train))
     return sorted(out, key=lambda s: (-s.statistic, s.candidate.label))

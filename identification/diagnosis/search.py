@@ -7,7 +7,13 @@
    rotpend form, a MAP fit under priors for any other rig, both for the rotpend form when the
    priors are stated, the lower MAP cost kept).
 3. Score-test every candidate effect of the library at the null fit (identification.diagnosis.screen).
-4. Refit the :data:`REFIT_TOP` best-scoring candidates to convergence, each with every parameter.
+4. Refit the :data:`REFIT_TOP` best-scoring candidates, each with every parameter, from the null;
+   and the null's own structure from the null by the same refit ("parameters only"). A refit stops
+   after a budget of iterations, short of its optimum: the gain of a candidate's refit over the
+   null it started from holds what those iterations gain without any effect too (on the demo's
+   first round an LR of about 140 for every candidate, a sensor offset of no use included). The
+   test's null is the better of the two fits of the null's structure, so an effect is credited
+   only with what it adds to a refit of the same budget.
 5. Decide by one likelihood-ratio test (identification.diagnosis.select).
 
 The refits and the screen's probe simulations are independent tasks run by an executor
@@ -57,8 +63,9 @@ always first, and the refits cost one fit each."""
 
 @dataclass(frozen=True)
 class Search:
-    """A diagnosis round: the ``decision``, the ``null`` refit, every candidate's screen (best
-    first), the refits (best statistic first), the model under test's test-window scores
+    """A diagnosis round: the ``decision``, the test's ``null`` (the better of the null refit and
+    its refit as the candidates, module doc step 4), every candidate's screen (best first), the
+    refits (best statistic first), the model under test's test-window scores
     (``current``), the noise floor (rad per joint) and the wall time."""
 
     decision: Decision
@@ -167,10 +174,12 @@ def search(
                            from_model=False, start=f"model under test, {e.value}") for e in ests]  # fmt: skip
         null = best_of(run_refits(executor, tasks))
     screens = _screens(null, cands, data, executor, quiet)
+    again = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, initial=null.initial,
+                       start=f"the null, refitted as the candidates, {e.value}") for e in ests]  # fmt: skip
     tasks = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, added=sc.candidate,
                        size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)), initial=null.initial)
              for sc in to_refit(screens) for e in ests]  # fmt: skip
-    refits = _refits(null, tasks, len(ests), executor, quiet)
+    null, refits = _refits(null, again + tasks, len(ests), executor, quiet)
     # the same prior terms on both sides: a staged refit (rotpend form) has none
     decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors) if null.prior_z else 0.0)
     return Search(decision=decision, null=null, screens=tuple(screens), refits=tuple(refits), current=current,
@@ -187,18 +196,24 @@ def _screens(null: Refit, cands: Sequence[Candidate], data: Data, executor: Exec
     return out
 
 
-def _refits(null: Refit, tasks: Sequence[RefitTask], per: int, executor: Executor, quiet: bool) -> list[Refit]:
-    """The candidates' refits (``per`` consecutive tasks per candidate, one per estimator, the
-    lower MAP cost kept), best statistic first."""
+def _refits(null: Refit, tasks: Sequence[RefitTask], per: int, executor: Executor,
+            quiet: bool) -> tuple[Refit, list[Refit]]:  # fmt: skip
+    """The test's null and the candidates' refits, best statistic first: ``tasks`` are ``per``
+    consecutive tasks per refit (one per estimator, the lower MAP cost kept), the first ``per`` of
+    them the null's structure refitted from ``null``; the test's null is the better of ``null``
+    and that refit (module doc, step 4)."""
     from identification.diagnosis.select import statistic_of
 
     with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
         done = run_refits(executor, tasks, on_done=lambda _i, _r: bar.update())
-    out = best_per(done, per)
+    again, *out = best_per(done, per)
+    say(f"  refit {again.label:<28} {'':>18} LR {statistic_of(again, null):10.1f}  test MSE/noise "
+        f"{again.test.mse:.2f}  ({again.seconds:.0f} s, {again.start})", quiet=quiet)  # fmt: skip
+    null = best_of([null, again])
     for r in out:
         say(f"  refit {r.label:<28} size {r.value:.4g} {r.added.unit}  LR {statistic_of(r, null):10.1f}  "  # type: ignore[union-attr]
             f"test MSE/noise {r.test.mse:.2f}  ({r.seconds:.0f} s, {r.start})", quiet=quiet)
-    return sorted(out, key=lambda r: (-statistic_of(r, null), r.label))
+    return null, sorted(out, key=lambda r: (-statistic_of(r, null), r.label))
 
 
 class _Counting:
