@@ -263,6 +263,13 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path)
                               current.mean_nrmse("train")))  # fmt: skip
             continue
         new = r.joint.spec
+        if not d.missing:  # parameters_off: the refit of the model's own structure is kept
+            after = compare(new, experiments, model_name="refitted parameters", initial="rest")
+            steps.append(Step(None, "", 0.0, current.mean_nrmse("test"), after.mean_nrmse("test"), describe(d),
+                              r.model, after.mean_nrmse("train"), held_out_nrmse(new, experiments).nrmse))  # fmt: skip
+            comparisons.append(after)
+            current, spec, path = after, new, r.model
+            continue
         after = compare(new, experiments, model_name=f"+{d.effect}@{d.joint}", initial="rest")
         size = dict(((n, j), v) for n, j, v in r.joint.effects).get((d.effect, d.joint), d.size)
         steps.append(Step(d.effect, d.joint, size, current.mean_nrmse("test"), after.mean_nrmse("test"), describe(d),

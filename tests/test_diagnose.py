@@ -465,6 +465,28 @@ def test_improve_writes_each_round_and_ctrl_c_keeps_the_finished_ones(tmp_path):
     assert effect_value(load_spec(first.model), "dry_friction", joint="theta2") == pytest.approx(size)
 
 
+def test_improve_keeps_the_refitted_parameters_when_they_were_off(tmp_path):
+    """No effect hidden, link 2's damping 1.6 times the truth's in the model under test: no
+    candidate passes, the refit of the model's own structure beats it on the held-out runs
+    (``parameters_off``), and improve writes that refit as the final model, its damping back near
+    the truth."""
+    from dataclasses import replace as with_values
+
+    from identification.diagnosis.improve import improve
+    from twin.parameters import read_parameters, write_parameters
+
+    exps, truth, _ = _lab(tmp_path, {}, seed=2)
+    runs = [e for e in exps if e.kind in ("free_swing", "step", "chirp")]
+    wrong = write_parameters(truth.copy(), with_values(read_parameters(truth), b2=1.6 * read_parameters(truth).b2))
+    result = improve(wrong, runs, out=tmp_path / "rounds", effects=["sensor_offset"], max_effects=1, max_nfev=5,
+                     quiet=True)  # fmt: skip
+    (last,) = result.rounds
+    assert last.search.decision.reason is Reason.PARAMETERS_OFF, last.search.decision
+    assert last.model is not None and last.model.name == "model_1_parameters.xml" and result.final == last.model
+    b2 = read_parameters(load_spec(last.model)).b2
+    assert b2 == pytest.approx(read_parameters(truth).b2, rel=0.15)
+
+
 def test_stated_priors_add_the_map_fit_to_a_rotpend_form_refit():
     """The staged identification alone without stated priors; with them the MAP fit too (it pulls a
     combination that absorbed a missing effect back under the priors); another rig: the MAP fit."""

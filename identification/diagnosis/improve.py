@@ -17,8 +17,10 @@ Each round is a diagnosis (identification.diagnosis.search). When it names a mis
    depends on the structure: a backlash makes more of them so; the joint refit has that structure
    and differs from the accepted refit by a refit's step, which can tip a run near the line).
 
-The rounds end at a decision other than ``effect_missing`` or after ``max_effects`` effects. Ctrl-C
-keeps every finished round's model and returns what is done (``Improvement.interrupted``).
+The rounds end at a decision other than ``effect_missing`` or after ``max_effects`` effects. A last
+round that decides ``parameters_off`` (its refit of the model's own structure beats the model under
+test on the held-out runs) writes that refit, ``out/model_<k>_parameters.xml``, as the final model.
+Ctrl-C keeps every finished round's model and returns what is done (``Improvement.interrupted``).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import mujoco
 from identification.diagnosis.executor import Executor, LocalExecutor
 from identification.diagnosis.refit import Data, Refit, RefitTask, best_of, best_per, estimators, run_refits
 from identification.diagnosis.search import Search, diagnosis_data, search
-from identification.diagnosis.select import critical, lr_statistic
+from identification.diagnosis.select import Reason, critical, lr_statistic
 from identification.diagnosis.shape_step import ShapeFit, shape_step
 from identification.experiments import Experiment
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
@@ -46,9 +48,10 @@ from twin.shapes import copy_shapes
 
 @dataclass(frozen=True)
 class Round:
-    """One round: its ``search``, the joint refit after an accepted effect (None otherwise), the
-    effects the backward step removed, the model written (None when nothing was added) and the
-    accepted effect's shape step (identification.diagnosis.shape_step)."""
+    """One round: its ``search``, the joint refit after an accepted effect (or the refit of the
+    model's own structure that a ``parameters_off`` decision keeps; None otherwise), the effects
+    the backward step removed, the model written (None when nothing was written) and the accepted
+    effect's shape step (identification.diagnosis.shape_step)."""
 
     index: int
     search: Search = field(repr=False)
@@ -123,6 +126,14 @@ def backward(joint: Refit, keep: tuple[str, str], data: Data, *, reference: mujo
     return (weakest, (dropped,)) if lr <= critical(1) else (joint, ())
 
 
+def _last_round(k: int, s: Search, out: Path) -> Round:
+    """The round that ends the rounds: with the test's null written as ``model_<k>_parameters.xml``
+    when the decision is ``parameters_off`` (module doc)."""
+    if s.decision.reason is not Reason.PARAMETERS_OFF:
+        return Round(k, s)
+    return Round(k, s, s.null, model=save_model(s.null.spec, out / f"model_{k}_parameters.xml"))
+
+
 def _names(data: Data) -> list[str]:
     return [e.name for e in data.train]
 
@@ -167,7 +178,8 @@ def improve(
                        null=null, data=data, max_nfev=max_nfev, stated_priors=stated, quiet=quiet)  # fmt: skip
             accepted = s.accepted
             if accepted is None or k > max_effects:
-                rounds.append(Round(k, s))
+                rounds.append(_last_round(k, s, out))
+                final = rounds[-1].model or final
                 if on_round:
                     on_round(rounds[-1])
                 break

@@ -11,9 +11,9 @@
    and the null's own structure from the null by the same refit ("parameters only"). A refit stops
    after a budget of iterations, short of its optimum: the gain of a candidate's refit over the
    null it started from holds what those iterations gain without any effect too (on the demo's
-   first round an LR of about 140 for every candidate, a sensor offset of no use included). The
-   test's null is the better of the two fits of the null's structure, so an effect is credited
-   only with what it adds to a refit of the same budget.
+   first round the null's structure refitted so gains LR 136.5 over the null, against a level of
+   9). The test's null is the better of the two fits of the null's structure, so an effect is
+   credited only with what it adds to a refit of the same budget.
 5. Decide by one likelihood-ratio test (identification.diagnosis.select).
 
 The refits and the screen's probe simulations are independent tasks run by an executor
