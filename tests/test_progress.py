@@ -134,7 +134,8 @@ def test_identify_on_a_terminal_draws_a_bar(tmp_path):
 @pytest.mark.parametrize("terminal", [False, True])
 def test_diagnose_refits_show_a_bar_on_a_terminal_and_lines_otherwise(tmp_path, monkeypatch, terminal):
     """The search's score test and refits: a tqdm bar for each on a terminal, plain lines in a log;
-    either way one result line per refitted candidate."""
+    either way one result line per refitted candidate and one for the null's own structure refitted
+    as they are (the test's null)."""
     from identification.dataset import load_dataset
     from identification.diagnosis.candidate import Candidate
     from identification.diagnosis.search import search, to_refit
@@ -149,8 +150,9 @@ def test_diagnose_refits_show_a_bar_on_a_terminal_and_lines_otherwise(tmp_path, 
     err = stream.getvalue()
     assert "2 candidates" in err and "refitting the model's own structure" in err
     refit_lines = [ln for ln in err.splitlines() if ln.lstrip().startswith("refit ")]
-    assert len(refit_lines) == len(found.refits)
-    assert {ln.split()[1] for ln in refit_lines} == {r.label for r in found.refits}
+    assert len(refit_lines) == len(found.refits) + 1
+    assert refit_lines[0].split()[1:3] == ["parameters", "only"]
+    assert {ln.split()[1] for ln in refit_lines[1:]} == {r.label for r in found.refits}
     assert all("LR" in ln and "test MSE/noise" in ln for ln in refit_lines), refit_lines
     if terminal:
         assert re.search(r"score test: +\d+%\|", err) and re.search(r"refits: +\d+%\|", err), err
