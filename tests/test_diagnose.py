@@ -103,7 +103,7 @@ def test_the_screen_statistic_is_the_likelihood_ratio_of_the_refit_it_predicts()
     null = Scores(chi2=float(r @ r), n=n, tau=1.0, mean_nrmse=0.1, nrmse={})
     cand = Candidate("dry_friction", "theta2", (1e-4, 1e-3))
     probes = [(v, r - (v / 1e-3) * signature) for v in (2e-4, 5e-4, 8e-4)]  # r(v) = r - (v / v0) g
-    sc = screen_one(cand, probes, r, Q, null)
+    sc = screen_one(cand, probes, r, Q, null.n_eff)
     g = signature - Q @ (Q.T @ signature)
     best = r - (float(g @ r) / float(g @ g)) * g  # the exact refit: the null's columns and the effect's
     refit_scores = Scores(chi2=float(best @ best), n=n, tau=1.0, mean_nrmse=0.1, nrmse={})

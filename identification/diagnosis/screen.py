@@ -17,8 +17,10 @@ drop,
 
     statistic = n_eff ln(S / (S - drop)),
 
-S the null's train chi2 and n_eff its effective sample count (n over the residual's correlation
-time, identification.diagnosis.noise.correlation_time): chi-square with one degree of freedom, on
+S the null's chi2 that the drop is of (its residual r: the train windows' and the priors' rows,
+so S - drop >= |P r(v)|^2 > 0) and n_eff the train windows' effective sample count (n over the
+residual's correlation time, identification.diagnosis.noise.correlation_time): chi-square with one
+degree of freedom, on
 the scale of the refit's LR whatever the residual's size in noise units (drop / tau alone would be
 that LR times S / n, hundreds of times it far from the floor). It ranks the candidates; only the
 refits decide.
@@ -35,7 +37,6 @@ import numpy as np
 
 from identification.compare import simulate_experiments
 from identification.diagnosis.candidate import Candidate
-from identification.diagnosis.noise import Scores
 from identification.diagnosis.refit import Data, Refit
 from identification.experiments import Experiment
 from identification.objective import PENALTY
@@ -61,11 +62,11 @@ class Screen:
     size: float
 
 
-def lr_of_drop(drop: float, null: Scores) -> float:
-    """The likelihood ratio n_eff ln(S / (S - drop)) of a drop of the null's train chi2 S (module
-    doc); infinite for a drop that reaches S."""
-    rest = null.chi2 - drop
-    return null.n_eff * math.log(null.chi2 / rest) if rest > 0 else math.inf
+def lr_of_drop(drop: float, total: float, n_eff: float) -> float:
+    """The likelihood ratio n_eff ln(S / (S - drop)) of a drop of the chi2 ``total`` = S (module
+    doc); infinite for a drop that reaches S (an exact fit)."""
+    rest = total - drop
+    return n_eff * math.log(total / rest) if rest > 0 else math.inf
 
 
 def probe_sizes(candidate: Candidate) -> tuple[float, ...]:
@@ -109,14 +110,14 @@ def projector(jacobian: np.ndarray) -> np.ndarray:
 
 
 def screen_one(candidate: Candidate, probes: Sequence[tuple[float, np.ndarray | None]], r: np.ndarray,
-               Q: np.ndarray, null: Scores) -> Screen:  # fmt: skip
-    """The score test of ``candidate`` (module doc) from its probes' data residuals; ``null``:
-    the null's train scores."""
+               Q: np.ndarray, n_eff: float) -> Screen:  # fmt: skip
+    """The score test of ``candidate`` (module doc) from its probes' data residuals; ``r``: the
+    null's residual, ``n_eff`` its train windows' effective sample count."""
     def perp(v: np.ndarray) -> np.ndarray:
         return v - Q @ (Q.T @ v)
 
     n_data = min(len(p) for _, p in probes if p is not None) if any(p is not None for _, p in probes) else 0
-    r_p = perp(r)
+    r_p, total = perp(r), float(r @ r)
     best = Screen(candidate, 0.0, 0.0, 0.0)
     for size, rv in probes:
         if rv is None or len(rv) != n_data:
@@ -130,7 +131,7 @@ def screen_one(candidate: Candidate, probes: Sequence[tuple[float, np.ndarray | 
         simulated = float(r_p @ r_p) - float(perp(rv_full) @ perp(rv_full))
         for drop, reached in ((linear, step), (simulated, size)):
             if drop > best.drop:
-                best = Screen(candidate, drop, lr_of_drop(drop, null), reached)
+                best = Screen(candidate, drop, lr_of_drop(drop, total, n_eff), reached)
     return best
 
 
@@ -148,5 +149,5 @@ def screen(null: Refit, candidates: Sequence[Candidate], data: Data, *, executor
     out = []
     for c in candidates:
         probes = [(v, rv) for (owner, v), rv in zip(owners, results, strict=True) if owner is c]
-        out.append(screen_one(c, probes, null.residual, Q, null.train))
+        out.append(screen_one(c, probes, null.residual, Q, null.train.n_eff))
     return sorted(out, key=lambda s: (-s.statistic, s.candidate.label))
