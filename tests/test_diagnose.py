@@ -112,6 +112,35 @@ def test_the_screen_statistic_is_the_likelihood_ratio_of_the_refit_it_predicts()
     assert sc.size == pytest.approx(1e-3 * float(g @ r) / float(g @ g), rel=1e-9)
 
 
+
+def test_the_screen_sees_a_signed_effect_below_zero():
+    """A sensor offset takes either sign: a negative one is screened (probes at both signs) and its
+    refit starts at the negative step; an effect that is a size (dry friction) has no step there."""
+    from identification.diagnosis.screen import probe_sizes, projector, screen_one
+    from identification.diagnosis.search import start_size
+
+    rng = np.random.default_rng(5)
+    n = 4000
+    J = rng.standard_normal((n, 3))
+    signature = rng.standard_normal(n)
+    Q = projector(J)
+    r = rng.standard_normal(n) - 0.3 * signature  # the data lie at v = -0.3 v0 along the signature
+    r -= Q @ (Q.T @ r)
+
+    def probes(cand):
+        return [(v, r - (v / cand.typical[1]) * signature) for v in probe_sizes(cand)]
+
+    offset = Candidate("sensor_offset", "theta2", (0.005, 0.1))
+    assert any(v < 0 for v in probe_sizes(offset))
+    sc = screen_one(offset, probes(offset), r, Q, float(n))
+    g = signature - Q @ (Q.T @ signature)
+    assert sc.size == pytest.approx(0.1 * float(g @ r) / float(g @ g), rel=1e-9)
+    assert sc.size < 0 and start_size(sc) == sc.size
+    assert sc.statistic > 100  # 0.09 n of drop in a chi2 of about 1.09 n
+    friction = Candidate("dry_friction", "theta2", (1e-4, 1e-3))
+    assert all(v > 0 for v in probe_sizes(friction))
+    assert screen_one(friction, probes(friction), r, Q, float(n)).statistic == 0.0
+
 def test_a_decision_says_when_the_accepted_effect_leaves_the_residual_above_the_floor():
     from identification.diagnosis.select import floor_band
     from identification.diagnosis.text import describe

@@ -49,6 +49,11 @@ class Candidate:
     def unit(self) -> str:
         return EFFECTS[self.effect].unit
 
+    @property
+    def signed(self) -> bool:
+        """Whether the size takes either sign (a sensor offset); the typical range is of |size|."""
+        return EFFECTS[self.effect].signed
+
     def negligible_below(self, share: float) -> float:
         """The size below which the effect is negligible: ``share`` of the low end of its range."""
         return share * self.typical[0]

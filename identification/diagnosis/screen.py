@@ -5,10 +5,11 @@ with ``keep_jacobian``) the residual r (noise units, prior rows included) is ort
 columns of its Jacobian J (every parameter and initial state). A candidate adds one column, its
 effect's secant d = (r(v) - r) / v at a probe size v: effects such as dry friction and backlash
 switch, so they have no derivative at size 0, and the secant is taken at PROBES across the
-effect's typical range. With the columns of J projected out (P), the one-step drop of the cost
-along d at a size s >= 0 is the Lagrange-multiplier (score) statistic
+effect's typical range (at both signs for a signed effect, a sensor offset). With the columns of J
+projected out (P), the one-step drop of the cost along d at a size s on the probe's side of 0 is
+the Lagrange-multiplier (score) statistic
 
-    drop = (P d . P r)^2 / (P d . P d)      (0 when the best s would be negative),
+    drop = (P d . P r)^2 / (P d . P d)      (0 when the best s is on the other side),
 
 and the probe itself, simulated in full, drops the cost by |P r|^2 - |P r(v)|^2 with the
 parameters re-linearized; the screen keeps the larger over the probes. Its statistic is the
@@ -70,8 +71,11 @@ def lr_of_drop(drop: float, total: float, n_eff: float) -> float:
 
 
 def probe_sizes(candidate: Candidate) -> tuple[float, ...]:
+    """The probe sizes (the effect's unit): PROBES of the log typical range, and their negatives
+    for a signed effect."""
     lo, hi = candidate.typical
-    return tuple(float(math.exp(math.log(lo) + f * math.log(hi / lo))) for f in PROBES)
+    sizes = tuple(float(math.exp(math.log(lo) + f * math.log(hi / lo))) for f in PROBES)
+    return sizes + tuple(-v for v in sizes) if candidate.signed else sizes
 
 
 def probe_residual(task: tuple) -> np.ndarray | None:
@@ -127,7 +131,7 @@ def screen_one(candidate: Candidate, probes: Sequence[tuple[float, np.ndarray | 
         d = perp((rv_full - r) / size)
         dd, dr = float(d @ d), float(d @ r_p)
         step = -dr / dd if dd > 0 else 0.0
-        linear = dr * dr / dd if step > 0 else 0.0
+        linear = dr * dr / dd if step * size > 0 else 0.0
         simulated = float(r_p @ r_p) - float(perp(rv_full) @ perp(rv_full))
         for drop, reached in ((linear, step), (simulated, size)):
             if drop > best.drop:

@@ -117,7 +117,8 @@ def start_size(sc: Screen) -> float:
     """A refit's start size: the screen's step, or (when the screen found no step that lowers the
     cost) the effect's smallest size, where the refit starts at the null's cost. The refit's
     bounds clip it (identification.diagnosis.candidate.effect_parameter)."""
-    return sc.size if sc.size > 0 else sc.candidate.typical[0] / 20.0
+    found = sc.size != 0 if sc.candidate.signed else sc.size > 0
+    return sc.size if found else sc.candidate.typical[0] / 20.0
 
 
 def current_scores(spec: mujoco.MjSpec, data: Data, *, nthread: int = 2) -> Scores:
