@@ -249,9 +249,10 @@ def refit(
 
     Effects switch (a backlash's contacts, dry friction's sticking), so the cost is rough in their
     sizes at the scale of a finite-difference step, and least squares needs a start near the
-    minimum: before it, the size of ``added`` is searched within a factor 2 of ``size`` (over
-    [low / 2, 2 high] of its typical range if ``size`` lies outside it), and each (effect, place, low, high) of ``search`` over its bracket, by golden section
-    (:func:`line_search`), the other parameters held; a search that does not beat its start keeps it.
+    minimum: before it, the size of ``added`` is searched over [low / 2, 2 high] of its typical
+    range, and each (effect, place, low, high) of ``search`` over its bracket (:func:`line_search`:
+    a grid, then golden section), the other parameters held; a search that does not beat its start
+    (``size``, the screen's step) keeps it.
 
     ``estimator`` (default: the first of :func:`estimators`): :attr:`Estimator.STAGED` is
     :func:`staged_refit` from the combinations of ``start_from`` (default ``reference``), its cost
@@ -301,8 +302,7 @@ def searched(spec: mujoco.MjSpec, data: Data, *, added: Candidate | None, size: 
     brackets = list(search)
     if added is not None:
         lo, hi = added.typical
-        inside = lo / 2.0 < size < 2.0 * hi
-        brackets.append((added.effect, added.joint, *((size / 2.0, 2.0 * size) if inside else (lo / 2.0, 2.0 * hi))))
+        brackets.append((added.effect, added.joint, lo / 2.0, 2.0 * hi))
         add_effect(base, added.effect, float(size), joint=added.joint)
     for effect, joint, lo, hi in brackets:
         if EFFECTS[effect].signed:  # a sensor offset is smooth in its size: least squares alone
@@ -312,48 +312,79 @@ def searched(spec: mujoco.MjSpec, data: Data, *, added: Candidate | None, size: 
     return base
 
 
-LINE_EVALUATIONS = 10  # golden-section steps: a bracket 120x wide in log size shrinks to +-2 %
+LINE_GRID = 7
+"""Sizes a line search first tries across its bracket (log-spaced, ends included): a switching
+effect's cost has more than one dip over its typical range (a dead band as wide as a step command
+stops it, one a little narrower lets it creep), so the search starts from the best of a grid
+rather than narrowing one bracket; over the widest bracket (a typical range widened to 120x) the
+grid's steps are 2.2x."""
+
+LINE_EVALUATIONS = 8
+"""Golden-section steps between the best grid point's neighbours: on the widest bracket's grid
+(neighbours 4.9x apart) the size ends within +-3 %, which the least squares after it refines."""
 
 
 def line_cost(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, *,
               initial: Sequence[Mapping[str, tuple[float, ...]]], nthread: int = 1) -> Callable[[float], float]:  # fmt: skip
-    """The train chi2 of ``spec`` with ``effect`` on ``joint`` at a size (a function of it), every
-    window from ``initial``, the rest of the model held."""
-    from identification.compare import simulate_experiments
-    from identification.diagnosis.screen import data_residual
+    """The train chi2 of ``spec`` with ``effect`` on ``joint`` at a size (a function of it), the
+    rest of the model held, each window from the better of two starts (:func:`two_start_chi2`)."""
 
     def cost(v: float) -> float:
         s = spec.copy()
         add_effect(s, effect, float(v), joint=joint)
-        r = data_residual(data.train, simulate_experiments(s, data.train, initial=initial, nthread=nthread),
-                          data.floor)  # fmt: skip
-        return float(r @ r)
+        return two_start_chi2(s, data, initial=initial, nthread=nthread)
 
     return cost
 
 
+def two_start_chi2(spec: mujoco.MjSpec, data: Data, *, initial: Sequence[Mapping[str, tuple[float, ...]]],
+                   nthread: int = 1) -> float:  # fmt: skip
+    """The train chi2 of ``spec``, each window from the better of ``initial`` (its state fitted on
+    the null) and rest at its first reading: the chi2 profiled over the window's start is at most
+    either. A state fitted on a model without an effect carries that model's bias (an initial
+    velocity standing in for a torque a dead band removes), so a size searched from it alone is
+    pulled towards the null: a 0.05 dead band on the lab's 0.05 steps scores 7.7e7 from the null's
+    states and 4.2e4 (the noise floor) from the better start."""
+    from identification.compare import simulate_experiments
+    from identification.diagnosis.screen import data_residual
+
+    runs = list(data.train)
+    preds = simulate_experiments(spec, runs + runs, initial=[*initial, *([None] * len(runs))], nthread=nthread)
+    total = 0.0
+    for exp, fitted, rest in zip(runs, preds[: len(runs)], preds[len(runs):], strict=True):
+        total += min(float(r @ r) for r in (data_residual([exp], [p], data.floor) for p in (fitted, rest)))
+    return total
+
+
 def line_search(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, lo: float, hi: float, *,
                 initial: Sequence[Mapping[str, tuple[float, float]]], nthread: int = 1) -> float:  # fmt: skip
-    """The size of ``effect`` on ``joint`` in [lo, hi] (log scale, golden section) that lowers the
-    train chi2 of ``spec`` most, every window from ``initial``, the rest of the model held; the
-    current size if nothing in the bracket beats it."""
+    """The size of ``effect`` on ``joint`` in [lo, hi] that lowers the train chi2 of ``spec`` most
+    (:func:`line_cost`), the rest of the model held: the best of :data:`LINE_GRID` log-spaced sizes,
+    refined by golden section between its neighbours; the current size if nothing beats it."""
     cost = line_cost(spec, data, effect, joint, initial=initial, nthread=nthread)
     current = effect_value(spec, effect, joint=joint)
-    a, b = math.log(lo), math.log(hi)
+    grid = np.linspace(math.log(lo), math.log(hi), LINE_GRID)
+    k = int(np.argmin([cost(math.exp(x)) for x in grid]))
+    x, fx = golden(lambda x: cost(math.exp(x)), grid[max(k - 1, 0)], grid[min(k + 1, LINE_GRID - 1)],
+                   evaluations=LINE_EVALUATIONS)  # fmt: skip
+    return float(math.exp(x)) if current <= 0 or fx < cost(current) else current
+
+
+def golden(f: Callable[[float], float], a: float, b: float, *, evaluations: int) -> tuple[float, float]:
+    """The golden-section minimum of ``f`` on [a, b] after ``evaluations`` calls: (x, f(x))."""
     ratio = (math.sqrt(5.0) - 1.0) / 2.0
     c, d = b - ratio * (b - a), a + ratio * (b - a)
-    fc, fd = cost(math.exp(c)), cost(math.exp(d))
-    for _ in range(LINE_EVALUATIONS - 2):
+    fc, fd = f(c), f(d)
+    for _ in range(evaluations - 2):
         if fc < fd:
             b, d, fd = d, c, fc
             c = b - ratio * (b - a)
-            fc = cost(math.exp(c))
+            fc = f(c)
         else:
             a, c, fc = c, d, fd
             d = a + ratio * (b - a)
-            fd = cost(math.exp(d))
-    x, fx = (c, fc) if fc < fd else (d, fd)
-    return float(math.exp(x)) if current <= 0 or fx < cost(current) else current
+            fd = f(d)
+    return (c, fc) if fc < fd else (d, fd)
 
 
 def start_combinations(spec: mujoco.MjSpec, start: mujoco.MjSpec) -> mujoco.MjSpec:
