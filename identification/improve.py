@@ -87,8 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
     parser.add_argument("--scheduler", metavar="ADDRESS", help="run the refits on a Dask scheduler (pip install -e \".[dask]\")")
     parser.add_argument("--shapes", action="store_true",
-                        help="fit each accepted effect's shape too (a backlash's rotor inertia, at a finer timestep "
-                        "if it needs one; two to four more refits a round)")  # fmt: skip
+                        help="fit each accepted effect's shape too (a backlash's rotor inertia, a static friction's "
+                        "Stribeck velocity and bristle deflection; at a finer timestep if one needs it; two to "
+                        "four more refits a shape)")  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the rounds as JSON")
     parser.add_argument("--report", metavar="DIR", help="write an HTML report with the error by round to DIR")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")

@@ -444,7 +444,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--shape", action="append", metavar="EFFECT.NAME=VALUE",
                         help="a hidden effect's shape (repeatable; twin.shapes): backlash.rotor=KG_M2, the "
-                        "inertia on the motor side of the play")  # fmt: skip
+                        "inertia on the motor side of the play; static_friction.stribeck=RAD_S; "
+                        "static_friction.deflection=RAD, the bristles' deflection at breakaway")  # fmt: skip
     parser.add_argument("--seed", type=random_seed, default=0, help="plant and noise seed (default 0)")
     parser.add_argument("--model", type=Path, default=None,
                         help="nominal MJCF (default: the shipped twin); a rig driven by torque sources only "

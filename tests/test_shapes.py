@@ -16,6 +16,7 @@ from identification.experiments import Experiment
 from twin.effects import add_effect
 from twin.errors import ModelError, ParameterError
 from twin.model import load_spec
+from twin.parameters import to_xml
 from twin.shapes import (
     copy_shapes,
     set_shape,
@@ -94,6 +95,67 @@ def test_rk4_needs_the_finer_timestep_for_a_light_rotor():
         peaks.append((peak, int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)))
     assert peaks[0][0] <= 1.0 and peaks[0][1] == 0
     assert peaks[1][0] > 2.0 or peaks[1][1] > 0
+
+
+STRIBECK, DEFLECTION = shape_of("static_friction", "stribeck"), shape_of("static_friction", "deflection")
+
+
+def _stiction(fs: float = 1e-3) -> mujoco.MjSpec:
+    spec = load_spec()
+    add_effect(spec, "static_friction", fs, joint="theta2")
+    return spec
+
+
+def test_a_static_frictions_shape_is_kept_by_a_new_breakaway_and_in_the_mjcf():
+    spec = _stiction()
+    assert (shape_value(spec, STRIBECK, joint="theta2"), shape_value(spec, DEFLECTION, joint="theta2")) == pytest.approx((0.1, 0.02))
+    set_shape(spec, STRIBECK, 0.3, joint="theta2")
+    set_shape(spec, DEFLECTION, 0.05, joint="theta2")
+    add_effect(spec, "static_friction", 2e-3, joint="theta2")  # a refit's new size
+    again = mujoco.MjSpec.from_string(to_xml(spec))
+    m = again.compile()
+    act = m.actuator("static_friction_theta2")
+    assert act.biasprm[3:6] == pytest.approx([1e-3, 2e-3, 0.3])  # Coulomb Fs / 2, breakaway, Stribeck velocity
+    assert act.dynprm[5] == pytest.approx(2e-3 / 0.05)  # bristle stiffness Fs / deflection
+    assert [(s.name, v) for s, _, v in shapes_present(again)] == [("stribeck", pytest.approx(0.3)), ("deflection", pytest.approx(0.05))]
+
+
+def test_stiffer_bristles_name_the_timestep_they_need_and_a_stribeck_velocity_none():
+    spec = _stiction()
+    h = float(spec.option.timestep)
+    assert shape_range(spec, DEFLECTION, joint="theta2") == pytest.approx((8.0 * h, 0.2))  # the library's 0.02 at 2.5 ms
+    with pytest.raises(ModelError, match=r"deflection@theta2 = 0\.005 .* needs a timestep of 0\.000625"):
+        set_shape(spec, DEFLECTION, 0.005, joint="theta2")
+    assert timestep_for(spec, DEFLECTION, 0.005, joint="theta2") == pytest.approx(h / 4)
+    assert timestep_for(spec, STRIBECK, 0.011, joint="theta2") == h
+    with pytest.raises(ModelError, match="outside"):
+        set_shape(spec, STRIBECK, 2.0, joint="theta2")
+    with pytest.raises(ModelError, match="no static_friction on 'theta1'"):
+        shape_value(spec, STRIBECK, joint="theta1")
+
+
+def test_rk4_needs_the_finer_timestep_for_stiff_bristles():
+    """Bristles of 0.005 rad deflection relax at up to 2 |v| / 0.005 = 2400 /s for link 2 at 6 rad/s:
+    2400 h = 6 at h = 2.5 ms, past RK4's 2.785, and 1.5 at h / 4, inside it. The LuGre friction
+    never exceeds the breakaway Fs where the bristle state is integrated stably; twice Fs is the
+    integrator's making."""
+    peaks = []
+    for k in (4, 1):
+        spec = _stiction()
+        h = float(spec.option.timestep)
+        with_timestep(spec, h / 4)
+        set_shape(spec, DEFLECTION, 0.005, joint="theta2")
+        spec.option.timestep = h / k  # k = 1 bypasses set_shape's check: the state outside RK4's region
+        m = spec.compile()
+        d = mujoco.MjData(m)
+        d.qvel[m.joint("theta2").dofadr[0]] = 6.0
+        force = 0.0
+        for _ in range(round(0.2 / m.opt.timestep)):
+            mujoco.mj_step(m, d)
+            force = max(force, abs(float(d.actuator_force[m.actuator("static_friction_theta2").id])))
+        peaks.append(force)
+    assert peaks[0] <= 1e-3 * (1 + 1e-6)
+    assert peaks[1] > 2e-3
 
 
 def test_with_timestep_rewrites_a_delays_ring_buffer():

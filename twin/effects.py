@@ -32,7 +32,8 @@ How each effect is stored (native MJCF where MuJoCo has it):
   one bristle state). The value is the breakaway torque Fs (N m); the Coulomb level is Fs / 2,
   the Stribeck velocity 0.1 rad/s and the bristle stiffness Fs / 0.02 rad (pre-sliding deflection
   0.02 rad; stiffer bristles are not stable under RK4 at the twin's 2.5 ms). The motor constant is
-  a negligible 1e-9 N m/A so the passive motor adds no back-EMF braking.
+  a negligible 1e-9 N m/A so the passive motor adds no back-EMF braking. The Stribeck velocity and
+  the deflection are the effect's shape (twin.shapes); a new size keeps them.
 - non-MJCF effects, as custom numerics read by identification.experiments:
   ``deadband`` = ``effect_deadband_<actuator>`` (command units),
   ``sensor_offset`` = ``effect_offset_<joint>`` (rad),
@@ -567,6 +568,33 @@ def _set_backlash(spec: mujoco.MjSpec, name: str, gap: float) -> None:
     play.range = [-gap, gap]
 
 
+def _lugre(fs: float, stribeck: float, deflection: float) -> list[float]:
+    """MuJoCo's dcmotor ``lugre`` (bristle stiffness, bristle damping, Coulomb level, breakaway,
+    Stribeck velocity) of a breakaway ``fs`` (N m) with its shape."""
+    return [fs / deflection, 0.0, _LUGRE_COULOMB_RATIO * fs, fs, stribeck]
+
+
+def static_friction_shape(spec: mujoco.MjSpec, joint: str) -> tuple[float, float]:
+    """(Stribeck velocity rad/s, bristle deflection at breakaway rad) of the static friction on
+    ``joint``; ModelError when the joint has none."""
+    actuator = spec.actuator(STATIC_FRICTION_PREFIX + joint)
+    if actuator is None:
+        raise ModelError(f"effect static_friction: the model has none on {joint!r}")
+    return float(actuator.biasprm[5]), float(actuator.biasprm[4]) / float(actuator.dynprm[5])
+
+
+def set_static_friction_shape(spec: mujoco.MjSpec, joint: str, *, stribeck: float, deflection: float) -> None:
+    """Set the shape of the static friction on ``joint`` in place, its breakaway kept."""
+    if not (stribeck > 0 and deflection > 0 and math.isfinite(stribeck) and math.isfinite(deflection)):
+        raise ModelError(f"effect static_friction on {joint!r}: Stribeck velocity {stribeck!r} rad/s and bristle "
+                         f"deflection {deflection!r} rad must be positive numbers")  # fmt: skip
+    static_friction_shape(spec, joint)
+    actuator = spec.actuator(STATIC_FRICTION_PREFIX + joint)
+    fs = float(actuator.biasprm[4])
+    actuator.set_to_dcmotor(motorconst=[_DCMOTOR_K, 0.0], resistance=1.0, lugre=_lugre(fs, stribeck, deflection),
+                            ctrlspec=0)  # fmt: skip
+
+
 def _set_static_friction(spec: mujoco.MjSpec, name: str, fs: float) -> None:
     _hinge(spec, name, "static_friction")
     actuator_name = STATIC_FRICTION_PREFIX + name
@@ -577,7 +605,8 @@ def _set_static_friction(spec: mujoco.MjSpec, name: str, fs: float) -> None:
             spec.delete(actuator)
             _relayout_keys(spec, before)
         return
-    lugre = [fs / _LUGRE_DEFLECTION, 0.0, _LUGRE_COULOMB_RATIO * fs, fs, _LUGRE_STRIBECK]
+    stribeck, deflection = static_friction_shape(spec, name) if actuator is not None else (_LUGRE_STRIBECK, _LUGRE_DEFLECTION)
+    lugre = _lugre(fs, stribeck, deflection)
     if actuator is None:
         before = _qpos_layout(spec)
         actuator = spec.add_actuator(name=actuator_name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)

@@ -1,13 +1,14 @@
 """The shape step of ``improve``: an accepted effect's shape parameters, fitted when the data tell them.
 
 An effect of the library has a size and a shape the library fixes (twin.shapes: a backlash's rotor
-inertia). After an effect is accepted and everything refitted, each of its shapes is freed in a
+inertia, a static friction's Stribeck velocity and bristle deflection). After an effect is accepted and everything refitted, each of its shapes is freed in a
 refit and kept when the same likelihood-ratio test as every decision passes (one parameter more,
 identification.diagnosis.select) against the refit with the shape held, from the same start with
 the same budget: a refit is not at its optimum after its few polish iterations, and a comparison
 with the model it started from would credit the shape with the iterations. A shape that the fit
 drives to the least value the model's integrator can simulate (a rotor too light for RK4 at the
-model's timestep; the library's rotor is that least value, so a lighter one shows only there) is
+model's timestep, the library's rotor being that least value, so a lighter one shows only there;
+bristles too stiff for it) is
 refitted at the next finer timestep, h / 2, h / 3, ... down to the model's own over
 :data:`FINEST`, each kept when it passes the test against the best kept so far: the integrator
 the shape needs.
@@ -75,7 +76,10 @@ def _refits(model: Refit, starts: list[tuple[str | None, mujoco.MjSpec]], data: 
 
 
 def _on_bound(fitted: Refit, label: str) -> bool:
+    """Whether a ``finer`` shape (twin.shapes.Shape) ended on the least its timestep simulates."""
     shape, joint = parse_shape(label)
+    if not shape.finer:
+        return False
     lo, _ = shape_range(fitted.spec, shape, joint=joint)
     return dict(fitted.shapes)[label] <= AT_BOUND * lo
 
