@@ -408,6 +408,30 @@ def test_a_light_rotor_behind_a_backlash_is_fitted_at_the_timestep_it_needs(tmp_
     assert result.rounds[-1].search.decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].search.decision
 
 
+@pytest.mark.slow
+def test_a_stribeck_velocity_not_the_librarys_is_fitted_by_the_shape_step(tmp_path):
+    """Static friction on θ2 (breakaway 1.5e-3 N m) whose friction falls to the Coulomb level over
+    0.4 rad/s, four times the library's Stribeck velocity: improve names it, its shape step keeps
+    the Stribeck velocity within 15 % and the library's bristle deflection (the truth's), and the
+    next round is at the noise floor."""
+    from identification.diagnosis.improve import improve
+
+    out = make_lab_dataset(tmp_path / "data", effects={"static_friction": 1.5e-3}, effect_joints={"static_friction": "theta2"},
+                           shapes={"static_friction.stribeck": 0.4}, seed=5)  # fmt: skip
+    model = load_spec(truth_paths(out)[1])
+    add_effect(model, "static_friction", 0.0, joint="theta2")
+    result = improve(model, list(load_dataset(out).experiments), out=tmp_path / "rounds", max_effects=1, quiet=True,
+                     shapes=True)  # fmt: skip
+    first = result.rounds[0]
+    assert (first.search.decision.effect, first.search.decision.joint) == ("static_friction", "theta2"), first.search.decision
+    assert first.search.decision.size == pytest.approx(1.5e-3, rel=0.15)
+    fits = {f.label: f for f in first.shapes}
+    assert fits["static_friction.stribeck@theta2"].kept
+    assert fits["static_friction.stribeck@theta2"].value == pytest.approx(0.4, rel=0.15)
+    assert not fits["static_friction.deflection@theta2"].kept, fits
+    assert result.rounds[-1].search.decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].search.decision
+
+
 _ROUNDS_SCRIPT = """
 import json, sys
 from pathlib import Path
