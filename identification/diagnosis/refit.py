@@ -339,21 +339,30 @@ def line_cost(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, *,
 
 def two_start_chi2(spec: mujoco.MjSpec, data: Data, *, initial: Sequence[Mapping[str, tuple[float, ...]]],
                    nthread: int = 1) -> float:  # fmt: skip
-    """The train chi2 of ``spec``, each window from the better of ``initial`` (its state fitted on
-    the null) and rest at its first reading: the chi2 profiled over the window's start is at most
-    either. A state fitted on a model without an effect carries that model's bias (an initial
-    velocity standing in for a torque a dead band removes), so a size searched from it alone is
-    pulled towards the null: a 0.05 dead band on the lab's 0.05 steps scores 7.7e7 from the null's
-    states and 4.2e4 (the noise floor) from the better start."""
+    """The train chi2 of ``spec``, each window from the better of two starts (:func:`better_starts`)."""
+    return better_starts(spec, data, initial=initial, nthread=nthread)[0]
+
+
+def better_starts(spec: mujoco.MjSpec, data: Data, *, initial: Sequence[Mapping[str, tuple[float, ...]]],
+                  nthread: int = 1) -> tuple[float, list[Mapping[str, tuple[float, ...]]]]:  # fmt: skip
+    """The train chi2 of ``spec`` and each train window's start: the better of ``initial`` (its
+    state fitted on the null) and rest at its first reading ({}: every joint at its reading, at
+    rest). The chi2 profiled over the window's start is at most either. A state fitted on a model
+    without an effect carries that model's bias (an initial velocity standing in for a torque a
+    dead band removes), so a size searched from it alone is pulled towards the null: a 0.05 dead
+    band on the lab's 0.05 steps scores 7.7e7 from the null's states and 4.2e4 (the noise floor)
+    from the better start."""
     from identification.compare import simulate_experiments
     from identification.diagnosis.screen import data_residual
 
     runs = list(data.train)
     preds = simulate_experiments(spec, runs + runs, initial=[*initial, *([None] * len(runs))], nthread=nthread)
-    total = 0.0
-    for exp, fitted, rest in zip(runs, preds[: len(runs)], preds[len(runs):], strict=True):
-        total += min(float(r @ r) for r in (data_residual([exp], [p], data.floor) for p in (fitted, rest)))
-    return total
+    total, starts = 0.0, []
+    for exp, init, fitted, rest in zip(runs, initial, preds[: len(runs)], preds[len(runs):], strict=True):
+        chi2 = [float(r @ r) for r in (data_residual([exp], [p], data.floor) for p in (fitted, rest))]
+        total += min(chi2)
+        starts.append(dict(init) if chi2[0] <= chi2[1] else {})
+    return total, starts
 
 
 def line_search(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, lo: float, hi: float, *,
@@ -459,9 +468,10 @@ def own_start(spec: mujoco.MjSpec, base: mujoco.MjSpec, data: Data, *, added: Ca
     """The staged refit's second start for its polish (identification.staged.identify
     ``polish_start``): ``spec`` itself with every effect at ``base``'s (searched) size, ``added``
     at that size or at a twentieth of its range's low end (whichever fits the train windows
-    better), and the train windows' states ``initial`` fitted on ``spec``. The polish then never
-    starts above ``spec`` by more than what the added effect costs at a negligible size, so a
-    candidate's refit does not end far above the null it extends."""
+    better), each train window from the better of its state ``initial`` fitted on ``spec`` and rest
+    (:func:`better_starts`). The polish then never starts above ``spec`` by more than what the
+    added effect costs at a negligible size, so a candidate's refit does not end far above the null
+    it extends."""
     own = spec.copy()
     for name, joint, value in effects_present(base):
         if added is None or (name, joint) != (added.effect, added.joint):
@@ -470,7 +480,8 @@ def own_start(spec: mujoco.MjSpec, base: mujoco.MjSpec, data: Data, *, added: Ca
         sizes = (effect_value(base, added.effect, joint=added.joint), added.typical[0] / 20.0)
         best = line_cost(own, data, added.effect, added.joint, initial=initial, nthread=nthread)
         add_effect(own, added.effect, min(sizes, key=best), joint=added.joint)
-    return own, {e.name: dict(x) for e, x in zip(data.train, initial, strict=True)}
+    _, starts = better_starts(own, data, initial=initial, nthread=nthread)
+    return own, {e.name: x for e, x in zip(data.train, starts, strict=True)}
 
 
 def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool, shapes: Sequence[str] = ()) -> FitResult:
