@@ -249,10 +249,14 @@ def refit(
 
     Effects switch (a backlash's contacts, dry friction's sticking), so the cost is rough in their
     sizes at the scale of a finite-difference step, and least squares needs a start near the
-    minimum: before it, the size of ``added`` is searched over [low / 2, 2 high] of its typical
-    range, and each (effect, place, low, high) of ``search`` over its bracket (:func:`line_search`:
-    a grid, then golden section), the other parameters held; a search that does not beat its start
-    (``size``, the screen's step) keeps it.
+    minimum: before it, the size of ``added`` is searched within a factor 2 of ``size`` (the score
+    test's step, which is profiled over the other parameters to first order; over [low / 2, 2 high]
+    of its typical range if ``size`` lies outside it), and each (effect, place, low, high) of
+    ``search`` over its bracket (:func:`line_search`: a grid, then golden section), the other
+    parameters held; a search that does not beat its start keeps it. Held at the null's values,
+    which absorbed what they could of the missing effect, the parameters make a search over the
+    whole range prefer sizes near zero (a 20 ms delay's cost at the null's parameters falls all the
+    way to a delay of 0), so the bracket stays around the step.
 
     ``estimator`` (default: the first of :func:`estimators`): :attr:`Estimator.STAGED` is
     :func:`staged_refit` from the combinations of ``start_from`` (default ``reference``), its cost
@@ -302,7 +306,8 @@ def searched(spec: mujoco.MjSpec, data: Data, *, added: Candidate | None, size: 
     brackets = list(search)
     if added is not None:
         lo, hi = added.typical
-        brackets.append((added.effect, added.joint, lo / 2.0, 2.0 * hi))
+        inside = lo / 2.0 < size < 2.0 * hi
+        brackets.append((added.effect, added.joint, *((size / 2.0, 2.0 * size) if inside else (lo / 2.0, 2.0 * hi))))
         add_effect(base, added.effect, float(size), joint=added.joint)
     for effect, joint, lo, hi in brackets:
         if EFFECTS[effect].signed:  # a sensor offset is smooth in its size: least squares alone
@@ -314,33 +319,28 @@ def searched(spec: mujoco.MjSpec, data: Data, *, added: Candidate | None, size: 
 
 LINE_GRID = 7
 """Sizes a line search first tries across its bracket (log-spaced, ends included): a switching
-effect's cost has more than one dip over its typical range (a dead band as wide as a step command
-stops it, one a little narrower lets it creep), so the search starts from the best of a grid
-rather than narrowing one bracket; over the widest bracket (a typical range widened to 120x) the
-grid's steps are 2.2x."""
+effect's cost can have more than one dip in a bracket (a dead band as wide as a step command stops
+it, one a little narrower lets it creep), so the search starts from the best of a grid rather than
+narrowing one bracket; over the widest bracket (a typical range widened to 120x) the grid's steps
+are 2.2x, over a factor-2 bracket 1.26x."""
 
 LINE_EVALUATIONS = 8
 """Golden-section steps between the best grid point's neighbours: on the widest bracket's grid
-(neighbours 4.9x apart) the size ends within +-3 %, which the least squares after it refines."""
+(neighbours 4.9x apart) the size ends within +-3 %, on a factor-2 bracket's within +-0.6 %; the
+least squares after it refines."""
 
 
 def line_cost(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, *,
               initial: Sequence[Mapping[str, tuple[float, ...]]], nthread: int = 1) -> Callable[[float], float]:  # fmt: skip
     """The train chi2 of ``spec`` with ``effect`` on ``joint`` at a size (a function of it), the
-    rest of the model held, each window from the better of two starts (:func:`two_start_chi2`)."""
+    rest of the model held, each window from the better of two starts (:func:`better_starts`)."""
 
     def cost(v: float) -> float:
         s = spec.copy()
         add_effect(s, effect, float(v), joint=joint)
-        return two_start_chi2(s, data, initial=initial, nthread=nthread)
+        return better_starts(s, data, initial=initial, nthread=nthread)[0]
 
     return cost
-
-
-def two_start_chi2(spec: mujoco.MjSpec, data: Data, *, initial: Sequence[Mapping[str, tuple[float, ...]]],
-                   nthread: int = 1) -> float:  # fmt: skip
-    """The train chi2 of ``spec``, each window from the better of two starts (:func:`better_starts`)."""
-    return better_starts(spec, data, initial=initial, nthread=nthread)[0]
 
 
 def better_starts(spec: mujoco.MjSpec, data: Data, *, initial: Sequence[Mapping[str, tuple[float, ...]]],
