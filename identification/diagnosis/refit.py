@@ -249,14 +249,9 @@ def refit(
 
     Effects switch (a backlash's contacts, dry friction's sticking), so the cost is rough in their
     sizes at the scale of a finite-difference step, and least squares needs a start near the
-    minimum: before it, the size of ``added`` is searched within a factor 2 of ``size`` (the score
-    test's step, which is profiled over the other parameters to first order; over [low / 2, 2 high]
-    of its typical range if ``size`` lies outside it), and each (effect, place, low, high) of
-    ``search`` over its bracket (:func:`line_search`: a grid, then golden section), the other
-    parameters held; a search that does not beat its start keeps it. Held at the null's values,
-    which absorbed what they could of the missing effect, the parameters make a search over the
-    whole range prefer sizes near zero (a 20 ms delay's cost at the null's parameters falls all the
-    way to a delay of 0), so the bracket stays around the step.
+    minimum: before it, the size of ``added`` is searched within a factor 2 of ``size`` (over
+    [low / 2, 2 high] of its typical range if ``size`` lies outside it), and each (effect, place, low, high) of ``search`` over its bracket, by golden section
+    (:func:`line_search`), the other parameters held; a search that does not beat its start keeps it.
 
     ``estimator`` (default: the first of :func:`estimators`): :attr:`Estimator.STAGED` is
     :func:`staged_refit` from the combinations of ``start_from`` (default ``reference``), its cost
@@ -317,83 +312,48 @@ def searched(spec: mujoco.MjSpec, data: Data, *, added: Candidate | None, size: 
     return base
 
 
-LINE_GRID = 7
-"""Sizes a line search first tries across its bracket (log-spaced, ends included): a switching
-effect's cost can have more than one dip in a bracket (a dead band as wide as a step command stops
-it, one a little narrower lets it creep), so the search starts from the best of a grid rather than
-narrowing one bracket; over the widest bracket (a typical range widened to 120x) the grid's steps
-are 2.2x, over a factor-2 bracket 1.26x."""
-
-LINE_EVALUATIONS = 8
-"""Golden-section steps between the best grid point's neighbours: on the widest bracket's grid
-(neighbours 4.9x apart) the size ends within +-3 %, on a factor-2 bracket's within +-0.6 %; the
-least squares after it refines."""
+LINE_EVALUATIONS = 10  # golden-section steps: a bracket 120x wide in log size shrinks to +-2 %
 
 
 def line_cost(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, *,
               initial: Sequence[Mapping[str, tuple[float, ...]]], nthread: int = 1) -> Callable[[float], float]:  # fmt: skip
-    """The train chi2 of ``spec`` with ``effect`` on ``joint`` at a size (a function of it), the
-    rest of the model held, each window from the better of two starts (:func:`better_starts`)."""
+    """The train chi2 of ``spec`` with ``effect`` on ``joint`` at a size (a function of it), every
+    window from ``initial``, the rest of the model held."""
+    from identification.compare import simulate_experiments
+    from identification.diagnosis.screen import data_residual
 
     def cost(v: float) -> float:
         s = spec.copy()
         add_effect(s, effect, float(v), joint=joint)
-        return better_starts(s, data, initial=initial, nthread=nthread)[0]
+        r = data_residual(data.train, simulate_experiments(s, data.train, initial=initial, nthread=nthread),
+                          data.floor)  # fmt: skip
+        return float(r @ r)
 
     return cost
 
 
-def better_starts(spec: mujoco.MjSpec, data: Data, *, initial: Sequence[Mapping[str, tuple[float, ...]]],
-                  nthread: int = 1) -> tuple[float, list[Mapping[str, tuple[float, ...]]]]:  # fmt: skip
-    """The train chi2 of ``spec`` and each train window's start: the better of ``initial`` (its
-    state fitted on the null) and rest at its first reading ({}: every joint at its reading, at
-    rest). The chi2 profiled over the window's start is at most either. A state fitted on a model
-    without an effect carries that model's bias (an initial velocity standing in for a torque a
-    dead band removes), so a size searched from it alone is pulled towards the null: a 0.05 dead
-    band on the lab's 0.05 steps scores 7.7e7 from the null's states and 4.2e4 (the noise floor)
-    from the better start."""
-    from identification.compare import simulate_experiments
-    from identification.diagnosis.screen import data_residual
-
-    runs = list(data.train)
-    preds = simulate_experiments(spec, runs + runs, initial=[*initial, *([None] * len(runs))], nthread=nthread)
-    total, starts = 0.0, []
-    for exp, init, fitted, rest in zip(runs, initial, preds[: len(runs)], preds[len(runs):], strict=True):
-        chi2 = [float(r @ r) for r in (data_residual([exp], [p], data.floor) for p in (fitted, rest))]
-        total += min(chi2)
-        starts.append(dict(init) if chi2[0] <= chi2[1] else {})
-    return total, starts
-
-
 def line_search(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, lo: float, hi: float, *,
                 initial: Sequence[Mapping[str, tuple[float, float]]], nthread: int = 1) -> float:  # fmt: skip
-    """The size of ``effect`` on ``joint`` in [lo, hi] that lowers the train chi2 of ``spec`` most
-    (:func:`line_cost`), the rest of the model held: the best of :data:`LINE_GRID` log-spaced sizes,
-    refined by golden section between its neighbours; the current size if nothing beats it."""
+    """The size of ``effect`` on ``joint`` in [lo, hi] (log scale, golden section) that lowers the
+    train chi2 of ``spec`` most, every window from ``initial``, the rest of the model held; the
+    current size if nothing in the bracket beats it."""
     cost = line_cost(spec, data, effect, joint, initial=initial, nthread=nthread)
     current = effect_value(spec, effect, joint=joint)
-    grid = np.linspace(math.log(lo), math.log(hi), LINE_GRID)
-    k = int(np.argmin([cost(math.exp(x)) for x in grid]))
-    x, fx = golden(lambda x: cost(math.exp(x)), grid[max(k - 1, 0)], grid[min(k + 1, LINE_GRID - 1)],
-                   evaluations=LINE_EVALUATIONS)  # fmt: skip
-    return float(math.exp(x)) if current <= 0 or fx < cost(current) else current
-
-
-def golden(f: Callable[[float], float], a: float, b: float, *, evaluations: int) -> tuple[float, float]:
-    """The golden-section minimum of ``f`` on [a, b] after ``evaluations`` calls: (x, f(x))."""
+    a, b = math.log(lo), math.log(hi)
     ratio = (math.sqrt(5.0) - 1.0) / 2.0
     c, d = b - ratio * (b - a), a + ratio * (b - a)
-    fc, fd = f(c), f(d)
-    for _ in range(evaluations - 2):
+    fc, fd = cost(math.exp(c)), cost(math.exp(d))
+    for _ in range(LINE_EVALUATIONS - 2):
         if fc < fd:
             b, d, fd = d, c, fc
             c = b - ratio * (b - a)
-            fc = f(c)
+            fc = cost(math.exp(c))
         else:
             a, c, fc = c, d, fd
             d = a + ratio * (b - a)
-            fd = f(d)
-    return (c, fc) if fc < fd else (d, fd)
+            fd = cost(math.exp(d))
+    x, fx = (c, fc) if fc < fd else (d, fd)
+    return float(math.exp(x)) if current <= 0 or fx < cost(current) else current
 
 
 def start_combinations(spec: mujoco.MjSpec, start: mujoco.MjSpec) -> mujoco.MjSpec:
@@ -468,10 +428,9 @@ def own_start(spec: mujoco.MjSpec, base: mujoco.MjSpec, data: Data, *, added: Ca
     """The staged refit's second start for its polish (identification.staged.identify
     ``polish_start``): ``spec`` itself with every effect at ``base``'s (searched) size, ``added``
     at that size or at a twentieth of its range's low end (whichever fits the train windows
-    better), each train window from the better of its state ``initial`` fitted on ``spec`` and rest
-    (:func:`better_starts`). The polish then never starts above ``spec`` by more than what the
-    added effect costs at a negligible size, so a candidate's refit does not end far above the null
-    it extends."""
+    better), and the train windows' states ``initial`` fitted on ``spec``. The polish then never
+    starts above ``spec`` by more than what the added effect costs at a negligible size, so a
+    candidate's refit does not end far above the null it extends."""
     own = spec.copy()
     for name, joint, value in effects_present(base):
         if added is None or (name, joint) != (added.effect, added.joint):
@@ -480,8 +439,7 @@ def own_start(spec: mujoco.MjSpec, base: mujoco.MjSpec, data: Data, *, added: Ca
         sizes = (effect_value(base, added.effect, joint=added.joint), added.typical[0] / 20.0)
         best = line_cost(own, data, added.effect, added.joint, initial=initial, nthread=nthread)
         add_effect(own, added.effect, min(sizes, key=best), joint=added.joint)
-    _, starts = better_starts(own, data, initial=initial, nthread=nthread)
-    return own, {e.name: x for e, x in zip(data.train, starts, strict=True)}
+    return own, {e.name: dict(x) for e, x in zip(data.train, initial, strict=True)}
 
 
 def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool, shapes: Sequence[str] = ()) -> FitResult:

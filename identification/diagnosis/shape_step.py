@@ -37,7 +37,7 @@ shaft and coupling on a drive of this size; the fit then ends on that bound and 
 AT_BOUND = 1.02
 """A shape within 2 % of its lower bound is on it: a bounded least-squares step that wants to go
 below the bound ends on it, and the refit's own resolution of a size is about that
-(identification.diagnosis.refit.LINE_EVALUATIONS: +-3 %)."""
+(identification.diagnosis.refit.LINE_EVALUATIONS: +-2 %)."""
 
 
 @dataclass(frozen=True)
