@@ -590,9 +590,12 @@ def set_static_friction_shape(spec: mujoco.MjSpec, joint: str, *, stribeck: floa
                          f"deflection {deflection!r} rad must be positive numbers")  # fmt: skip
     static_friction_shape(spec, joint)
     actuator = spec.actuator(STATIC_FRICTION_PREFIX + joint)
-    fs = float(actuator.biasprm[4])
-    actuator.set_to_dcmotor(motorconst=[_DCMOTOR_K, 0.0], resistance=1.0, lugre=_lugre(fs, stribeck, deflection),
-                            ctrlspec=0)  # fmt: skip
+    _passive_lugre(actuator, _lugre(float(actuator.biasprm[4]), stribeck, deflection))
+
+
+def _passive_lugre(actuator: mujoco.MjsActuator, lugre: list[float]) -> None:
+    """Make ``actuator`` the passive dcmotor carrying LuGre friction ``lugre`` (no back-EMF)."""
+    actuator.set_to_dcmotor(motorconst=[_DCMOTOR_K, 0.0], resistance=1.0, lugre=lugre, ctrlspec=0)
 
 
 def _set_static_friction(spec: mujoco.MjSpec, name: str, fs: float) -> None:
@@ -610,11 +613,11 @@ def _set_static_friction(spec: mujoco.MjSpec, name: str, fs: float) -> None:
     if actuator is None:
         before = _qpos_layout(spec)
         actuator = spec.add_actuator(name=actuator_name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        actuator.set_to_dcmotor(motorconst=[_DCMOTOR_K, 0.0], resistance=1.0, lugre=lugre, ctrlspec=0)
+        _passive_lugre(actuator, lugre)
         actuator.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
         _relayout_keys(spec, before)
     else:
-        actuator.set_to_dcmotor(motorconst=[_DCMOTOR_K, 0.0], resistance=1.0, lugre=lugre, ctrlspec=0)
+        _passive_lugre(actuator, lugre)
     _set_numeric(spec, "effect_static_friction_" + name, [fs])
 
 
