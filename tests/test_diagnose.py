@@ -310,6 +310,7 @@ LAB_EFFECTS = [
     ("dry_friction", "theta2", 5e-4),
     ("dry_friction", "theta2", 1.5e-3),
     ("dry_friction", "theta1", 0.05),
+    ("static_friction", "theta2", 1.5e-3),
     ("backlash", "theta1", 0.03),
     ("backlash", "theta1", 0.06),
     ("quadratic_drag", "theta2", 2e-5),
@@ -325,7 +326,7 @@ WEAKER = [(e, j, v / 3.0) for e, j, v in LAB_EFFECTS if e not in ("sensor_deadzo
 
 
 def test_every_lab_effect_is_in_the_library():
-    assert len(LAB_EFFECTS) == 12
+    assert len(LAB_EFFECTS) == 13
     for effect, joint, _ in LAB_EFFECTS:
         assert effect in EFFECTS and joint in EFFECTS[effect].joints
 
