@@ -89,9 +89,11 @@ def _initial_state(
 class Simulator:
     """Runs batches of (experiment, model, initial state) rows, one rollout call per model structure.
 
-    Rows whose models share a size signature (same held joints and sizes) go into one
-    ``mujoco.rollout`` call, shorter runs padded with their last command (the padded tail is
-    simulated and dropped), so the ``nthread`` native threads share all of them.
+    Rows whose models share a size signature (same held joints and sizes) and whose runs have the
+    same number of samples go into one ``mujoco.rollout`` call, so the ``nthread`` native threads
+    share all of them. Runs of one length share a call rather than all runs of a structure padded
+    to the longest: a multiple-shooting window of 0.5 s batched with 4 s runs would simulate 3.5 s
+    of padding, and every row's trajectory is its own (bitwise the same in any batch).
     """
 
     def __init__(self, experiments: Sequence[Experiment], nthread: int) -> None:
@@ -128,9 +130,10 @@ class Simulator:
         out: list[np.ndarray | None] = [None] * len(rows)
         groups: dict[tuple, list[int]] = {}
         for k, row in enumerate(rows):
-            fast = on_step_grid(self.experiments[row.exp], row.model.opt.timestep)
-            groups.setdefault((self.group_key(row), fast), []).append(k)
-        for (key, regular), members in groups.items():
+            exp = self.experiments[row.exp]
+            fast = on_step_grid(exp, row.model.opt.timestep)
+            groups.setdefault((self.group_key(row), fast, len(exp.t)), []).append(k)
+        for (key, regular, _), members in groups.items():
             run_group = self._run_group if regular else self._run_irregular
             for k, y in zip(members, run_group([rows[k] for k in members], key), strict=True):
                 out[k] = y
@@ -180,28 +183,21 @@ class Simulator:
         nsub = layouts[0].nsub
         if any(lay.nsub != nsub for lay in layouts):
             raise ModelError("fit: experiments of one model structure have different sample periods")
-        n = max(len(self.experiments[r.exp].t) for r in rows)
+        n = len(self.experiments[rows[0].exp].t)  # every row's (Simulator.run groups by length)
         if key not in self._datas:
             self._datas[key] = [mujoco.MjData(first) for _ in range(self.nthread)]
         datas = self._datas[key]
-        data = datas[0]
         states0 = np.empty((len(rows), mujoco.mj_stateSize(first, _STATE)))
         controls = np.empty((len(rows), (n - 1) * nsub, first.nu))
         for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
-            _initial_state(row, self.experiments[row.exp], lay, data, states0[i])
-            ctrl = self._control(row, lay)
-            if len(ctrl) < n - 1:  # pad with the last command; the tail is dropped below
-                last = ctrl[-1:] if len(ctrl) else np.zeros((1, first.nu))
-                ctrl = np.vstack([ctrl, np.repeat(last, n - 1 - len(ctrl), axis=0)])
-            controls[i] = np.repeat(ctrl, nsub, axis=0)
+            _initial_state(row, self.experiments[row.exp], lay, datas[0], states0[i])
+            controls[i] = np.repeat(self._control(row, lay), nsub, axis=0)
         if n > 1:
             states = self._rollout([r.model for r in rows], datas, states0, controls, (n - 1) * nsub)
         out = []
         for i, (row, lay) in enumerate(zip(rows, layouts, strict=True)):
-            exp = self.experiments[row.exp]
-            ni = len(exp.t)
-            traj = np.vstack([states0[i][None], states[i, nsub - 1 :: nsub][: ni - 1]]) if ni > 1 else states0[i][None]
-            out.append(readings_along(row.model, exp, lay.qpos, traj))
+            traj = np.vstack([states0[i][None], states[i, nsub - 1 :: nsub]]) if n > 1 else states0[i][None]
+            out.append(readings_along(row.model, self.experiments[row.exp], lay.qpos, traj))
         return out
 
 

@@ -158,6 +158,23 @@ def test_windows_cover_every_sample_once_in_order_and_single_pendulum_runs_stay_
         shooting_windows([driven], seconds=0.0)
 
 
+def test_a_batch_of_runs_of_different_lengths_simulates_each_alone_without_padding():
+    """The whole run and its eight windows in one fit: every prediction bitwise that of the run
+    simulated alone, and the steps counted only the runs' own (801 - 1 + 8 * (100 - 1) + 1 = 1593
+    samples of 2 steps), none spent on padding the windows to the run's length."""
+    spec = _delayed_twin()
+    run = _lab_chirp()
+    runs = [run, *shooting_windows([run])]
+    starts = [{"theta1": (0.0, 0.0), "theta2": (0.0, 0.0)}] * len(runs)
+    together = fit(spec, runs, [], estimate_initial=False, initial=starts, uncertainties=False, nthread=2)
+    alone = [fit(spec, [r], [], estimate_initial=False, initial=[s], uncertainties=False, nthread=1).predictions[0]
+             for r, s in zip(runs, starts, strict=True)]  # fmt: skip
+    for got, want in zip(together.predictions, alone, strict=True):
+        assert np.array_equal(got, want)
+    nsub = round(run.h / spec.option.timestep)
+    assert together.nfev == 1 and together.steps == nsub * sum(len(r.t) - 1 for r in runs)
+
+
 def test_a_history_is_validated_like_the_other_fields():
     t = signals.time_grid(0.1)
     run = _driven(t, np.zeros(len(t)))
