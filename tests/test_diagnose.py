@@ -613,3 +613,27 @@ def test_a_candidates_second_start_is_never_far_above_the_model_it_extends(tmp_p
     assert set(states) == {e.name for e in data.train}
     cost = line_cost(truth, data, "quadratic_drag", "theta2", initial=initial)
     assert cost(cand.typical[0] / 20.0) < cost(4.0 * cand.typical[1])
+
+
+def test_a_failed_staged_refit_gives_way_to_the_map_fit_once(tmp_path, monkeypatch):
+    """A staged refit whose stage leaves the physical region falls back to the MAP fit from the
+    model; under stated priors the same refit's MAP estimator runs alongside and would be that
+    fallback bit for bit, so the staged one returns None and the pair's best is the MAP twin."""
+    from identification.diagnosis import refit as rf
+    from twin.errors import ParameterError
+
+    exps, truth, _ = _lab(tmp_path, {"dry_friction": 5e-4}, seed=2)
+    runs = [e for e in exps if e.kind == "free_swing"]
+    data = rf.Data(tuple(e for e in runs if e.split == "train"), tuple(e for e in runs if e.split == "test"),
+                   noise_floor(exps))  # fmt: skip
+
+    def fails(*_a, **_k):
+        raise ParameterError("g1 = G - g2 < 0")
+
+    monkeypatch.setattr(rf, "staged_refit", fails)
+    options = {"reference": truth, "max_nfev": 1, "nthread": 2}
+    assert rf.refit(truth, data, estimator=rf.Estimator.STAGED, stated_priors=True, **options) is None
+    twin = rf.refit(truth, data, estimator=rf.Estimator.MAP, stated_priors=True, **options)
+    fallback = rf.refit(truth, data, estimator=rf.Estimator.STAGED, stated_priors=False, **options)
+    assert "staged refit failed" in fallback.start and fallback.cost == twin.cost
+    assert rf.best_of([None, twin]) is twin

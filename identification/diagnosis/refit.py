@@ -188,9 +188,9 @@ class RefitTask:
     shapes: tuple[str, ...] = ()
 
 
-def run_refit(task: RefitTask) -> Refit:
+def run_refit(task: RefitTask) -> Refit | None:
     """:func:`refit` of a :class:`RefitTask` (any executor; its simulations on ``task.nthread``
-    threads, which does not change a bit of the result)."""
+    threads, which does not change a bit of the result); None as :func:`refit` says."""
     spec = mujoco.MjSpec.from_string(task.xml)
     reference = mujoco.MjSpec.from_string(task.reference_xml)
     return refit(spec, task.data, reference=reference, added=task.added, size=task.size, priors=task.priors,
@@ -199,7 +199,7 @@ def run_refit(task: RefitTask) -> Refit:
                  estimator=task.estimator, stated_priors=task.stated_priors, shapes=task.shapes)  # fmt: skip
 
 
-def run_refits(executor, tasks: Sequence[RefitTask], *, on_done=None) -> list[Refit]:
+def run_refits(executor, tasks: Sequence[RefitTask], *, on_done=None) -> list[Refit | None]:
     """Every task's refit (:func:`run_refit`) in task order: through ``executor``, or a lone task
     here with its simulations on two threads, where it would leave a worker idle (the thread
     count changes no bit of a refit)."""
@@ -211,12 +211,13 @@ def run_refits(executor, tasks: Sequence[RefitTask], *, on_done=None) -> list[Re
     return list(executor.map(run_refit, tasks, on_done=on_done))
 
 
-def best_of(refits: Sequence[Refit]) -> Refit:
-    """The refit of lowest MAP cost (ties: by start label, so the choice is the same everywhere)."""
-    return min(refits, key=lambda r: (r.cost, r.start))
+def best_of(refits: Sequence[Refit | None]) -> Refit:
+    """The refit of lowest MAP cost (ties: by start label, so the choice is the same everywhere);
+    None entries (a staged refit that gave way to its MAP twin, :func:`refit`) are skipped."""
+    return min((r for r in refits if r is not None), key=lambda r: (r.cost, r.start))
 
 
-def best_per(refits: Sequence[Refit], per: int) -> list[Refit]:
+def best_per(refits: Sequence[Refit | None], per: int) -> list[Refit]:
     """:func:`best_of` each run of ``per`` consecutive refits (one per estimator of one start)."""
     return [best_of(refits[k:k + per]) for k in range(0, len(refits), per)]
 
@@ -239,7 +240,7 @@ def refit(
     estimator: Estimator | None = None,
     stated_priors: bool = False,
     shapes: Sequence[str] = (),
-) -> Refit:
+) -> Refit | None:
     """MAP refit of ``spec`` (plus ``added`` at start size ``size``, and with the effect shapes
     ``shapes`` free: labels, twin.shapes) on ``data`` (module doc).
 
@@ -256,7 +257,9 @@ def refit(
     ``estimator`` (default: the first of :func:`estimators`): :attr:`Estimator.STAGED` is
     :func:`staged_refit` from the combinations of ``start_from`` (default ``reference``), its cost
     with the priors' terms when ``stated_priors``; if a stage leaves the physical region, the MAP
-    fit instead. :attr:`Estimator.MAP` is the MAP fit from ``spec``'s values.
+    fit instead, or None when :func:`estimators` runs the MAP fit of this refit alongside (under
+    stated priors): that fit would be this one's, bit for bit. :attr:`Estimator.MAP` is the MAP fit
+    from ``spec``'s values.
     """
     estimator = estimator if estimator is not None else estimators(spec, stated_priors=False)[0]
     start = start or estimator.value
@@ -268,6 +271,8 @@ def refit(
                                shapes=shapes)  # fmt: skip
             return with_prior_terms(out, reference=reference, priors=priors) if stated_priors else out
         except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
+            if Estimator.MAP in estimators(spec, stated_priors=stated_priors):
+                return None
             start = f"{start}: MAP from the model (the staged refit failed: {err})"
     t0 = time.perf_counter()
     with collected_warnings():
