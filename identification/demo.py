@@ -270,16 +270,19 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path)
             comparisons.append(after)
             current, spec, path = after, new, r.model
             continue
-        after = compare(new, experiments, model_name=f"+{d.effect}@{d.joint}", initial="rest")
-        size = dict(((n, j), v) for n, j, v in r.joint.effects).get((d.effect, d.joint), d.size)
-        steps.append(Step(d.effect, d.joint, size, current.mean_nrmse("test"), after.mean_nrmse("test"), describe(d),
+        effect = next((n for g, n, j in r.simplified if (g, j) == (d.effect, d.joint)), d.effect)
+        after = compare(new, experiments, model_name=f"+{effect}@{d.joint}", initial="rest")
+        size = dict(((n, j), v) for n, j, v in r.joint.effects).get((effect, d.joint), d.size)
+        steps.append(Step(effect, d.joint, size, current.mean_nrmse("test"), after.mean_nrmse("test"), describe(d),
                           r.model, after.mean_nrmse("train"), held_out_nrmse(new, experiments).nrmse))  # fmt: skip
         sections.append(Section(
-            heading=f"Round {r.index}: adding {effect_place(d.effect, d.joint)}",
-            text=[f"{EFFECTS[d.effect].title}: size {size:.4g} {EFFECTS[d.effect].unit} after the joint refit of every "
+            heading=f"Round {r.index}: adding {effect_place(effect, d.joint)}",
+            text=[f"{EFFECTS[effect].title}: size {size:.4g} {EFFECTS[effect].unit} after the joint refit of every "
                   f"parameter and effect. {TEST_FROM_REST} {current.mean_nrmse('test'):.4f} -> "
                   f"{after.mean_nrmse('test'):.4f} ({r.model.name})."
                   + (f" The backward step removed {', '.join(f'{n}@{j}' for n, j in r.removed)}." if r.removed else "")
+                  + "".join(f" The backward step replaced {g}@{j} by {n}@{j}: the test no longer prefers the general one."
+                            for g, n, j in r.simplified)
                   + (f" {shape_note(r.shapes)}" if r.shapes else "")],
             images=plots.plot_before_after(current, after, out, prefix=f"round{r.index}_before_after", max_plots=3),
         ))  # fmt: skip

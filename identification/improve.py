@@ -37,6 +37,7 @@ class RoundLine:
     before: float
     after: float
     removed: tuple[str, ...]
+    simplified: tuple[tuple[str, str], ...] = ()  # (general, simpler) labels "effect@place"
 
 
 def round_lines(result: Improvement, spec: mujoco.MjSpec, experiments) -> list[RoundLine]:
@@ -50,7 +51,8 @@ def round_lines(result: Improvement, spec: mujoco.MjSpec, experiments) -> list[R
         note = " ".join(n for n in (implausible_note(r.search.decision), shape_note(r.shapes)) if n)
         out.append(RoundLine(r.index, describe(r.search.decision) + (f" {note}" if note else ""),
                              str(r.model) if r.model else "", before, after,
-                             tuple(f"{n}@{j}" for n, j in r.removed)))  # fmt: skip
+                             tuple(f"{n}@{j}" for n, j in r.removed),
+                             tuple((f"{g}@{j}", f"{n}@{j}") for g, n, j in r.simplified)))  # fmt: skip
         before = after if r.joint is not None else before
     return out
 
@@ -70,6 +72,7 @@ def round_dict(r: Round, line: RoundLine) -> dict[str, object]:
         "shapes": [{"shape": f.label, "value": f.value, "statistic": num(f.statistic), "kept": f.kept,
                     "timestep": f.timestep, "on_bound": f.on_bound} for f in r.shapes],
         "removed": list(line.removed),
+        "simplified": [{"general": g, "simpler": n} for g, n in line.simplified],
         "model": line.model or None,
         "test_nrmse_before": num(line.before),
         "test_nrmse_after": num(line.after),
@@ -137,6 +140,8 @@ def format_lines(lines: list[RoundLine], result: Improvement) -> list[str]:
             out.append(f"  {TEST_X0_FITTED} {ln.before:.4f} -> {ln.after:.4f}; wrote {ln.model}")
         if ln.removed:
             out.append(f"  the backward step removed {', '.join(ln.removed)}: the later effects explain it")
+        for general, simpler in ln.simplified:
+            out.append(f"  the backward step replaced {general} by {simpler}: the test no longer prefers the general one")
     if result.interrupted:
         out.append("interrupted: the finished rounds' models are kept")
     out.append(f"final model: {result.final}" if result.final else "no effect added: the model is unchanged")

@@ -637,3 +637,40 @@ def test_a_failed_staged_refit_gives_way_to_the_map_fit_once(tmp_path, monkeypat
     fallback = rf.refit(truth, data, estimator=rf.Estimator.STAGED, stated_priors=False, **options)
     assert "staged refit failed" in fallback.start and fallback.cost == twin.cost
     assert rf.best_of([None, twin]) is twin
+
+
+def test_the_backward_step_replaces_a_general_effect_by_the_simpler_one_unless_the_test_prefers_it(monkeypatch):
+    """simplified: a joint refit with static friction (which contains dry friction) on theta2 is
+    refitted with dry friction in its place; the dry friction is kept when the static friction's LR
+    over it is within the level (9.0), the static friction otherwise; a model without a general
+    effect runs no refit."""
+    import mujoco
+
+    from identification.diagnosis import improve as im
+    from twin.parameters import to_xml
+
+    plain = load_spec()
+    general = plain.copy()
+    add_effect(general, "static_friction", 1e-3, joint="theta2")
+    joint = replace(_refit(None, None, train=1.0), xml=to_xml(general), effects=(("static_friction", "theta2", 1e-3),))
+    tasks = []
+
+    def refits_of(train):
+        def run(_executor, todo):
+            tasks.extend(todo)
+            return [replace(_refit("dry_friction", "theta2", train=train), xml=to_xml(plain)) for _ in todo]
+
+        return run
+
+    options = {"reference": plain, "priors": None, "max_nfev": 1, "executor": None, "stated_priors": False}
+    monkeypatch.setattr(im, "run_refits", refits_of(1.0 + 8.0 / 20000))  # LR 8.0 of static over dry
+    kept, replaced = im.simplified(joint, None, **options)
+    assert replaced == (("static_friction", "dry_friction", "theta2"),) and kept.added.effect == "dry_friction"
+    (task,) = tasks
+    assert (task.added.effect, task.added.joint, task.size) == ("dry_friction", "theta2", 1e-3)
+    assert effect_value(mujoco.MjSpec.from_string(task.xml), "static_friction", joint="theta2") == 0.0
+    monkeypatch.setattr(im, "run_refits", refits_of(1.0 + 10.0 / 20000))  # LR 10.0: the static friction stays
+    assert im.simplified(joint, None, **options) == (joint, ())
+    tasks.clear()
+    bare = replace(joint, xml=to_xml(plain), effects=(("dry_friction", "theta2", 1e-3),))
+    assert im.simplified(bare, None, **options) == (bare, ()) and not tasks

@@ -7,7 +7,10 @@ Each round is a diagnosis (identification.diagnosis.search). When it names a mis
    factor 2 of its refitted one); the lower MAP cost is kept. A greedy addition from a biased fit leaves the earlier effects and the
    parameters where the missing one had pushed them; refitting them all together undoes that.
 2. backward step: every earlier effect is tested again by the same likelihood-ratio test, now that
-   the later ones are in, and dropped if the model without it is as good.
+   the later ones are in, and dropped if the model without it is as good; and every effect that
+   contains a simpler one on its place (static friction contains dry friction) is tested against
+   that simpler one again, the simpler one kept unless the test prefers the general (the choice
+   between them was made on a refit that the joint refit has since moved).
    Then, when asked for (``shapes``), the shape step: the accepted effect's shape parameters (a
    backlash's rotor inertia) freed and kept by the same test, at a finer timestep when the shape
    needs one (identification.diagnosis.shape_step).
@@ -32,6 +35,7 @@ from pathlib import Path
 
 import mujoco
 
+from identification.diagnosis.candidate import Candidate
 from identification.diagnosis.executor import Executor, LocalExecutor
 from identification.diagnosis.refit import Data, Refit, RefitTask, best_of, best_per, estimators, run_refits
 from identification.diagnosis.search import Search, diagnosis_data, search
@@ -39,7 +43,7 @@ from identification.diagnosis.select import Reason, critical, lr_statistic
 from identification.diagnosis.shape_step import ShapeFit, shape_step
 from identification.experiments import Experiment
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
-from twin.effects import add_effect
+from twin.effects import EFFECTS, add_effect
 from twin.parameters import save_model, to_xml
 from twin.progress import say
 from twin.reproducible import on_one_blas_thread
@@ -50,7 +54,8 @@ from twin.shapes import copy_shapes
 class Round:
     """One round: its ``search``, the joint refit after an accepted effect (or the refit of the
     model's own structure that a ``parameters_off`` decision keeps; None otherwise), the effects
-    the backward step removed, the model written (None when nothing was written) and the accepted
+    the backward step removed, the general effects it replaced by the simpler ones they contain
+    (general, simpler, place), the model written (None when nothing was written) and the accepted
     effect's shape step (identification.diagnosis.shape_step)."""
 
     index: int
@@ -59,6 +64,7 @@ class Round:
     removed: tuple[tuple[str, str], ...] = ()
     model: Path | None = None
     shapes: tuple[ShapeFit, ...] = ()
+    simplified: tuple[tuple[str, str, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -126,6 +132,35 @@ def backward(joint: Refit, keep: tuple[str, str], data: Data, *, reference: mujo
     return (weakest, (dropped,)) if lr <= critical(1) else (joint, ())
 
 
+def simplified(joint: Refit, data: Data, *, reference: mujoco.MjSpec, priors: PriorWidths | None, max_nfev: int,
+               executor: Executor, stated_priors: bool) -> tuple[Refit, tuple[tuple[str, str, str], ...]]:  # fmt: skip
+    """Each effect of ``joint`` that contains a simpler one on its place, replaced by that one when
+    the test does not prefer the general (module doc, step 2): the simpler one refitted from
+    ``joint`` without the general, its size searched from the general's; the replacement of least
+    LR is made if that LR is within the level."""
+    present = {(n, j) for n, j, _ in joint.effects}
+    general = [(n, j, v) for n, j, v in joint.effects
+               if EFFECTS[n].generalizes and (EFFECTS[n].generalizes, j) not in present]  # fmt: skip
+    if not general:
+        return joint, ()
+    ref_xml = to_xml(reference)
+    ests = estimators(joint.spec, stated_priors=stated_priors)
+    tasks = []
+    for name, place, value in general:
+        spec = joint.spec
+        add_effect(spec, name, 0.0, joint=place)
+        simpler = Candidate.on(spec, EFFECTS[name].generalizes, place)
+        tasks += [RefitTask(to_xml(spec), data, ref_xml, priors, max_nfev, e, stated_priors, added=simpler, size=value,
+                            initial=joint.initial, keep_jacobian=True, start=f"{simpler.label} for {name}, {e.value}")
+                  for e in ests]  # fmt: skip
+    refits = best_per(run_refits(executor, tasks), len(ests))
+    lr, best, (name, place, _) = min(((lr_statistic(r.train, r.prior_cost, joint.train, joint.prior_cost), r, g)
+                                      for r, g in zip(refits, general, strict=True)), key=lambda t: (t[0], t[2]))  # fmt: skip
+    if lr > critical(1):
+        return joint, ()
+    return best, ((name, EFFECTS[name].generalizes, place),)
+
+
 def _last_round(k: int, s: Search, out: Path) -> Round:
     """The round that ends the rounds: with the test's null written as ``model_<k>_parameters.xml``
     when the decision is ``parameters_off`` (module doc)."""
@@ -191,13 +226,16 @@ def improve(
             joint, removed = backward(joint, (accepted.added.effect, accepted.added.joint), data,  # type: ignore[union-attr]
                                       reference=reference, priors=priors, max_nfev=max_nfev, executor=executor,
                                       stated_priors=stated)  # fmt: skip
+            joint, simpler = simplified(joint, data, reference=reference, priors=priors, max_nfev=max_nfev,
+                                        executor=executor, stated_priors=stated)  # fmt: skip
+            kept = next(((n, j) for g, n, j in simpler if (g, j) == (accepted.added.effect, accepted.added.joint)),  # type: ignore[union-attr]
+                        (accepted.added.effect, accepted.added.joint))  # type: ignore[union-attr]
             shaped: tuple[ShapeFit, ...] = ()
             if shapes:
-                joint, shaped = shape_step(joint, (accepted.added.effect, accepted.added.joint), data,  # type: ignore[union-attr]
-                                           reference=reference, priors=priors, max_nfev=max_nfev, executor=executor,
-                                           stated_priors=stated)  # fmt: skip
-            final = save_model(joint.spec, out / f"model_{k}_{accepted.added.effect}.xml")  # type: ignore[union-attr]
-            rounds.append(Round(k, s, joint, removed, final, shaped))
+                joint, shaped = shape_step(joint, kept, data, reference=reference, priors=priors, max_nfev=max_nfev,
+                                           executor=executor, stated_priors=stated)  # fmt: skip
+            final = save_model(joint.spec, out / f"model_{k}_{kept[0]}.xml")
+            rounds.append(Round(k, s, joint, removed, final, shaped, simpler))
             if on_round:
                 on_round(rounds[-1])
             model, null = joint.spec, joint
