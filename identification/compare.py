@@ -207,6 +207,41 @@ def open_loop(experiments: Sequence[Experiment]) -> list[Experiment]:
     return [e for e in experiments if replays(e)]
 
 
+def fitted_states(
+    spec: mujoco.MjSpec, experiments: Sequence[Experiment], *, weights: Mapping[str, float] | None = None,
+    nthread: int = 2,
+) -> tuple[list[dict[str, tuple[float, ...]]], list[np.ndarray]]:
+    """Each run's fitted initial state {joint: (angle, velocity[, play])} and its y_hat, the
+    model's parameters held (:data:`INITIAL_ITERATIONS` iterations, residuals weighted by
+    ``weights`` by output name). With a backlash in ``spec`` from two starts, the play centred and
+    the play at the best of a grid across the gap (identification.fitting.fit ``scan_plays``: the
+    cost is multimodal in it), and each run takes the end of lower cost: the runs' states are
+    separate unknowns, so the better one of each run is a better estimate of all of them."""
+    from identification.fitting import backlash_joints, fit
+
+    options = {"estimate_initial": True, "estimate_initial_angles": True, "weights": weights,
+               "max_nfev": INITIAL_ITERATIONS, "nthread": nthread, "uncertainties": False}  # fmt: skip
+    first = fit(spec, experiments, [], **options)
+    states, preds = [dict(s) for s in first.initial], list(first.predictions)
+    if not backlash_joints(spec):
+        return states, preds
+    second = fit(spec, experiments, [], scan_plays=True, **options)
+    w = dict(weights or {})
+    for i, e in enumerate(experiments):
+        cost = [_weighted_sse(e, p[i], w) for p in (preds, second.predictions)]
+        if cost[1] < cost[0]:
+            states[i], preds[i] = dict(second.initial[i]), second.predictions[i]
+    return states, preds
+
+
+def _weighted_sse(e: Experiment, y_hat: np.ndarray, weights: Mapping[str, float]) -> float:
+    cols = [e.outputs.index(n) for n in e.free_outputs]
+    w = np.array([weights.get(n, 1.0) for n in e.free_outputs])
+    r = (e.y[:, cols] - y_hat[:, cols]) * w
+    r = np.where(np.isfinite(r), r, np.inf)
+    return float(np.sum(r * r))
+
+
 def estimated_predictions(
     spec: mujoco.MjSpec, experiments: Sequence[Experiment], *, nthread: int = 2
 ) -> list[np.ndarray]:
@@ -214,19 +249,16 @@ def estimated_predictions(
     its free joints fitted together with the others' (:data:`INITIAL_ITERATIONS` iterations; the
     model's parameters held), as MATLAB ``compare`` estimates them on validation data: the first
     reading carries sensor noise and the release velocity is unknown, and either error persists
-    through a lightly damped swing. A model whose fit cannot start (a run it cannot simulate)
-    gives the runs from rest at their first reading. The result depends on the set of runs fitted
-    together: every caller fits one split's open-loop runs, in dataset order."""
-    from identification.fitting import fit
+    through a lightly damped swing (:func:`fitted_states`). A model whose fit cannot start (a run
+    it cannot simulate) gives the runs from rest at their first reading. The result depends on the
+    set of runs fitted together: every caller fits one split's open-loop runs, in dataset order."""
     from twin.mjwarnings import collected_warnings
 
     try:
-        res = fit(spec, experiments, [], estimate_initial=True, estimate_initial_angles=True,
-                  max_nfev=INITIAL_ITERATIONS, nthread=nthread)  # fmt: skip
+        return fitted_states(spec, experiments, nthread=nthread)[1]
     except (ModelError, ValueError):
         with collected_warnings():
             return simulate_experiments(spec, experiments, initial=None, nthread=nthread)
-    return list(res.predictions)
 
 
 def _estimated(spec: mujoco.MjSpec, experiments: Sequence[Experiment], nthread: int) -> list[np.ndarray]:

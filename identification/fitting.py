@@ -296,6 +296,7 @@ def fit(
     jacobian_every: int = 3,
     fresh_jacobian: bool = True,
     keep_jacobian: bool = False,
+    scan_plays: bool = False,
 ) -> FitResult:
     """Least-squares fit of ``parameters`` (and initial states) to the experiments' measured angles.
 
@@ -308,7 +309,9 @@ def fit(
     in the gap too (identification.experiments.set_output_state). ``initial`` gives per
     experiment {joint: (angle rad, velocity rad/s[, play])} to start from (e.g. a previous
     ``FitResult.initial``); without it the start is the first reading, the slope of the first
-    samples and the play centred. The motor's filter state starts at 0, or
+    samples and the play centred, or with ``scan_plays`` the play at the best of a grid across the
+    gap (identification.objective.PLAY_GRID: the cost is multimodal in it). The motor's filter
+    state starts at 0, or
     where the run's ``history`` leaves it (a window of a longer run; the delay buffer too).
 
     Solver: bounded Levenberg-Marquardt in the variables divided by their ``scale``; the trial
@@ -353,6 +356,8 @@ def fit(
         raise ValueError(f"fit: initial has {len(start_init)} entries for {len(experiments)} experiments")
     ivars = init_vars(experiments, estimate_initial, estimate_initial_angles, start_init, play=backlash_joints(spec))
     problem = Objective(spec, experiments, parameters, ivars, start_init, weights, nthread)
+    if scan_plays:
+        problem.start_plays()
     if jacobian_every < 1:
         raise ParameterError(f"fit: jacobian_every = {show(jacobian_every)} must be >= 1")
     if keep_jacobian and not uncertainties:

@@ -44,6 +44,12 @@ _ANGLE_BOUND = 0.5  # rad around the first reading
 _PLAY_SCALE = 0.1  # fraction of a backlash's gap: where the link sits in it at a run's start
 PENALTY = 10.0  # rad (times the output's weight): an infeasible or diverged sample, far beyond any simulated error
 TRIAL_CHUNKS = 6  # a trial's runs are simulated in up to this many chunks, stopping once it is rejected
+PLAY_GRID = 9
+"""Points across a backlash's gap (-1 to 1, a quarter gap apart) a play's fit starts from the best of
+(:meth:`Objective.start_plays`). Where the link sits in the gap decides whether and when the drive
+takes it up, so a run's cost is multimodal in the play: from the centred start a window's fit fell
+into a basin 20 noise variances above the true start's. A quarter gap resolves the basins of a
+gap that the run's motion crosses at least once; the scan costs PLAY_GRID simulations of the runs."""
 
 
 @dataclass(frozen=True)
@@ -253,7 +259,8 @@ def init_vars(
     """The initial-state variables: per experiment and free output its velocity (``velocity``),
     its angle (``angle``) and, with ``angle``, for an output in ``play`` (a joint with a backlash)
     where the link sits in the gap (identification.experiments.set_output_state); each from
-    ``start`` when given, else from the first readings (the play centred)."""
+    ``start`` when given, else from the first readings (the play centred; Objective.start_plays
+    then scans it across the gap)."""
     out = []
     for i, exp in enumerate(experiments):
         for k, name in enumerate(exp.free_outputs):
@@ -361,6 +368,31 @@ class Objective:
         for v, val in zip(self.ivars, x[self.npar :], strict=True):
             init[v.exp][v.joint] = with_state(init[v.exp][v.joint], v.kind, float(val))
         return init
+
+    def start_plays(self) -> None:
+        """Each play variable without a given start (init_vars centres it) started at the best of
+        :data:`PLAY_GRID` points across the gap, run by run (its own residual), the other
+        variables at their starts; several plays of one run move together. Ties: the first point."""
+        free = [k for k, v in enumerate(self.ivars) if v.kind == "play" and not self._play_given(v)]
+        models = self.models_at(self.x0[: self.npar]) if free else None
+        if models is None:
+            return
+        exps = sorted({self.ivars[k].exp for k in free})
+        cols = self.npar + np.array(free)
+        best = {i: (math.inf, 0.0) for i in exps}
+        for p in np.linspace(-1.0, 1.0, PLAY_GRID):
+            x = self.x0.copy()
+            x[cols] = p
+            init = self.initial_at(x)
+            for i, y in zip(exps, self.sim.run([Row(i, models[i], tuple(init[i])) for i in exps]), strict=True):
+                r = self.run_residual(i, y)
+                best[i] = min(best[i], (float(r @ r), float(p)), key=lambda t: t[0])
+        for k in free:
+            self.x0[self.npar + k] = best[self.ivars[k].exp][1]
+
+    def _play_given(self, v: InitVar) -> bool:
+        name = self.experiments[v.exp].free_outputs[v.joint]
+        return len((self.start_init[v.exp] or {}).get(name, ())) > 2
 
     def residual_of(self, i: int, y_hat: np.ndarray) -> np.ndarray:
         e, c = self.experiments[i], self.free_cols[i]

@@ -354,3 +354,40 @@ def test_a_backlash_play_at_a_stop_is_fitted_as_part_of_the_initial_state():
     n = y.size
     # white noise: chi2 = n within 3 sigma of its sampling spread sqrt(2 n), plus one per fitted state (5)
     assert 2 * result.cost < n + 3 * math.sqrt(2 * n) + 5
+
+
+@pytest.mark.parametrize(
+    ("u", "state"),
+    [(0.3, {"theta1": (0.2, 1.5, -0.8), "theta2": (0.1, -2.0)}), (-0.3, {"theta1": (0.2, 1.0, 1.0), "theta2": (0.1, 1.0)})],
+    ids=["sine, play near the lower stop", "push back, play at the upper stop"],
+)
+def test_a_window_moving_through_its_backlash_gap_is_started_from_the_best_play(u, state):
+    """A window cut from a driven run (0.5 s, link 1 moving, the link somewhere in a 0.04 rad gap,
+    the lab's sensor noise of 1.5 mrad): from the play centred the initial-state fit of the
+    diagnosis's x0 scores (identification.compare.INITIAL_ITERATIONS iterations) ends several
+    noise variances per sample above the noise; identification.compare.fitted_states also starts it
+    at the best of a grid across the gap and ends at the noise, chi2 = n within 3 sigma of its
+    sampling spread sqrt(2 n), plus one per fitted state (5), its play within 0.1 of the truth's
+    (the grid is 0.25 apart)."""
+    from identification.compare import INITIAL_ITERATIONS, fitted_states
+    from twin.effects import add_effect
+    from twin.model import load_spec
+
+    sigma = 1.5e-3
+    spec = load_spec()
+    add_effect(spec, "backlash", 0.04, joint="theta1")
+    t = time_grid(0.5)
+    command = (u * np.sin(2 * np.pi * t) if u > 0 else np.full(len(t), u))[:, None]
+    blank = Experiment(name="window", kind="sine", t=t, u=command, y=np.zeros((len(t), 2)))
+    (y,) = predict(compile_for(spec, blank), [blank], initial=[state])
+    run = Experiment(name="window", kind="sine", t=t, u=command,
+                     y=y + sigma * np.random.default_rng(2).standard_normal(y.shape))  # fmt: skip
+    weights = {"theta1": 1 / sigma, "theta2": 1 / sigma}
+    n = y.size
+    noise = n + 3 * math.sqrt(2 * n) + 5
+    centred = fit(spec, [run], [], estimate_initial=True, estimate_initial_angles=True, weights=weights,
+                  max_nfev=INITIAL_ITERATIONS, nthread=1, uncertainties=False)  # fmt: skip
+    assert 2 * centred.cost > 3 * noise
+    states, (y_hat,) = fitted_states(spec, [run], weights=weights, nthread=1)
+    assert float(np.sum(((run.y - y_hat) / sigma) ** 2)) < noise
+    assert states[0]["theta1"][2] == pytest.approx(state["theta1"][2], abs=0.1)

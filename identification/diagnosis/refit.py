@@ -470,12 +470,10 @@ def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool, shapes
 
 def estimated_initial(spec: mujoco.MjSpec, data: Data, *, nthread: int = 1) -> tuple[Mapping[str, tuple[float, float]], ...]:
     """Each train window's initial angles and velocities fitted on ``spec``, its parameters held
-    (identification.compare.INITIAL_ITERATIONS iterations, as every x0-fitted score)."""
-    from identification.compare import INITIAL_ITERATIONS
+    (identification.compare.fitted_states, as every x0-fitted score)."""
+    from identification.compare import fitted_states
 
-    res = fit(spec, data.train, [], estimate_initial=True, estimate_initial_angles=True, weights=data.weights,
-              max_nfev=INITIAL_ITERATIONS, nthread=nthread, uncertainties=False)  # fmt: skip
-    return tuple(res.initial)
+    return tuple(fitted_states(spec, data.train, weights=data.weights, nthread=nthread)[0])
 
 
 def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, added: Candidate | None,
