@@ -371,6 +371,12 @@ def test_clean_data_is_at_the_noise_floor(tmp_path, seed):
     ids=["dry_friction+backlash", "delay+sensor_offset", "three"],
 )
 def test_hidden_effects_are_found_by_improve(tmp_path, hidden):
+    """improve from the true plant without its hidden effects (seed 31): every hidden effect named,
+    its size within 15 %, nothing else; the last round names nothing and leaves the held-out
+    residual at the noise floor, as ``at_noise_floor`` or as ``parameters_off`` (the refit of the
+    model's own structure beats the last joint refit, which stopped on its iteration budget, on the
+    held-out runs; that refit is the final model, and its residual is the one compared with the
+    floor)."""
     from identification.diagnosis.improve import improve
     effects = {k: v for k, (_, v) in hidden.items()}
     joints = {k: j for k, (j, _) in hidden.items()}
@@ -380,7 +386,8 @@ def test_hidden_effects_are_found_by_improve(tmp_path, hidden):
     assert set(found) == {(k, j) for k, (j, _) in hidden.items()}, [r.search.decision for r in result.rounds]
     for (name, joint), v in found.items():
         assert v == pytest.approx(effect_value(truth, name, joint=joint), rel=0.15), (name, v)
-    assert result.rounds[-1].search.decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].search.decision
+    last = result.rounds[-1].search.decision
+    assert last.reason in (Reason.AT_NOISE_FLOOR, Reason.PARAMETERS_OFF) and last.mse <= last.floor_band, last
 
 
 @pytest.mark.slow
