@@ -622,12 +622,14 @@ def test_a_candidates_second_start_is_never_far_above_the_model_it_extends(tmp_p
     assert cost(cand.typical[0] / 20.0) < cost(4.0 * cand.typical[1])
 
 
-def test_a_failed_staged_refit_gives_way_to_the_map_fit_once(tmp_path, monkeypatch):
-    """A staged refit whose stage leaves the physical region falls back to the MAP fit from the
-    model; under stated priors the same refit's MAP estimator runs alongside and would be that
-    fallback bit for bit, so the staged one returns None and the pair's best is the MAP twin."""
+@pytest.mark.parametrize("error", ["ParameterError", "ModelError"])
+def test_a_failed_staged_refit_gives_way_to_the_map_fit_once(tmp_path, monkeypatch, error):
+    """A staged refit whose stage leaves the physical region, or whose start cannot hold a
+    backlash's rotor at the model's timestep, falls back to the MAP fit from the model; under
+    stated priors the same refit's MAP estimator runs alongside and would be that fallback bit for
+    bit, so the staged one returns None and the pair's best is the MAP twin."""
     from identification.diagnosis import refit as rf
-    from twin.errors import ParameterError
+    from twin import errors
 
     exps, truth, _ = _lab(tmp_path, {"dry_friction": 5e-4}, seed=2)
     runs = [e for e in exps if e.kind == "free_swing"]
@@ -635,7 +637,7 @@ def test_a_failed_staged_refit_gives_way_to_the_map_fit_once(tmp_path, monkeypat
                    noise_floor(exps))  # fmt: skip
 
     def fails(*_a, **_k):
-        raise ParameterError("g1 = G - g2 < 0")
+        raise getattr(errors, error)("the staged start is not physical")
 
     monkeypatch.setattr(rf, "staged_refit", fails)
     options = {"reference": truth, "max_nfev": 1, "nthread": 2}

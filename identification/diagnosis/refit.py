@@ -34,7 +34,7 @@ from identification.experiments import Experiment
 from identification.fitting import FitParameter, FitResult, fit
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths, rig_fit_parameters
 from twin.effects import EFFECTS, add_effect, effect_value, effects_present
-from twin.errors import ParameterError
+from twin.errors import ModelError, ParameterError
 from twin.mjwarnings import collected_warnings
 from twin.parameters import to_xml
 from twin.shapes import copy_shapes, shapes_present
@@ -256,8 +256,8 @@ def refit(
 
     ``estimator`` (default: the first of :func:`estimators`): :attr:`Estimator.STAGED` is
     :func:`staged_refit` from the combinations of ``start_from`` (default ``reference``), its cost
-    with the priors' terms when ``stated_priors``; if a stage leaves the physical region, the MAP
-    fit instead, or None when :func:`estimators` runs the MAP fit of this refit alongside (under
+    with the priors' terms when ``stated_priors``; if a stage leaves the physical region (or its
+    start cannot be simulated with the model's effects), the MAP fit instead, or None when :func:`estimators` runs the MAP fit of this refit alongside (under
     stated priors): that fit would be this one's, bit for bit. :attr:`Estimator.MAP` is the MAP fit
     from ``spec``'s values.
     """
@@ -270,7 +270,9 @@ def refit(
                                keep_jacobian=keep_jacobian, search=search, start=start, initial=initial,
                                shapes=shapes)  # fmt: skip
             return with_prior_terms(out, reference=reference, priors=priors) if stated_priors else out
-        except ParameterError as err:  # a stage's coordinates left the physical region (g1 = G - g2 < 0)
+        # a stage's coordinates left the physical region (g1 = G - g2 < 0), or the start's combinations
+        # cannot hold a backlash's rotor at the model's timestep (twin.effects)
+        except (ParameterError, ModelError) as err:
             if Estimator.MAP in estimators(spec, stated_priors=stated_priors):
                 return None
             start = f"{start}: MAP from the model (the staged refit failed: {err})"
