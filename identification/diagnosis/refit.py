@@ -257,9 +257,9 @@ def refit(
     ``estimator`` (default: the first of :func:`estimators`): :attr:`Estimator.STAGED` is
     :func:`staged_refit` from the combinations of ``start_from`` (default ``reference``), its cost
     with the priors' terms when ``stated_priors``; if a stage leaves the physical region (or its
-    start cannot be simulated with the model's effects), the MAP fit instead, or None when :func:`estimators` runs the MAP fit of this refit alongside (under
-    stated priors): that fit would be this one's, bit for bit. :attr:`Estimator.MAP` is the MAP fit
-    from ``spec``'s values.
+    start cannot be simulated with the model's effects), the MAP fit instead, or None when
+    :func:`estimators` runs the MAP fit of this refit alongside (under stated priors): that fit
+    would be this one's, bit for bit. :attr:`Estimator.MAP` is the MAP fit from ``spec``'s values.
     """
     estimator = estimator if estimator is not None else estimators(spec, stated_priors=False)[0]
     start = start or estimator.value
