@@ -18,6 +18,7 @@ import pytest
 from identification.dataset import load_dataset
 from identification.diagnose import as_dict, diagnose, sparse_discrepancy, summary_lines
 from identification.diagnosis.candidate import Candidate, candidates_for
+from identification.diagnosis.executor import Executor
 from identification.diagnosis.noise import Scores, noise_floor, score
 from identification.diagnosis.refit import Refit
 from identification.diagnosis.search import search
@@ -179,9 +180,14 @@ def test_a_candidate_is_credited_only_with_what_it_adds_to_a_refit_of_the_same_b
     better of the two, so what the refit's iterations gain without any effect is not the effect's."""
     from identification.diagnosis.search import _refits
 
-    class Canned:
+    class Canned(Executor):
+        workers = 1
+
         def map(self, fn, tasks, on_done=None):
             return [again, friction]
+
+        def close(self):
+            pass
 
     null = _refit(None, "", train=1.10)
     again = _refit(None, "", train=1.0990)  # LR 18.2 over the null: iterations, no effect

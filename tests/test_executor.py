@@ -127,6 +127,9 @@ def test_a_dask_task_error_reaches_the_caller(scheduler: str) -> None:
 def test_local_workers_by_option() -> None:
     with executor_for(workers=3) as ex:
         assert isinstance(ex, LocalExecutor) and ex.workers == 3
+        assert ex.task_threads == 2  # a pool's lone last task uses a second core
+    with executor_for(workers=1) as ex:
+        assert ex.task_threads == 1  # inline: the tasks run one after the other on this process's thread
 
 
 @pytest.mark.parametrize("workers", [0, -2, 1.5, True])

@@ -232,6 +232,24 @@ def test_a_rejected_trial_stops_simulating_without_changing_the_steps_taken(monk
     assert cut.steps < whole.steps, (cut.steps, whole.steps)
 
 
+def test_a_fit_is_the_same_bit_for_bit_on_one_thread_and_on_two():
+    """A pool's refits simulate on two threads (identification.diagnosis.executor), and the
+    decisions must not depend on where a refit runs: a batched rollout computes each row alone, so
+    a fit with parameters, states, rejected trials and Broyden updates takes the same steps to the
+    same bits on either thread count."""
+    from twin.model import load_spec
+
+    spec = load_spec()
+    truth = spec.copy()
+    _set_b2(truth, TRUTH_FACTOR * _b2(spec))
+    experiments = _swings(truth, [(a, 0.0) for a in np.linspace(-2.5, 2.5, 6)], seed=5)
+    one, two = (fit(spec, experiments, [_b2_parameter(5.0 * _b2(spec))], estimate_initial=True, max_nfev=6,
+                    nthread=n, uncertainties=False) for n in (1, 2))  # fmt: skip
+    assert one.njev > 1 and one.nfev > one.njev  # Jacobians, Broyden steps and trials ran
+    assert one.values == two.values and one.cost == two.cost and one.initial == two.initial
+    assert all(np.array_equal(a, b) for a, b in zip(one.predictions, two.predictions, strict=True))
+
+
 def test_an_infeasible_trial_is_never_accepted_in_a_weighted_fit():
     """Residuals in noise units (weights 1/SIGMA) of a start far from the data exceed any penalty in
     radians: an infeasible trial point (no physical model there) must cost more than every point

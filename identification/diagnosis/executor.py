@@ -13,9 +13,11 @@ calling ``on_done(index, result)`` as each one finishes (a progress bar's hook):
 - :class:`DaskExecutor` — a ``dask.distributed.Client`` connected to a scheduler's address. Dask
   is the optional extra ``rotpend[dask]``, imported only here.
 
-A task that simulates on one thread gives bitwise the same result wherever it runs, so the
-results do not depend on the executor or the number of workers; every task runs with one BLAS
-thread (twin.reproducible.one_blas_thread).
+A task gives bitwise the same result wherever it runs and on however many threads it simulates
+(a batched ``mujoco.rollout`` computes each row alone), so the results do not depend on the
+executor or the number of workers; every task runs with one BLAS thread
+(twin.reproducible.one_blas_thread). :attr:`Executor.task_threads` is how many simulation
+threads a task may use where it runs.
 """
 
 from __future__ import annotations
@@ -34,6 +36,13 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 CONNECT_TIMEOUT = 10.0  # s a DaskExecutor waits for its scheduler to answer
+POOL_TASK_THREADS = 2
+"""Simulation threads of a task in a :class:`LocalExecutor` pool. The last tasks of a batch (five
+refits on two workers end with one alone) would leave a core idle on one thread; on two they use
+it, and while every worker is busy the OS shares the cores (``python scripts/bench_diagnose.py``
+on 2 cores and 2 workers: the same result bit for bit, faster; figures in docs/benchmarks.md).
+Two, not the pool's size: a batched rollout waits for its slowest thread, so more threads per
+task than a lone task can use only add waiting when the pool is full."""
 DASK_MISSING = '--scheduler needs Dask: pip install -e ".[dask]"'
 
 
@@ -44,6 +53,11 @@ class Executor(abc.ABC):
     @abc.abstractmethod
     def workers(self) -> int:
         """How many tasks can run at once."""
+
+    @property
+    def task_threads(self) -> int:
+        """Simulation threads a task may use (identification.objective.Simulator ``nthread``)."""
+        return 1
 
     @abc.abstractmethod
     def map(
@@ -91,8 +105,8 @@ class LocalExecutor(Executor):
     module-level function and the tasks plain picklable data (MJCF XML strings, arrays, frozen
     dataclasses). The workers are fresh interpreters (``spawn``): they inherit no thread, cache or
     open file of this process, the same on every OS. For the results to be bitwise identical
-    with one worker and with several, each task must be a pure function of its input that
-    simulates on one thread.
+    with one worker and with several, each task must be a pure function of its input (a simulation's thread count changes none of
+    its bits).
     """
 
     def __init__(self, workers: int) -> None:
@@ -102,6 +116,12 @@ class LocalExecutor(Executor):
     @property
     def workers(self) -> int:
         return self._workers
+
+    @property
+    def task_threads(self) -> int:
+        """:data:`POOL_TASK_THREADS` in a pool (one thread inline): once fewer tasks are left than
+        workers, a task running alone would leave the others' cores idle."""
+        return POOL_TASK_THREADS if self._workers > 1 else 1
 
     def map(
         self, fn: Callable[[T], R], tasks: Iterable[T], *, on_done: Callable[[int, R], None] | None = None
@@ -143,8 +163,8 @@ class DaskExecutor(Executor):
     (distributed's handshake read has no timeout).
 
     The cluster's workers import ``fn`` by its module, so they need the same rotpend and mujoco
-    installed; tasks are plain picklable data, as for :class:`LocalExecutor`. A task that
-    simulates on one thread gives the same result there as in this process. Closing the executor
+    installed; tasks are plain picklable data, as for :class:`LocalExecutor`. A task gives
+    the same result there as in this process. Closing the executor
     closes the client; the cluster keeps running.
     """
 

@@ -19,6 +19,7 @@ that moved far from its start is flagged instead (identification.diagnosis.selec
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -188,27 +189,29 @@ class RefitTask:
     shapes: tuple[str, ...] = ()
 
 
-def run_refit(task: RefitTask) -> Refit | None:
-    """:func:`refit` of a :class:`RefitTask` (any executor; its simulations on ``task.nthread``
-    threads, which does not change a bit of the result); None as :func:`refit` says."""
+def run_refit(task: RefitTask, *, nthread: int | None = None) -> Refit | None:
+    """:func:`refit` of a :class:`RefitTask` (any executor; its simulations on ``nthread``
+    threads, default ``task.nthread``, which does not change a bit of the result); None as
+    :func:`refit` says."""
+    nthread = task.nthread if nthread is None else nthread
     spec = mujoco.MjSpec.from_string(task.xml)
     reference = mujoco.MjSpec.from_string(task.reference_xml)
     return refit(spec, task.data, reference=reference, added=task.added, size=task.size, priors=task.priors,
-                 max_nfev=task.max_nfev, nthread=task.nthread, keep_jacobian=task.keep_jacobian, initial=task.initial,
+                 max_nfev=task.max_nfev, nthread=nthread, keep_jacobian=task.keep_jacobian, initial=task.initial,
                  search=task.search, start_from=spec if task.from_model else None, start=task.start,
                  estimator=task.estimator, stated_priors=task.stated_priors, shapes=task.shapes)  # fmt: skip
 
 
 def run_refits(executor, tasks: Sequence[RefitTask], *, on_done=None) -> list[Refit | None]:
-    """Every task's refit (:func:`run_refit`) in task order: through ``executor``, or a lone task
-    here with its simulations on two threads, where it would leave a worker idle (the thread
-    count changes no bit of a refit)."""
+    """Every task's refit (:func:`run_refit`) in task order: through ``executor``, each on its
+    ``task_threads`` simulation threads, or a lone task here on two, where it would leave a worker
+    idle (the thread count changes no bit of a refit)."""
     if len(tasks) == 1:
         out = [run_refit(replace(tasks[0], nthread=2))]
         if on_done is not None:
             on_done(0, out[0])
         return out
-    return list(executor.map(run_refit, tasks, on_done=on_done))
+    return list(executor.map(functools.partial(run_refit, nthread=executor.task_threads), tasks, on_done=on_done))
 
 
 def best_of(refits: Sequence[Refit | None]) -> Refit:

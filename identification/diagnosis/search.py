@@ -17,8 +17,8 @@
 5. Decide by one likelihood-ratio test (identification.diagnosis.select).
 
 The refits and the screen's probe simulations are independent tasks run by an executor
-(identification.diagnosis.executor): local processes, or a Dask cluster. Each task simulates on
-one thread, so the result does not depend on the executor or the number of workers.
+(identification.diagnosis.executor): local processes, or a Dask cluster. A task's result does
+not depend on where it runs or on how many threads it simulates on, so neither does the decision.
 """
 
 from __future__ import annotations
