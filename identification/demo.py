@@ -25,12 +25,17 @@ import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from twin.cli import random_seed
 from twin.errors import OptionError
 from twin.progress import Progress, say
+
+if TYPE_CHECKING:
+    from identification.compare import HeldOutNRMSE
+    from identification.experiments import Experiment
 
 DEFAULT_OUT = Path("rotpend-demo")
 HIDDEN = {"dry_friction": 5e-4, "backlash": 0.03}  # N m on theta2; rad on theta1 (their default joints)
@@ -99,7 +104,7 @@ def run_demo(
     """Run the demo into folder ``out`` (created; files in it are overwritten). See module doc.
     Progress goes to stderr (a bar over the steps on a terminal) unless ``quiet``."""
     from identification import plots
-    from identification.compare import compare, comparison_section, held_out_nrmse
+    from identification.compare import compare, comparison_section
     from identification.dataset import load_dataset
     from identification.diagnosis.executor import LocalExecutor
     from identification.diagnosis.improve import improve
@@ -112,7 +117,7 @@ def run_demo(
     from twin.logging import LoopLogger
     from twin.loop import run_loop
     from twin.model import EQUILIBRIA, Twin, load_spec
-    from twin.parameters import save_model
+    from twin.parameters import save_model, to_xml
     from twin.replay import replay_log
 
     hidden = dict(HIDDEN if hidden is None else hidden)
@@ -164,9 +169,10 @@ def run_demo(
     with LocalExecutor(workers) as ex:
         result = improve(spec, experiments, out=out, reference=load_spec(), stated_priors=False, max_effects=rounds,
                          max_nfev=max_nfev, executor=ex, quiet=quiet)  # fmt: skip
+        models = [to_xml(load_spec(fitted)), *(r.joint.xml for r in result.rounds if r.joint is not None)]
+        first_x0, *held = (h.nrmse for h in ex.map(held_out_of, [(xml, experiments) for xml in models]))
     bar.update()
-    steps, comparisons, spec, model_path = _rounds(result, experiments, first, out, sections, fitted)
-    first_x0 = held_out_nrmse(load_spec(fitted), experiments).nrmse
+    steps, comparisons, spec, model_path = _rounds(result, experiments, first, out, sections, fitted, held)
     seconds["diagnose"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -242,11 +248,22 @@ def run_demo(
     return result
 
 
-def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path):
+def held_out_of(task: tuple[str, Sequence[Experiment]]) -> HeldOutNRMSE:
+    """identification.compare.held_out_nrmse of (model MJCF, experiments): an executor's task."""
+    import mujoco
+
+    from identification.compare import held_out_nrmse
+
+    xml, experiments = task
+    return held_out_nrmse(mujoco.MjSpec.from_string(xml), experiments)
+
+
+def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path, held: Sequence[float]):
     """Steps, report sections (appended to ``sections``), comparisons, the final spec and its path
-    from the rounds of identification.diagnosis.improve."""
+    from the rounds of identification.diagnosis.improve; ``held``: the held-out NRMSE
+    (:func:`held_out_of`) of each round's refit, in round order."""
     from identification import plots
-    from identification.compare import compare, held_out_nrmse
+    from identification.compare import compare
     from identification.diagnose import search_section
     from identification.diagnosis.text import describe, shape_note
     from identification.report import TEST_FROM_REST, Section, effect_place
@@ -254,6 +271,7 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path)
     from twin.model import load_spec
 
     steps, comparisons, current, spec, path = [], [first], first, load_spec(fitted), fitted
+    held_out = iter(held)
     for r in result.rounds:
         sections.append(search_section(r.search, out, prefix=f"round{r.index}",
                                        heading=f"Round {r.index}: which physical effect is missing"))  # fmt: skip
@@ -266,7 +284,7 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path)
         if not d.missing:  # parameters_off: the refit of the model's own structure is kept
             after = compare(new, experiments, model_name="refitted parameters", initial="rest")
             steps.append(Step(None, "", 0.0, current.mean_nrmse("test"), after.mean_nrmse("test"), describe(d),
-                              r.model, after.mean_nrmse("train"), held_out_nrmse(new, experiments).nrmse))  # fmt: skip
+                              r.model, after.mean_nrmse("train"), next(held_out)))  # fmt: skip
             comparisons.append(after)
             current, spec, path = after, new, r.model
             continue
@@ -274,7 +292,7 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path)
         after = compare(new, experiments, model_name=f"+{effect}@{d.joint}", initial="rest")
         size = dict(((n, j), v) for n, j, v in r.joint.effects).get((effect, d.joint), d.size)
         steps.append(Step(effect, d.joint, size, current.mean_nrmse("test"), after.mean_nrmse("test"), describe(d),
-                          r.model, after.mean_nrmse("train"), held_out_nrmse(new, experiments).nrmse))  # fmt: skip
+                          r.model, after.mean_nrmse("train"), next(held_out)))  # fmt: skip
         sections.append(Section(
             heading=f"Round {r.index}: adding {effect_place(effect, d.joint)}",
             text=[f"{EFFECTS[effect].title}: size {size:.4g} {EFFECTS[effect].unit} after the joint refit of every "
