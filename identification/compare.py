@@ -226,20 +226,10 @@ def fitted_states(
     if not backlash_joints(spec):
         return states, preds
     second = fit(spec, experiments, [], scan_plays=True, **options)
-    w = dict(weights or {})
-    for i, e in enumerate(experiments):
-        cost = [_weighted_sse(e, p[i], w) for p in (preds, second.predictions)]
-        if cost[1] < cost[0]:
+    for i in range(len(experiments)):
+        if second.run_cost[i] < first.run_cost[i]:
             states[i], preds[i] = dict(second.initial[i]), second.predictions[i]
     return states, preds
-
-
-def _weighted_sse(e: Experiment, y_hat: np.ndarray, weights: Mapping[str, float]) -> float:
-    cols = [e.outputs.index(n) for n in e.free_outputs]
-    w = np.array([weights.get(n, 1.0) for n in e.free_outputs])
-    r = (e.y[:, cols] - y_hat[:, cols]) * w
-    r = np.where(np.isfinite(r), r, np.inf)
-    return float(np.sum(r * r))
 
 
 def estimated_predictions(

@@ -288,7 +288,7 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path,
             comparisons.append(after)
             current, spec, path = after, new, r.model
             continue
-        effect = next((n for g, n, j in r.simplified if (g, j) == (d.effect, d.joint)), d.effect)
+        effect, _ = r.kept
         after = compare(new, experiments, model_name=f"+{effect}@{d.joint}", initial="rest")
         size = dict(((n, j), v) for n, j, v in r.joint.effects).get((effect, d.joint), d.size)
         steps.append(Step(effect, d.joint, size, current.mean_nrmse("test"), after.mean_nrmse("test"), describe(d),

@@ -135,7 +135,9 @@ class FitResult:
     residuals and ``sigma`` is the data residuals' alone. With ``keep_jacobian``, ``residual``
     (n_data + n_prior,) holds the weighted residuals at the returned point (data, then priors) and
     ``jacobian`` (n_data + n_prior, n_parameters + n_initial) their derivatives with respect to
-    the parameters (in ``names`` order), then the initial-state variables.
+    the parameters (in ``names`` order), then the initial-state variables. ``run_cost`` holds each
+    experiment's share of ``cost`` (0.5 sum r^2 of its data residuals, diverged samples at the
+    penalty; no prior residuals).
     """
 
     spec: mujoco.MjSpec = field(repr=False)
@@ -159,6 +161,7 @@ class FitResult:
     prior_z: Mapping[str, float] = field(default_factory=dict)
     jacobian: np.ndarray | None = field(default=None, repr=False)
     residual: np.ndarray | None = field(default=None, repr=False)
+    run_cost: tuple[float, ...] = field(default=(), repr=False)
 
     def strong_correlations(self, threshold: float = 0.9) -> list[tuple[str, str, float]]:
         """Pairs of fitted parameters with |rho| > threshold."""
@@ -503,6 +506,7 @@ def _result(problem: Objective, x_best: np.ndarray, r: np.ndarray, *, stderr: di
         prior_z={params[k].name: params[k].prior.z(x_best[k]) for k in problem.with_prior},  # type: ignore[union-attr]
         jacobian=J,
         residual=r.copy() if J is not None else None,
+        run_cost=tuple(float(c) for c in problem.last["run_cost"]),  # type: ignore[union-attr]
     )
 
 

@@ -22,7 +22,7 @@ from identification.diagnosis.executor import Executor
 from identification.diagnosis.noise import Scores, noise_floor, score
 from identification.diagnosis.refit import Refit
 from identification.diagnosis.search import search
-from identification.diagnosis.select import ALPHA, Reason, critical, decide, floor_band
+from identification.diagnosis.select import ALPHA, Decision, Reason, critical, decide, floor_band
 from identification.lab import make_lab_dataset, truth_paths
 from twin.effects import EFFECTS, add_effect, effect_value, effects_present
 from twin.model import load_spec
@@ -689,3 +689,23 @@ def test_the_backward_step_replaces_a_general_effect_by_the_simpler_one_unless_t
     tasks.clear()
     bare = replace(joint, xml=to_xml(plain), effects=(("dry_friction", "theta2", 1e-3),))
     assert im.simplified(bare, None, **options) == (bare, ()) and not tasks
+
+
+def test_a_round_keeps_the_simpler_effect_the_backward_step_put_in_place_of_the_accepted_one():
+    """Round.kept: the effect a round adds as its model keeps it, which names the round's file and
+    the next round's effect list: the accepted static friction, or the dry friction that replaced
+    it; no effect for a round that accepted none."""
+    from identification.diagnosis.improve import Round
+    from identification.diagnosis.search import Search
+
+    def round_of(decision, simplified=()):
+        search = Search(decision=decision, null=_refit(None, None, train=1.0), screens=(), refits=(),
+                        current=_scores(1.0), floor={})  # fmt: skip
+        return Round(1, search, joint=_refit(None, None, train=1.0), simplified=simplified)
+
+    missing = Decision(Reason.EFFECT_MISSING, 40.0, 9.0, 5.0, 1.4, effect="static_friction", joint="theta2", size=1e-3)
+    assert round_of(missing).kept == ("static_friction", "theta2")
+    assert round_of(missing, (("static_friction", "dry_friction", "theta2"),)).kept == ("dry_friction", "theta2")
+    assert round_of(missing, (("static_friction", "dry_friction", "theta1"),)).kept == ("static_friction", "theta2")
+    off = Decision(Reason.PARAMETERS_OFF, 30.0, 25.0, 5.0, 1.4)
+    assert round_of(off).kept is None

@@ -111,6 +111,17 @@ def test_fit_estimates_each_swing_initial_state(damping_fit):
         assert v == pytest.approx(velocity, abs=0.01)
 
 
+def test_each_runs_share_of_the_cost_is_its_own_residual(damping_fit):
+    """``run_cost`` is what fitted_states compares two starts by, run by run: each run's 0.5 |r|^2
+    at the returned point, and together the cost (no priors here)."""
+    result, _, _, experiments, _ = damping_fit
+    assert len(result.run_cost) == len(experiments) == 3
+    for e, y_hat, c in zip(experiments, result.predictions, result.run_cost, strict=True):
+        col = e.outputs.index("theta2")
+        assert c == pytest.approx(0.5 * float(np.sum((e.y[:, col] - y_hat[:, col]) ** 2)), rel=1e-12)
+    assert sum(result.run_cost) == pytest.approx(result.cost, rel=1e-12)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "needle"),
     [

@@ -66,6 +66,21 @@ class Round:
     shapes: tuple[ShapeFit, ...] = ()
     simplified: tuple[tuple[str, str, str], ...] = ()
 
+    @property
+    def kept(self) -> tuple[str, str] | None:
+        """The effect this round added (effect, place) as the model keeps it: the accepted one, or
+        the simpler one the backward step replaced it by; None when the round added none."""
+        d = self.search.decision
+        if self.joint is None or not d.missing:
+            return None
+        return kept_effect((d.effect, d.joint), self.simplified)  # type: ignore[arg-type]
+
+
+def kept_effect(added: tuple[str, str], simplified: Sequence[tuple[str, str, str]]) -> tuple[str, str]:
+    """``added`` (effect, place), or the simpler effect a (general, simpler, place) of
+    ``simplified`` replaced it by."""
+    return next(((n, j) for g, n, j in simplified if (g, j) == added), added)
+
 
 @dataclass(frozen=True)
 class Improvement:
@@ -228,8 +243,7 @@ def improve(
                                       stated_priors=stated)  # fmt: skip
             joint, simpler = simplified(joint, data, reference=reference, priors=priors, max_nfev=max_nfev,
                                         executor=executor, stated_priors=stated)  # fmt: skip
-            kept = next(((n, j) for g, n, j in simpler if (g, j) == (accepted.added.effect, accepted.added.joint)),  # type: ignore[union-attr]
-                        (accepted.added.effect, accepted.added.joint))  # type: ignore[union-attr]
+            kept = kept_effect((accepted.added.effect, accepted.added.joint), simpler)  # type: ignore[union-attr]
             shaped: tuple[ShapeFit, ...] = ()
             if shapes:
                 joint, shaped = shape_step(joint, kept, data, reference=reference, priors=priors, max_nfev=max_nfev,
