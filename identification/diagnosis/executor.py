@@ -105,8 +105,8 @@ class LocalExecutor(Executor):
     module-level function and the tasks plain picklable data (MJCF XML strings, arrays, frozen
     dataclasses). The workers are fresh interpreters (``spawn``): they inherit no thread, cache or
     open file of this process, the same on every OS. For the results to be bitwise identical
-    with one worker and with several, each task must be a pure function of its input (a simulation's thread count changes none of
-    its bits).
+    with one worker and with several, each task must be a pure function of its input (a
+    simulation's thread count changes none of its bits).
     """
 
     def __init__(self, workers: int) -> None:
@@ -163,9 +163,9 @@ class DaskExecutor(Executor):
     (distributed's handshake read has no timeout).
 
     The cluster's workers import ``fn`` by its module, so they need the same rotpend and mujoco
-    installed; tasks are plain picklable data, as for :class:`LocalExecutor`. A task gives
-    the same result there as in this process. Closing the executor
-    closes the client; the cluster keeps running.
+    installed; tasks are plain picklable data, as for :class:`LocalExecutor`. A task gives the
+    same result there as in this process. Closing the executor closes the client; the cluster
+    keeps running.
     """
 
     def __init__(self, address: str, *, timeout: float = CONNECT_TIMEOUT) -> None:

@@ -185,15 +185,12 @@ class RefitTask:
     keep_jacobian: bool = False
     start: str = ""
     from_model: bool = True
-    nthread: int = 1
     shapes: tuple[str, ...] = ()
 
 
-def run_refit(task: RefitTask, *, nthread: int | None = None) -> Refit | None:
+def run_refit(task: RefitTask, *, nthread: int = 1) -> Refit | None:
     """:func:`refit` of a :class:`RefitTask` (any executor; its simulations on ``nthread``
-    threads, default ``task.nthread``, which does not change a bit of the result); None as
-    :func:`refit` says."""
-    nthread = task.nthread if nthread is None else nthread
+    threads, which does not change a bit of the result); None as :func:`refit` says."""
     spec = mujoco.MjSpec.from_string(task.xml)
     reference = mujoco.MjSpec.from_string(task.reference_xml)
     return refit(spec, task.data, reference=reference, added=task.added, size=task.size, priors=task.priors,
@@ -207,7 +204,7 @@ def run_refits(executor, tasks: Sequence[RefitTask], *, on_done=None) -> list[Re
     ``task_threads`` simulation threads, or a lone task here on two, where it would leave a worker
     idle (the thread count changes no bit of a refit)."""
     if len(tasks) == 1:
-        out = [run_refit(replace(tasks[0], nthread=2))]
+        out = [run_refit(tasks[0], nthread=2)]
         if on_done is not None:
             on_done(0, out[0])
         return out
