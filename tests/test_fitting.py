@@ -258,6 +258,7 @@ def test_a_fit_is_the_same_bit_for_bit_on_one_thread_and_on_two():
                     nthread=n, uncertainties=False) for n in (1, 2))  # fmt: skip
     assert one.njev > 1 and one.nfev > one.njev  # Jacobians, Broyden steps and trials ran
     assert one.values == two.values and one.cost == two.cost and one.initial == two.initial
+    assert len(one.predictions) == len(experiments) == 6
     assert all(np.array_equal(a, b) for a, b in zip(one.predictions, two.predictions, strict=True))
 
 
