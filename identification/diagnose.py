@@ -360,12 +360,14 @@ def search_lines(found: Search) -> list[str]:
     lines.append("")
     lines.append(f"refits (MAP, train windows; LR against the null, critical {found.decision.threshold:.1f} for an effect):")
     lines.append(f"  {'candidate':<28} {'size':>12} {'LR':>10} {'test MSE/noise':>14}")
-    lines.append(f"  {'(null: parameters only)':<28} {'':>12} {'':>10} {found.null.test.mse:14.2f}")
+    lines.append(f"  {'(null: parameters only)':<28} {'':>12} {'':>10} {found.null.test_mse:14.2f}")
     from identification.diagnosis.select import statistic_of
 
     for r in found.refits:
-        lines.append(f"  {r.label:<28} {r.value:12.4g} {statistic_of(r, found.null):10.1f} {r.test.mse:14.2f}  "
+        mse = f"{r.test_mse:14.2f}" if r.test is not None else f"{'-':>14}"
+        lines.append(f"  {r.label:<28} {r.value:12.4g} {statistic_of(r, found.null):10.1f} {mse}  "
                      f"{r.added.unit}")  # type: ignore[union-attr]  # fmt: skip
+    lines.append("  (test MSE: the null and the accepted refit, the two the decision reads on the test runs)")
     return lines
 
 
@@ -453,12 +455,12 @@ def search_dict(found: Search) -> dict[str, object]:
                                                   "interval": [num(v) for v in dec.interval]},
         "noise_floor_rad": found.floor,
         "seconds": found.seconds,
-        "null": {"test_mse_over_noise": num(found.null.test.mse), "parameters": dict(found.null.parameters),
+        "null": {"test_mse_over_noise": num(found.null.test_mse), "parameters": dict(found.null.parameters),
                  "prior_z": dict(found.null.prior_z)},
         "screens": [{"candidate": sc.candidate.label, "statistic": num(sc.statistic), "size": num(sc.size)}
                     for sc in found.screens],
         "refits": [{"effect": r.added.effect, "joint": r.added.joint, "value": r.value, "stderr": num(r.stderr),  # type: ignore[union-attr]
-                    "statistic": num(statistic_of(r, found.null)), "test_mse_over_noise": num(r.test.mse),
+                    "statistic": num(statistic_of(r, found.null)), "test_mse_over_noise": num(r.test_mse),
                     "train_mse_over_noise": num(r.train.mse), "parameters": dict(r.parameters)}
                    for r in found.refits],
     }  # fmt: skip
@@ -529,8 +531,9 @@ def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose",
     from identification.diagnosis.select import statistic_of
     from identification.report import MSE_NOISE, Card, Section, Table, effect_place
 
-    rows = [["null: parameters only", "-", "-", f"{found.null.test.mse:.2f}"]]
-    rows += [[r.label, f"{r.value:.4g} {r.added.unit}", f"{statistic_of(r, found.null):.1f}", f"{r.test.mse:.2f}"]  # type: ignore[union-attr]
+    rows = [["null: parameters only", "-", "-", f"{found.null.test_mse:.2f}"]]
+    rows += [[r.label, f"{r.value:.4g} {r.added.unit}", f"{statistic_of(r, found.null):.1f}",  # type: ignore[union-attr]
+              f"{r.test_mse:.2f}" if r.test is not None else "-"]
              for r in found.refits]  # fmt: skip
     cards = []
     accepted = found.accepted
@@ -550,7 +553,8 @@ def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose",
     text = ["Every candidate effect was score-tested at the null refit (the model's own parameters refitted under "
             "their priors on the multiple-shooting windows of the train runs), the best ones refitted with every "
             "parameter, and one likelihood-ratio test decided. Noise floor (from third differences of the data): "
-            + ", ".join(f"{j} {1000 * sd:.2f} mrad" for j, sd in found.floor.items()) + "."]  # fmt: skip
+            + ", ".join(f"{j} {1000 * sd:.2f} mrad" for j, sd in found.floor.items()) + ". The held-out column is "
+            "filled for the null and the accepted refit, the two the decision reads on the test runs."]  # fmt: skip
     return Section(heading=heading, verdict=describe(found.decision), text=text,
                    tables=[Table(["candidate", "size", "LR", MSE_NOISE], rows)], cards=cards, images=images)  # fmt: skip
 

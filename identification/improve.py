@@ -66,7 +66,7 @@ def round_dict(r: Round, line: RoundLine) -> dict[str, object]:
         "screens": [{"candidate": s.candidate.label, "statistic": num(s.statistic), "size": num(s.size)}
                     for s in r.search.screens],
         "refits": [{"candidate": f.label, "size": num(f.value), "stderr": num(f.stderr),
-                    "train_mse_over_noise": num(f.train.mse), "test_mse_over_noise": num(f.test.mse)}
+                    "train_mse_over_noise": num(f.train.mse), "test_mse_over_noise": num(f.test_mse)}
                    for f in r.search.refits],
         "effects": [{"effect": n, "joint": j, "size": v} for n, j, v in (r.joint.effects if r.joint else ())],
         "shapes": [{"shape": f.label, "value": f.value, "statistic": num(f.statistic), "kept": f.kept,

@@ -37,7 +37,16 @@ import mujoco
 
 from identification.diagnosis.candidate import Candidate
 from identification.diagnosis.executor import Executor, LocalExecutor
-from identification.diagnosis.refit import Data, Refit, RefitTask, best_of, best_per, estimators, run_refits
+from identification.diagnosis.refit import (
+    Data,
+    Refit,
+    RefitTask,
+    best_of,
+    best_per,
+    estimators,
+    run_refits,
+    tested,
+)
 from identification.diagnosis.search import Search, diagnosis_data, search
 from identification.diagnosis.select import Reason, critical, lr_statistic
 from identification.diagnosis.shape_step import ShapeFit, shape_step
@@ -248,6 +257,7 @@ def improve(
             if shapes:
                 joint, shaped = shape_step(joint, kept, data, reference=reference, priors=priors, max_nfev=max_nfev,
                                            executor=executor, stated_priors=stated)  # fmt: skip
+            joint = tested(joint, data)  # the one refit of these steps looked at on the held-out runs
             final = save_model(joint.spec, out / f"model_{k}_{kept[0]}.xml")
             rounds.append(Round(k, s, joint, removed, final, shaped, simpler))
             if on_round:

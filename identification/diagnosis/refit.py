@@ -50,7 +50,10 @@ class Refit:
     every effect in the fitted model (effect, place, size). ``parameters``: the fitted physical
     parameters by name; ``prior_z`` their z-scores against the priors; ``ratio`` each positive
     one's value over its start. ``cost``: the MAP objective in noise units, the data's chi2
-    (``train.chi2``) plus the priors' sum of squared z-scores. ``initial``: the fitted initial
+    (``train.chi2``) plus the priors' sum of squared z-scores. ``test``: the scores on the test
+    windows, each from its fitted state (None until :func:`tested` scores it: a refit run as an
+    executor task is not, since only the refits a decision keeps are looked at on the held-out
+    runs, and that x0 fit is a fifth of a refit's time). ``initial``: the fitted initial
     state per train window. ``jacobian``/``residual``: the fit's at its end point, kept for a score
     test (None unless asked for). ``shapes``: every effect shape in the fitted model (label
     "effect.name@joint", value; twin.shapes) and ``timestep`` its integrator's step (s).
@@ -64,9 +67,9 @@ class Refit:
     prior_z: Mapping[str, float]
     ratio: Mapping[str, float]
     train: Scores
-    test: Scores
     cost: float
     xml: str = field(repr=False)
+    test: Scores | None = None
     initial: tuple[Mapping[str, tuple[float, float]], ...] = field(repr=False, default=())
     seconds: float = 0.0
     start: str = ""
@@ -88,12 +91,27 @@ class Refit:
         return mujoco.MjSpec.from_string(self.xml)
 
     @property
+    def test_mse(self) -> float:
+        """The test windows' mean squared residual in noise variances (NaN until :func:`tested`)."""
+        return self.test.mse if self.test is not None else math.nan
+
+    @property
     def prior_cost(self) -> float:
         return float(sum(z * z for z in self.prior_z.values()))
 
     def interval(self, z: float = 1.959963984540054) -> tuple[float, float]:
         """The added effect's (low, high) interval at ``z`` standard errors (NaN without one)."""
         return (self.value - z * self.stderr, self.value + z * self.stderr)
+
+
+def tested(refit: Refit, data: Data, *, nthread: int = 2) -> Refit:
+    """``refit`` with its scores on ``data``'s test windows (each from its fitted initial state,
+    the model held; identification.compare.estimated_predictions), or as it is if it has them."""
+    if refit.test is not None:
+        return refit
+    with collected_warnings():
+        predictions = estimated_predictions(refit.spec, data.test, nthread=nthread)
+    return replace(refit, test=score(data.test, predictions, data.floor))
 
 
 def prior_reference(reference: mujoco.MjSpec, spec: mujoco.MjSpec) -> mujoco.MjSpec:
@@ -190,13 +208,15 @@ class RefitTask:
 
 def run_refit(task: RefitTask, *, nthread: int = 1) -> Refit | None:
     """:func:`refit` of a :class:`RefitTask` (any executor; its simulations on ``nthread``
-    threads, which does not change a bit of the result); None as :func:`refit` says."""
+    threads, which does not change a bit of the result), not scored on the test windows (the
+    caller scores the refits it keeps, :func:`tested`); None as :func:`refit` says."""
     spec = mujoco.MjSpec.from_string(task.xml)
     reference = mujoco.MjSpec.from_string(task.reference_xml)
     return refit(spec, task.data, reference=reference, added=task.added, size=task.size, priors=task.priors,
                  max_nfev=task.max_nfev, nthread=nthread, keep_jacobian=task.keep_jacobian, initial=task.initial,
                  search=task.search, start_from=spec if task.from_model else None, start=task.start,
-                 estimator=task.estimator, stated_priors=task.stated_priors, shapes=task.shapes)  # fmt: skip
+                 estimator=task.estimator, stated_priors=task.stated_priors, shapes=task.shapes,
+                 held_out=False)  # fmt: skip
 
 
 def run_refits(executor, tasks: Sequence[RefitTask], *, on_done=None) -> list[Refit | None]:
@@ -240,6 +260,7 @@ def refit(
     estimator: Estimator | None = None,
     stated_priors: bool = False,
     shapes: Sequence[str] = (),
+    held_out: bool = True,
 ) -> Refit | None:
     """MAP refit of ``spec`` (plus ``added`` at start size ``size``, and with the effect shapes
     ``shapes`` free: labels, twin.shapes) on ``data`` (module doc).
@@ -260,6 +281,7 @@ def refit(
     start cannot be simulated with the model's effects), the MAP fit instead, or None when
     :func:`estimators` runs the MAP fit of this refit alongside (under stated priors): that fit
     would be this one's, bit for bit. :attr:`Estimator.MAP` is the MAP fit from ``spec``'s values.
+    ``held_out``: score the result on the test windows too (:func:`tested`).
     """
     estimator = estimator if estimator is not None else estimators(spec, stated_priors=False)[0]
     start = start or estimator.value
@@ -269,13 +291,15 @@ def refit(
                                added=added, size=size, max_nfev=max_nfev, nthread=nthread,
                                keep_jacobian=keep_jacobian, search=search, start=start, initial=initial,
                                shapes=shapes)  # fmt: skip
-            return with_prior_terms(out, reference=reference, priors=priors) if stated_priors else out
+            out = with_prior_terms(out, reference=reference, priors=priors) if stated_priors else out
         # a stage's coordinates left the physical region (g1 = G - g2 < 0), or the start's combinations
         # cannot hold a backlash's rotor at the model's timestep (twin.effects)
         except (ParameterError, ModelError) as err:
             if Estimator.MAP in estimators(spec, stated_priors=stated_priors):
                 return None
             start = f"{start}: MAP from the model (the staged refit failed: {err})"
+        else:
+            return tested(out, data, nthread=nthread) if held_out else out
     t0 = time.perf_counter()
     with collected_warnings():
         if initial is None:
@@ -287,8 +311,8 @@ def refit(
         result = fit(base, data.train, params, estimate_initial=True, estimate_initial_angles=True,
                      initial=initial, weights=data.weights, max_nfev=max_nfev, nthread=nthread,
                      keep_jacobian=keep_jacobian)  # fmt: skip
-    return _scored(result, params, data, added=added, nthread=nthread, seconds=time.perf_counter() - t0,
-                   start=start)  # fmt: skip
+    out = _scored(result, params, data, added=added, seconds=time.perf_counter() - t0, start=start)
+    return tested(out, data, nthread=nthread) if held_out else out
 
 
 def with_prior_terms(result: Refit, *, reference: mujoco.MjSpec, priors: PriorWidths | None) -> Refit:
@@ -420,7 +444,7 @@ def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, a
                        tables=False, stage_intervals=False, fresh_intervals=False, polish_start=own,
                        shapes=shapes)  # fmt: skip
         result = _staged_result(res, data, nthread=nthread, keep_jacobian=keep_jacobian, shapes=shapes)
-    out = _scored(result, [], data, added=added, nthread=nthread, seconds=time.perf_counter() - t0, start=start)
+    out = _scored(result, [], data, added=added, seconds=time.perf_counter() - t0, start=start)
     before, after = read_identifiable(gap_closed(start_spec)).as_dict(), read_identifiable(gap_closed(res.spec)).as_dict()
     key = added.label if added is not None else None
     fitted_in = [st.fit for st in res.stages if key in st.fit.stderr] if key else []
@@ -479,10 +503,8 @@ def estimated_initial(spec: mujoco.MjSpec, data: Data, *, nthread: int = 1) -> t
 
 
 def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, added: Candidate | None,
-            nthread: int, seconds: float, start: str) -> Refit:  # fmt: skip
+            seconds: float, start: str) -> Refit:  # fmt: skip
     fitted = result.spec
-    with collected_warnings():
-        test_pred = estimated_predictions(fitted, data.test, nthread=nthread)
     key = added.label if added is not None else None
     rig = {p.name for p in params if p.name.split("@")[0] not in EFFECTS}
     train = score(data.train, result.predictions, data.floor)
@@ -495,7 +517,6 @@ def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, ad
         prior_z=dict(result.prior_z),
         ratio={p.name: float(result.values[p.name]) / p.value for p in params if p.name in rig and p.value > 0},
         train=train,
-        test=score(data.test, test_pred, data.floor),
         cost=train.chi2 + sum(z * z for z in result.prior_z.values()),
         xml=to_xml(fitted),
         initial=tuple(result.initial),

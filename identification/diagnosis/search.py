@@ -14,7 +14,9 @@
    first round the null's structure refitted so gains LR 136.5 over the null, against a level of
    9). The test's null is the better of the two fits of the null's structure, so an effect is
    credited only with what it adds to a refit of the same budget.
-5. Decide by one likelihood-ratio test (identification.diagnosis.select).
+5. Decide by one likelihood-ratio test (identification.diagnosis.select). It reads the train
+   windows; the test windows' scores (an x0 fit per window, a fifth of a refit's time) are made
+   for the two refits it reports on them, the test's null and the accepted refit.
 
 The refits and the screen's probe simulations are independent tasks run by an executor
 (identification.diagnosis.executor): local processes, or a Dask cluster. A task's result does
@@ -42,9 +44,10 @@ from identification.diagnosis.refit import (
     estimators,
     fit_parameters,
     run_refits,
+    tested,
 )
 from identification.diagnosis.screen import Screen, screen
-from identification.diagnosis.select import Decision, critical, decide
+from identification.diagnosis.select import Decision, accepted_of, critical, decide
 from identification.diagnosis.windows import diagnosis_windows
 from identification.experiments import Experiment
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
@@ -65,7 +68,8 @@ always first, and the refits cost one fit each."""
 class Search:
     """A diagnosis round: the ``decision``, the test's ``null`` (the better of the null refit and
     its refit as the candidates, module doc step 4), every candidate's screen (best first), the
-    refits (best statistic first), the model under test's test-window scores
+    refits (best statistic first; only the accepted one scored on the test windows, module doc
+    step 5), the model under test's test-window scores
     (``current``), the noise floor (rad per joint) and the wall time."""
 
     decision: Decision
@@ -181,6 +185,7 @@ def search(
                        size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)), initial=null.initial)
              for sc in to_refit(screens) for e in ests]  # fmt: skip
     null, refits = _refits(null, again + tasks, len(ests), executor, quiet)
+    null, refits = _tested(null, refits, data, quiet)
     # the same prior terms on both sides: a staged refit (rotpend form) has none
     decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors) if null.prior_z else 0.0)
     return Search(decision=decision, null=null, screens=tuple(screens), refits=tuple(refits), current=current,
@@ -208,13 +213,25 @@ def _refits(null: Refit, tasks: Sequence[RefitTask], per: int, executor: Executo
     with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
         done = run_refits(executor, tasks, on_done=lambda _i, _r: bar.update())
     again, *out = best_per(done, per)
-    say(f"  refit {again.label:<28} {'':>18} LR {statistic_of(again, null):10.1f}  test MSE/noise "
-        f"{again.test.mse:.2f}  ({again.seconds:.0f} s, {again.start})", quiet=quiet)  # fmt: skip
+    say(f"  refit {again.label:<28} {'':>18} LR {statistic_of(again, null):10.1f}  train MSE/noise "
+        f"{again.train.mse:.2f}  ({again.seconds:.0f} s, {again.start})", quiet=quiet)  # fmt: skip
     null = best_of([null, again])
     for r in out:
         say(f"  refit {r.label:<28} size {r.value:.4g} {r.added.unit}  LR {statistic_of(r, null):10.1f}  "  # type: ignore[union-attr]
-            f"test MSE/noise {r.test.mse:.2f}  ({r.seconds:.0f} s, {r.start})", quiet=quiet)
+            f"train MSE/noise {r.train.mse:.2f}  ({r.seconds:.0f} s, {r.start})", quiet=quiet)
     return null, sorted(out, key=lambda r: (-statistic_of(r, null), r.label))
+
+
+def _tested(null: Refit, refits: Sequence[Refit], data: Data, quiet: bool) -> tuple[Refit, list[Refit]]:
+    """``null`` and the refit the decision accepts (if any) scored on the test windows: the
+    decision reads only those two there (identification.diagnosis.select.decide)."""
+    winner = accepted_of(null, refits)
+    null = tested(null, data)
+    scored = tested(winner, data) if winner is not None else None
+    say(f"  test MSE/noise: null {null.test.mse:.2f}" + (f", {scored.label} {scored.test.mse:.2f}" if scored else ""),  # type: ignore[union-attr]
+        quiet=quiet)  # fmt: skip
+    out = [scored if r is winner else r for r in refits]
+    return null, out
 
 
 class _Counting:

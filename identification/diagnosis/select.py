@@ -166,23 +166,42 @@ def moved_parameters(refit: Refit, ratio: float) -> tuple[tuple[str, float], ...
                         if n not in refit.prior_z and not 1 / ratio <= q <= ratio))  # fmt: skip
 
 
+def _tried(null: Refit, refits: Sequence[Refit]) -> list[Refit]:
+    """The refits of an effect that is not negligible, highest statistic first (ties by label)."""
+    return sorted((r for r in refits if r.added is not None and not negligible(r)),
+                  key=lambda r: (-statistic_of(r, null), r.label))  # fmt: skip
+
+
+def accepted_of(null: Refit, refits: Sequence[Refit]) -> Refit | None:
+    """The refit whose effect the decision accepts (module doc), or None: it needs the train
+    windows' scores only, so a caller scores just this one (and the null) on the test windows."""
+    tried = _tried(null, refits)
+    if tried and statistic_of(tried[0], null) > critical(1):
+        return _simplest(tried[0], tried)
+    return None
+
+
 def decide(null: Refit, refits: Sequence[Refit], current: Scores, *, current_prior: float = 0.0,
            moved: float | None = 2.0) -> Decision:  # fmt: skip
     """The round's decision (module doc). ``current``: the model under test's test-window scores
     and ``current_prior`` its parameters' sum of squared prior z-scores (the parameters-off test
     compares it with the null refit on the held-out windows); ``moved``: the ratio that flags a
-    parameter of a fit without priors."""
+    parameter of a fit without priors. ``null`` and the refit :func:`accepted_of` names must be
+    scored on the test windows (identification.diagnosis.refit.tested); the others need not be."""
+    if null.test is None:
+        raise ValueError("decide: the null refit has no test-window scores (identification.diagnosis.refit.tested)")
     band = floor_band(null.test)
     flags = implausible_parameters(null)
     common = {"mse": null.test.median_mse, "floor_band": band, "implausible": flags,
               "moved": moved_parameters(null, moved) if moved is not None and not null.prior_z else ()}  # fmt: skip
-    tried = sorted((r for r in refits if r.added is not None and not negligible(r)),
-                   key=lambda r: (-statistic_of(r, null), r.label))  # fmt: skip
-    if tried and statistic_of(tried[0], null) > critical(1):
-        best = _simplest(tried[0], tried)
+    best = accepted_of(null, refits)
+    if best is not None:
+        if best.test is None:
+            raise ValueError(f"decide: the accepted refit {best.label} has no test-window scores")
         return Decision(Reason.EFFECT_MISSING, statistic_of(best, null), critical(1), effect=best.added.effect,  # type: ignore[union-attr]
                         joint=best.added.joint, size=best.value, interval=best.interval(),  # type: ignore[union-attr]
                         after_mse=best.test.median_mse, after_band=floor_band(best.test), **common)  # type: ignore[arg-type]
+    tried = _tried(null, refits)
     best_lr = statistic_of(tried[0], null) if tried else 0.0
     if flags:
         return Decision(Reason.PARAMETERS_IMPLAUSIBLE, max(abs(z) for _, z in flags), z_limit(), **common)  # type: ignore[arg-type]
