@@ -445,31 +445,36 @@ def initial_guess(
 
 
 def _start_cost(spec: mujoco.MjSpec, runs: Sequence[Experiment], nthread: int,
-                initial: Mapping[str, Mapping[str, tuple[float, ...]]] | None = None) -> float:  # fmt: skip
-    """Sum of squared angle residuals (rad^2) of ``runs`` simulated on ``spec`` from ``initial``
-    (per run name, identification.compare.predict's states; default and missing: the first
-    readings at rest): the cheap comparison of two start points (one rollout of the train runs)."""
+                initial: Mapping[str, Mapping[str, tuple[float, ...]]] | None = None,
+                weights: Mapping[str, float] | None = None) -> float:  # fmt: skip
+    """Sum of squared angle residuals (rad^2, each joint's times ``weights``[joint]^2 when given)
+    of ``runs`` simulated on ``spec`` from ``initial`` (per run name,
+    identification.compare.predict's states; default and missing: the first readings at rest):
+    the cheap comparison of two start points (one rollout of the train runs)."""
     runs = [e for e in runs if _group(e) in _TITLES]
     states = [(initial or {}).get(e.name) for e in runs]
     total = 0.0
     for e, y in zip(runs, simulate_experiments(spec, runs, initial=states, nthread=nthread), strict=True):
         cols = [e.outputs.index(n) for n in e.free_outputs]
         r = e.y[:, cols] - y[:, cols]
+        if weights:
+            r = r * np.array([weights.get(n, 1.0) for n in e.free_outputs])
         total += float(np.sum(np.where(np.isfinite(r), r, 10.0) ** 2))
     return total
 
 
 def _better_start(current: mujoco.MjSpec, known: dict, other: tuple[mujoco.MjSpec, Mapping] | None,
-                  runs: Sequence[Experiment], nthread: int) -> tuple[mujoco.MjSpec, dict, bool]:  # fmt: skip
+                  runs: Sequence[Experiment], nthread: int,
+                  weights: Mapping[str, float] | None = None) -> tuple[mujoco.MjSpec, dict, bool]:  # fmt: skip
     """(spec, initial states per run, whether ``other`` was taken): of the stages' end
     (``current`` with the ``known`` states) and ``other`` (a model and its runs' states) the one of
-    lower cost on ``runs``."""
+    lower cost on ``runs`` (:func:`_start_cost` with ``weights``)."""
     if other is None:
         return current, known, False
     spec, states = other
     theirs = {n: {j: started_state(x) for j, x in v.items()} for n, v in states.items()}
     mine = {n: {j: started_state(x) for j, x in v.items()} for n, v in known.items()}
-    if _start_cost(spec, runs, nthread, theirs) < _start_cost(current, runs, nthread, mine):
+    if _start_cost(spec, runs, nthread, theirs, weights) < _start_cost(current, runs, nthread, mine, weights):
         return spec.copy(), {**known, **theirs}, True
     return current, known, False
 
@@ -496,7 +501,8 @@ def _lag_swap(q: IdentifiableParameters) -> IdentifiableParameters | None:
 
 
 def _mirror_polish(spec: mujoco.MjSpec, runs: Sequence[Experiment], coords: Callable, known: dict,
-                   prior: PhysicalParameters, *, max_nfev: int, nthread: int, quiet: bool) -> FitResult | None:  # fmt: skip
+                   prior: PhysicalParameters, *, max_nfev: int, nthread: int, quiet: bool,
+                   weights: Mapping[str, float] | None = None) -> FitResult | None:  # fmt: skip
     """The polish restarted with the lags tau_e and J/b1 exchanged (None if the exchange is unphysical).
 
     The command reaches theta1 through two first-order lags in series, 1/((tau_e s + 1)(J/b1 s + 1)):
@@ -526,7 +532,7 @@ def _mirror_polish(spec: mujoco.MjSpec, runs: Sequence[Experiment], coords: Call
         result, _ = _fit_with_bar("stage 4 polish from the mirror side", quiet, candidate, runs,
                                   coords(other, candidate), estimate_initial=True, estimate_initial_angles=True,
                                   initial=[known.get(e.name) for e in runs], max_nfev=max_nfev, ftol=_FTOL,
-                                  nthread=nthread)  # fmt: skip
+                                  nthread=nthread, weights=weights)  # fmt: skip
     except ParameterError:
         return None
     return result
@@ -610,6 +616,7 @@ def identify(
     fresh_intervals: bool = True,
     polish_start: tuple[mujoco.MjSpec, Mapping[str, Mapping[str, tuple[float, ...]]]] | None = None,
     shapes: Sequence[str] = (),
+    weights: Mapping[str, float] | None = None,
 ) -> IdentifyResult:
     """Staged identification of ``spec``'s nine combinations from the dataset's train runs.
 
@@ -633,7 +640,10 @@ def identify(
     polish, a model of ``spec``'s structure and its runs' initial states (by run name); the polish
     starts from whichever of it and the stages' end has the lower cost on the polish runs, so a
     refit of a fitted model never ends above that model. ``shapes``: effect shapes
-    ("backlash.rotor@theta1", twin.shapes) the polish fits as well.
+    ("backlash.rotor@theta1", twin.shapes) the polish fits as well. ``weights``: each joint's
+    residuals times weights[joint] in every fit and start comparison (1 / noise sd: the fits are
+    then maximum-likelihood when the joints' sensors differ, and minimize what a diagnosis's test
+    scores); default none, residuals in rad.
 
     Stage 3 first fits the first ``_HORIZON`` s of each unconstrained run, then the whole runs
     from there: a swing-up is chaotic, and from start values a few percent off the whole run's
@@ -660,8 +670,8 @@ def identify(
         start_spec = spec.copy()
         write_identifiable(start_spec, p0, prior)
         write_identifiable(current, p, prior)
-        init_cost = _start_cost(current, train, nthread)
-        start_cost = _start_cost(start_spec, train, nthread)
+        init_cost = _start_cost(current, train, nthread, weights=weights)
+        start_cost = _start_cost(start_spec, train, nthread, weights=weights)
         origin = "data initializer"
         if start_cost < init_cost:  # an effect the regression does not model (backlash) spoilt it
             p, current = p0, start_spec
@@ -719,7 +729,7 @@ def identify(
                                                 coords(read_identifiable(current), current), estimate_initial=True,
                                                 estimate_initial_angles=True, initial=[known.get(e.name) for e in exps],
                                                 max_nfev=_START_ITERATIONS, ftol=_FTOL, nthread=nthread,
-                                                uncertainties=False)  # fmt: skip
+                                                uncertainties=False, weights=weights)  # fmt: skip
             steps += pre.steps
             physics += pre.physics_seconds
             current = pre.spec
@@ -730,7 +740,7 @@ def identify(
                 _say("identify: interrupted, keeping the best model so far", quiet)
                 break
         if group == "polish":
-            current, known, taken = _better_start(current, known, polish_start, exps, nthread)
+            current, known, taken = _better_start(current, known, polish_start, exps, nthread, weights)
             if taken:
                 _say("identify:   the polish starts from the given model (lower cost than the stages' end)", quiet)
         q = read_identifiable(current)
@@ -740,7 +750,8 @@ def identify(
             initial=[known.get(e.name) for e in exps],
             max_nfev=((max_nfev if polish_nfev is None else polish_nfev) if group == "polish"
                       else max_nfev if not polished else min(max_nfev, _START_ITERATIONS)), ftol=_FTOL,
-            nthread=nthread, uncertainties=stage_intervals or title == plan[-1][0], fresh_jacobian=fresh_intervals)  # fmt: skip
+            nthread=nthread, uncertainties=stage_intervals or title == plan[-1][0], fresh_jacobian=fresh_intervals,
+            weights=weights)  # fmt: skip
         steps += result.steps
         physics += result.physics_seconds
         current = result.spec
@@ -767,7 +778,7 @@ def identify(
 
             for _ in range(_MIRROR_ROUNDS):  # polish from the mirror of the best so far, while that improves
                 mirror = _mirror_polish(current, exps, recorded, known, prior, max_nfev=max_nfev, nthread=nthread,
-                                        quiet=quiet)  # fmt: skip
+                                        quiet=quiet, weights=weights)  # fmt: skip
                 if mirror is None:
                     break
                 steps += mirror.steps

@@ -109,6 +109,37 @@ def test_end_to_end_identify_cli_on_a_short_dataset(tmp_path, capsys):
     assert fitted.joint("theta1").damping[0] == pytest.approx(got["b1"], rel=1e-5)
 
 
+def _joint_rss(result, runs, joint: str) -> float:
+    """Sum of squared residuals (rad^2) of ``joint`` over the runs of the last stage of ``result``."""
+    fit = result.stages[-1].fit
+    total = 0.0
+    for e, y in zip(runs, fit.predictions, strict=True):
+        c = e.outputs.index(joint)
+        total += float(np.sum((e.y[:, c] - y[:, c]) ** 2))
+    return total
+
+
+def test_identify_weighs_each_joints_residuals_as_asked():
+    """``weights`` reach every fit: the same weight on both joints changes no fitted value beyond
+    rounding (the damping and the stopping tests are relative), and a weight 30x larger on theta1
+    makes the polish trade theta2's error for theta1's."""
+    tspec, _ = truth_spec()
+    exps, _ = synthetic_experiments(tspec, scale=0.5, seed=3)
+    runs = [e for e in exps if e.split == "train" and not e.fixed][:3]
+    start = tspec.copy()
+    ident, prior = read_start(start)
+    write_identifiable(start, replace(ident, P1=ident.P1 * 1.1, b1=ident.b1 * 0.9, g1=ident.g1 * 1.05), prior)
+    options = {"initialize": False, "groups": ("polish",), "mirror": False, "tables": False, "max_nfev": 4,
+               "quiet": True, "stage_intervals": False, "fresh_intervals": False}
+    plain = identify(start, runs, **options)
+    uniform = identify(start, runs, weights={"theta1": 1 / NOISE_RAD, "theta2": 1 / NOISE_RAD}, **options)
+    for name, value in plain.identifiable.as_dict().items():
+        assert getattr(uniform.identifiable, name) == pytest.approx(value, rel=1e-6), name
+    tilted = identify(start, runs, weights={"theta1": 30 / NOISE_RAD, "theta2": 1 / NOISE_RAD}, **options)
+    assert _joint_rss(tilted, runs, "theta1") < _joint_rss(plain, runs, "theta1")
+    assert _joint_rss(tilted, runs, "theta2") > _joint_rss(plain, runs, "theta2")
+
+
 @pytest.fixture(scope="module")
 def virtual_lab(tmp_path_factory):
     """The default virtual lab (seed 0, no hidden effect): its experiments and its truth's combinations.
