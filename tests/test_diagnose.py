@@ -50,6 +50,16 @@ def test_noise_floor_matches_the_lab_sensor(tmp_path):
 
 
 
+def test_relative_weights_are_exactly_one_for_alike_sensors():
+    """Floors equal but for round-off weigh exactly 1 (a staged refit then fits in rad, bit for bit);
+    a sensor twice as noisy weighs half."""
+    from identification.diagnosis.noise import relative_weights
+
+    assert relative_weights({"theta1": 0.0015256337803262324, "theta2": 0.0015256337803263773}) == {
+        "theta1": 1.0, "theta2": 1.0}
+    assert relative_weights({"theta1": 1e-4, "theta2": 2e-4}) == {"theta1": 1.0, "theta2": 0.5}
+
+
 def test_score_counts_noise_units():
     from identification.experiments import Experiment
 

@@ -38,6 +38,16 @@ def noise_floor(experiments: Sequence[Experiment]) -> dict[str, float]:
     return out
 
 
+def relative_weights(floor: Mapping[str, float]) -> dict[str, float]:
+    """Each joint's weight 1 / noise sd relative to the least noisy joint's, to three significant
+    digits: the weights of a fit whose objective only their ratios matter to (a least-squares fit
+    without priors, as the staged identification's). A floor from third differences of some ten
+    thousand samples is good to about 1 %, so the digits dropped carry nothing the data support,
+    and joints whose sensors are alike weigh exactly 1 (a fit in rad, bit for bit)."""
+    least = min(floor.values())
+    return {j: float(f"{least / s:.3g}") for j, s in floor.items()}
+
+
 def residuals(
     experiments: Sequence[Experiment], predictions: Sequence[np.ndarray], floor: Mapping[str, float]
 ) -> list[tuple[str, str, np.ndarray]]:

@@ -30,7 +30,7 @@ import numpy as np
 
 from identification.compare import estimated_predictions
 from identification.diagnosis.candidate import Candidate, effect_parameter, shape_parameter
-from identification.diagnosis.noise import Scores, score
+from identification.diagnosis.noise import Scores, relative_weights, score
 from identification.experiments import Experiment
 from identification.fitting import FitParameter, FitResult, fit
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths, rig_fit_parameters
@@ -428,9 +428,10 @@ def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, a
     itself with the effects' searched sizes (:func:`own_start`). ``initial``: the train windows'
     states fitted on ``spec`` (a candidate's refit passes the null's), for the line search and
     that second start; default: fitted here. ``shapes``: effect shapes the polish fits too. Every
-    stage weighs each joint's residuals by 1 / its noise sd, as the test scores them (a rig whose
-    two sensors differ would otherwise be fitted to one objective and tested on another). No
-    priors: the combinations' moves from ``spec`` are in ``ratio``."""
+    stage weighs each joint's residuals by its noise floor relative to the least noisy joint's
+    (identification.diagnosis.noise.relative_weights), as the test scores them up to a factor
+    (a rig whose two sensors differ would otherwise be fitted to one objective and tested on
+    another). No priors: the combinations' moves from ``spec`` are in ``ratio``."""
     from identification.staged import gap_closed, identify
     from twin.parameters import read_identifiable
 
@@ -444,7 +445,7 @@ def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, a
         res = identify(base, list(data.train), initialize=False, groups=("swing", "step", "free", "polish"),
                        mirror=False, max_nfev=max_nfev, polish_nfev=STAGED_POLISH, nthread=nthread, quiet=True,
                        tables=False, stage_intervals=False, fresh_intervals=False, polish_start=own,
-                       shapes=shapes, weights=data.weights)  # fmt: skip
+                       shapes=shapes, weights=relative_weights(data.floor))  # fmt: skip
         result = _staged_result(res, data, nthread=nthread, keep_jacobian=keep_jacobian, shapes=shapes)
     out = _scored(result, [], data, added=added, seconds=time.perf_counter() - t0, start=start)
     before, after = read_identifiable(gap_closed(start_spec)).as_dict(), read_identifiable(gap_closed(res.spec)).as_dict()
