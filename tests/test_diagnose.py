@@ -97,6 +97,32 @@ def _refit(effect, joint, *, train, test=None, value=1e-3, typical=(2e-4, 4e-3),
                  cost=_scores(train).chi2, xml="")  # fmt: skip
 
 
+def test_a_round_scores_the_null_and_the_accepted_refit_on_the_test_windows_only(monkeypatch):
+    """The decision reads the test windows of two refits: the others are not scored there, and
+    without an accepted effect only the null is."""
+    from dataclasses import replace
+
+    from identification.diagnosis import search as search_module
+
+    scored = []
+
+    def fake_tested(refit, data, **_):
+        scored.append(refit.label)
+        return refit if refit.test is not None else replace(refit, test=_scores(1.0))
+
+    monkeypatch.setattr(search_module, "tested", fake_tested)
+    unscored = lambda r: replace(r, test=None)  # noqa: E731
+    null = unscored(_refit(None, "", train=2.0))
+    strong = unscored(_refit("backlash", "theta1", train=1.0, value=0.03, typical=(5e-3, 0.1)))
+    weak = unscored(_refit("dry_friction", "theta2", train=2.0))  # LR 0
+    out_null, out = search_module._tested(null, [strong, weak], data=None, quiet=True)
+    assert scored == ["parameters only", "backlash@theta1"]
+    assert out_null.test is not None and out[0].test is not None and out[1].test is None
+    scored.clear()
+    out_null, out = search_module._tested(null, [weak], data=None, quiet=True)
+    assert scored == ["parameters only"] and out[0].test is None
+
+
 def test_the_screen_statistic_is_the_likelihood_ratio_of_the_refit_it_predicts():
     """On a linear problem the screen's step is the refit: its statistic must be that refit's LR
     (select.lr_statistic), however far from the noise floor the null sits (here 40 noise variances
