@@ -153,7 +153,8 @@ def test_diagnose_refits_show_a_bar_on_a_terminal_and_lines_otherwise(tmp_path, 
     assert len(refit_lines) == len(found.refits) + 1
     assert refit_lines[0].split()[1:3] == ["parameters", "only"]
     assert {ln.split()[1] for ln in refit_lines[1:]} == {r.label for r in found.refits}
-    assert all("LR" in ln and "test MSE/noise" in ln for ln in refit_lines), refit_lines
+    assert all("LR" in ln and "train MSE/noise" in ln for ln in refit_lines), refit_lines
+    assert [ln for ln in err.splitlines() if ln.lstrip().startswith("test MSE/noise: null ")]  # the test's null
     if terminal:
         assert re.search(r"score test: +\d+%\|", err) and re.search(r"refits: +\d+%\|", err), err
     else:

@@ -40,9 +40,6 @@ def implausible_note(d: Decision) -> str:
     return "Without the effect the data pull " + ", ".join(f"{n} to {z:+.1f} sd" for n, z in d.implausible) + " from the priors."
 
 
-
-
-
 def shape_note(fits) -> str:
     """A note on the accepted effect's shape step (identification.diagnosis.shape_step.ShapeFit
     values; '' when none ran)."""
