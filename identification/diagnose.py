@@ -553,8 +553,10 @@ def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose",
     text = ["Every candidate effect was score-tested at the null refit (the model's own parameters refitted under "
             "their priors on the multiple-shooting windows of the train runs), the best ones refitted with every "
             "parameter, and one likelihood-ratio test decided. Noise floor (from third differences of the data): "
-            + ", ".join(f"{j} {1000 * sd:.2f} mrad" for j, sd in found.floor.items()) + ". The held-out column is "
-            "filled for the null and the accepted refit, the two the decision reads on the test runs."]  # fmt: skip
+            + ", ".join(f"{j} {1000 * sd:.2f} mrad" for j, sd in found.floor.items()) + ". The held-out column (every test "
+            "sample's squared residual over the noise variance, averaged) is filled for the null and the accepted "
+            "refit, the two the decision reads on the test runs; the decision reads the median over signals of each "
+            "one's mean, which one run the model misses does not dominate."]  # fmt: skip
     return Section(heading=heading, verdict=describe(found.decision), text=text,
                    tables=[Table(["candidate", "size", "LR", MSE_NOISE], rows)], cards=cards, images=images)  # fmt: skip
 

@@ -12,8 +12,8 @@ def describe(d: Decision) -> str:
     if d.reason is Reason.EFFECT_MISSING:
         card = EFFECTS[d.effect]  # type: ignore[index]
         lo, hi = d.interval
-        left = (f" With it the held-out residual is still above the noise floor (test MSE {d.after_mse:.3g} noise "
-                f"variances, noise reaches {d.after_band:.3g}): its shape may not be the library's, or another effect "
+        left = (f" With it the held-out residual is still above the noise floor (median test MSE per signal "
+                f"{d.after_mse:.3g} noise variances, noise reaches {d.after_band:.3g}): its shape may not be the library's, or another effect "
                 "is missing." if d.above_floor_after else "")  # fmt: skip
         return (f"Missing effect: {card.title} on {d.joint}, size {d.size:.4g} {card.unit} "
                 f"(95% {lo:.4g} to {hi:.4g}; {test}).{left}")  # fmt: skip
@@ -26,10 +26,10 @@ def describe(d: Decision) -> str:
         return (f"No missing effect: the parameters were off; refitting them explains the error "
                 f"({test} for every parameter together).")  # fmt: skip
     if d.reason is Reason.AT_NOISE_FLOOR:
-        return (f"No missing effect: the residual is at the noise floor (test MSE {d.mse:.3g} noise variances, "
-                f"noise reaches {d.floor_band:.3g}).")  # fmt: skip
+        return (f"No missing effect: the residual is at the noise floor (median test MSE per signal {d.mse:.3g} "
+                f"noise variances, noise reaches {d.floor_band:.3g}).")  # fmt: skip
     return (f"No missing effect found in the library: the best candidate does not pass the test ({test}); "
-            f"test MSE {d.mse:.3g} noise variances, above the noise floor ({d.floor_band:.3g}). Look at the residual "
+            f"median test MSE per signal {d.mse:.3g} noise variances, above the noise floor ({d.floor_band:.3g}). Look at the residual "
             "tests for a term outside the library.")  # fmt: skip
 
 
