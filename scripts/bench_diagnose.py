@@ -20,6 +20,16 @@ from pathlib import Path
 WORKERS = 2
 
 
+def raw_rate() -> float:
+    """Raw mujoco.rollout steps/s on two threads (scripts/bench_identify.py ``raw_throughput``)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_bench_identify", Path(__file__).with_name("bench_identify.py"))
+    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    return float(module.raw_throughput())
+
+
 def run_diagnose(*, seed: int = 0, quick: bool = False) -> dict[str, object]:
     """Diagnose the true plant of the demo's data with both hidden effects set to zero, the priors
     centred on the shipped model as the demo's (``--priors`` the shipped MJCF), on WORKERS workers."""
@@ -52,12 +62,13 @@ def run_demo(*, seed: int = 0, quick: bool = False) -> dict[str, object]:
     from identification import demo
 
     options = {"rounds": 1, "max_nfev": 2} if quick else {}
+    before = raw_rate()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         r = demo.run_demo(Path(tmp) / "demo", seed=seed, **options)
         wall = time.perf_counter() - t0
         summary = demo.format_summary(r)
-    return {"result": r, "wall": wall, "summary": summary}
+    return {"result": r, "wall": wall, "summary": summary, "raw": 0.5 * (before + raw_rate())}
 
 
 def measure_diagnose(*, quick: bool = False) -> list[dict[str, str]]:
@@ -80,6 +91,10 @@ def measure_demo(*, quick: bool = False) -> list[dict[str, str]]:
     split = ", ".join(f"{k} {v:.0f} s" for k, v in res.seconds.items())
     rows = [{"figure": "rotpend demo, end to end" + (" (one round)" if quick else ""), "command": command,
              "value": f"{r['wall']:.0f} s wall ({split})", "target": "< 5 min" if not quick else ""}]
+    rows.append({"figure": "rotpend demo, its wall time in raw mujoco.rollout steps (wall x the raw rate on 2 threads, "
+                           "the mean of just before and just after): comparable across the machine's speed drift",
+                 "command": command, "value": f"{r['wall'] * r['raw'] / 1e6:.0f} M steps ({r['raw'] / 1e3:.0f}k steps/s)",
+                 "target": ""})
     if steps:
         rows.append({"figure": "demo: mean test NRMSE, identified model -> final model", "command": command,
                      "value": f"{steps[0].before:.4f} -> {steps[-1].after:.4f}", "target": ""})
@@ -103,7 +118,8 @@ def main() -> int:
         return 0
     d = run_demo(seed=args.seed, quick=args.quick)
     res = d["result"]
-    print(f"demo: {d['wall']:.1f} s wall (" + ", ".join(f"{k} {v:.0f} s" for k, v in res.seconds.items()) + ")")
+    print(f"demo: {d['wall']:.1f} s wall (" + ", ".join(f"{k} {v:.0f} s" for k, v in res.seconds.items()) + ")"
+          + f"; x raw rollout {d['raw'] / 1e3:.0f}k steps/s = {d['wall'] * d['raw'] / 1e6:.0f} M steps")
     print(d["summary"])
     return 0
 
