@@ -257,8 +257,8 @@ def improve(
             if shapes:
                 joint, shaped = shape_step(joint, kept, data, reference=reference, priors=priors, max_nfev=max_nfev,
                                            executor=executor, stated_priors=stated)  # fmt: skip
+            final = save_model(joint.spec, out / f"model_{k}_{kept[0]}.xml")  # before anything Ctrl-C could stop
             joint = tested(joint, data)  # the one refit of these steps looked at on the held-out runs
-            final = save_model(joint.spec, out / f"model_{k}_{kept[0]}.xml")
             rounds.append(Round(k, s, joint, removed, final, shaped, simpler))
             if on_round:
                 on_round(rounds[-1])
