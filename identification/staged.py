@@ -641,9 +641,11 @@ def identify(
     starts from whichever of it and the stages' end has the lower cost on the polish runs, so a
     refit of a fitted model never ends above that model. ``shapes``: effect shapes
     ("backlash.rotor@theta1", twin.shapes) the polish fits as well. ``weights``: each joint's
-    residuals times weights[joint] in every fit and start comparison (1 / noise sd: the fits are
-    then maximum-likelihood when the joints' sensors differ, and minimize what a diagnosis's test
-    scores); default none, residuals in rad.
+    residuals times weights[joint] in every fit and start comparison; default each joint's noise
+    floor on the train runs relative to the least noisy joint's
+    (identification.diagnosis.noise.relative_weights): the fits are then maximum-likelihood when
+    the joints' sensors differ, and on alike sensors the weights are exactly 1 (residuals in rad).
+    ``{}`` fits in rad whatever the sensors.
 
     Stage 3 first fits the first ``_HORIZON`` s of each unconstrained run, then the whole runs
     from there: a swing-up is chaotic, and from start values a few percent off the whole run's
@@ -663,6 +665,10 @@ def identify(
     by_group = {g: [e for e in train if _group(e) == g] for g in ("swing", "step", "free")}
     if not any(by_group.values()):
         raise DatasetError("dataset: no train experiments to identify from (closed-loop records are not used)")
+    if weights is None:
+        from identification.diagnosis.noise import noise_floor, relative_weights
+
+        weights = relative_weights(noise_floor([e for runs in by_group.values() for e in runs]))
     origin = "start from the model"
     current = spec.copy()
     if initialize:

@@ -138,6 +138,19 @@ def test_identify_weighs_each_joints_residuals_as_asked():
     tilted = identify(start, runs, weights={"theta1": 30 / NOISE_RAD, "theta2": 1 / NOISE_RAD}, **options)
     assert _joint_rss(tilted, runs, "theta1") < _joint_rss(plain, runs, "theta1")
     assert _joint_rss(tilted, runs, "theta2") > _joint_rss(plain, runs, "theta2")
+    # the default weighs by the noise floors: alike sensors (these runs') are the fit in rad, bit for bit;
+    # a theta2 sensor five times noisier weighs about 0.2 of theta1 (1 / sqrt(26) with the quantization
+    # in both floors; the median absolute deviation of quantized third differences is coarse)
+    from identification.diagnosis.noise import noise_floor, relative_weights
+
+    assert identify(start, runs, weights={}, **options).identifiable == plain.identifiable
+    rng = np.random.default_rng(5)
+    noisy = [replace(e, y=e.y + np.outer(rng.normal(0.0, 5 * NOISE_RAD, len(e.t)), [0.0, 1.0])) for e in runs]
+    w = relative_weights(noise_floor(noisy))
+    assert w["theta1"] == 1.0 and 0.15 < w["theta2"] < 0.3
+    by_noise = identify(start, noisy, **options)
+    assert by_noise.identifiable == identify(start, noisy, weights=w, **options).identifiable
+    assert by_noise.identifiable != identify(start, noisy, weights={}, **options).identifiable
 
 
 @pytest.fixture(scope="module")
