@@ -669,6 +669,9 @@ def identify(
         from identification.diagnosis.noise import noise_floor, relative_weights
 
         weights = relative_weights(noise_floor([e for runs in by_group.values() for e in runs]))
+        if any(w != 1.0 for w in weights.values()):
+            _say("identify: residuals weighed by the joints' noise floors: "
+                 + ", ".join(f"{j} {w:g}" for j, w in weights.items()), quiet)  # fmt: skip
     origin = "start from the model"
     current = spec.copy()
     if initialize:
