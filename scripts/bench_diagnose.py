@@ -78,7 +78,7 @@ def measure_diagnose(*, quick: bool = False) -> list[dict[str, str]]:
     return [{"figure": f"diagnose on the demo's data from the true plant without its effects ({r['runs']} runs, "
                        f"{len(found.screens)} candidates screened, {len(found.refits)} refitted, {WORKERS} workers)",
              "command": "python scripts/bench_diagnose.py --skip-demo" + (" --quick" if quick else ""),
-             "value": f"{r['wall']:.1f} s wall", "target": ""}]
+             "value": f"{r['wall']:.1f} s wall", "target": "<= 45 s" if not quick else ""}]
 
 
 def measure_demo(*, quick: bool = False) -> list[dict[str, str]]:
@@ -90,7 +90,7 @@ def measure_demo(*, quick: bool = False) -> list[dict[str, str]]:
     command = "python scripts/bench_diagnose.py" + (" --quick" if quick else "")
     split = ", ".join(f"{k} {v:.0f} s" for k, v in res.seconds.items())
     rows = [{"figure": "rotpend demo, end to end" + (" (one round)" if quick else ""), "command": command,
-             "value": f"{r['wall']:.0f} s wall ({split})", "target": "< 5 min" if not quick else ""}]
+             "value": f"{r['wall']:.0f} s wall ({split})", "target": "<= 120 s" if not quick else ""}]
     rows.append({"figure": "rotpend demo, its wall time in raw mujoco.rollout steps (wall x the raw rate on 2 threads, "
                            "the mean of just before and just after): comparable across the machine's speed drift",
                  "command": command, "value": f"{r['wall'] * r['raw'] / 1e6:.0f} M steps ({r['raw'] / 1e3:.0f}k steps/s)",
