@@ -64,7 +64,7 @@ from identification.fitting import (
     split_identifiable,
     write_identifiable,
 )
-from identification.objective import started_state
+from identification.objective import PENALTY, started_state
 from identification.rig_parameters import (
     DEFAULT_PRIORS,
     NOT_SEPARABLE,
@@ -457,9 +457,10 @@ def _start_cost(spec: mujoco.MjSpec, runs: Sequence[Experiment], nthread: int,
     for e, y in zip(runs, simulate_experiments(spec, runs, initial=states, nthread=nthread), strict=True):
         cols = [e.outputs.index(n) for n in e.free_outputs]
         r = e.y[:, cols] - y[:, cols]
+        r = np.where(np.isfinite(r), r, PENALTY)
         if weights:
             r = r * np.array([weights.get(n, 1.0) for n in e.free_outputs])
-        total += float(np.sum(np.where(np.isfinite(r), r, 10.0) ** 2))
+        total += float(np.sum(r**2))
     return total
 
 
@@ -645,7 +646,8 @@ def identify(
     floor on the train runs relative to the least noisy joint's
     (identification.diagnosis.noise.relative_weights): the fits are then maximum-likelihood when
     the joints' sensors differ, and on alike sensors the weights are exactly 1 (residuals in rad).
-    ``{}`` fits in rad whatever the sensors.
+    ``{}`` fits in rad whatever the sensors. (Another rig's MAP fit, :func:`identify_rig`, weighs
+    by 1 / noise sd, as its priors need, and takes no ``weights``.)
 
     Stage 3 first fits the first ``_HORIZON`` s of each unconstrained run, then the whole runs
     from there: a swing-up is chaotic, and from start values a few percent off the whole run's
