@@ -22,7 +22,15 @@ from identification.diagnosis.executor import Executor
 from identification.diagnosis.noise import Scores, noise_floor, score
 from identification.diagnosis.refit import Refit
 from identification.diagnosis.search import search
-from identification.diagnosis.select import ALPHA, Decision, Reason, critical, decide, floor_band
+from identification.diagnosis.select import (
+    ALPHA,
+    Decision,
+    Reason,
+    critical,
+    decide,
+    floor_band,
+    lr_statistic,
+)
 from identification.lab import make_lab_dataset, truth_paths
 from twin.effects import EFFECTS, add_effect, effect_value, effects_present
 from twin.model import load_spec
@@ -745,3 +753,28 @@ def test_a_round_keeps_the_simpler_effect_the_backward_step_put_in_place_of_the_
     assert round_of(missing, (("static_friction", "dry_friction", "theta1"),)).kept == ("static_friction", "theta2")
     off = Decision(Reason.PARAMETERS_OFF, 30.0, 25.0, 5.0, 1.4)
     assert round_of(off).kept is None
+
+
+@pytest.mark.parametrize("estimator", ["staged", "map"])
+def test_a_refit_is_scored_at_the_states_best_for_its_parameters(tmp_path, estimator):
+    """The test compares profile likelihoods: a refit's train windows' states are the best for its
+    parameters. A refit stopped after three iterations, its states re-fitted once more with the
+    parameters held, gains less than LR 1 (an LR of 9 decides), and its residual is the one at the
+    states it reports (the screen projects it on the refit's Jacobian)."""
+    from identification.compare import simulate_experiments
+    from identification.diagnosis.refit import Data, Estimator, refit
+    from identification.diagnosis.screen import data_residual
+    from identification.fitting import fit
+
+    exps, _truth, model = _lab(tmp_path, {"dry_friction": 5e-4}, seed=2)
+    runs = [e for e in exps if e.kind in ("free_swing", "step", "chirp")]
+    data = Data(tuple(e for e in runs if e.split == "train"), tuple(e for e in runs if e.split == "test"),
+                noise_floor(exps))  # fmt: skip
+    r = refit(model, data, reference=load_spec(), max_nfev=3, keep_jacobian=True, held_out=False,
+              estimator=Estimator(estimator))  # fmt: skip
+    again = fit(r.spec, data.train, [], estimate_initial=True, estimate_initial_angles=True, initial=r.initial,
+                weights=data.weights, max_nfev=5, uncertainties=False)  # fmt: skip
+    assert lr_statistic(r.train, 0.0, score(data.train, again.predictions, data.floor), 0.0) < 1.0
+    at_states = data_residual(data.train, simulate_experiments(r.spec, data.train, initial=r.initial), data.floor)
+    assert r.residual is not None and r.jacobian is not None and r.jacobian.shape[0] == len(r.residual)
+    assert np.allclose(r.residual[: len(at_states)], at_states, rtol=0, atol=1e-9 * np.abs(at_states).max())

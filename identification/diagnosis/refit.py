@@ -310,7 +310,8 @@ def refit(
         params = fit_parameters(base, reference=reference, priors=priors, added=added, size=size, shapes=shapes)
         result = fit(base, data.train, params, estimate_initial=True, estimate_initial_angles=True,
                      initial=initial, weights=data.weights, max_nfev=max_nfev, nthread=nthread,
-                     keep_jacobian=keep_jacobian)  # fmt: skip
+                     uncertainties=not keep_jacobian)  # fmt: skip
+        result = _at_profile(result, params, data, nthread=nthread, keep_jacobian=keep_jacobian)
     out = _scored(result, params, data, added=added, seconds=time.perf_counter() - t0, start=start)
     return tested(out, data, nthread=nthread) if held_out else out
 
@@ -485,6 +486,8 @@ def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool, shapes
 
     last = res.stages[-1].fit if res.stages else None
     whole = res.stages and res.stages[-1].experiments == tuple(e.name for e in data.train)
+    if whole:
+        last = profiled(last, data, nthread=nthread)
     if not keep_jacobian and whole:
         return last
     ident = read_identifiable(res.spec)
@@ -495,6 +498,50 @@ def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool, shapes
     return fit(res.spec, data.train, params if keep_jacobian else [], estimate_initial=True,
                estimate_initial_angles=True, initial=last.initial if whole else None, weights=data.weights,
                max_nfev=0 if whole else 5, nthread=nthread, keep_jacobian=keep_jacobian)  # fmt: skip
+
+
+def profiled(result: FitResult, data: Data, *, nthread: int = 1) -> FitResult:
+    """``result`` with the train windows' initial states re-fitted on its model from its own, the
+    parameters held (identification.compare.INITIAL_ITERATIONS Gauss-Newton iterations), when that
+    lowers the data's chi2: its predictions, states, run costs and cost (the data's, weighted by
+    ``data.weights``, plus its prior terms) then those of the new states, its Jacobian dropped.
+
+    The states are nuisance parameters of the likelihood the test compares: its LR is of the
+    profile likelihood, each fit at the states best for its parameters. A fit of the parameters and
+    every window's state together stops on its iteration budget with the states short of that
+    (four unknowns per window, each step damped by the one damping of the whole problem): on the
+    demo's second joint refit the states re-fitted so lowered the train chi2 by a fifth, and the
+    next round credited a refit of the same structure with that slack (LR 1563 over a null no
+    worse on the held-out runs). Per window the re-fit is small: its Jacobian has the window's
+    own four columns, each simulating that window alone."""
+    from identification.compare import INITIAL_ITERATIONS
+    from identification.diagnosis.screen import data_residual
+
+    states = fit(result.spec, data.train, [], estimate_initial=True, estimate_initial_angles=True,
+                 initial=result.initial, weights=data.weights, max_nfev=INITIAL_ITERATIONS, nthread=nthread,
+                 uncertainties=False)  # fmt: skip
+
+    def chi2(preds) -> float:
+        r = data_residual(data.train, preds, data.floor)
+        return float(r @ r)
+
+    if chi2(states.predictions) >= chi2(result.predictions):
+        return result
+    return replace(result, initial=states.initial, predictions=states.predictions, run_cost=states.run_cost,
+                   cost=states.cost + 0.5 * sum(z * z for z in result.prior_z.values()), jacobian=None,
+                   residual=None)  # fmt: skip
+
+
+def _at_profile(result: FitResult, params: Sequence[FitParameter], data: Data, *, nthread: int,
+                keep_jacobian: bool) -> FitResult:  # fmt: skip
+    """:func:`profiled` ``result`` of a MAP fit of ``params``; with ``keep_jacobian`` its
+    residuals, Jacobian and uncertainties at that point."""
+    out = profiled(result, data, nthread=nthread)
+    if not keep_jacobian:
+        return out
+    at = [replace(p, value=float(result.values[p.name])) for p in params]
+    return fit(out.spec, data.train, at, estimate_initial=True, estimate_initial_angles=True, initial=out.initial,
+               weights=data.weights, max_nfev=0, nthread=nthread, keep_jacobian=True)  # fmt: skip
 
 
 def estimated_initial(spec: mujoco.MjSpec, data: Data, *, nthread: int = 1) -> tuple[Mapping[str, tuple[float, float]], ...]:
