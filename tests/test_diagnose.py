@@ -242,6 +242,53 @@ def test_a_candidate_is_credited_only_with_what_it_adds_to_a_refit_of_the_same_b
     assert not decide(test_null, refits, _scores(1.10)).missing
 
 
+def test_a_candidates_refit_without_its_effect_can_be_the_tests_null():
+    """A candidate's refit whose effect does nothing (its size negligible, its gain the parameters
+    it moved) is, without the effect, a fit of the null's structure better than the null and its
+    refit: the test's null is that one, and another candidate is tested against it."""
+    from identification.diagnosis.search import _refits
+
+    class Canned(Executor):
+        workers = 1
+
+        def map(self, fn, tasks, on_done=None):
+            return [again, armature, friction]
+
+        def close(self):
+            pass
+
+    null = _refit(None, "", train=1.10)
+    again = _refit(None, "", train=1.10)
+    moved = _refit(None, "", train=1.0500)  # the armature refit's parameters, the armature removed
+    armature = replace(_refit("armature", "theta1", train=1.0499, value=1e-9), without=moved)
+    friction = _refit("dry_friction", "theta2", train=1.0490)  # LR 930 over the null, 19 over `moved`
+    test_null, refits = _refits(null, ["again", "armature", "friction"], 1, Canned(), quiet=True)
+    assert test_null is moved
+    assert decide(test_null, refits, _scores(1.05)).missing
+    assert 18 < decide(test_null, refits, _scores(1.05)).statistic < 20
+
+
+def test_without_added_removes_the_effect_and_refits_the_states(tmp_path):
+    """without_added: the refit's values with the added effect at size 0 (so its model is the
+    null's structure) and the train windows' states re-fitted for it: on a free swing with dry
+    friction hidden, the refit with the friction fits better than the same parameters without it."""
+    from identification.compare import simulate_experiments
+    from identification.diagnosis.refit import Data, Estimator, refit, without_added
+
+    exps, _truth, model = _lab(tmp_path, {"dry_friction": 5e-4}, seed=2)
+    runs = [e for e in exps if e.kind == "free_swing"]
+    data = Data(tuple(e for e in runs if e.split == "train"), tuple(e for e in runs if e.split == "test"),
+                noise_floor(exps))  # fmt: skip
+    cand = Candidate.on(model, "dry_friction", "theta2")
+    r = refit(model, data, reference=load_spec(), added=cand, size=5e-4, max_nfev=3, held_out=False,
+              estimator=Estimator.MAP)  # fmt: skip
+    w = without_added(r, data, reference=load_spec(), priors=None)
+    assert r.value > 2.5e-4 and w.added is None and effects_present(w.spec) == [] and w.parameters == r.parameters
+    assert w.train.chi2 > 2.0 * r.train.chi2
+    again = score(data.train, simulate_experiments(w.spec, data.train, initial=w.initial), data.floor)
+    assert again.chi2 == pytest.approx(w.train.chi2, rel=1e-9)
+
+
 def test_an_improvement_within_the_noise_is_not_an_effect():
     null = _refit(None, "", train=1.0)
     tiny = _refit("dry_friction", "theta2", train=1.0 - 4.0 / 20000)  # LR 4: chance for one more parameter

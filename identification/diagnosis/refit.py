@@ -57,6 +57,8 @@ class Refit:
     state per train window. ``jacobian``/``residual``: the fit's at its end point, kept for a score
     test (None unless asked for). ``shapes``: every effect shape in the fitted model (label
     "effect.name@joint", value; twin.shapes) and ``timestep`` its integrator's step (s).
+    ``without``: this refit's model with its added effect removed, a fit of the model's own
+    structure (:func:`without_added`; None unless the task asked for it).
     """
 
     added: Candidate | None
@@ -77,6 +79,7 @@ class Refit:
     residual: np.ndarray | None = field(default=None, repr=False)
     shapes: tuple[tuple[str, float], ...] = ()
     timestep: float = math.nan
+    without: Refit | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.cost) or self.cost < 0:
@@ -204,14 +207,23 @@ class RefitTask:
     start: str = ""
     from_model: bool = True
     shapes: tuple[str, ...] = ()
+    without: bool = False
 
 
 def run_refit(task: RefitTask, *, nthread: int = 1) -> Refit | None:
     """:func:`refit` of a :class:`RefitTask` (any executor; its simulations on ``nthread``
     threads, which does not change a bit of the result), not scored on the test windows (the
-    caller scores the refits it keeps, :func:`tested`); None as :func:`refit` says."""
+    caller scores the refits it keeps, :func:`tested`), with :attr:`Refit.without` when the task
+    says ``without``; None as :func:`refit` says."""
     spec = mujoco.MjSpec.from_string(task.xml)
     reference = mujoco.MjSpec.from_string(task.reference_xml)
+    out = _run(task, spec, reference, nthread)
+    if out is None or not task.without or out.added is None:
+        return out
+    return replace(out, without=without_added(out, task.data, reference=reference, priors=task.priors, nthread=nthread))
+
+
+def _run(task: RefitTask, spec: mujoco.MjSpec, reference: mujoco.MjSpec, nthread: int) -> Refit | None:
     return refit(spec, task.data, reference=reference, added=task.added, size=task.size, priors=task.priors,
                  max_nfev=task.max_nfev, nthread=nthread, keep_jacobian=task.keep_jacobian, initial=task.initial,
                  search=task.search, start_from=spec if task.from_model else None, start=task.start,
@@ -530,6 +542,31 @@ def profiled(result: FitResult, data: Data, *, nthread: int = 1) -> FitResult:
     return replace(result, initial=states.initial, predictions=states.predictions, run_cost=states.run_cost,
                    cost=states.cost + 0.5 * sum(z * z for z in result.prior_z.values()), jacobian=None,
                    residual=None)  # fmt: skip
+
+
+def without_added(result: Refit, data: Data, *, reference: mujoco.MjSpec, priors: PriorWidths | None,
+                  nthread: int = 1) -> Refit:  # fmt: skip
+    """``result``'s model with its added effect removed (size 0), every other value kept, its train
+    windows' states re-fitted for it from ``result``'s (the parameters held, as :func:`profiled`)
+    and its prior terms (if ``result`` has any) against the priors centred on ``reference``: a
+    point of the model's own structure that a refit of the same budget as the candidate's reached,
+    so the test can credit the effect only with what it adds to those parameters."""
+    from identification.compare import INITIAL_ITERATIONS
+    from identification.fitting import backlash_joints
+
+    spec = result.spec
+    add_effect(spec, result.added.effect, 0.0, joint=result.added.joint)  # type: ignore[union-attr]
+    gapped = backlash_joints(spec)
+    initial = [{j: v if j in gapped else tuple(v[:2]) for j, v in x.items()} for x in result.initial]
+    with collected_warnings():
+        states = fit(spec, data.train, [], estimate_initial=True, estimate_initial_angles=True, initial=initial,
+                     weights=data.weights, max_nfev=INITIAL_ITERATIONS, nthread=nthread, uncertainties=False)  # fmt: skip
+    train = score(data.train, states.predictions, data.floor)
+    out = replace(result, added=None, value=math.nan, stderr=math.nan, train=train, test=None, cost=train.chi2,
+                  prior_z={}, xml=to_xml(spec), initial=tuple(states.initial), jacobian=None, residual=None,
+                  effects=tuple((n, j, float(v)) for n, j, v in effects_present(spec)),
+                  start=f"{result.start}, without {result.added.label}")  # type: ignore[union-attr]  # fmt: skip
+    return with_prior_terms(out, reference=reference, priors=priors) if result.prior_z else out
 
 
 def _at_profile(result: FitResult, params: Sequence[FitParameter], data: Data, *, nthread: int,

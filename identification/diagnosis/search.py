@@ -11,9 +11,11 @@
    and the null's own structure from the null by the same refit ("parameters only"). A refit stops
    after a budget of iterations, short of its optimum: the gain of a candidate's refit over the
    null it started from holds what those iterations gain without any effect too (on the demo's
-   first round the null's structure refitted so gains LR 136.5 over the null, against a level of
-   9). The test's null is the better of the two fits of the null's structure, so an effect is
-   credited only with what it adds to a refit of the same budget.
+   first round the null's structure refitted so gains LR 416 over the null, against a level of
+   9). Each candidate's refit with its effect removed, its windows' states re-fitted, is a fit of
+   the null's structure by the same budget as well (identification.diagnosis.refit.without_added).
+   The test's null is the best of these fits of the null's structure, so an effect is credited
+   only with what it adds to a refit of the same budget.
 5. Decide by one likelihood-ratio test (identification.diagnosis.select). It reads the train
    windows; the test windows' scores (an x0 fit per window, a fifth of a refit's time) are made
    for the two refits it reports on them, the test's null and the accepted refit.
@@ -66,8 +68,8 @@ always first, and the refits cost one fit each."""
 
 @dataclass(frozen=True)
 class Search:
-    """A diagnosis round: the ``decision``, the test's ``null`` (the better of the null refit and
-    its refit as the candidates, module doc step 4), every candidate's screen (best first), the
+    """A diagnosis round: the ``decision``, the test's ``null`` (the best fit of the null's
+    structure, module doc step 4), every candidate's screen (best first), the
     refits (best statistic first; only the accepted one scored on the test windows, module doc
     step 5), the model under test's test-window scores
     (``current``), the noise floor (rad per joint) and the wall time."""
@@ -182,7 +184,8 @@ def search(
     again = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, initial=null.initial,
                        start=f"the null, refitted as the candidates, {e.value}") for e in ests]  # fmt: skip
     tasks = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, added=sc.candidate,
-                       size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)), initial=null.initial)
+                       size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)), initial=null.initial,
+                       without=True)
              for sc in to_refit(screens) for e in ests]  # fmt: skip
     null, refits = _refits(null, again + tasks, len(ests), executor, quiet)
     null, refits = _tested(null, refits, data, quiet)
@@ -206,8 +209,8 @@ def _refits(null: Refit, tasks: Sequence[RefitTask], per: int, executor: Executo
             quiet: bool) -> tuple[Refit, list[Refit]]:  # fmt: skip
     """The test's null and the candidates' refits, best statistic first: ``tasks`` are ``per``
     consecutive tasks per refit (one per estimator, the lower MAP cost kept), the first ``per`` of
-    them the null's structure refitted from ``null``; the test's null is the better of ``null``
-    and that refit (module doc, step 4)."""
+    them the null's structure refitted from ``null``; the test's null is the best of ``null``,
+    that refit and each candidate's refit without its effect (module doc, step 4)."""
     from identification.diagnosis.select import statistic_of
 
     with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
@@ -215,7 +218,9 @@ def _refits(null: Refit, tasks: Sequence[RefitTask], per: int, executor: Executo
     again, *out = best_per(done, per)
     say(f"  refit {again.label:<28} {'':>18} LR {statistic_of(again, null):10.1f}  train MSE/noise "
         f"{again.train.mse:.2f}  ({again.seconds:.0f} s, {again.start})", quiet=quiet)  # fmt: skip
-    null = best_of([null, again])
+    null = best_of([null, again, *(r.without for r in out if r.without is not None)])
+    if any(null is r.without for r in out):
+        say(f"  the test's null: {null.start} (train MSE/noise {null.train.mse:.2f})", quiet=quiet)
     for r in out:
         say(f"  refit {r.label:<28} size {r.value:.4g} {r.added.unit}  LR {statistic_of(r, null):10.1f}  "  # type: ignore[union-attr]
             f"train MSE/noise {r.train.mse:.2f}  ({r.seconds:.0f} s, {r.start})", quiet=quiet)
