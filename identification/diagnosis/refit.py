@@ -512,6 +512,16 @@ def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool, shapes
                max_nfev=0 if whole else 5, nthread=nthread, keep_jacobian=keep_jacobian)  # fmt: skip
 
 
+def states_fitted(spec: mujoco.MjSpec, data: Data, initial: Sequence[Mapping[str, tuple[float, ...]]], *,
+                  nthread: int = 1) -> FitResult:  # fmt: skip
+    """The train windows' initial states fitted on ``spec`` from ``initial``, its parameters held
+    (identification.compare.INITIAL_ITERATIONS Gauss-Newton iterations, residuals in noise units)."""
+    from identification.compare import INITIAL_ITERATIONS
+
+    return fit(spec, data.train, [], estimate_initial=True, estimate_initial_angles=True, initial=initial,
+               weights=data.weights, max_nfev=INITIAL_ITERATIONS, nthread=nthread, uncertainties=False)  # fmt: skip
+
+
 def profiled(result: FitResult, data: Data, *, nthread: int = 1) -> FitResult:
     """``result`` with the train windows' initial states re-fitted on its model from its own, the
     parameters held (identification.compare.INITIAL_ITERATIONS Gauss-Newton iterations), when that
@@ -526,12 +536,9 @@ def profiled(result: FitResult, data: Data, *, nthread: int = 1) -> FitResult:
     next round credited a refit of the same structure with that slack (LR 1563 over a null no
     worse on the held-out runs). Per window the re-fit is small: its Jacobian has the window's
     own four columns, each simulating that window alone."""
-    from identification.compare import INITIAL_ITERATIONS
     from identification.diagnosis.screen import data_residual
 
-    states = fit(result.spec, data.train, [], estimate_initial=True, estimate_initial_angles=True,
-                 initial=result.initial, weights=data.weights, max_nfev=INITIAL_ITERATIONS, nthread=nthread,
-                 uncertainties=False)  # fmt: skip
+    states = states_fitted(result.spec, data, result.initial, nthread=nthread)
 
     def chi2(preds) -> float:
         r = data_residual(data.train, preds, data.floor)
@@ -551,7 +558,6 @@ def without_added(result: Refit, data: Data, *, reference: mujoco.MjSpec, priors
     and its prior terms (if ``result`` has any) against the priors centred on ``reference``: a
     point of the model's own structure that a refit of the same budget as the candidate's reached,
     so the test can credit the effect only with what it adds to those parameters."""
-    from identification.compare import INITIAL_ITERATIONS
     from identification.fitting import backlash_joints
 
     spec = result.spec
@@ -559,8 +565,7 @@ def without_added(result: Refit, data: Data, *, reference: mujoco.MjSpec, priors
     gapped = backlash_joints(spec)
     initial = [{j: v if j in gapped else tuple(v[:2]) for j, v in x.items()} for x in result.initial]
     with collected_warnings():
-        states = fit(spec, data.train, [], estimate_initial=True, estimate_initial_angles=True, initial=initial,
-                     weights=data.weights, max_nfev=INITIAL_ITERATIONS, nthread=nthread, uncertainties=False)  # fmt: skip
+        states = states_fitted(spec, data, initial, nthread=nthread)
     train = score(data.train, states.predictions, data.floor)
     out = replace(result, added=None, value=math.nan, stderr=math.nan, train=train, test=None, cost=train.chi2,
                   prior_z={}, xml=to_xml(spec), initial=tuple(states.initial), jacobian=None, residual=None,
