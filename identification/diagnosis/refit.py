@@ -190,7 +190,8 @@ class RefitTask:
     ``size`` (None: the model's own structure), the windows' initial states, the line searches
     (see :func:`refit`), whether to keep the Jacobian, and a label for the start. ``from_model``:
     a staged refit starts from the combinations of the start model (else of the priors' centre);
-    ``shapes``: effect shapes fitted too (labels, twin.shapes)."""
+    ``shapes``: effect shapes fitted too (labels, twin.shapes); ``also_without``: the refit carries
+    its model without the added effect too (:attr:`Refit.without`)."""
 
     xml: str
     data: Data
@@ -207,18 +208,18 @@ class RefitTask:
     start: str = ""
     from_model: bool = True
     shapes: tuple[str, ...] = ()
-    without: bool = False
+    also_without: bool = False
 
 
 def run_refit(task: RefitTask, *, nthread: int = 1) -> Refit | None:
     """:func:`refit` of a :class:`RefitTask` (any executor; its simulations on ``nthread``
     threads, which does not change a bit of the result), not scored on the test windows (the
     caller scores the refits it keeps, :func:`tested`), with :attr:`Refit.without` when the task
-    says ``without``; None as :func:`refit` says."""
+    says ``also_without``; None as :func:`refit` says."""
     spec = mujoco.MjSpec.from_string(task.xml)
     reference = mujoco.MjSpec.from_string(task.reference_xml)
     out = _run(task, spec, reference, nthread)
-    if out is None or not task.without or out.added is None:
+    if out is None or not task.also_without or out.added is None:
         return out
     return replace(out, without=without_added(out, task.data, reference=reference, priors=task.priors, nthread=nthread))
 

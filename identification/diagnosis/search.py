@@ -185,7 +185,7 @@ def search(
                        start=f"the null, refitted as the candidates, {e.value}") for e in ests]  # fmt: skip
     tasks = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, added=sc.candidate,
                        size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)), initial=null.initial,
-                       without=True)
+                       also_without=True)
              for sc in to_refit(screens) for e in ests]  # fmt: skip
     null, refits = _refits(null, again + tasks, len(ests), executor, quiet)
     null, refits = _tested(null, refits, data, quiet)
