@@ -280,7 +280,9 @@ def refit(
 
     Every window starts from ``initial`` (per train window {joint: (angle rad, velocity rad/s)}),
     or from the states fitted to it on ``spec`` with the parameters held: started from its first
-    reading at rest instead, a swing's phase error would drive the parameters' first steps.
+    reading at rest instead, a swing's phase error would drive the parameters' first steps. With
+    ``added``, each window starts from the better of ``initial`` and its readings, fitted on the
+    model with the effect (:func:`started_states`).
 
     Effects switch (a backlash's contacts, dry friction's sticking), so the cost is rough in their
     sizes at the scale of a finite-difference step, and least squares needs a start near the
@@ -298,6 +300,9 @@ def refit(
     """
     estimator = estimator if estimator is not None else estimators(spec, stated_priors=False)[0]
     start = start or estimator.value
+    if added is not None and initial is not None:
+        with collected_warnings():
+            initial = started_states(spec, data, added=added, size=float(size), initial=initial, nthread=nthread)
     if estimator is Estimator.STAGED:
         try:
             out = staged_refit(spec, data, reference=start_from if start_from is not None else reference,
@@ -585,6 +590,27 @@ def _at_profile(result: FitResult, params: Sequence[FitParameter], data: Data, *
     at = [replace(p, value=float(result.values[p.name])) for p in params]
     return fit(out.spec, data.train, at, estimate_initial=True, estimate_initial_angles=True, initial=out.initial,
                weights=data.weights, max_nfev=0, nthread=nthread, keep_jacobian=True)  # fmt: skip
+
+
+def started_states(spec: mujoco.MjSpec, data: Data, *, added: Candidate, size: float,
+                   initial: Sequence[Mapping[str, tuple[float, ...]]], nthread: int = 1,
+                   ) -> tuple[Mapping[str, tuple[float, ...]], ...]:  # fmt: skip
+    """The train windows' initial states of ``spec`` with ``added`` at ``size``, its parameters held,
+    each window's the better of two fits: from ``initial`` (the null's states) and from the window's
+    own readings (:func:`estimated_initial`, a backlash's play scanned across its gap), each then
+    :func:`states_fitted`. The windows' states are separate unknowns, so the better one of each is
+    a better start for all of them.
+
+    The null's states were fitted to a model without the effect and took up part of it: on a
+    backlash hidden at 0.03 rad (seed 12 of the slow matrix) the true model scores a train MSE of 48
+    noise variances from them against 3.1 from the readings, and a refit from them ended at
+    0.0224 rad and 101 noise variances, from the better of each at 0.0291 rad and 23."""
+    s = spec.copy()
+    add_effect(s, added.effect, size, joint=added.joint)
+    held = states_fitted(s, data, initial, nthread=nthread)
+    fresh = states_fitted(s, data, estimated_initial(s, data, nthread=nthread), nthread=nthread)
+    return tuple(a if ca <= cb else b for a, b, ca, cb in zip(held.initial, fresh.initial, held.run_cost,
+                                                             fresh.run_cost, strict=True))  # fmt: skip
 
 
 def estimated_initial(spec: mujoco.MjSpec, data: Data, *, nthread: int = 1) -> tuple[Mapping[str, tuple[float, float]], ...]:

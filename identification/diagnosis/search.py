@@ -181,11 +181,11 @@ def search(
                            from_model=False, start=f"model under test, {e.value}") for e in ests]  # fmt: skip
         null = best_of(run_refits(executor, tasks))
     screens = _screens(null, cands, data, executor, quiet)
-    again = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, initial=null.initial,
+    again = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, initial=null.initial, from_model=False,
                        start=f"the null, refitted as the candidates, {e.value}") for e in ests]  # fmt: skip
     tasks = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, added=sc.candidate,
                        size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)), initial=null.initial,
-                       also_without=True)
+                       also_without=True, from_model=False)
              for sc in to_refit(screens) for e in ests]  # fmt: skip
     null, refits = _refits(null, again + tasks, len(ests), executor, quiet)
     null, refits = _tested(null, refits, data, quiet)
