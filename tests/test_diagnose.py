@@ -289,6 +289,26 @@ def test_without_added_removes_the_effect_and_refits_the_states(tmp_path):
     assert again.chi2 == pytest.approx(w.train.chi2, rel=1e-9)
 
 
+def test_a_candidates_windows_start_from_the_better_of_the_nulls_states_and_their_readings(tmp_path):
+    """started_states: on driven runs with a backlash hidden, the states fitted on the model without
+    it are a poor start for the model with it (the rigid drive's states took up the play); each
+    window's better of those and of its own readings, fitted on the model with the backlash,
+    scores the true model within a few noise variances, a tenth of the null's states' score."""
+    from identification.compare import simulate_experiments
+    from identification.diagnosis.refit import Data, estimated_initial, started_states, states_fitted
+
+    exps, truth, model = _lab(tmp_path, {"backlash": 0.03}, seed=12)
+    runs = [e for e in exps if e.kind in ("chirp", "sine")]
+    data = Data(tuple(e for e in runs if e.split == "train"), tuple(e for e in runs if e.split == "test"),
+                noise_floor(exps))  # fmt: skip
+    null_states = estimated_initial(model, data)
+    held = score(data.train, states_fitted(truth, data, null_states).predictions, data.floor)
+    best = started_states(model, data, added=Candidate.on(model, "backlash", "theta1"), size=0.03,
+                          initial=null_states)  # fmt: skip
+    started = score(data.train, simulate_experiments(truth, data.train, initial=best), data.floor)
+    assert started.mse < 5.0 and started.mse < held.mse / 10.0, (started.mse, held.mse)
+
+
 def test_an_improvement_within_the_noise_is_not_an_effect():
     null = _refit(None, "", train=1.0)
     tiny = _refit("dry_friction", "theta2", train=1.0 - 4.0 / 20000)  # LR 4: chance for one more parameter
