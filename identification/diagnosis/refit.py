@@ -445,7 +445,7 @@ def staged_refit(spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec, a
     nominal fit had P1 2x), a fit of everything at once stays in that basin; the stages decouple
     the combinations again. The polish starts from the better of the stages' end and ``spec``
     itself with the effects' searched sizes (:func:`own_start`). ``initial``: the train windows'
-    states fitted on ``spec`` (a candidate's refit passes the null's), for the line search and
+    states (a candidate's refit passes :func:`started_states`), for the line search and
     that second start; default: fitted here. ``shapes``: effect shapes the polish fits too. Every
     stage weighs each joint's residuals by its noise floor relative to the least noisy joint's
     (identification.diagnosis.noise.relative_weights), as the test scores them up to a factor

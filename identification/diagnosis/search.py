@@ -7,8 +7,12 @@
    rotpend form, a MAP fit under priors for any other rig, both for the rotpend form when the
    priors are stated, the lower MAP cost kept).
 3. Score-test every candidate effect of the library at the null fit (identification.diagnosis.screen).
-4. Refit the :data:`REFIT_TOP` best-scoring candidates, each with every parameter, from the null;
-   and the null's own structure from the null by the same refit ("parameters only"). A refit stops
+4. Refit the :data:`REFIT_TOP` best-scoring candidates, each with every parameter, and the null's
+   own structure by the same refit ("parameters only"). A staged refit's stages start from the
+   reference's combinations with the null's effect sizes, its polish from the better of their end
+   and the null itself; a candidate's windows start from the better of the null's states and their
+   readings, fitted on the model with the effect (the null took up part of the missing effect in
+   its combinations and its states; identification.diagnosis.refit.started_states). A refit stops
    after a budget of iterations, short of its optimum: the gain of a candidate's refit over the
    null it started from holds what those iterations gain without any effect too (on the demo's
    first round the null's structure refitted so gains LR 416 over the null, against a level of
