@@ -6,8 +6,8 @@ DEMO_FOLDER (default ./rotpend-demo) is what ``rotpend demo --out`` wrote: repor
 results.json. Written to --img-dir (default docs/img of this checkout):
 
 - report-desktop.png, report-mobile.png: the top of the page at 1280 and 390 px width;
-- report-residuals.png, report-control.png: round 1's "Where the model fails" section (the binned
-  residuals) and the control section at 1280 px, each cut out of the page with its style;
+- report-round1.png, report-control.png: round 1's diagnosis section (where the model fails, the
+  candidates' ranking) and the control section at 1280 px, each cut out of the page with its style;
 - demo-error-by-round.png: test NRMSE from rest per run and signal for each model of the rounds.
 
 Before the screenshots, the page's own width is measured at 390 and 1280 px: Chromium loads the
@@ -30,7 +30,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 WIDTHS = {"desktop": (1280, 1800), "mobile": (390, 1800)}
-SECTIONS = {"residuals": "Where the model fails", "control": "Control on the final twin"}
+SECTIONS = {"round1": "Round 1: which physical effect is missing", "control": "Control on the final twin"}
 TIMEOUT = 120  # s per Chromium call (a report of ~2 MB of inline PNG loads in a few seconds)
 
 
