@@ -603,8 +603,9 @@ def started_states(spec: mujoco.MjSpec, data: Data, *, added: Candidate, size: f
 
     The null's states were fitted to a model without the effect and took up part of it: on a
     backlash hidden at 0.03 rad (seed 12 of the slow matrix) the true model scores a train MSE of 48
-    noise variances from them against 3.1 from the readings, and a refit from them ended at
-    0.0224 rad and 101 noise variances, from the better of each at 0.0291 rad and 23."""
+    noise variances from them against 3.1 from the readings. The search's backlash refit from them
+    (and from the null's combinations) ended at 0.0224 rad and 101 noise variances, from the
+    better of each (and the reference's combinations) at 0.0297 rad and 51."""
     s = spec.copy()
     add_effect(s, added.effect, size, joint=added.joint)
     held = states_fitted(s, data, initial, nthread=nthread)
