@@ -141,7 +141,11 @@ def main(argv: list[str] | None = None) -> int:
             too_wide.append(f"{name}: {scroll} px > {client} px")
         written.append(screenshot(chromium, report, args.img_dir / f"report-{name}.png", (width, height)))
     for name, section in SECTIONS.items():
-        written.append(screenshot(chromium, report, args.img_dir / f"report-{name}.png", (1280, 1400), section))
+        try:
+            written.append(screenshot(chromium, report, args.img_dir / f"report-{name}.png", (1280, 1400), section))
+        except ValueError as err:  # section_page: a report without the section
+            print(f"{report}: {err}", file=sys.stderr)
+            return 2
     for path in written:
         print(f"{path}: {path.stat().st_size // 1024} KB")
     if too_wide:
