@@ -41,7 +41,9 @@ import numpy as np
 from identification.experiments import (
     Experiment,
 )
+from identification.levenberg_marquardt import levenberg_marquardt
 from identification.objective import Objective, init_vars
+from identification.per_run import per_run_fit
 from twin.errors import DatasetError, ParameterError, show
 from twin.parameters import (
     IdentifiableParameters,
@@ -275,12 +277,6 @@ def identifiable_parameters(
 # -- the fit -------------------------------------------------------------------------------------
 
 
-_LAMBDA0 = 1e-8  # initial Marquardt damping, relative to diag(J^T J): start at Gauss-Newton
-_MAX_REJECTS = 12  # rejected trial steps in a row before giving up
-_MAX_REJECTS_UPDATED = 2  # ... on a Broyden-updated Jacobian, before computing the true one
-_RHO_MIN = 1e-4  # a trial is accepted when it achieves more than this share of its predicted decrease
-
-
 def fit(
     spec: mujoco.MjSpec,
     experiments: Sequence[Experiment],
@@ -424,9 +420,17 @@ def _solve(problem: Objective, progress: ProgressFn | bool | None, *, max_nfev: 
         computed[:] = [J]
         return J
 
+    if not problem.npar:  # initial states only: a separate small problem per run
+        try:
+            x, message, interrupted = per_run_fit(problem, max_iter=max_nfev, ftol=ftol, xtol=xtol,
+                                                  jacobian_every=jacobian_every, on_iteration=progress)  # fmt: skip
+        finally:
+            if bar is not None:
+                bar.close()
+        return x, None, message, interrupted, computed
     x = np.clip(problem.x0, problem.lower, problem.upper)
     try:
-        x, J_last, message = _levenberg_marquardt(
+        x, J_last, message = levenberg_marquardt(
             x, problem.trial, problem.jac if fresh_jacobian else jac_kept, problem.lower, problem.upper, problem.scale,
             max_iter=max_nfev, ftol=ftol, xtol=xtol, update=problem.broyden if jacobian_every > 1 else None,
             jacobian_every=jacobian_every, on_iteration=progress,  # type: ignore[arg-type]
@@ -526,108 +530,6 @@ def _posterior(Js: np.ndarray, n_data: int, sigma: float, scale: np.ndarray) -> 
     Sigma = np.linalg.pinv(info) * np.outer(scale, scale)
     half = _Z95 * np.sqrt(np.clip(np.diag(Sigma), 0, None))
     return Sigma, half
-
-
-def _levenberg_marquardt(
-    x: np.ndarray,
-    fun: Callable[[np.ndarray, float], np.ndarray | None],
-    jac: Callable[[np.ndarray], np.ndarray],
-    lower: np.ndarray,
-    upper: np.ndarray,
-    scale: np.ndarray,
-    *,
-    max_iter: int,
-    ftol: float,
-    xtol: float,
-    update: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
-    jacobian_every: int = 1,
-    on_iteration: Callable[[int, float], None] | None = None,
-) -> tuple[np.ndarray, np.ndarray | None, str]:
-    """Bounded Levenberg-Marquardt on z = x / scale; returns (x, J at x if converged else None, message).
-
-    Normal equations (J^T J + lambda D) dz = -J^T r with D = diag(J^T J) (Marquardt), solved on
-    the (p, p) system: forming J^T J costs one BLAS product per iteration where an SVD of the
-    tall J would cost several times more. A trial point is projected onto the bounds and accepted
-    when it lowers the cost; lambda follows Nielsen's rule. A trial whose model diverges (MuJoCo
-    warns about the unstable simulation) gets the penalty residual and is rejected.
-
-    ``fun(x, bound)`` gives the residuals at x, or None when their cost is sure to exceed
-    ``bound``, the cost a trial must stay below to be accepted: a trial the solver will reject is
-    not simulated to the end, and one whose predicted change is no decrease not at all. Neither
-    changes which steps are taken.
-
-    With ``update`` (J_scaled, dz, r_old, r_new) -> J_scaled, ``jac`` is called on every
-    ``jacobian_every``-th iteration only and ``update`` carries J over the accepted steps in
-    between; an iteration on an updated J that finds no acceptable step in two trials, or meets
-    the gradient test, recomputes J by ``jac`` first (and goes on from the damping it began with), and one whose step meets the ftol or xtol test makes the
-    next iteration use ``jac``'s J: only steps on a true J stop the fit. The returned J is always
-    one from ``jac``. ``on_iteration(k, cost)`` is called after the k-th iteration that took a step.
-    """
-    r = fun(x, math.inf)
-    if r is None:
-        raise RuntimeError("fit: the start point was not evaluated")
-    cost = 0.5 * float(r @ r)
-    lam, nu = _LAMBDA0, 2.0
-    if max_iter < 1 or x.size == 0:
-        return x, None, "no iterations"
-    J: np.ndarray | None = None
-    exact = False  # J is jac's at x (not an update)
-    since = 0  # updated iterations since the last jac
-    for iteration in range(1, max_iter + 1):
-        if J is None:
-            J, exact, since = jac(x) * scale, True, 0
-        lam0 = lam
-        while True:
-            A = J.T @ J
-            g = J.T @ r
-            d = np.diag(A).copy()
-            d = np.maximum(d, 1e-12 * max(float(d.max()), 1e-300))
-            converged = float(np.max(np.abs(g) / np.sqrt(d))) <= 1e-12 * math.sqrt(max(2 * cost, 1e-300))
-            accepted = False
-            if not converged:
-                for _reject in range(_MAX_REJECTS if exact else _MAX_REJECTS_UPDATED):
-                    try:
-                        dz = np.linalg.solve(A + lam * np.diag(d), -g)
-                    except np.linalg.LinAlgError:
-                        lam *= nu
-                        nu *= 2
-                        continue
-                    x_new = np.clip(x + dz * scale, lower, upper)
-                    dz = (x_new - x) / scale
-                    predicted = -float(g @ dz + 0.5 * dz @ A @ dz)
-                    # accepted iff rho > _RHO_MIN: a trial found to cost more than this bound is rejected
-                    bound = (cost - _RHO_MIN * predicted) * (1.0 + 1e-9)
-                    r_new = fun(x_new, bound) if predicted > 0 else None
-                    cost_new = 0.5 * float(r_new @ r_new) if r_new is not None else math.inf
-                    rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
-                    if rho > _RHO_MIN and cost_new < cost:
-                        lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                        nu = 2.0
-                        accepted = True
-                        break
-                    lam *= nu
-                    nu *= 2.0
-            if accepted or exact:
-                break
-            # the updated J failed: the true one decides, from the damping the iteration began with
-            J, exact, since = jac(x) * scale, True, 0
-            lam, nu = lam0, 2.0
-        if converged:
-            return x, J / scale, "converged: gradient"
-        if not accepted:
-            return x, J / scale, "converged: no step lowers the cost"
-        if on_iteration is not None:
-            on_iteration(iteration, cost_new)
-        small_f = cost - cost_new <= ftol * cost_new
-        small_x = float(np.linalg.norm(dz)) <= xtol * (float(np.linalg.norm(x / scale)) + xtol)
-        if (small_f or small_x) and exact:
-            return x_new, J / scale, "converged: " + ("cost change below ftol" if small_f else "step below xtol")
-        if update is not None and since + 1 < jacobian_every and not (small_f or small_x):
-            J, exact, since = update(J, dz, r, r_new), False, since + 1  # type: ignore[arg-type]
-        else:
-            J = None  # a small step on an updated J is no sign of convergence: the true J decides
-        x, r, cost = x_new, r_new, cost_new
-    return x, None, "maximum number of iterations reached"
 
 
 def read_start(spec: mujoco.MjSpec) -> tuple[IdentifiableParameters, PhysicalParameters]:

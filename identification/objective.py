@@ -329,6 +329,9 @@ class Objective:
         self.last: dict[str, object] = {"x": None, "run_cost": np.zeros(len(exps))}
         self.nfev = self.njev = 0
         self.reach: dict[int, list[int]] = {}  # experiment -> the variables its residuals depend on (last Jacobian)
+        self.run_variables: list[list[int]] = [[] for _ in exps]  # experiment -> its initial-state variables (in x)
+        for k, v in enumerate(self.ivars):
+            self.run_variables[v.exp].append(self.npar + k)
 
     def spec_at(self, theta: np.ndarray) -> mujoco.MjSpec:
         s = self.spec.copy()
@@ -358,15 +361,18 @@ class Objective:
             out.append(cache[key])
         return out
 
-    def initial_at(self, x: np.ndarray) -> list[list[tuple[float, float]]]:
-        """Each experiment's (angle, velocity) per free output at ``x``."""
-        init = []
-        for i, e in enumerate(self.experiments):
-            given = self.start_init[i] or {}
-            init.append([tuple(map(float, given.get(n, (e.y[0, c], 0.0)))) for n, c in
-                         zip(e.free_outputs, self.free_cols[i], strict=True)])  # fmt: skip
-        for v, val in zip(self.ivars, x[self.npar :], strict=True):
-            init[v.exp][v.joint] = with_state(init[v.exp][v.joint], v.kind, float(val))
+    def initial_at(self, x: np.ndarray) -> list[list[tuple[float, ...]]]:
+        """Each experiment's (angle, velocity[, play]) per free output at ``x``."""
+        return [self.initial_of(i, x) for i in range(len(self.experiments))]
+
+    def initial_of(self, i: int, x: np.ndarray) -> list[tuple[float, ...]]:
+        """Experiment ``i``'s (angle, velocity[, play]) per free output at ``x``."""
+        e, given = self.experiments[i], self.start_init[i] or {}
+        init = [tuple(map(float, given.get(n, (e.y[0, c], 0.0)))) for n, c in
+                zip(e.free_outputs, self.free_cols[i], strict=True)]  # fmt: skip
+        for k in self.run_variables[i]:
+            v = self.ivars[k - self.npar]
+            init[v.joint] = with_state(init[v.joint], v.kind, float(x[k]))
         return init
 
     def start_plays(self) -> None:
@@ -453,6 +459,12 @@ class Objective:
             preds = self.simulated(models, init, bound, 0.0 if r_prior is None else 0.5 * float(r_prior @ r_prior))
             if preds is None:
                 return None
+        return self.kept(x, preds, models, init, r_prior), preds, models
+
+    def kept(self, x: np.ndarray, preds: list[np.ndarray], models: list[mujoco.MjModel] | None, init: list,
+             r_prior: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """The residuals of the runs' predictions ``preds`` at ``x``, kept as the last point
+        evaluated (and as the best if it is)."""
         parts = [self.run_residual(i, p) for i, p in enumerate(preds)]
         r = np.concatenate(parts if r_prior is None else [*parts, r_prior])
         cost = 0.5 * float(r @ r)
@@ -460,7 +472,7 @@ class Objective:
             self.best_cost, self.best_x = cost, x.copy()
         self.last.update(x=x.copy(), r=r, preds=preds, models=models, init=init,
                          run_cost=np.array([0.5 * float(p @ p) for p in parts]))  # fmt: skip
-        return r, preds, models
+        return r
 
     def trial(self, x: np.ndarray, bound: float) -> np.ndarray | None:
         out = self.evaluate(x, bound)
