@@ -175,6 +175,32 @@ def test_estimate_initial_recovers_an_initial_velocity():
     assert at_rest.sigma > 10 * result.sigma
 
 
+def test_a_fit_of_initial_states_only_fits_each_run_as_if_alone():
+    """Without parameters each run's state is its own small problem (identification.per_run): a
+    run's fitted state and prediction are bitwise those of its fit alone, whatever the other runs
+    fitted with it, and the batch simulates exactly the steps of the lone fits (a run that has
+    stopped is not simulated again). One swing starts from its truth, the other 0.3 rad and
+    2 rad/s off: a joint solver would step and stop both together."""
+    from twin.model import load_spec
+
+    spec = load_spec()
+    starts = [(math.pi / 3, 0.8), (-0.5, -1.5)]
+    experiments = _swings(spec, starts, seed=3)
+    init = [{"theta2": starts[0]}, {"theta2": (starts[1][0] + 0.3, starts[1][1] + 2.0)}]
+    together = fit(spec, experiments, [], estimate_initial=True, estimate_initial_angles=True, initial=init,
+                   max_nfev=8, uncertainties=False)  # fmt: skip
+    alone = [fit(spec, [e], [], estimate_initial=True, estimate_initial_angles=True, initial=[x], max_nfev=8,
+                 uncertainties=False) for e, x in zip(experiments, init, strict=True)]  # fmt: skip
+    for k, one in enumerate(alone):
+        assert together.initial[k] == one.initial[0]
+        assert np.array_equal(together.predictions[k], one.predictions[0])
+        assert together.run_cost[k] == one.run_cost[0]
+    assert together.steps == sum(one.steps for one in alone)
+    # the run started off its truth is fitted back to it: its angle within 5 readings' noise (SIGMA)
+    a, v = together.initial[1]["theta2"]
+    assert abs(a - starts[1][0]) < 0.01 and abs(v - starts[1][1]) < 0.05
+
+
 def test_fit_refuses_duplicate_parameters_and_no_data():
     from twin.model import load_spec
 
@@ -185,6 +211,9 @@ def test_fit_refuses_duplicate_parameters_and_no_data():
         fit(spec, exps, [p, p])
     with pytest.raises(ValueError, match="no experiments"):
         fit(spec, [], [p])
+    for atol in (-1.0, math.nan):
+        with pytest.raises(ParameterError, match="atol"):
+            fit(spec, exps, [p], atol=atol)
 
 
 
