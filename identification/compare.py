@@ -194,7 +194,7 @@ def score_predictions(
 
 
 INITIAL_ITERATIONS = 5
-"""Gauss-Newton iterations of the initial-state estimate behind every x0-fitted score."""
+"""Iterations (each run its own fit, identification.per_run) of the initial-state estimate behind every x0-fitted score."""
 
 
 def replays(exp: Experiment) -> bool:
@@ -209,18 +209,17 @@ def open_loop(experiments: Sequence[Experiment]) -> list[Experiment]:
 
 def fitted_states(
     spec: mujoco.MjSpec, experiments: Sequence[Experiment], *, weights: Mapping[str, float] | None = None,
-    atol: float = 0.0, nthread: int = 2,
+    nthread: int = 2,
 ) -> tuple[list[dict[str, tuple[float, ...]]], list[np.ndarray]]:
     """Each run's fitted initial state {joint: (angle, velocity[, play])} and its y_hat, the
     model's parameters held (:data:`INITIAL_ITERATIONS` iterations, residuals weighted by
     ``weights`` by output name). With a backlash in ``spec`` from two starts, the play centred and
     the play at the best of a grid across the gap (identification.fitting.fit ``scan_plays``: the
     cost is multimodal in it), and each run takes the end of lower cost: the runs' states are
-    separate unknowns, so the better one of each run is a better estimate of all of them. ``atol``:
-    each run's absolute cost tolerance (identification.fitting.fit)."""
+    separate unknowns, so the better one of each run is a better estimate of all of them."""
     from identification.fitting import backlash_joints, fit
 
-    options = {"estimate_initial": True, "estimate_initial_angles": True, "weights": weights, "atol": atol,
+    options = {"estimate_initial": True, "estimate_initial_angles": True, "weights": weights,
                "max_nfev": INITIAL_ITERATIONS, "nthread": nthread, "uncertainties": False}  # fmt: skip
     first = fit(spec, experiments, [], **options)
     states, preds = [dict(s) for s in first.initial], list(first.predictions)

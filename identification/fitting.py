@@ -289,7 +289,6 @@ def fit(
     max_nfev: int = 30,
     ftol: float = 1e-8,
     xtol: float = 1e-8,
-    atol: float = 0.0,
     progress: ProgressFn | bool | None = None,
     nthread: int = 2,
     uncertainties: bool = True,
@@ -317,10 +316,7 @@ def fit(
     Solver: bounded Levenberg-Marquardt in the variables divided by their ``scale``; the trial
     point is projected onto the bounds. ``max_nfev`` bounds the number of Jacobians (iterations);
     the fit stops when an accepted step lowers the cost by less than ``ftol`` times the cost or
-    moves the scaled variables by less than ``xtol`` times their norm; ``atol`` adds an absolute
-    cost to the ftol test (in the residuals' units: with noise weights, half a chi2). With no
-    ``parameters`` each run's initial state is its own problem, solved and stopped by its own
-    Levenberg-Marquardt, the runs simulated together (identification.per_run). The finite-difference
+    moves the scaled variables by less than ``xtol`` times their norm. The finite-difference
     Jacobian simulates a perturbed parameter only on the experiments whose compiled model it
     changes (a parameter of link 2 on a free swing, not b2 on a motor step with link 2 held);
     the other columns are exactly zero. ``progress``: a callable receives (iteration, cost) after
@@ -363,11 +359,9 @@ def fit(
         problem.start_plays()
     if jacobian_every < 1:
         raise ParameterError(f"fit: jacobian_every = {show(jacobian_every)} must be >= 1")
-    if not math.isfinite(atol) or atol < 0:
-        raise ParameterError(f"fit: atol = {show(atol)} must be finite and >= 0")
     if keep_jacobian and not uncertainties:
         raise ParameterError("fit: keep_jacobian needs uncertainties (the end point's Jacobian)")
-    x, J_last, message, interrupted, computed = _solve(problem, progress, max_nfev=max_nfev, ftol=ftol, xtol=xtol, atol=atol,
+    x, J_last, message, interrupted, computed = _solve(problem, progress, max_nfev=max_nfev, ftol=ftol, xtol=xtol,
                                                        jacobian_every=jacobian_every, fresh_jacobian=fresh_jacobian)  # fmt: skip
     x_best = problem.best_x if interrupted else x  # the solver only accepts steps that lower the cost
     if not np.array_equal(problem.last["x"], x_best):
@@ -406,7 +400,7 @@ def _checked(experiments: Sequence[Experiment], parameters: Sequence[FitParamete
     return weights
 
 
-def _solve(problem: Objective, progress: ProgressFn | bool | None, *, max_nfev: int, ftol: float, xtol: float, atol: float,
+def _solve(problem: Objective, progress: ProgressFn | bool | None, *, max_nfev: int, ftol: float, xtol: float,
            jacobian_every: int, fresh_jacobian: bool) -> tuple[np.ndarray, np.ndarray | None, str, bool, list[np.ndarray]]:  # fmt: skip
     """Levenberg-Marquardt on ``problem`` from its start (:func:`fit`): the end point, the Jacobian
     valid there (converged) or None, the message, whether Ctrl-C stopped it, and the last
@@ -428,7 +422,7 @@ def _solve(problem: Objective, progress: ProgressFn | bool | None, *, max_nfev: 
 
     if not problem.npar:  # initial states only: a separate small problem per run
         try:
-            x, message, interrupted = per_run_fit(problem, max_iter=max_nfev, ftol=ftol, xtol=xtol, atol=atol,
+            x, message, interrupted = per_run_fit(problem, max_iter=max_nfev, ftol=ftol, xtol=xtol,
                                                   jacobian_every=jacobian_every, on_iteration=progress)  # fmt: skip
         finally:
             if bar is not None:
@@ -438,7 +432,7 @@ def _solve(problem: Objective, progress: ProgressFn | bool | None, *, max_nfev: 
     try:
         x, J_last, message = levenberg_marquardt(
             x, problem.trial, problem.jac if fresh_jacobian else jac_kept, problem.lower, problem.upper, problem.scale,
-            max_iter=max_nfev, ftol=ftol, xtol=xtol, atol=atol, update=problem.broyden if jacobian_every > 1 else None,
+            max_iter=max_nfev, ftol=ftol, xtol=xtol, update=problem.broyden if jacobian_every > 1 else None,
             jacobian_every=jacobian_every, on_iteration=progress,  # type: ignore[arg-type]
         )  # fmt: skip
     except KeyboardInterrupt:

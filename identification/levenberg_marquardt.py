@@ -53,13 +53,12 @@ def levenberg_marquardt(
     max_iter: int,
     ftol: float,
     xtol: float,
-    atol: float = 0.0,
     update: Update | None = None,
     jacobian_every: int = 1,
     on_iteration: Callable[[int, float], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None, str]:
     """:func:`lm_steps` with its requests answered by ``fun(x, bound)`` and ``jac(x)``."""
-    steps = lm_steps(x, lower, upper, scale, max_iter=max_iter, ftol=ftol, xtol=xtol, atol=atol, update=update,
+    steps = lm_steps(x, lower, upper, scale, max_iter=max_iter, ftol=ftol, xtol=xtol, update=update,
                      jacobian_every=jacobian_every, on_iteration=on_iteration)  # fmt: skip
     request = next(steps)
     while True:
@@ -79,7 +78,6 @@ def lm_steps(
     max_iter: int,
     ftol: float,
     xtol: float,
-    atol: float = 0.0,
     update: Update | None = None,
     jacobian_every: int = 1,
     on_iteration: Callable[[int, float], None] | None = None,
@@ -92,9 +90,7 @@ def lm_steps(
     tall J would cost several times more. A trial point is projected onto the bounds and accepted
     when it lowers the cost; lambda follows Nielsen's rule. A trial whose model diverges gets the
     penalty residual and is rejected. A trial whose predicted change is no decrease is not
-    requested at all. The fit stops when an accepted step lowers the cost by no more than
-    ``ftol`` times the new cost plus ``atol`` (an absolute cost: 0 by default), or moves the
-    scaled variables by less than ``xtol`` times their norm.
+    requested at all.
 
     With ``update`` (J_scaled, dz, r_old, r_new) -> J_scaled, the Jacobian is requested on every
     ``jacobian_every``-th iteration only and ``update`` carries J over the accepted steps in
@@ -159,7 +155,7 @@ def lm_steps(
             return x, J / scale, "converged: no step lowers the cost"
         if on_iteration is not None:
             on_iteration(iteration, cost_new)
-        small_f = cost - cost_new <= ftol * cost_new + atol
+        small_f = cost - cost_new <= ftol * cost_new
         small_x = float(np.linalg.norm(dz)) <= xtol * (float(np.linalg.norm(x / scale)) + xtol)
         if (small_f or small_x) and exact:
             return x_new, J / scale, "converged: " + ("cost change below ftol" if small_f else "step below xtol")

@@ -27,12 +27,11 @@ from identification.objective import FD_STEP, Objective, Row, sparse_broyden
 Request = Trial | Jacobian
 
 
-def per_run_fit(problem: Objective, *, max_iter: int, ftol: float, xtol: float, jacobian_every: int, atol: float = 0.0,
+def per_run_fit(problem: Objective, *, max_iter: int, ftol: float, xtol: float, jacobian_every: int,
                 on_iteration: Callable[[int, float], None] | None = None) -> tuple[np.ndarray, str, bool]:  # fmt: skip
     """The end point x (problem.nvar,) of every run's own fit of its initial-state variables from
     ``problem.x0`` (module doc; ``problem`` has no parameters), and a summary of how the runs
-    stopped; ``problem.last`` holds that point. ``atol``: each run's own absolute cost tolerance
-    (identification.levenberg_marquardt.lm_steps). ``jacobian_every`` > 1 carries each run's Jacobian
+    stopped; ``problem.last`` holds that point. ``jacobian_every`` > 1 carries each run's Jacobian
     over its steps by Broyden's rule as the joint fit does (identification.fitting.fit).
     ``on_iteration(k, cost)``: after the k-th round, the summed cost of the best points the runs
     evaluated. Ctrl-C stops it with every run at the best point it evaluated (the third value
@@ -43,7 +42,7 @@ def per_run_fit(problem: Objective, *, max_iter: int, ftol: float, xtol: float, 
     x = np.clip(problem.x0, problem.lower, problem.upper)
     cols = {i: np.array(ks) for i, ks in enumerate(problem.run_variables) if ks}
     best: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}  # run -> (cost, its x, prediction)
-    solvers = {i: _solver(problem, c, x, max_iter=max_iter, ftol=ftol, xtol=xtol, atol=atol, jacobian_every=jacobian_every)
+    solvers = {i: _solver(problem, c, x, max_iter=max_iter, ftol=ftol, xtol=xtol, jacobian_every=jacobian_every)
                for i, c in cols.items()}  # fmt: skip
     requests: dict[int, Request] = {i: next(s) for i, s in solvers.items()}
     stopped: dict[str, int] = {}
@@ -72,13 +71,13 @@ def per_run_fit(problem: Objective, *, max_iter: int, ftol: float, xtol: float, 
 
 
 def _solver(problem: Objective, c: np.ndarray, x: np.ndarray, *, max_iter: int, ftol: float, xtol: float,
-            atol: float, jacobian_every: int) -> Steps:  # fmt: skip
+            jacobian_every: int) -> Steps:  # fmt: skip
     """One run's solver on its variables ``c`` (indices into x)."""
     every = np.arange(len(c))
     update = (lambda J, dz, r_old, r_new: sparse_broyden(J, dz, r_new - r_old, [(slice(None), every)])) \
         if jacobian_every > 1 else None  # fmt: skip
     return lm_steps(x[c].copy(), problem.lower[c], problem.upper[c], problem.scale[c], max_iter=max_iter,
-                    ftol=ftol, xtol=xtol, atol=atol, update=update, jacobian_every=jacobian_every)  # fmt: skip
+                    ftol=ftol, xtol=xtol, update=update, jacobian_every=jacobian_every)  # fmt: skip
 
 
 def _at(x: np.ndarray, c: np.ndarray, xi: np.ndarray) -> np.ndarray:

@@ -518,29 +518,19 @@ def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool, shapes
                max_nfev=0 if whole else 5, nthread=nthread, keep_jacobian=keep_jacobian)  # fmt: skip
 
 
-STATE_CHI2_TOL = 0.01
-"""Noise variances: a train window's x0 fit (:func:`states_fitted`, :func:`estimated_initial`)
-stops once a step lowers the window's chi2 by less than this. The test compares sums of chi2 over
-the windows against a level of several units (identification.diagnosis.select.critical), and a
-hundred windows' slack together is then at most one unit; most windows of a refit's start are at
-their minimum after one or two steps, and stop there."""
-
-
 def states_fitted(spec: mujoco.MjSpec, data: Data, initial: Sequence[Mapping[str, tuple[float, ...]]], *,
                   nthread: int = 1) -> FitResult:  # fmt: skip
     """The train windows' initial states fitted on ``spec`` from ``initial``, its parameters held
-    (identification.compare.INITIAL_ITERATIONS Gauss-Newton iterations at most, each window its
-    own fit, stopped at :data:`STATE_CHI2_TOL`; residuals in noise units)."""
+    (identification.compare.INITIAL_ITERATIONS Gauss-Newton iterations, residuals in noise units)."""
     from identification.compare import INITIAL_ITERATIONS
 
     return fit(spec, data.train, [], estimate_initial=True, estimate_initial_angles=True, initial=initial,
-               weights=data.weights, max_nfev=INITIAL_ITERATIONS, nthread=nthread, uncertainties=False,
-               atol=STATE_CHI2_TOL / 2.0)  # fmt: skip
+               weights=data.weights, max_nfev=INITIAL_ITERATIONS, nthread=nthread, uncertainties=False)  # fmt: skip
 
 
 def profiled(result: FitResult, data: Data, *, nthread: int = 1) -> FitResult:
     """``result`` with the train windows' initial states re-fitted on its model from its own, the
-    parameters held (identification.compare.INITIAL_ITERATIONS Gauss-Newton iterations), when that
+    parameters held (up to identification.compare.INITIAL_ITERATIONS iterations per window), when that
     lowers the data's chi2: its predictions, states, run costs and cost (the data's, weighted by
     ``data.weights``, plus its prior terms) then those of the new states, its Jacobian dropped.
 
@@ -626,10 +616,10 @@ def started_states(spec: mujoco.MjSpec, data: Data, *, added: Candidate, size: f
 
 def estimated_initial(spec: mujoco.MjSpec, data: Data, *, nthread: int = 1) -> tuple[Mapping[str, tuple[float, float]], ...]:
     """Each train window's initial angles and velocities fitted on ``spec``, its parameters held
-    (identification.compare.fitted_states, as every x0-fitted score, stopped at :data:`STATE_CHI2_TOL`)."""
+    (identification.compare.fitted_states, as every x0-fitted score)."""
     from identification.compare import fitted_states
 
-    return tuple(fitted_states(spec, data.train, weights=data.weights, atol=STATE_CHI2_TOL / 2.0, nthread=nthread)[0])
+    return tuple(fitted_states(spec, data.train, weights=data.weights, nthread=nthread)[0])
 
 
 def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, added: Candidate | None,
