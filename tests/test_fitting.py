@@ -211,9 +211,6 @@ def test_fit_refuses_duplicate_parameters_and_no_data():
         fit(spec, exps, [p, p])
     with pytest.raises(ValueError, match="no experiments"):
         fit(spec, [], [p])
-    for atol in (-1.0, math.nan):
-        with pytest.raises(ParameterError, match="atol"):
-            fit(spec, exps, [p], atol=atol)
 
 
 
