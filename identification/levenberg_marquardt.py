@@ -49,17 +49,11 @@ def levenberg_marquardt(
     lower: np.ndarray,
     upper: np.ndarray,
     scale: np.ndarray,
-    *,
-    max_iter: int,
-    ftol: float,
-    xtol: float,
-    update: Update | None = None,
-    jacobian_every: int = 1,
-    on_iteration: Callable[[int, float], None] | None = None,
+    **options,
 ) -> tuple[np.ndarray, np.ndarray | None, str]:
-    """:func:`lm_steps` with its requests answered by ``fun(x, bound)`` and ``jac(x)``."""
-    steps = lm_steps(x, lower, upper, scale, max_iter=max_iter, ftol=ftol, xtol=xtol, update=update,
-                     jacobian_every=jacobian_every, on_iteration=on_iteration)  # fmt: skip
+    """:func:`lm_steps` (``options``: its keyword options) with its requests answered by
+    ``fun(x, bound)`` and ``jac(x)``."""
+    steps = lm_steps(x, lower, upper, scale, **options)
     request = next(steps)
     while True:
         answer = fun(request.x, request.bound) if isinstance(request, Trial) else jac(request.x)
