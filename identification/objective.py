@@ -207,6 +207,13 @@ class Simulator:
         return out
 
 
+def fd_steps(x: np.ndarray, scale: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Forward-difference steps ``FD_STEP * scale`` for the variables ``x`` (all shape (n,)),
+    each flipped to a backward step where the forward one would cross ``upper``."""
+    steps = FD_STEP * scale
+    return np.where(x + steps > upper, -steps, steps)
+
+
 def fingerprint(model: mujoco.MjModel) -> bytes:
     """The compiled model as MJB bytes: equal bytes simulate bitwise equal trajectories."""
     buf = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
@@ -523,8 +530,7 @@ class Objective:
         J = np.zeros((len(r0), self.nvar))  # type: ignore[arg-type]
         if self.last["models"] is None:
             return J  # infeasible point: no information (the solver never accepts one)
-        steps = FD_STEP * self.scale
-        steps = np.where(x + steps > self.upper, -steps, steps)
+        steps = fd_steps(x, self.scale, self.upper)
         rows, tags = self._fd_rows(x, steps)
         preds = self.sim.run(rows) if rows else []
         self.reach.clear()

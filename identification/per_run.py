@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 
 from identification.levenberg_marquardt import Jacobian, Steps, Trial, lm_steps
-from identification.objective import FD_STEP, Objective, Row, sparse_broyden
+from identification.objective import Objective, Row, fd_steps, sparse_broyden
 
 Request = Trial | Jacobian
 
@@ -98,8 +98,7 @@ def _answers(problem: Objective, models: list[mujoco.MjModel], x: np.ndarray, co
             rows.append(Row(i, models[i], tuple(problem.initial_of(i, _at(x, c, req.x)))))
             tags.append((i, -1, 0.0))
             continue
-        steps = FD_STEP * problem.scale[c]
-        steps = np.where(req.x + steps > problem.upper[c], -steps, steps)
+        steps = fd_steps(req.x, problem.scale[c], problem.upper[c])
         for k in range(len(c)):
             xk = req.x.copy()
             xk[k] += steps[k]
