@@ -131,6 +131,43 @@ def test_a_round_scores_the_null_and_the_accepted_refit_on_the_test_windows_only
     assert scored == ["parameters only"] and out[0].test is None
 
 
+def test_the_accepted_refit_is_refitted_from_its_end_and_the_lower_cost_kept(monkeypatch):
+    """Only the refit the test accepts is refitted again, from its own end (its model, size and
+    states); the result replaces it when its MAP cost is lower, its ratios still from the model the
+    winner started from; a refit that does no better leaves the winner as it was."""
+    from dataclasses import replace
+
+    from identification.diagnosis import search as search_module
+    from identification.diagnosis.refit import Estimator, RefitTask
+
+    null = _refit(None, "", train=2.0)
+    strong = replace(_refit("backlash", "theta1", train=1.0, value=0.03, typical=(5e-3, 0.1)), xml="<winner/>",
+                     ratio={"mass@link1": 2.0}, initial=({"theta1": (0.1, 0.0)},))  # fmt: skip
+    weak = _refit("dry_friction", "theta2", train=2.0)
+    like = [RefitTask("<null/>", None, "<ref/>", None, 8, Estimator.STAGED, initial=null.initial, from_model=False)]
+    sent = []
+
+    class Fake:
+        def __init__(self, out):
+            self.out = out
+
+        def map(self, fn, tasks, on_done=None):
+            sent.extend(tasks)
+            return [self.out]
+
+    better = replace(strong, value=0.031, cost=strong.cost - 100.0, ratio={"mass@link1": 1.5})
+    monkeypatch.setattr(search_module, "run_refits", lambda ex, tasks, on_done=None: ex.map(None, tasks))
+    out = search_module._polished(null, [strong, weak], like, Fake(better), quiet=True)
+    (task,) = sent
+    assert (task.xml, task.added, task.size, task.initial, task.from_model) == (
+        "<winner/>", strong.added, 0.03, strong.initial, True)
+    assert out[0].value == 0.031 and out[0].ratio == {"mass@link1": 3.0} and out[1] is weak
+    worse = replace(strong, value=0.02, cost=strong.cost + 1.0)
+    assert search_module._polished(null, [strong, weak], like, Fake(worse), quiet=True)[0] is strong
+    sent.clear()
+    assert search_module._polished(null, [weak], like, Fake(better), quiet=True) == [weak] and not sent
+
+
 def test_the_screen_statistic_is_the_likelihood_ratio_of_the_refit_it_predicts():
     """On a linear problem the screen's step is the refit: its statistic must be that refit's LR
     (select.lr_statistic), however far from the noise floor the null sits (here 40 noise variances

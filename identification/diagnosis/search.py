@@ -22,7 +22,13 @@
    only with what it adds to a refit of the same budget.
 5. Decide by one likelihood-ratio test (identification.diagnosis.select). It reads the train
    windows; the test windows' scores (an x0 fit per window, a fifth of a refit's time) are made
-   for the two refits it reports on them, the test's null and the accepted refit.
+   for the two refits it reports on them, the test's null and the accepted refit. The accepted
+   refit is first refitted once more from its own end (its parameters, effect sizes and windows'
+   states), the lower MAP cost kept: a refit ends on its iteration budget, and the size the
+   decision reports is the fitted one, not where a budget left it (a quadratic drag hidden at
+   6.7e-6 N m s^2/rad^2 was accepted at 7.8e-6, train MSE 1.9 noise variances; refitted from there,
+   6.6e-6 and 0.82, the true plant's 0.79). The refit only lowers the winner's cost, so it raises
+   its statistic and changes no choice among the candidates.
 
 The refits and the screen's probe simulations are independent tasks run by an executor
 (identification.diagnosis.executor): local processes, or a Dask cluster. A task's result does
@@ -33,7 +39,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 
@@ -53,7 +59,7 @@ from identification.diagnosis.refit import (
     tested,
 )
 from identification.diagnosis.screen import Screen, screen
-from identification.diagnosis.select import Decision, accepted_of, critical, decide
+from identification.diagnosis.select import Decision, accepted_of, critical, decide, statistic_of
 from identification.diagnosis.windows import diagnosis_windows
 from identification.experiments import Experiment
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
@@ -192,6 +198,8 @@ def search(
                        also_without=True, from_model=False)
              for sc in to_refit(screens) for e in ests]  # fmt: skip
     null, refits = _refits(null, again + tasks, len(ests), executor, quiet)
+    refits = _polished(null, refits, [replace(t, added=None, size=None, also_without=False) for t in again],
+                       executor, quiet)  # fmt: skip
     null, refits = _tested(null, refits, data, quiet)
     # the same prior terms on both sides: a staged refit (rotpend form) has none
     decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors) if null.prior_z else 0.0)
@@ -215,8 +223,6 @@ def _refits(null: Refit, tasks: Sequence[RefitTask], per: int, executor: Executo
     consecutive tasks per refit (one per estimator, the lower MAP cost kept), the first ``per`` of
     them the null's structure refitted from ``null``; the test's null is the best of ``null``,
     that refit and each candidate's refit without its effect (module doc, step 4)."""
-    from identification.diagnosis.select import statistic_of
-
     with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
         done = run_refits(executor, tasks, on_done=lambda _i, _r: bar.update())
     again, *out = best_per(done, per)
@@ -229,6 +235,28 @@ def _refits(null: Refit, tasks: Sequence[RefitTask], per: int, executor: Executo
         say(f"  refit {r.label:<28} size {r.value:.4g} {r.added.unit}  LR {statistic_of(r, null):10.1f}  "  # type: ignore[union-attr]
             f"train MSE/noise {r.train.mse:.2f}  ({r.seconds:.0f} s, {r.start})", quiet=quiet)
     return null, sorted(out, key=lambda r: (-statistic_of(r, null), r.label))
+
+
+def _polished(null: Refit, refits: Sequence[Refit], like: Sequence[RefitTask], executor: Executor,
+              quiet: bool) -> list[Refit]:  # fmt: skip
+    """``refits`` with the one the test accepts (if any) refitted from its own end (module doc, step
+    5) by the tasks ``like`` (one per estimator) started there, the lower MAP cost kept."""
+    winner = accepted_of(null, refits)
+    if winner is None:
+        return list(refits)
+    tasks = [replace(t, xml=winner.xml, added=winner.added, size=winner.value, initial=winner.initial,
+                     from_model=True, start=f"{winner.label} from its refit, {t.estimator.value}") for t in like]  # fmt: skip
+    with Progress("polish", total=len(tasks), quiet=quiet, unit="refit") as bar:
+        again = best_of(run_refits(executor, tasks, on_done=lambda _i, _r: bar.update()))
+    if again.cost >= winner.cost:
+        return list(refits)
+    # the ratios from the model the winner started from, as the other refits' are
+    polished = replace(again, ratio={n: q * winner.ratio.get(n, 1.0) for n, q in again.ratio.items()},
+                       start=f"{winner.start}, then {again.start}", seconds=winner.seconds + again.seconds)  # fmt: skip
+    say(f"  polish {polished.label:<27} size {polished.value:.4g} {polished.added.unit}  LR "  # type: ignore[union-attr]
+        f"{statistic_of(polished, null):10.1f}  train MSE/noise {polished.train.mse:.2f}  ({again.seconds:.0f} s)",
+        quiet=quiet)  # fmt: skip
+    return [polished if r is winner else r for r in refits]
 
 
 def _tested(null: Refit, refits: Sequence[Refit], data: Data, quiet: bool) -> tuple[Refit, list[Refit]]:
