@@ -131,6 +131,28 @@ def test_a_round_scores_the_null_and_the_accepted_refit_on_the_test_windows_only
     assert scored == ["parameters only"] and out[0].test is None
 
 
+def test_a_staged_refit_starts_at_the_scale_of_its_start_model():
+    """The data fix the combinations only up to one common scale (identification.staged), and the
+    start model sets it: a null moved along that invariance (every combination and km x0.7) gives
+    a candidate's stages the start model's combinations, km included, and keeps its effects."""
+    from identification.diagnosis.refit import start_combinations
+    from identification.fitting import write_identifiable
+    from twin.parameters import read_identifiable, read_parameters
+
+    reference = load_spec()
+    moved = reference.copy()
+    ident = read_identifiable(moved)
+    scaled = replace(ident, **{n: 0.7 * getattr(ident, n) for n in ("P1", "P2", "P3", "g1", "g2", "b1", "b2", "km")})
+    write_identifiable(moved, scaled, read_parameters(moved))
+    add_effect(moved, "dry_friction", 3e-4, joint="theta2")
+    out = start_combinations(moved, reference)
+    got, want = read_identifiable(out).as_dict(), ident.as_dict()
+    assert got.keys() == want.keys()
+    for name, value in want.items():
+        assert got[name] == pytest.approx(value, rel=1e-9), name
+    assert effect_value(out, "dry_friction", joint="theta2") == pytest.approx(3e-4)
+
+
 def test_the_accepted_refit_is_refitted_from_its_end_and_the_lower_cost_kept(monkeypatch):
     """Only the refit the test accepts is refitted again, from its own end (its model, size and
     states); the result replaces it when its MAP cost is lower, its ratios still from the model the

@@ -408,18 +408,21 @@ def line_search(spec: mujoco.MjSpec, data: Data, effect: str, joint: str, lo: fl
 
 def start_combinations(spec: mujoco.MjSpec, start: mujoco.MjSpec) -> mujoco.MjSpec:
     """Copy of ``spec`` (its structure and effects) with the identifiable combinations of ``start``,
-    the reference km kept at ``spec``'s value, compared with any backlash gap closed
-    (identification.staged.gap_closed) as a fit of a rigid drive sees them; ``spec``'s timestep and
-    effect shapes are kept (twin.shapes.copy_shapes)."""
-    from dataclasses import replace as with_values
+    compared with any backlash gap closed (identification.staged.gap_closed) as a fit of a rigid
+    drive sees them; ``spec``'s timestep and effect shapes are kept (twin.shapes.copy_shapes).
 
+    The combinations include the reference km, which the staged identification holds: the data fix
+    only ratios to one common scale (identification.staged), and ``start``'s km sets that scale.
+    A null whose MAP fit (the staged one could not run) moved the scale along that invariance (seed
+    11's hidden static friction: every combination and km at 0.708x) then does not carry its scale
+    into the candidates' refits, whose torque-valued sizes it would scale alike (the static
+    friction accepted at 1.06e-3 N m, 0.708x the hidden 1.5e-3, at the true plant's train MSE)."""
     from identification.fitting import write_identifiable
     from identification.staged import gap_closed
     from twin.parameters import read_identifiable, read_parameters
 
     out = gap_closed(spec).copy()
-    combos = with_values(read_identifiable(gap_closed(start)), km=read_identifiable(out).km)
-    write_identifiable(out, combos, read_parameters(out))
+    write_identifiable(out, read_identifiable(gap_closed(start)), read_parameters(out))
     for name, joint, value in effects_present(spec):
         if name == "backlash":
             add_effect(out, name, value, joint=joint)
