@@ -185,6 +185,9 @@ def _names(text: str) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from twin.reproducible import pin_kernels
+
+    pin_kernels()  # before numpy loads: the kernels the rotpend command runs on (twin.reproducible)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", type=_names, default=list(BENCHMARKS),
                         help=f"comma-separated benchmarks (default all: {','.join(BENCHMARKS)})")

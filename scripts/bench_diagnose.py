@@ -102,6 +102,9 @@ def measure_demo(*, quick: bool = False) -> list[dict[str, str]]:
 
 
 def main() -> int:
+    from twin.reproducible import pin_kernels
+
+    pin_kernels()  # before numpy loads: the kernels the rotpend command runs on (twin.reproducible)
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--skip-demo", action="store_true")
     parser.add_argument("--seed", type=int, default=0)

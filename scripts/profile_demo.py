@@ -17,7 +17,11 @@ import collections
 import tempfile
 import traceback
 
-from identification import objective
+from twin.reproducible import pin_kernels
+
+pin_kernels()  # before numpy loads: the kernels the rotpend command runs on (twin.reproducible)
+
+from identification import objective  # noqa: E402
 
 LANDMARKS = (
     "run_demo", "improve", "identify", "search", "_screens", "screen", "joint_refit", "backward", "simplified",
