@@ -198,8 +198,7 @@ def search(
                        also_without=True, from_model=False)
              for sc in to_refit(screens) for e in ests]  # fmt: skip
     null, refits = _refits(null, again + tasks, len(ests), executor, quiet)
-    refits = _polished(null, refits, [replace(t, added=None, size=None, also_without=False) for t in again],
-                       executor, quiet)  # fmt: skip
+    refits = _polished(null, refits, again, executor, quiet)
     null, refits = _tested(null, refits, data, quiet)
     # the same prior terms on both sides: a staged refit (rotpend form) has none
     decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors) if null.prior_z else 0.0)
