@@ -2,14 +2,21 @@
 
 Tests marked ``slow`` are skipped unless selected with ``-m slow`` (or any -m expression naming it),
 so the default ``pytest -q`` stays fast.
+
+The tests run on the BLAS and numpy kernels the ``rotpend`` command pins (twin.reproducible), set
+here before numpy loads; the subprocesses the tests start inherit them.
 """
 
 from __future__ import annotations
 
-import mujoco
-import pytest
+from twin.reproducible import pin_kernels
 
-from twin.model import DEFAULT_MODEL, load_spec
+pin_kernels()
+
+import mujoco  # noqa: E402  (after pin_kernels: mujoco loads numpy)
+import pytest  # noqa: E402
+
+from twin.model import DEFAULT_MODEL, load_spec  # noqa: E402
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -65,3 +65,21 @@ def test_the_command_line_loads_the_pinned_blas_kernels():
         print(sorted({i["architecture"] for i in threadpool_info() if i["internal_api"] == "openblas"}))
     """)
     assert _run(code) == f"['{OPENBLAS_CORETYPE}']"
+
+
+@pytest.mark.skipif(not {"avx2", "fma"} <= cpu_flags(), reason="pins kernels only on x86-64 with AVX2 and FMA")
+def test_a_fit_started_from_a_script_without_pinned_kernels_warns_once():
+    code = textwrap.dedent("""
+        import numpy  # before pin_kernels: too late to pin
+        from twin.reproducible import on_one_blas_thread, pin_kernels
+        assert pin_kernels() == {}
+        fit = on_one_blas_thread(lambda: 1.0)
+        fit(), fit()
+    """)
+    stripped = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES")}
+    out = subprocess.run([sys.executable, "-c", code], env=stripped, capture_output=True, text=True, check=True)
+    assert out.stderr.count("UnpinnedKernelsWarning") == 1, out.stderr
+    assert "OPENBLAS_CORETYPE" in out.stderr and "pin_kernels()" in out.stderr
+    pinned = {**stripped, **kernel_environment({}, machine="x86_64", cpu_flags=cpu_flags(), numpy_version="2.4")}
+    out = subprocess.run([sys.executable, "-c", code], env=pinned, capture_output=True, text=True, check=True)
+    assert "Warning" not in out.stderr, out.stderr

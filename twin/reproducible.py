@@ -19,6 +19,10 @@ between machines that run the same code on the same data:
 before numpy is imported (the ``rotpend`` command does this first; the worker processes it spawns
 inherit the environment). A variable the user set is left as it is. MuJoCo's own code is compiled
 for one instruction set and needs none of this.
+
+The library cannot pin kernels once numpy is loaded: its fitting entry points
+(:func:`on_one_blas_thread`) warn with :class:`UnpinnedKernelsWarning`, once per process, when a
+script or notebook imported numpy without :func:`pin_kernels`.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import functools
 import os
 import platform
 import sys
+import warnings
 from collections.abc import Callable, Mapping
 from contextlib import AbstractContextManager
 from importlib import metadata
@@ -81,14 +86,36 @@ def pin_kernels() -> dict[str, str]:
     them; nothing once numpy or scipy is imported, when it would no longer take effect."""
     if "numpy" in sys.modules or "scipy" in sys.modules:
         return {}
+    env = unpinned_kernels()
+    os.environ.update(env)
+    return env
+
+
+def unpinned_kernels() -> dict[str, str]:
+    """The variables :func:`pin_kernels` would set that this process runs without (name -> value):
+    empty under the ``rotpend`` command, after :func:`pin_kernels` ran in time, where the user set
+    them, and on machines that need none."""
     try:
         numpy_version: str | None = metadata.version("numpy")
     except metadata.PackageNotFoundError:
         numpy_version = None
-    env = kernel_environment(os.environ, machine=platform.machine(), cpu_flags=cpu_flags(),
-                             numpy_version=numpy_version)  # fmt: skip
-    os.environ.update(env)
-    return env
+    return kernel_environment(os.environ, machine=platform.machine(), cpu_flags=cpu_flags(),
+                              numpy_version=numpy_version)  # fmt: skip
+
+
+class UnpinnedKernelsWarning(UserWarning):
+    """A fit runs on this CPU's own BLAS or numpy kernels, not the ones the ``rotpend`` command pins."""
+
+
+def warn_if_unpinned() -> None:
+    """Warn (:class:`UnpinnedKernelsWarning`; Python shows it once per process) when this process
+    runs without some of :func:`pin_kernels`'s variables."""
+    missing = unpinned_kernels()
+    if missing:
+        names = ", ".join(sorted(missing))
+        warnings.warn(f"{names} unset when numpy loaded: a fit can take another path on this CPU than under the "
+                      "rotpend command; call twin.reproducible.pin_kernels() before importing numpy",
+                      UnpinnedKernelsWarning, stacklevel=1)  # fmt: skip
 
 
 def one_blas_thread() -> AbstractContextManager:
@@ -101,11 +128,13 @@ def one_blas_thread() -> AbstractContextManager:
 
 
 def on_one_blas_thread(fn: Callable[..., R]) -> Callable[..., R]:
-    """Decorator: ``fn`` runs under :func:`one_blas_thread` (the library's entry points that fit)."""
+    """Decorator: ``fn`` runs under :func:`one_blas_thread` (the library's entry points that fit),
+    after :func:`warn_if_unpinned`."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs) -> R:
-        with one_blas_thread():
+        with one_blas_thread():  # loads numpy and scipy first, whose imports reset warnings' registry
+            warn_if_unpinned()
             return fn(*args, **kwargs)
 
     return wrapper
