@@ -19,14 +19,18 @@ import tempfile
 import time
 from pathlib import Path
 
-import mujoco
-import numpy as np
-from mujoco import rollout
+from twin.reproducible import pin_kernels
 
-from identification.dataset import load_dataset
-from identification.lab import make_lab_dataset
-from identification.staged import STARTS, identify, start_parameters
-from twin.model import load_spec
+pin_kernels()  # before numpy loads: the kernels the rotpend command runs on (twin.reproducible)
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import rollout  # noqa: E402
+
+from identification.dataset import load_dataset  # noqa: E402
+from identification.lab import make_lab_dataset  # noqa: E402
+from identification.staged import STARTS, identify, start_parameters  # noqa: E402
+from twin.model import load_spec  # noqa: E402
 
 
 def raw_throughput(nthread: int = 2, nbatch: int = 20, nstep: int = 4000) -> float:
