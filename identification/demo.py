@@ -103,22 +103,15 @@ def run_demo(
 ) -> DemoResult:
     """Run the demo into folder ``out`` (created; files in it are overwritten). See module doc.
     Progress goes to stderr (a bar over the steps on a terminal) unless ``quiet``."""
-    from identification import plots
-    from identification.compare import compare, comparison_section
+    from identification.compare import compare
     from identification.dataset import load_dataset
-    from identification.diagnosis.executor import LocalExecutor
-    from identification.diagnosis.improve import improve
     from identification.lab import make_lab_dataset, truth_paths
     from identification.report import write_report
     from identification.staged import identify
-    from twin.controllers import make_controller
     from twin.effects import effects_present
     from twin.files import atomic_write
-    from twin.logging import LoopLogger
-    from twin.loop import run_loop
-    from twin.model import EQUILIBRIA, Twin, load_spec
-    from twin.parameters import save_model, to_xml
-    from twin.replay import replay_log
+    from twin.model import load_spec
+    from twin.parameters import save_model
 
     hidden = dict(HIDDEN if hidden is None else hidden)
     out = Path(out)
@@ -150,20 +143,56 @@ def run_demo(
     step("[3/6] compare the identified model with the data", "compare")
     spec = load_spec(fitted)
     first = compare(spec, experiments, model_name="identified", initial="rest")
-    comparisons = [first]
     seconds["compare"] = time.perf_counter() - t
     bar.update()
 
     t = time.perf_counter()
-    steps: list[Step] = []
-    sections = [
-        comparison_section(
-            first,
-            images=plots.plot_comparison(first, out, prefix="identified", max_plots=4),
-            heading="The identified model against the data",
-        )
-    ]
     step("[4/6] improve: diagnose, add the missing effect, refit, again", "improve")
+    steps, comparisons, sections, spec, model_path, first_x0 = _improve_phase(
+        spec, experiments, first, out, fitted, rounds=rounds, workers=workers, max_nfev=max_nfev, quiet=quiet)
+    bar.update()
+    seconds["diagnose"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    step("[5/6] LQR and PID on the final twin, MCAP logs, replay", "control")
+    final = model_path
+    control, traces, replay = _control_phase(spec, final, out)
+    seconds["control"] = time.perf_counter() - t
+    bar.update()
+
+    step("[6/6] report", "report")
+    truth = _truth(data)
+    found = _found_section(steps, first, first_x0, fitted.name, hidden, truth_paths(data)[0].name)
+    report = write_report(out / "report.html",
+                          title="rotpend demo: see where the model fails, find the missing effect, watch the error fall",
+                          sections=[found, *sections, _control_section(control, traces, replay, final.name)],
+                          subtitle=f"seed {seed}; dataset {data}; truth {truth.get('truth', {}).get('model', '')}")  # fmt: skip
+    seconds["total"] = time.perf_counter() - t0
+    bar.update()
+    bar.close()
+    result = DemoResult(out=out, dataset=data, fitted=fitted, final=final, report=report, steps=tuple(steps),
+                        table=_nrmse_table(first, comparisons), hidden=hidden, control=control, replay=replay,
+                        seconds=seconds, found=tuple((n, j, float(v)) for n, j, v in effects_present(spec)),
+                        relative=_relative_sizes(spec, truth))  # fmt: skip
+    atomic_write(out / RESULTS, results_json(result))
+    return result
+
+
+def _improve_phase(spec, experiments: Sequence[Experiment], first, out: Path, fitted: Path, *, rounds: int,
+                   workers: int, max_nfev: int, quiet: bool):  # fmt: skip
+    """``improve`` on the identified model ``spec`` (file ``fitted``), the shipped model as the
+    reference, then each round's model compared with the data. Returns the rounds' steps, the
+    comparisons (the identified model's ``first`` and each round's), the report's sections, the
+    final spec and its file, and the identified model's mean held-out NRMSE from fitted states."""
+    from identification import plots
+    from identification.compare import comparison_section
+    from identification.diagnosis.executor import LocalExecutor
+    from identification.diagnosis.improve import improve
+    from twin.model import load_spec
+    from twin.parameters import to_xml
+
+    sections = [comparison_section(first, images=plots.plot_comparison(first, out, prefix="identified", max_plots=4),
+                                   heading="The identified model against the data")]  # fmt: skip
     # the shipped model is the joint refits' second start; the staged refits alone find backlash
     # (docs/diagnosis.md, stated priors)
     with LocalExecutor(workers) as ex:
@@ -171,81 +200,49 @@ def run_demo(
                          max_nfev=max_nfev, executor=ex, quiet=quiet)  # fmt: skip
         models = [to_xml(load_spec(fitted)), *(r.joint.xml for r in result.rounds if r.joint is not None)]
         first_x0, *held = (h.nrmse for h in ex.map(held_out_of, [(xml, experiments) for xml in models]))
-    bar.update()
     steps, comparisons, spec, model_path = _rounds(result, experiments, first, out, sections, fitted, held)
-    seconds["diagnose"] = time.perf_counter() - t
+    return steps, comparisons, sections, spec, model_path, first_x0
 
-    t = time.perf_counter()
-    step("[5/6] LQR and PID on the final twin, MCAP logs, replay", "control")
-    final = model_path
+
+def _truth(data: Path) -> dict:
+    """The virtual lab's truth file of dataset ``data`` (identification.lab.truth_paths), {} if none."""
+    from identification.lab import truth_paths
+
+    path, _ = truth_paths(data)
+    return tomllib.loads(path.read_text()) if path.is_file() else {}
+
+
+def _control_phase(spec, final: Path, out: Path) -> tuple[dict[str, dict[str, float]], dict[str, Path], dict]:
+    """LQR from up-up and PID from down-down, each 0.1 rad off on theta1, on the twin of ``spec``
+    (file ``final``) with MCAP logs in ``out``; the LQR log replayed closed loop. Returns the final
+    errors and peak command per controller, their trace plots and the replay's figures."""
+    from identification import plots
+    from twin.controllers import make_controller
+    from twin.logging import LoopLogger
+    from twin.loop import run_loop
+    from twin.model import EQUILIBRIA, Twin
+    from twin.replay import replay_log
+
     twin = Twin.from_spec(spec, source=final)
     control, traces = {}, {}
     for name in ("lqr", "pid"):
-        ctrl = make_controller(name, spec)
         eq = "up_up" if name == "lqr" else "down_down"
         theta = np.asarray(EQUILIBRIA[eq]) + np.array([0.1, 0.0])
-        log = out / f"{name}.mcap"
-        res = run_loop(
-            twin,
-            ctrl,
-            x0=np.array([0.0, 0.0, theta[0], theta[1], 0.0]),
-            duration=CONTROL_SECONDS,
-            logger=LoopLogger(log),
-        )
+        res = run_loop(twin, make_controller(name, spec), x0=np.array([0.0, 0.0, theta[0], theta[1], 0.0]),
+                       duration=CONTROL_SECONDS, logger=LoopLogger(out / f"{name}.mcap"))  # fmt: skip
         err = res.theta[-1] - np.asarray(EQUILIBRIA[eq])
-        control[name] = {
-            "final_error_theta1": float(err[0]),
-            "final_error_theta2": float(err[1]),
-            "peak_abs_u": float(np.max(np.abs(res.u))),
-        }
-        traces[name] = plots.plot_control(
-            res, out / f"control_{name}.png", target=EQUILIBRIA[eq],
-            title=f"{name} on {final.name} from {eq} + 0.1 rad on theta1",
-        )  # fmt: skip
-    replay = replay_log(out / "lqr.mcap", model=final, mode="closed").figures()
-    seconds["control"] = time.perf_counter() - t
-    bar.update()
+        control[name] = {"final_error_theta1": float(err[0]), "final_error_theta2": float(err[1]),
+                         "peak_abs_u": float(np.max(np.abs(res.u)))}  # fmt: skip
+        traces[name] = plots.plot_control(res, out / f"control_{name}.png", target=EQUILIBRIA[eq],
+                                          title=f"{name} on {final.name} from {eq} + 0.1 rad on theta1")  # fmt: skip
+    return control, traces, replay_log(out / "lqr.mcap", model=final, mode="closed").figures()
 
-    step("[6/6] report", "report")
-    names = [(s.experiment, s.signal) for s in first.scores]
-    table = tuple(
-        (
-            f"{e}/{sig} ({first.score(e, sig).split})",
-            first.score(e, sig).nrmse,
-            tuple(c.score(e, sig).nrmse for c in comparisons[1:]),
-        )
-        for e, sig in names
-    )
-    truth_toml, _ = truth_paths(data)
-    truth = tomllib.loads(truth_toml.read_text()) if truth_toml.is_file() else {}
-    found = _found_section(steps, first, first_x0, fitted.name, hidden, truth_toml.name)
-    ctl = _control_section(control, traces, replay, final.name)
-    report = write_report(
-        out / "report.html",
-        title="rotpend demo: see where the model fails, find the missing effect, watch the error fall",
-        sections=[found, *sections, ctl],
-        subtitle=f"seed {seed}; dataset {data}; truth {truth.get('truth', {}).get('model', '')}",
-    )
-    seconds["total"] = time.perf_counter() - t0
-    bar.update()
-    bar.close()
-    result = DemoResult(
-        out=out,
-        dataset=data,
-        fitted=fitted,
-        final=final,
-        report=report,
-        steps=tuple(steps),
-        table=table,
-        hidden=hidden,
-        control=control,
-        replay=replay,
-        seconds=seconds,
-        found=tuple((n, j, float(v)) for n, j, v in effects_present(spec)),
-        relative=_relative_sizes(spec, truth),
-    )
-    atomic_write(out / RESULTS, results_json(result))
-    return result
+
+def _nrmse_table(first, comparisons: Sequence) -> tuple[tuple[str, float, tuple[float, ...]], ...]:
+    """(experiment/signal (split), the identified model's NRMSE, each later model's) per signal."""
+    return tuple((f"{e}/{sig} ({first.score(e, sig).split})", first.score(e, sig).nrmse,
+                  tuple(c.score(e, sig).nrmse for c in comparisons[1:]))
+                 for e, sig in ((sc.experiment, sc.signal) for sc in first.scores))  # fmt: skip
 
 
 def held_out_of(task: tuple[str, Sequence[Experiment]]) -> HeldOutNRMSE:
