@@ -191,59 +191,15 @@ def diagnose(
     comp = compare(spec, experiments, model_name=model_name, initial="rest")
     preds = comp.predictions
     breakdown = res.error_breakdown(experiments, preds, window=1.0)
-    joints = sorted({j for e in experiments for j in e.free_outputs})
     binned, reversals, bands, flat = [], [], [], []
-    for joint in joints:
-        pooled = _pooled(experiments, preds, joint)
-        if pooled is None:
-            continue
-        y, e, v, u = pooled
-        wrapped = np.mod(y + math.pi, 2 * math.pi) - math.pi
-        binned.append(res.binned_residual(f"{joint} (rad)", wrapped, e, bins=12, range_=(-math.pi, math.pi)))
-        binned.append(res.binned_residual(f"d{joint}/dt (rad/s)", np.clip(v, -15, 15), e, bins=12))
-        if np.any(u != 0):
-            binned.append(res.binned_residual(f"u ({joint} residual)", u, e, bins=10, range_=(-1.0, 1.0)))
-        per_run = []
-        for exp, pred in zip(experiments, preds, strict=True):
-            if joint in exp.free_outputs:
-                col = exp.outputs.index(joint)
-                per_run.append((exp.y[:, col], exp.y[:, col] - pred[:, col], exp.h))
-        inside = [res.reversal_residual(y_, e_, h=h_) for y_, e_, h_ in per_run]
-        reversals.append((joint, _merge("velocity reversals", inside)))
-        wraps = _wrap_points(spec, joint)
-        if wraps:
-            near = [
-                res.band_residual(y_, e_, bands=wraps, what="near sensor wrap / dead zone")
-                for y_, e_, _ in per_run
-            ]
-            bands.append((joint, _merge("near sensor wrap / dead zone", near)))
-        flat.extend((joint, b) for b in res.flat_bands(experiments, joint))
-    decay = []
-    for exp, pred in zip(experiments, preds, strict=True):
-        if exp.kind != "free_swing":
-            continue
-        for joint in exp.free_outputs:
-            col = exp.outputs.index(joint)
-            centre = float(np.median(exp.y[-max(1, len(exp.t) // 10) :, col]))
-            centre = round(centre / math.pi) * math.pi  # rest angle: a multiple of pi (down for a free link)
-            m = res.decay_envelope(exp.t, exp.y[:, col], centre=centre, min_amp=0.02)
-            s = res.decay_envelope(exp.t, pred[:, col], centre=centre, min_amp=0.02)
-            decay.append((f"{exp.name} {joint}", m, s))
-    tests = []
-    delays = []
-    for exp, pred in zip(experiments, preds, strict=True):
-        if exp.kind in ("free_swing", "closed_loop") or not exp.u.shape[1] or not np.any(exp.u[:, 0]):
-            continue
-        for joint in exp.free_outputs[:1]:
-            col = exp.outputs.index(joint)
-            e = exp.y[:, col] - pred[:, col]
-            if len(e) < 200 or np.std(e) == 0:
-                continue
-            t = res.correlation_test(e, exp.u[:, 0])
-            mem = res.model_error_model(exp.u[:, 0], e, h=exp.h, order=20)
-            tests.append((f"{exp.name} {joint}", t, mem))
-            delays.append(res.input_delay(exp.u[:, 0], np.gradient(e), h=exp.h))
-    delay = max(delays, key=lambda d: abs(d.peak) / d.band) if delays else None
+    for joint in sorted({j for e in experiments for j in e.free_outputs}):
+        b, r, w, f = _joint_evidence(spec, experiments, preds, joint)
+        binned += b
+        reversals += r
+        bands += w
+        flat += f
+    decay = _decay_envelopes(experiments, preds)
+    tests, delay = _input_tests(experiments, preds)
     held = None
     if open_loop([e for e in experiments if e.split == "test"]):
         held = held_out_nrmse(spec, experiments)
@@ -271,6 +227,70 @@ def diagnose(
         sparse=sp,
         test_nrmse=held,
     )
+
+
+def _joint_evidence(spec: mujoco.MjSpec, experiments: Sequence[Experiment], preds: Sequence[np.ndarray], joint: str):
+    """``joint``'s residual binned against its angle, velocity and the command, around velocity
+    reversals, near sensor wrap points and in flat bands: four lists (empty when no run reads it)."""
+    pooled = _pooled(experiments, preds, joint)
+    if pooled is None:
+        return [], [], [], []
+    y, e, v, u = pooled
+    wrapped = np.mod(y + math.pi, 2 * math.pi) - math.pi
+    binned = [res.binned_residual(f"{joint} (rad)", wrapped, e, bins=12, range_=(-math.pi, math.pi)),
+              res.binned_residual(f"d{joint}/dt (rad/s)", np.clip(v, -15, 15), e, bins=12)]  # fmt: skip
+    if np.any(u != 0):
+        binned.append(res.binned_residual(f"u ({joint} residual)", u, e, bins=10, range_=(-1.0, 1.0)))
+    per_run = []
+    for exp, pred in zip(experiments, preds, strict=True):
+        if joint in exp.free_outputs:
+            col = exp.outputs.index(joint)
+            per_run.append((exp.y[:, col], exp.y[:, col] - pred[:, col], exp.h))
+    inside = [res.reversal_residual(y_, e_, h=h_) for y_, e_, h_ in per_run]
+    reversals = [(joint, _merge("velocity reversals", inside))]
+    bands = []
+    wraps = _wrap_points(spec, joint)
+    if wraps:
+        near = [res.band_residual(y_, e_, bands=wraps, what="near sensor wrap / dead zone") for y_, e_, _ in per_run]
+        bands.append((joint, _merge("near sensor wrap / dead zone", near)))
+    return binned, reversals, bands, [(joint, b) for b in res.flat_bands(experiments, joint)]
+
+
+def _decay_envelopes(experiments: Sequence[Experiment], preds: Sequence[np.ndarray]) -> list:
+    """(run and joint, measured envelope, simulated envelope) of every free swing's free joints,
+    about its rest angle (the multiple of pi nearest the last tenth's median)."""
+    decay = []
+    for exp, pred in zip(experiments, preds, strict=True):
+        if exp.kind != "free_swing":
+            continue
+        for joint in exp.free_outputs:
+            col = exp.outputs.index(joint)
+            centre = float(np.median(exp.y[-max(1, len(exp.t) // 10) :, col]))
+            centre = round(centre / math.pi) * math.pi
+            m = res.decay_envelope(exp.t, exp.y[:, col], centre=centre, min_amp=0.02)
+            sim = res.decay_envelope(exp.t, pred[:, col], centre=centre, min_amp=0.02)
+            decay.append((f"{exp.name} {joint}", m, sim))
+    return decay
+
+
+def _input_tests(experiments: Sequence[Experiment], preds: Sequence[np.ndarray]):
+    """The residual tests against the input of every driven open-loop run (first free joint):
+    (run and joint, correlation test, model-error model) per run, and the input delay whose
+    cross-correlation peak stands furthest above its band (None without such runs)."""
+    tests, delays = [], []
+    for exp, pred in zip(experiments, preds, strict=True):
+        if exp.kind in ("free_swing", "closed_loop") or not exp.u.shape[1] or not np.any(exp.u[:, 0]):
+            continue
+        for joint in exp.free_outputs[:1]:
+            col = exp.outputs.index(joint)
+            e = exp.y[:, col] - pred[:, col]
+            if len(e) < 200 or np.std(e) == 0:
+                continue
+            t = res.correlation_test(e, exp.u[:, 0])
+            mem = res.model_error_model(exp.u[:, 0], e, h=exp.h, order=20)
+            tests.append((f"{exp.name} {joint}", t, mem))
+            delays.append(res.input_delay(exp.u[:, 0], np.gradient(e), h=exp.h))
+    return tests, (max(delays, key=lambda d: abs(d.peak) / d.band) if delays else None)
 
 
 def _merge(what: str, parts: Sequence[res.WindowContrast]) -> res.WindowContrast:
