@@ -40,6 +40,7 @@ about sqrt(2 * 1e-7 * N / 2) ~ 0.05 of its standard deviation.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import re
@@ -668,12 +669,124 @@ def identify(
     if not any(by_group.values()):
         raise DatasetError("dataset: no train experiments to identify from (closed-loop records are not used)")
     if weights is None:
-        from identification.diagnosis.noise import noise_floor, relative_weights
+        weights = _noise_weights(by_group, quiet)
+    current = _starting_model(spec, train, p0, prior, reference=reference, initialize=initialize, nthread=nthread,
+                              weights=weights, quiet=quiet)  # fmt: skip
+    plan = _plan(by_group, prior, reference, gapped=bool(_gaps(spec)), polish=polish)
+    if groups is not None:
+        plan = [row for row in plan if row[1] in groups]
+    effects = [(n, j) for n, j, _ in effects_present(spec)]
+    if effects:
+        _say("identify: effects in the model, fitted with the stages that exercise them: "
+             + ", ".join(f"{n}@{j}" for n, j in effects), quiet)  # fmt: skip
+    run = _Staging(current)
+    opts = _StageOptions(max_nfev=max_nfev, polish_nfev=polish_nfev, nthread=nthread, quiet=quiet, weights=weights,
+                         stage_intervals=stage_intervals, fresh_intervals=fresh_intervals,
+                         polished=any(row[1] == "polish" for row in plan), last=plan[-1][0] if plan else "")  # fmt: skip
+    for title, group, exps, base in plan:
+        if not exps:
+            run.skipped.append((title, f"no {_KINDS[group]}"))
+            continue
+        coords = functools.partial(_stage_coordinates, base=base, group=group, shapes=tuple(shapes))
+        _stage(run, title, group, exps, coords, opts, polish_start=polish_start)
+        if run.interrupted:
+            break
+        if mirror and title.startswith("stage 4") and reference not in ("P1", "tau_e"):
+            _mirror_rounds(run, title, exps, coords, prior, opts)
+            if run.interrupted:
+                break
+    fit_tables = _fit_tables(run, experiments, nthread=nthread, quiet=quiet) if tables and not run.interrupted else ()
+    ident = read_identifiable(run.current)
+    return IdentifyResult(
+        spec=run.current,
+        identifiable=ident,
+        physical=split_identifiable(ident, prior),
+        reference=reference,
+        stages=tuple(run.stages),
+        tables=tuple(fit_tables),
+        interrupted=run.interrupted,
+        seconds=time.perf_counter() - t_start,
+        steps=run.steps,
+        physics_seconds=run.physics,
+        effects=tuple((n, j, float(v)) for n, j, v in effects_present(run.current)),
+        interrupted_at=run.interrupted_at,
+        skipped=tuple(run.skipped),
+    )
 
-        weights = relative_weights(noise_floor([e for runs in by_group.values() for e in runs]))
-        if any(w != 1.0 for w in weights.values()):
-            _say("identify: residuals weighed by the joints' noise floors: "
-                 + ", ".join(f"{j} {w:g}" for j, w in weights.items()), quiet)  # fmt: skip
+
+@dataclass
+class _Staging:
+    """What the stages of one identification have reached so far: the model, each run's initial
+    state, the predictions of the last stage that fitted each run, the stages' results, the
+    simulated steps and rollout seconds, and where Ctrl-C stopped it."""
+
+    current: mujoco.MjSpec
+    known: dict[str, dict[str, tuple[float, ...]]] = field(default_factory=dict)
+    final_preds: dict[str, np.ndarray] = field(default_factory=dict)
+    stages: list[StageResult] = field(default_factory=list)
+    skipped: list[tuple[str, str]] = field(default_factory=list)
+    steps: int = 0
+    physics: float = 0.0
+    interrupted: bool = False
+    interrupted_at: str = ""
+
+    def took(self, result: FitResult) -> None:
+        self.steps += result.steps
+        self.physics += result.physics_seconds
+
+    def stopped(self, where: str, quiet: bool) -> None:
+        self.interrupted, self.interrupted_at = True, where
+        _say("identify: interrupted, keeping the best model so far", quiet)
+
+    def predicted(self, exps: Sequence[Experiment], result: FitResult) -> None:
+        """Runs ``exps`` fitted by ``result``: their states and predictions; the other runs'
+        predictions are dropped (the fit moved the model under them)."""
+        for e, init, pred in zip(exps, result.initial, result.predictions, strict=True):
+            self.known[e.name] = dict(init)
+            self.final_preds[e.name] = pred
+        changed = {e.name for e in exps}
+        for name in [n for n in self.final_preds if n not in changed]:
+            del self.final_preds[name]
+
+
+@dataclass(frozen=True)
+class _StageOptions:
+    """The options of :func:`identify` that every stage reads (see there); ``polished``: the plan
+    ends in a polish, ``last``: the last stage's title."""
+
+    max_nfev: int
+    polish_nfev: int | None
+    nthread: int
+    quiet: bool
+    weights: Mapping[str, float] | None
+    stage_intervals: bool
+    fresh_intervals: bool
+    polished: bool
+    last: str
+
+    def iterations(self, group: str) -> int:
+        """A stage's iteration budget: the polish's, or (stages 1-3 only give a polish its start
+        values) at most _START_ITERATIONS before a polish."""
+        if group == "polish":
+            return self.max_nfev if self.polish_nfev is None else self.polish_nfev
+        return self.max_nfev if not self.polished else min(self.max_nfev, _START_ITERATIONS)
+
+
+def _noise_weights(by_group: Mapping[str, Sequence[Experiment]], quiet: bool) -> dict[str, float]:
+    from identification.diagnosis.noise import noise_floor, relative_weights
+
+    weights = relative_weights(noise_floor([e for runs in by_group.values() for e in runs]))
+    if any(w != 1.0 for w in weights.values()):
+        _say("identify: residuals weighed by the joints' noise floors: "
+             + ", ".join(f"{j} {w:g}" for j, w in weights.items()), quiet)  # fmt: skip
+    return weights
+
+
+def _starting_model(spec: mujoco.MjSpec, train: Sequence[Experiment], p0: IdentifiableParameters,
+                    prior: PhysicalParameters, *, reference: str, initialize: bool, nthread: int,
+                    weights: Mapping[str, float] | None, quiet: bool) -> mujoco.MjSpec:  # fmt: skip
+    """``spec`` at the stages' start values: the data initializer's, or ``p0`` where those cost
+    more on the train runs; ``spec``'s own combinations when not ``initialize``."""
     origin = "start from the model"
     current = spec.copy()
     if initialize:
@@ -688,169 +801,147 @@ def identify(
             p, current = p0, start_spec
             origin = f"start values (train RSS {start_cost:.4g} rad^2 < data initializer's {init_cost:.4g})"
     else:
-        p = model_ident
+        p = read_identifiable(spec)
         write_identifiable(current, p, prior)
     _say(f"identify: {origin} " + ", ".join(f"{k}={v:.4g}" for k, v in p.as_dict().items()), quiet)
-    stages: list[StageResult] = []
-    interrupted = False
-    interrupted_at = ""
-    steps = 0
-    physics = 0.0
+    return current
 
-    gapped = bool(_gaps(spec))
-    plan: list[tuple[str, str, list[Experiment], Callable[[IdentifiableParameters], list[FitParameter]]]] = [
+
+_Plan = list[tuple[str, str, list[Experiment], Callable[[IdentifiableParameters], list[FitParameter]]]]
+
+
+def _plan(by_group: Mapping[str, list[Experiment]], prior: PhysicalParameters, reference: str, *, gapped: bool,
+          polish: bool) -> _Plan:  # fmt: skip
+    """The stages: (title, group, runs, their combinations' coordinates at given values)."""
+    plan: _Plan = [
         ("stage 1 " + _TITLES["swing"], "swing", by_group["swing"], lambda q: _swing_coordinates(q, prior)),
-        ("stage 2 " + _TITLES["step"], "step", by_group["step"], lambda q: _step_coordinates(q, prior, reference, by_group["step"], lag=not gapped)),
+        ("stage 2 " + _TITLES["step"], "step", by_group["step"],
+         lambda q: _step_coordinates(q, prior, reference, by_group["step"], lag=not gapped)),
         ("stage 3 " + _TITLES["free"], "free", by_group["free"], lambda q: _split_coordinates(q, prior)),
-    ]
+    ]  # fmt: skip
     if polish:
         everything = by_group["swing"] + by_group["step"] + by_group["free"]
-        plan.append(
-            (
-                "stage 4 polish: all combinations, all train runs",
-                "polish",
-                everything,
-                lambda q: [identifiable_parameter(n, getattr(q, n), prior=prior) for n in IDENTIFIABLE if n != reference],
-            )
-        )
-    if groups is not None:
-        plan = [row for row in plan if row[1] in groups]
-    polished = any(row[1] == "polish" for row in plan)  # stages 1-3 only give a polish its start values
-    effects = [(n, j) for n, j, _ in effects_present(spec)]
-    if effects:
-        _say("identify: effects in the model, fitted with the stages that exercise them: "
-             + ", ".join(f"{n}@{j}" for n, j in effects), quiet)  # fmt: skip
-    known: dict[str, dict[str, tuple[float, float]]] = {}  # initial states estimated so far, per run
-    final_preds: dict[str, np.ndarray] = {}  # predictions of the last stage that fitted each run
-    skipped: list[tuple[str, str]] = []
-    for title, group, exps, base_coords in plan:
-        if not exps:
-            skipped.append((title, f"no {_KINDS[group]}"))
-            continue
+        plan.append(("stage 4 polish: all combinations, all train runs", "polish", everything,
+                     lambda q: [identifiable_parameter(n, getattr(q, n), prior=prior) for n in IDENTIFIABLE
+                                if n != reference]))  # fmt: skip
+    return plan
 
-        def coords(q: IdentifiableParameters, s: mujoco.MjSpec, base_coords=base_coords, group=group) -> list[FitParameter]:
-            return base_coords(q) + effect_coordinates(s, group) + (shape_coordinates(s, shapes) if group == "polish" else [])
 
-        _say(f"identify: {title} ({len(exps)} runs)", quiet)
-        t0 = time.perf_counter()
-        if group == "free" and _HORIZON > 0:
-            short = [_first_seconds(e, _HORIZON) for e in exps]
-            _say(f"identify:   first the first {_HORIZON:g} s of each run", quiet)
-            pre, interrupted_at = _fit_with_bar(f"{title}, its first {_HORIZON:g} s", quiet, current, short,
-                                                coords(read_identifiable(current), current), estimate_initial=True,
-                                                estimate_initial_angles=True, initial=[known.get(e.name) for e in exps],
-                                                max_nfev=_START_ITERATIONS, ftol=_FTOL, nthread=nthread,
-                                                uncertainties=False, weights=weights)  # fmt: skip
-            steps += pre.steps
-            physics += pre.physics_seconds
-            current = pre.spec
-            for e, init in zip(exps, pre.initial, strict=True):
-                known[e.name] = dict(init)
-            if pre.interrupted:
-                interrupted = True
-                _say("identify: interrupted, keeping the best model so far", quiet)
-                break
-        if group == "polish":
-            current, known, taken = _better_start(current, known, polish_start, exps, nthread, weights)
-            if taken:
-                _say("identify:   the polish starts from the given model (lower cost than the stages' end)", quiet)
-        q = read_identifiable(current)
-        params = coords(q, current)
-        result, interrupted_at = _fit_with_bar(
-            title, quiet, current, exps, params, estimate_initial=True, estimate_initial_angles=True,
-            initial=[known.get(e.name) for e in exps],
-            max_nfev=((max_nfev if polish_nfev is None else polish_nfev) if group == "polish"
-                      else max_nfev if not polished else min(max_nfev, _START_ITERATIONS)), ftol=_FTOL,
-            nthread=nthread, uncertainties=stage_intervals or title == plan[-1][0], fresh_jacobian=fresh_intervals,
-            weights=weights)  # fmt: skip
-        steps += result.steps
-        physics += result.physics_seconds
-        current = result.spec
-        for e, init, pred in zip(exps, result.initial, result.predictions, strict=True):
-            known[e.name] = dict(init)
-            final_preds[e.name] = pred
-        changed = {e.name for e in exps}
-        for name in list(final_preds):  # the stage moved the model under the other runs' predictions
-            if name not in changed:
-                del final_preds[name]
-        stages.append(StageResult(title, tuple(e.name for e in exps), result, read_identifiable(current),
+def _stage_coordinates(q: IdentifiableParameters, s: mujoco.MjSpec, *, base: Callable, group: str,
+                       shapes: tuple[str, ...]) -> list[FitParameter]:  # fmt: skip
+    """A stage's parameters at combinations ``q`` of model ``s``: its combinations' coordinates
+    (``base``), the sizes of the effects its runs exercise and, in the polish, the ``shapes``."""
+    return base(q) + effect_coordinates(s, group) + (shape_coordinates(s, shapes) if group == "polish" else [])
+
+
+def _stage(run: _Staging, title: str, group: str, exps: list[Experiment], coords: Callable,
+           opts: _StageOptions, *, polish_start) -> None:  # fmt: skip
+    """One stage fitted on ``exps`` from ``run``'s model and states, its result recorded in ``run``
+    (stage 3 first on each run's first _HORIZON s; the polish from the better of the stages' end
+    and ``polish_start``)."""
+    _say(f"identify: {title} ({len(exps)} runs)", opts.quiet)
+    t0 = time.perf_counter()
+    if group == "free" and _HORIZON > 0:
+        short = [_first_seconds(e, _HORIZON) for e in exps]
+        _say(f"identify:   first the first {_HORIZON:g} s of each run", opts.quiet)
+        pre, where = _fit_with_bar(f"{title}, its first {_HORIZON:g} s", opts.quiet, run.current, short,
+                                   coords(read_identifiable(run.current), run.current), estimate_initial=True,
+                                   estimate_initial_angles=True, initial=[run.known.get(e.name) for e in exps],
+                                   max_nfev=_START_ITERATIONS, ftol=_FTOL, nthread=opts.nthread, uncertainties=False,
+                                   weights=opts.weights)  # fmt: skip
+        run.took(pre)
+        run.current = pre.spec
+        for e, init in zip(exps, pre.initial, strict=True):
+            run.known[e.name] = dict(init)
+        if pre.interrupted:
+            run.stopped(where, opts.quiet)
+            return
+    if group == "polish":
+        run.current, run.known, taken = _better_start(run.current, run.known, polish_start, exps, opts.nthread,
+                                                      opts.weights)  # fmt: skip
+        if taken:
+            _say("identify:   the polish starts from the given model (lower cost than the stages' end)", opts.quiet)
+    params = coords(read_identifiable(run.current), run.current)
+    result, where = _fit_with_bar(title, opts.quiet, run.current, exps, params, estimate_initial=True,
+                                  estimate_initial_angles=True, initial=[run.known.get(e.name) for e in exps],
+                                  max_nfev=opts.iterations(group), ftol=_FTOL, nthread=opts.nthread,
+                                  uncertainties=opts.stage_intervals or title == opts.last,
+                                  fresh_jacobian=opts.fresh_intervals, weights=opts.weights)  # fmt: skip
+    run.took(result)
+    run.current = result.spec
+    run.predicted(exps, result)
+    run.stages.append(StageResult(title, tuple(e.name for e in exps), result, read_identifiable(run.current),
                                   time.perf_counter() - t0, ended_on_bound(params, result)))  # fmt: skip
-        if result.interrupted:
-            interrupted = True
-            _say("identify: interrupted, keeping the best model so far", quiet)
+    if result.interrupted:
+        run.stopped(where, opts.quiet)
+
+
+class _Recording:
+    """A stage's coordinates (:func:`_stage_coordinates`) that keep the last parameters they made."""
+
+    def __init__(self, coords: Callable) -> None:
+        self.coords, self.params = coords, []
+
+    def __call__(self, q: IdentifiableParameters, s: mujoco.MjSpec) -> list[FitParameter]:
+        self.params = self.coords(q, s)
+        return self.params
+
+
+def _mirror_rounds(run: _Staging, title: str, exps: list[Experiment], coords: Callable, prior: PhysicalParameters,
+                   opts: _StageOptions) -> None:  # fmt: skip
+    """The polish (``run``'s last stage) restarted from the mirror of its best so far while that
+    improves, at most _MIRROR_ROUNDS times (:func:`_mirror_polish`); the best kept in ``run``."""
+    last = run.stages[-1]
+    result, params, t0 = last.fit, None, time.perf_counter() - last.seconds  # t0: the stage's start
+    exchanges = 0
+    recorded = _Recording(coords)
+    for _ in range(_MIRROR_ROUNDS):
+        mirror = _mirror_polish(run.current, exps, recorded, run.known, prior, max_nfev=opts.max_nfev,
+                                nthread=opts.nthread, quiet=opts.quiet, weights=opts.weights)  # fmt: skip
+        if mirror is None:
             break
-        if mirror and title.startswith("stage 4") and reference not in ("P1", "tau_e"):
-            exchanges = 0
-            made: dict[str, list[FitParameter]] = {}
+        run.took(mirror)
+        if mirror.interrupted:
+            run.interrupted = True
+            run.interrupted_at = f"{title}, its restart from the mirror side (the better side is kept)"
+            break
+        _say(f"identify: polish cost {result.cost:.8g}, from the mirror side {mirror.cost:.8g}", opts.quiet)
+        if not mirror.cost < result.cost:
+            break
+        exchanges += 1
+        result, run.current, params = mirror, mirror.spec, recorded.params
+        for e, init, pred in zip(exps, mirror.initial, mirror.predictions, strict=True):
+            run.known[e.name] = dict(init)
+            run.final_preds[e.name] = pred
+    side = f"{title} (polished from both sides of the tau_e <-> J/b1 mirror, exchanged {exchanges}x)"
+    bounds = last.at_bound if params is None else ended_on_bound(params, result)
+    run.stages[-1] = StageResult(side, last.experiments, result, read_identifiable(run.current), time.perf_counter() - t0,
+                                 bounds)  # fmt: skip
 
-            def recorded(q: IdentifiableParameters, s: mujoco.MjSpec, coords=coords, made=made) -> list[FitParameter]:
-                made["params"] = coords(q, s)
-                return made["params"]
 
-            for _ in range(_MIRROR_ROUNDS):  # polish from the mirror of the best so far, while that improves
-                mirror = _mirror_polish(current, exps, recorded, known, prior, max_nfev=max_nfev, nthread=nthread,
-                                        quiet=quiet, weights=weights)  # fmt: skip
-                if mirror is None:
-                    break
-                steps += mirror.steps
-                physics += mirror.physics_seconds
-                if mirror.interrupted:
-                    interrupted = True
-                    interrupted_at = f"{title}, its restart from the mirror side (the better side is kept)"
-                    break
-                _say(f"identify: polish cost {result.cost:.8g}, from the mirror side {mirror.cost:.8g}", quiet)
-                if not mirror.cost < result.cost:
-                    break
-                exchanges += 1
-                result, current, params = mirror, mirror.spec, made["params"]
-                for e, init, pred in zip(exps, mirror.initial, mirror.predictions, strict=True):
-                    known[e.name] = dict(init)
-                    final_preds[e.name] = pred
-            side = f"{title} (polished from both sides of the tau_e <-> J/b1 mirror, exchanged {exchanges}x)"
-            stages[-1] = StageResult(side, tuple(e.name for e in exps), result, read_identifiable(current),
-                                     time.perf_counter() - t0, ended_on_bound(params, result))  # fmt: skip
-            if interrupted:
-                break
-    ident = read_identifiable(current)
-    fit_tables: list[FitTable] = []
-    if tables and not interrupted:
-        scored = [e for e in experiments if _group(e) in _TITLES]
-        todo = [e for e in scored if e.name not in final_preds]
-        preds = dict(final_preds)
-        if todo:  # test runs (and runs of earlier stages): their initial states on the final model
-            _say(f"identify: initial states of {len(todo)} runs for the fit tables", quiet)
-            try:
-                ev = fit(current, todo, [], estimate_initial=True, estimate_initial_angles=True,
-                         initial=[known.get(e.name) for e in todo], max_nfev=10, ftol=_FTOL, nthread=nthread)  # fmt: skip
-            except KeyboardInterrupt:
-                interrupted = True
-            else:
-                steps += ev.steps
-                physics += ev.physics_seconds
-                interrupted = ev.interrupted
-                preds.update({e.name: y for e, y in zip(todo, ev.predictions, strict=True)})
-            if interrupted:
-                interrupted_at = "the fit tables, after every stage: the model is complete, the tables are not"
-        if not interrupted:
-            for g in ("swing", "step", "free"):
-                exps = [e for e in scored if _group(e) == g]
-                if exps:
-                    fit_tables.append(fit_table(_TITLES[g], exps, [preds[e.name] for e in exps]))
-    return IdentifyResult(
-        spec=current,
-        identifiable=ident,
-        physical=split_identifiable(ident, prior),
-        reference=reference,
-        stages=tuple(stages),
-        tables=tuple(fit_tables),
-        interrupted=interrupted,
-        seconds=time.perf_counter() - t_start,
-        steps=steps,
-        physics_seconds=physics,
-        effects=tuple((n, j, float(v)) for n, j, v in effects_present(current)),
-        interrupted_at=interrupted_at,
-        skipped=tuple(skipped),
-    )
+def _fit_tables(run: _Staging, experiments: Sequence[Experiment], *, nthread: int, quiet: bool) -> list[FitTable]:
+    """The fit tables per group on the final model: each run's last stage's predictions, the
+    others' (test runs, runs of earlier stages) from initial states fitted on the final model.
+    Empty when Ctrl-C stops that fit (``run`` then says so)."""
+    scored = [e for e in experiments if _group(e) in _TITLES]
+    todo = [e for e in scored if e.name not in run.final_preds]
+    preds = dict(run.final_preds)
+    if todo:
+        _say(f"identify: initial states of {len(todo)} runs for the fit tables", quiet)
+        try:
+            ev = fit(run.current, todo, [], estimate_initial=True, estimate_initial_angles=True,
+                     initial=[run.known.get(e.name) for e in todo], max_nfev=10, ftol=_FTOL, nthread=nthread)  # fmt: skip
+        except KeyboardInterrupt:
+            run.interrupted = True
+        else:
+            run.took(ev)
+            run.interrupted = ev.interrupted
+            preds.update({e.name: y for e, y in zip(todo, ev.predictions, strict=True)})
+        if run.interrupted:
+            run.interrupted_at = "the fit tables, after every stage: the model is complete, the tables are not"
+            return []
+    return [fit_table(_TITLES[g], exps, [preds[e.name] for e in exps])
+            for g in ("swing", "step", "free") if (exps := [e for e in scored if _group(e) == g])]  # fmt: skip
 
 
 # -- any hinge chain: one MAP fit of its physical parameters -----------------------------------------
