@@ -33,8 +33,8 @@ def per_run_fit(problem: Objective, *, max_iter: int, ftol: float, xtol: float, 
     ``problem.x0`` (module doc; ``problem`` has no parameters), and a summary of how the runs
     stopped; ``problem.last`` holds that point. ``jacobian_every`` > 1 carries each run's Jacobian
     over its steps by Broyden's rule as the joint fit does (identification.fitting.fit).
-    ``on_iteration(k, cost)``: after the k-th round, the summed cost of the best points the runs
-    evaluated. Ctrl-C stops it with every run at the best point it evaluated (the third value
+    ``on_iteration(k, cost)``: once every run still iterating has taken k steps (at most
+    ``max_iter`` calls, as a joint fit's), the summed cost of the best points the runs evaluated. Ctrl-C stops it with every run at the best point it evaluated (the third value
     True)."""
     if problem.npar:
         raise ValueError("per_run_fit: the problem has parameters shared by its runs")
@@ -42,11 +42,13 @@ def per_run_fit(problem: Objective, *, max_iter: int, ftol: float, xtol: float, 
     x = np.clip(problem.x0, problem.lower, problem.upper)
     cols = {i: np.array(ks) for i, ks in enumerate(problem.run_variables) if ks}
     best: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}  # run -> (cost, its x, prediction)
-    solvers = {i: _solver(problem, c, x, max_iter=max_iter, ftol=ftol, xtol=xtol, jacobian_every=jacobian_every)
+    steps = dict.fromkeys(cols, 0)  # run -> steps its solver has taken
+    solvers = {i: _solver(problem, c, x, max_iter=max_iter, ftol=ftol, xtol=xtol, jacobian_every=jacobian_every,
+                          on_iteration=lambda k, _cost, i=i: steps.__setitem__(i, k))
                for i, c in cols.items()}  # fmt: skip
     requests: dict[int, Request] = {i: next(s) for i, s in solvers.items()}
     stopped: dict[str, int] = {}
-    rounds = 0
+    reported = 0
     try:
         while requests:
             answers = _answers(problem, models, x, cols, requests, best)
@@ -57,9 +59,10 @@ def per_run_fit(problem: Objective, *, max_iter: int, ftol: float, xtol: float, 
                     x[cols[i]], _, message = stop.value
                     stopped[message] = stopped.get(message, 0) + 1
                     del requests[i]
-            rounds += 1
-            if on_iteration is not None:
-                on_iteration(rounds, sum(c for c, _, _ in best.values()))
+            slowest = min((steps[i] for i in requests), default=reported)
+            if on_iteration is not None and slowest > reported:
+                reported = slowest
+                on_iteration(reported, sum(c for c, _, _ in best.values()))
     except KeyboardInterrupt:
         for i, (_, xi, _) in best.items():
             x[cols[i]] = xi
@@ -71,13 +74,14 @@ def per_run_fit(problem: Objective, *, max_iter: int, ftol: float, xtol: float, 
 
 
 def _solver(problem: Objective, c: np.ndarray, x: np.ndarray, *, max_iter: int, ftol: float, xtol: float,
-            jacobian_every: int) -> Steps:  # fmt: skip
+            jacobian_every: int, on_iteration: Callable[[int, float], None]) -> Steps:  # fmt: skip
     """One run's solver on its variables ``c`` (indices into x)."""
     every = np.arange(len(c))
     update = (lambda J, dz, r_old, r_new: sparse_broyden(J, dz, r_new - r_old, [(slice(None), every)])) \
         if jacobian_every > 1 else None  # fmt: skip
     return lm_steps(x[c].copy(), problem.lower[c], problem.upper[c], problem.scale[c], max_iter=max_iter,
-                    ftol=ftol, xtol=xtol, update=update, jacobian_every=jacobian_every)  # fmt: skip
+                    ftol=ftol, xtol=xtol, update=update, jacobian_every=jacobian_every,
+                    on_iteration=on_iteration)  # fmt: skip
 
 
 def _at(x: np.ndarray, c: np.ndarray, xi: np.ndarray) -> np.ndarray:

@@ -201,6 +201,22 @@ def test_a_fit_of_initial_states_only_fits_each_run_as_if_alone():
     assert abs(a - starts[1][0]) < 0.01 and abs(v - starts[1][1]) < 0.05
 
 
+
+def test_a_fit_of_initial_states_only_reports_progress_per_step_of_its_slowest_run():
+    """The per-run fit calls its progress callback as a joint fit does, once per step (of the
+    slowest run still iterating): at most max_nfev times, the step count rising, so a progress
+    bar over max_nfev iterations never runs past its end."""
+    from twin.model import load_spec
+
+    spec = load_spec()
+    starts = [(math.pi / 3, 0.8), (-0.5, -1.5)]
+    experiments = _swings(spec, starts, seed=3)
+    init = [{"theta2": (a + 0.3, v + 2.0)} for a, v in starts]
+    seen: list[int] = []
+    fit(spec, experiments, [], estimate_initial=True, estimate_initial_angles=True, initial=init, max_nfev=4,
+        uncertainties=False, progress=lambda k, _cost: seen.append(k))  # fmt: skip
+    assert seen and seen == sorted(set(seen)) and seen[-1] <= 4, seen
+
 def test_fit_refuses_duplicate_parameters_and_no_data():
     from twin.model import load_spec
 
