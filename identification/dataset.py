@@ -428,7 +428,35 @@ def load_dataset(path: str | Path, *, model_spec: mujoco.MjSpec | None = None) -
     rotpend MJCF). Returns a frozen :class:`Dataset` of identification.experiments.Experiment with
     t (N,) s, u (N, n_inputs), y (N, n_outputs) rad. Raises DatasetError naming file and line.
     """
-    path = Path(path)
+    folder, manifest, text, doc = _read_manifest(Path(path))
+    meta, h, timing = _dataset_table(doc, manifest)
+    entries = doc.get("experiment")
+    if not isinstance(entries, list) or not entries:
+        raise DatasetError("no [[experiment]] tables", path=manifest)
+    headers = _experiment_lines(text)
+    model = _ModelNames(*_model_names(model_spec if model_spec is not None else load_spec()))
+    seen: dict[str, int | None] = {}
+    checked = [_checked_entry(entry, i, headers[i] if i < len(headers) else None, text=text, manifest=manifest,
+                              model=model, default_map=meta.get("columns", DEFAULT_COLUMNS), timing=timing, seen=seen)
+               for i, entry in enumerate(entries)]  # fmt: skip
+    _assign_splits(checked)
+    pairs = [(e, x) for e in checked for x in _load_experiment(folder, e, meta, h=h, ranges=model.ranges)]
+    experiments = tuple(x for _, x in pairs)
+    _check_units([e for e, _ in pairs], experiments)
+    return Dataset(experiments=experiments, path=folder, metadata=dict(meta))
+
+
+@dataclass(frozen=True)
+class _ModelNames:
+    """The model's joint and actuator names and its joints' ranges (:func:`_model_names`)."""
+
+    joints: set[str]
+    actuators: set[str]
+    ranges: dict[str, tuple[float, float]]
+
+
+def _read_manifest(path: Path) -> tuple[Path, Path, str, dict]:
+    """(folder, manifest file, its text, its TOML) of the dataset at ``path`` (folder or manifest)."""
     folder = path.parent if path.name == MANIFEST else path
     manifest = folder / MANIFEST
     if not manifest.is_file():
@@ -438,98 +466,72 @@ def load_dataset(path: str | Path, *, model_spec: mujoco.MjSpec | None = None) -
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         found = re.search(r"line (\d+)", str(err))
-        raise DatasetError(
-            f"invalid TOML: {err}", path=manifest, line=int(found.group(1)) if found else None
-        ) from None
+        raise DatasetError(f"invalid TOML: {err}", path=manifest, line=int(found.group(1)) if found else None) from None
     unknown_top = set(doc) - {"dataset", "experiment"}
     if unknown_top:
         raise DatasetError(f"unknown top-level table(s) {sorted(unknown_top)}", path=manifest)
+    return folder, manifest, text, doc
+
+
+def _dataset_table(doc: Mapping, manifest: Path) -> tuple[Mapping, float | None, dict[str, float | None]]:
+    """The [dataset] table, its sample period h (s, None if not given) and its timing fields."""
     meta = doc.get("dataset", {})
     if not isinstance(meta, Mapping):
         raise DatasetError("[dataset] must be a table", path=manifest)
     h = meta.get("h")
     if h is not None and (isinstance(h, bool) or not isinstance(h, (int, float)) or not h > 0):
         raise DatasetError(f"field dataset.h = {show(h)}: must be a positive number (s)", path=manifest)
-    timing = {key: _seconds(meta.get(key), f"dataset.{key}", path=manifest) for key in _TIMING_FIELDS}
-    entries = doc.get("experiment")
-    if not isinstance(entries, list) or not entries:
-        raise DatasetError("no [[experiment]] tables", path=manifest)
-    headers = _experiment_lines(text)
-    spec = model_spec if model_spec is not None else load_spec()
-    joints, actuators, ranges = _model_names(spec)
-    default_map = meta.get("columns", DEFAULT_COLUMNS)
-    seen: dict[str, int | None] = {}
-    checked: list[dict[str, object]] = []
-    for i, entry in enumerate(entries):
-        start = headers[i] if i < len(headers) else None
-        line = lambda key, _s=start: _field_line(text, _s, key)  # noqa: E731
-        where = f"experiment {i + 1}"
-        unknown = set(entry) - _EXPERIMENT_FIELDS
-        if unknown:
-            raise DatasetError(f"{where}: unknown field(s) {sorted(unknown)}", path=manifest, line=start)
-        for key in ("name", "file", "kind"):
-            if not isinstance(entry.get(key), str) or not entry[key]:
-                raise DatasetError(
-                    f"{where}: field {key!r} is missing or not a string", path=manifest, line=start
-                )
-        name = entry["name"]
-        where = f"experiment {name!r}"
-        if name in seen:
-            raise DatasetError(
-                f"{where}: duplicate name (first at line {seen[name]})", path=manifest, line=line("name")
-            )
-        seen[name] = line("name")
-        if entry["kind"] not in KINDS:
-            raise DatasetError(
-                f"{where}: kind {entry['kind']!r} is not one of {', '.join(KINDS)}",
-                path=manifest,
-                line=line("kind"),
-            )
-        if "split" in entry and entry["split"] not in SPLITS:
-            raise DatasetError(
-                f"{where}: split {entry['split']!r} is not one of {', '.join(SPLITS)}",
-                path=manifest,
-                line=line("split"),
-            )
-        fixed = _angle_table(entry.get("fixed"), name="fixed", where=where, path=manifest, line=line("fixed"))
-        for joint in fixed:
-            if joint not in joints:
-                raise DatasetError(
-                    f"{where}: fixed joint {joint!r} is not a joint of the model",
-                    path=manifest,
-                    line=line("fixed"),
-                )
-        initial = _angle_table(
-            entry.get("initial"), name="initial", where=where, path=manifest, line=line("initial")
-        )
-        controller = entry.get("controller")
-        if controller is not None and not isinstance(controller, Mapping):
-            raise DatasetError(f"{where}: controller must be a table", path=manifest, line=line("controller"))
-        columns = _column_map(
-            entry.get("columns", default_map), where=where, path=manifest, line=line("columns")
-        )
-        for _, joint in columns.outputs:
-            if joint not in joints:
-                raise DatasetError(
-                    f"{where}: output joint {joint!r} is not in the model", path=manifest, line=start
-                )
-        for _, actuator in columns.inputs:
-            if actuator not in actuators:
-                raise DatasetError(
-                    f"{where}: input actuator {actuator!r} is not in the model", path=manifest, line=start
-                )
-        own = {
-            key: _seconds(entry.get(key), f"{where}: field {key}", path=manifest, line=line(key))
-            for key in _TIMING_FIELDS
-        }
-        chosen = {key: own[key] if own[key] is not None else timing[key] for key in _TIMING_FIELDS}
-        checked.append({**entry, "_fixed": fixed, "_initial": initial, "_columns": columns, "_line": start,
-                        "_timing": chosen})  # fmt: skip
-    _assign_splits(checked)
-    pairs = [(e, x) for e in checked for x in _load_experiment(folder, e, meta, h=h, ranges=ranges)]
-    experiments = tuple(x for _, x in pairs)
-    _check_units([e for e, _ in pairs], experiments)
-    return Dataset(experiments=experiments, path=folder, metadata=dict(meta))
+    return meta, h, {key: _seconds(meta.get(key), f"dataset.{key}", path=manifest) for key in _TIMING_FIELDS}
+
+
+def _checked_entry(entry: Mapping, i: int, start: int | None, *, text: str, manifest: Path, model: _ModelNames,
+                   default_map: object, timing: Mapping[str, float | None],
+                   seen: dict[str, int | None]) -> dict[str, object]:  # fmt: skip
+    """Experiment table ``i`` (at line ``start``) validated against the model's names, with its
+    fixed and initial angles, column map, line and timing; its name entered in ``seen``."""
+    line = lambda key: _field_line(text, start, key)  # noqa: E731
+    where = f"experiment {i + 1}"
+    unknown = set(entry) - _EXPERIMENT_FIELDS
+    if unknown:
+        raise DatasetError(f"{where}: unknown field(s) {sorted(unknown)}", path=manifest, line=start)
+    for key in ("name", "file", "kind"):
+        if not isinstance(entry.get(key), str) or not entry[key]:
+            raise DatasetError(f"{where}: field {key!r} is missing or not a string", path=manifest, line=start)
+    name = entry["name"]
+    where = f"experiment {name!r}"
+    if name in seen:
+        raise DatasetError(f"{where}: duplicate name (first at line {seen[name]})", path=manifest, line=line("name"))
+    seen[name] = line("name")
+    if entry["kind"] not in KINDS:
+        raise DatasetError(f"{where}: kind {entry['kind']!r} is not one of {', '.join(KINDS)}", path=manifest,
+                           line=line("kind"))  # fmt: skip
+    if "split" in entry and entry["split"] not in SPLITS:
+        raise DatasetError(f"{where}: split {entry['split']!r} is not one of {', '.join(SPLITS)}", path=manifest,
+                           line=line("split"))  # fmt: skip
+    fixed = _angle_table(entry.get("fixed"), name="fixed", where=where, path=manifest, line=line("fixed"))
+    for joint in fixed:
+        if joint not in model.joints:
+            raise DatasetError(f"{where}: fixed joint {joint!r} is not a joint of the model", path=manifest,
+                               line=line("fixed"))  # fmt: skip
+    initial = _angle_table(entry.get("initial"), name="initial", where=where, path=manifest, line=line("initial"))
+    controller = entry.get("controller")
+    if controller is not None and not isinstance(controller, Mapping):
+        raise DatasetError(f"{where}: controller must be a table", path=manifest, line=line("controller"))
+    columns = _column_map(entry.get("columns", default_map), where=where, path=manifest, line=line("columns"))
+    _check_columns(columns, model, where=where, manifest=manifest, line=start)
+    own = {key: _seconds(entry.get(key), f"{where}: field {key}", path=manifest, line=line(key))
+           for key in _TIMING_FIELDS}  # fmt: skip
+    chosen = {key: own[key] if own[key] is not None else timing[key] for key in _TIMING_FIELDS}
+    return {**entry, "_fixed": fixed, "_initial": initial, "_columns": columns, "_line": start, "_timing": chosen}
+
+
+def _check_columns(columns, model: _ModelNames, *, where: str, manifest: Path, line: int | None) -> None:
+    for _, joint in columns.outputs:
+        if joint not in model.joints:
+            raise DatasetError(f"{where}: output joint {joint!r} is not in the model", path=manifest, line=line)
+    for _, actuator in columns.inputs:
+        if actuator not in model.actuators:
+            raise DatasetError(f"{where}: input actuator {actuator!r} is not in the model", path=manifest, line=line)
 
 
 def _seconds(value: object, field: str, *, path: Path, line: int | None = None) -> float | None:
