@@ -202,7 +202,7 @@ def improve(
     spec: mujoco.MjSpec,
     experiments: Sequence[Experiment],
     *,
-    out: Path,
+    out: str | Path,
     reference: mujoco.MjSpec | None = None,
     priors: PriorWidths | None = DEFAULT_PRIORS,
     effects: Sequence[str] | None = None,
@@ -221,6 +221,7 @@ def improve(
     ``shapes`` runs the shape step after each accepted effect (its refits cost two to four more a
     round, some at a finer timestep)."""
     t0 = time.perf_counter()
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stated = reference is not None if stated_priors is None else stated_priors
     reference = reference if reference is not None else spec
