@@ -378,7 +378,7 @@ def resample(
     return grid, u[held], CubicSpline(t, y, axis=0)(grid)
 
 
-def _model_names(spec: mujoco.MjSpec) -> tuple[set[str], set[str], dict[str, tuple[float, float]]]:
+def _model_names(spec: mujoco.MjSpec) -> _ModelNames:
     joints = {j.name for j in spec.joints}
     actuators = {a.name for a in spec.actuators}
     ranges = {}
@@ -388,7 +388,7 @@ def _model_names(spec: mujoco.MjSpec) -> tuple[set[str], set[str], dict[str, tup
         )
         if limited and a.ctrlrange[0] < a.ctrlrange[1]:
             ranges[a.name] = (float(a.ctrlrange[0]), float(a.ctrlrange[1]))
-    return joints, actuators, ranges
+    return _ModelNames(joints, actuators, ranges)
 
 
 def _calibration(meta: Mapping[str, object], joint: str, *, path: Path) -> tuple[float, float, float]:
@@ -434,7 +434,7 @@ def load_dataset(path: str | Path, *, model_spec: mujoco.MjSpec | None = None) -
     if not isinstance(entries, list) or not entries:
         raise DatasetError("no [[experiment]] tables", path=manifest)
     headers = _experiment_lines(text)
-    model = _ModelNames(*_model_names(model_spec if model_spec is not None else load_spec()))
+    model = _model_names(model_spec if model_spec is not None else load_spec())
     seen: dict[str, int | None] = {}
     checked = [_checked_entry(entry, i, headers[i] if i < len(headers) else None, text=text, manifest=manifest,
                               model=model, default_map=meta.get("columns", DEFAULT_COLUMNS), timing=timing, seen=seen)

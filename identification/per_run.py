@@ -34,7 +34,8 @@ def per_run_fit(problem: Objective, *, max_iter: int, ftol: float, xtol: float, 
     stopped; ``problem.last`` holds that point. ``jacobian_every`` > 1 carries each run's Jacobian
     over its steps by Broyden's rule as the joint fit does (identification.fitting.fit).
     ``on_iteration(k, cost)``: once every run still iterating has taken k steps (at most
-    ``max_iter`` calls, as a joint fit's), the summed cost of the best points the runs evaluated. Ctrl-C stops it with every run at the best point it evaluated (the third value
+    ``max_iter`` calls, as a joint fit's), the summed cost of the best points the runs evaluated.
+    Ctrl-C stops it with every run at the best point it evaluated (the third value
     True)."""
     if problem.npar:
         raise ValueError("per_run_fit: the problem has parameters shared by its runs")
@@ -42,9 +43,9 @@ def per_run_fit(problem: Objective, *, max_iter: int, ftol: float, xtol: float, 
     x = np.clip(problem.x0, problem.lower, problem.upper)
     cols = {i: np.array(ks) for i, ks in enumerate(problem.run_variables) if ks}
     best: dict[int, tuple[float, np.ndarray, np.ndarray]] = {}  # run -> (cost, its x, prediction)
-    steps = dict.fromkeys(cols, 0)  # run -> steps its solver has taken
+    taken = dict.fromkeys(cols, 0)  # run -> steps its solver has taken
     solvers = {i: _solver(problem, c, x, max_iter=max_iter, ftol=ftol, xtol=xtol, jacobian_every=jacobian_every,
-                          on_iteration=lambda k, _cost, i=i: steps.__setitem__(i, k))
+                          on_iteration=lambda k, _cost, i=i: taken.__setitem__(i, k))
                for i, c in cols.items()}  # fmt: skip
     requests: dict[int, Request] = {i: next(s) for i, s in solvers.items()}
     stopped: dict[str, int] = {}
@@ -59,7 +60,7 @@ def per_run_fit(problem: Objective, *, max_iter: int, ftol: float, xtol: float, 
                     x[cols[i]], _, message = stop.value
                     stopped[message] = stopped.get(message, 0) + 1
                     del requests[i]
-            slowest = min((steps[i] for i in requests), default=reported)
+            slowest = min((taken[i] for i in requests), default=reported)
             if on_iteration is not None and slowest > reported:
                 reported = slowest
                 on_iteration(reported, sum(c for c, _, _ in best.values()))

@@ -910,9 +910,7 @@ def _mirror_rounds(run: _Staging, title: str, exps: list[Experiment], coords: Ca
             break
         exchanges += 1
         result, run.current, params = mirror, mirror.spec, recorded.params
-        for e, init, pred in zip(exps, mirror.initial, mirror.predictions, strict=True):
-            run.known[e.name] = dict(init)
-            run.final_preds[e.name] = pred
+        run.predicted(exps, mirror)  # the polish's runs: the predictions of no other run are left
     side = f"{title} (polished from both sides of the tau_e <-> J/b1 mirror, exchanged {exchanges}x)"
     bounds = last.at_bound if params is None else ended_on_bound(params, result)
     run.stages[-1] = StageResult(side, last.experiments, result, read_identifiable(run.current), time.perf_counter() - t0,
