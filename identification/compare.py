@@ -223,12 +223,15 @@ def fitted_states(
                "max_nfev": INITIAL_ITERATIONS, "nthread": nthread, "uncertainties": False}  # fmt: skip
     first = fit(spec, experiments, [], **options)
     states, preds = [dict(s) for s in first.initial], list(first.predictions)
-    if not backlash_joints(spec):
+    # a run without a play (its backlash joint held) would only repeat its first fit
+    gapped = backlash_joints(spec)
+    played = [i for i, e in enumerate(experiments) if gapped.intersection(e.free_outputs)]
+    if not played:
         return states, preds
-    second = fit(spec, experiments, [], scan_plays=True, **options)
-    for i in range(len(experiments)):
-        if second.run_cost[i] < first.run_cost[i]:
-            states[i], preds[i] = dict(second.initial[i]), second.predictions[i]
+    second = fit(spec, [experiments[i] for i in played], [], scan_plays=True, **options)
+    for k, i in enumerate(played):
+        if second.run_cost[k] < first.run_cost[i]:
+            states[i], preds[i] = dict(second.initial[k]), second.predictions[k]
     return states, preds
 
 

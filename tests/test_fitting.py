@@ -463,3 +463,37 @@ def test_a_window_moving_through_its_backlash_gap_is_started_from_the_best_play(
     states, (y_hat,) = fitted_states(spec, [run], weights=weights, nthread=1)
     assert float(np.sum(((run.y - y_hat) / sigma) ** 2)) < noise
     assert states[0]["theta1"][2] == pytest.approx(state["theta1"][2], abs=0.1)
+
+
+def test_the_play_scan_of_fitted_states_runs_only_on_the_runs_with_a_play(monkeypatch):
+    """fitted_states's second start (the play scanned across the gap) is fitted on the runs whose
+    backlash joint is free: a free swing with link 1 held has no play, and its second fit would
+    repeat its first step for step. Each run's state is its own problem (per_run), so every run
+    ends bitwise where the two starts fitted on all the runs put it."""
+    from identification import fitting
+    from identification.compare import INITIAL_ITERATIONS, fitted_states
+    from twin.effects import add_effect
+    from twin.model import load_spec
+
+    spec = load_spec()
+    add_effect(spec, "backlash", 0.04, joint="theta1")
+    swing = _swings(spec, [(math.pi / 3, 0.8)], seed=3)[0]
+    t = time_grid(0.5)
+    command = (0.3 * np.sin(2 * np.pi * t))[:, None]
+    blank = Experiment(name="window", kind="sine", t=t, u=command, y=np.zeros((len(t), 2)))
+    (y,) = predict(compile_for(spec, blank), [blank], initial=[{"theta1": (0.2, 1.5, -0.8), "theta2": (0.1, -2.0)}])
+    window = Experiment(name="window", kind="sine", t=t, u=command,
+                        y=y + SIGMA * np.random.default_rng(2).standard_normal(y.shape))  # fmt: skip
+    runs = [swing, window]
+    options = {"estimate_initial": True, "estimate_initial_angles": True, "max_nfev": INITIAL_ITERATIONS,
+               "nthread": 1, "uncertainties": False}  # fmt: skip
+    first, second = fit(spec, runs, [], **options), fit(spec, runs, [], scan_plays=True, **options)
+    both = [(b if b_cost < a_cost else a) for a, b, a_cost, b_cost in
+            zip(first.initial, second.initial, first.run_cost, second.run_cost, strict=True)]  # fmt: skip
+    calls = []
+    real = fitting.fit
+    monkeypatch.setattr(fitting, "fit", lambda s, exps, *a, **kw: calls.append(
+        (kw.get("scan_plays", False), [e.name for e in exps])) or real(s, exps, *a, **kw))  # fmt: skip
+    states, _ = fitted_states(spec, runs, nthread=1)
+    assert calls == [(False, ["swing_0", "window"]), (True, ["window"])]
+    assert states == [dict(s) for s in both]

@@ -137,9 +137,13 @@ def start_size(sc: Screen) -> float:
     return sc.size if found else sc.candidate.typical[0] / 20.0
 
 
-def current_scores(spec: mujoco.MjSpec, data: Data, *, nthread: int = 2) -> Scores:
+def current_scores(spec: mujoco.MjSpec, data: Data, *, null: Refit | None = None, nthread: int = 2) -> Scores:
     """The model under test on the test windows, each from its fitted initial state (the thread
-    count changes no bit of a simulation, identification.compare.simulate_experiments)."""
+    count changes no bit of a simulation, identification.compare.simulate_experiments): the scores
+    of ``null`` when it is the model under test already scored on them (the previous round's
+    joint refit is the next round's model and null), the same x0 fits."""
+    if null is not None and null.test is not None and to_xml(null.spec) == to_xml(spec):
+        return null.test
     with collected_warnings():
         return score(data.test, estimated_predictions(spec, data.test, nthread=nthread), data.floor)
 
@@ -182,7 +186,7 @@ def search(
     cut = sum(1 for e in data.train + data.test if "@" in e.name)
     say(f"diagnose: {len(data.train)} train and {len(data.test)} test runs ({cut} windows of chaotic runs), "
         f"{len(cands)} candidates", quiet=quiet)  # fmt: skip
-    current = current_scores(spec, data)
+    current = current_scores(spec, data, null=null)
     ests = estimators(spec, stated_priors=stated)
     ref_xml = to_xml(reference)
     if null is None:
