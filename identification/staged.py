@@ -39,16 +39,11 @@ about sqrt(2 * 1e-7 * N / 2) ~ 0.05 of its standard deviation.
 
 from __future__ import annotations
 
-import argparse
 import functools
-import json
 import math
-import re
-import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -57,7 +52,6 @@ from identification.compare import simulate_experiments
 from identification.experiments import Experiment
 from identification.fitting import (
     IDENTIFIABLE,
-    UNITS,
     FitParameter,
     FitResult,
     fit,
@@ -66,23 +60,24 @@ from identification.fitting import (
     write_identifiable,
 )
 from identification.objective import PENALTY, started_state
+from identification.rig_identify import identify_rig
 from identification.rig_parameters import (
-    DEFAULT_PRIORS,
-    NOT_SEPARABLE,
-    PriorWidths,
-    format_posterior,
     in_rotpend_form,
-    not_separable,
-    posterior_rows,
-    rig_fit_parameters,
+)
+from identification.stage_fit import (
+    FTOL,
+    MAX_NFEV,
+    StageResult,
+    effect_coordinates,
+    ended_on_bound,
+    fit_with_bar,
+    interval_of,
 )
 from identification.tables import FitTable, fit_table
-from twin.effects import EFFECTS, add_effect, effects_present, size_scale
+from twin.effects import add_effect, effects_present, size_scale
 from twin.errors import DatasetError, OptionError, ParameterError
-from twin.files import atomic_write
-from twin.model import load_spec
 from twin.parameters import IdentifiableParameters, PhysicalParameters, read_identifiable, read_parameters
-from twin.progress import Progress, say
+from twin.progress import say
 from twin.reproducible import on_one_blas_thread
 
 # The seed's parameter tables (SC42045 report): Table 4 "Estimated" and Table 9 "Theoretical".
@@ -96,24 +91,11 @@ START_TABLES: dict[str, dict[str, float]] = {
 STARTS = ("model", *START_TABLES)
 _TAU_GRID = np.geomspace(1e-3, 0.2, 40)  # s, candidate motor time constants for the initializer
 _SG_WINDOW = 11  # samples (55 ms) of the Savitzky-Golay differentiator of the initializer
-_MAX_NFEV = 20  # Jacobian iterations per stage
 _MIRROR_ROUNDS = 3  # polishes from the mirror side at most (each only while the last one improved)
 _MIRROR_DISTINCT = 1.5  # lags closer than this ratio: the mirror is the same point (no polish from it)
 _START_ITERATIONS = 8  # stages 1-3 only give the polish its start values
-_FTOL = 1e-7  # relative cost change that ends a stage (see identify)
 _HORIZON = 1.0  # s: stage 3 first fits this much of each run (see identify)
 
-
-@dataclass(frozen=True)
-class StageResult:
-    """One stage: its title, the train experiments it used and the fit (in stage coordinates)."""
-
-    title: str
-    experiments: tuple[str, ...]
-    fit: FitResult
-    identifiable: IdentifiableParameters | None  # None for a model not in the rotpend form (identify_rig)
-    seconds: float
-    at_bound: Mapping[str, str] = field(default_factory=dict)  # parameter -> "lower" / "upper" it ended on
 
 
 @dataclass(frozen=True)
@@ -146,7 +128,7 @@ class IdentifyResult:
 
     def effect_interval(self, effect: str, joint: str) -> tuple[float, float] | None:
         """95% interval of an effect's fitted size (from the last stage that fitted it), or None."""
-        return _interval_of(self, f"{effect}@{joint}")
+        return interval_of(self.stages, f"{effect}@{joint}")
 
 
 def start_parameters(name: str, spec: mujoco.MjSpec) -> PhysicalParameters:
@@ -240,41 +222,6 @@ def _split_coordinates(p: IdentifiableParameters, prior: PhysicalParameters) -> 
 
 
 # -- effects in the model ---------------------------------------------------------------------------
-
-_HELD = {"swing": "theta1", "step": "theta2"}  # the joint each stage's experiments hold still
-
-
-def exercised(effect: str, joint: str, group: str) -> bool:
-    """Whether stage ``group`` ("swing", "step", "free", "polish") fits the size of effect
-    ``effect`` on ``joint``: where its experiments exercise it and tell it best. An effect on a held
-    joint does nothing there, and the motor does not act in the free swings (theta1 held); link 2's
-    effects are the swings' (below). Backlash shows only where the motor reverses (the
-    unconstrained runs); in a step the link rests against one side of the gap, and a fit of the
-    gap there runs to its lower bound, where the gap's derivative vanishes."""
-    held = _HELD.get(group)
-    if group == "free" and joint == "theta2":
-        # the swings tell link 2's effects best (stage 1); in the unconstrained runs their size
-        # trades against link 1's split (seen: the dry friction ran to 3.3x and the free swings'
-        # error went 2x10^4x up), so they are held there (their scale following link 2's) until the polish
-        return False
-    if effect == "backlash":  # the motor steps push the link against one side of the gap: only reversals show it
-        return group in ("free", "polish")
-    if EFFECTS[effect].target == "actuator":
-        return group != "swing"
-    return joint != held
-
-
-def effect_coordinates(spec: mujoco.MjSpec, group: str) -> list[FitParameter]:
-    """A FitParameter ``effect@joint`` for the size of every effect present in ``spec`` that stage
-    ``group``'s experiments exercise (bounds from the effect's typical range, see
-    identification.diagnosis.candidate), starting at its current size."""
-    from identification.diagnosis.candidate import effect_parameter
-
-    return [
-        effect_parameter(name, joint, value, name=f"{name}@{joint}", typical=EFFECTS[name].typical_range(joint, spec))
-        for name, joint, value in effects_present(spec)
-        if exercised(name, joint, group)
-    ]
 
 
 def shape_coordinates(spec: mujoco.MjSpec, labels: Sequence[str]) -> list[FitParameter]:
@@ -531,9 +478,9 @@ def _mirror_polish(spec: mujoco.MjSpec, runs: Sequence[Experiment], coords: Call
     _say(f"identify: polish from the mirror side (tau_e = {other.tau_e * 1e3:.3g} ms, "
          f"J/b1 = {_J(other) / other.b1 * 1e3:.3g} ms)", quiet)  # fmt: skip
     try:
-        result, _ = _fit_with_bar("stage 4 polish from the mirror side", quiet, candidate, runs,
+        result, _ = fit_with_bar("stage 4 polish from the mirror side", quiet, candidate, runs,
                                   coords(other, candidate), estimate_initial=True, estimate_initial_angles=True,
-                                  initial=[known.get(e.name) for e in runs], max_nfev=max_nfev, ftol=_FTOL,
+                                  initial=[known.get(e.name) for e in runs], max_nfev=max_nfev, ftol=FTOL,
                                   nthread=nthread, weights=weights)  # fmt: skip
     except ParameterError:
         return None
@@ -572,30 +519,10 @@ _KINDS = {
 }
 
 
-def ended_on_bound(parameters: Sequence[FitParameter], result: FitResult) -> dict[str, str]:
-    """The parameters of a fit that ended on a bound (the solver projects onto them): name -> side."""
-    out = {}
-    for p in parameters:
-        v = result.values.get(p.name)
-        if v is not None and v <= p.lower:
-            out[p.name] = "lower"
-        elif v is not None and v >= p.upper:
-            out[p.name] = "upper"
-    return out
-
 
 def _say(message: str, quiet: bool) -> None:
     say(message, quiet=quiet)
 
-
-def _fit_with_bar(title: str, quiet: bool, *args: object, max_nfev: int, **kw: object) -> tuple[FitResult, str]:
-    """:func:`fit` with a progress bar over its iterations; the second value says where Ctrl-C
-    stopped it ("" if it was not interrupted)."""
-    with Progress(f"identify {' '.join(title.split()[:2])}", total=max_nfev, quiet=quiet) as bar:
-        result = fit(*args, max_nfev=max_nfev, progress=lambda _k, cost: bar.update(status=f"cost {cost:.4e}"),
-                     **kw)  # type: ignore[arg-type]  # fmt: skip
-    where = f"{title}, after iteration {bar.count} of at most {max_nfev}" if result.interrupted else ""
-    return result, where
 
 
 @on_one_blas_thread
@@ -606,7 +533,7 @@ def identify(
     start: PhysicalParameters | None = None,
     reference: str = "km",
     polish: bool = True,
-    max_nfev: int = _MAX_NFEV,
+    max_nfev: int = MAX_NFEV,
     nthread: int = 2,
     quiet: bool = False,
     initialize: bool = True,
@@ -844,10 +771,10 @@ def _stage(run: _Staging, title: str, group: str, exps: list[Experiment], coords
     if group == "free" and _HORIZON > 0:
         short = [_first_seconds(e, _HORIZON) for e in exps]
         _say(f"identify:   first the first {_HORIZON:g} s of each run", opts.quiet)
-        pre, where = _fit_with_bar(f"{title}, its first {_HORIZON:g} s", opts.quiet, run.current, short,
+        pre, where = fit_with_bar(f"{title}, its first {_HORIZON:g} s", opts.quiet, run.current, short,
                                    coords(read_identifiable(run.current), run.current), estimate_initial=True,
                                    estimate_initial_angles=True, initial=[run.known.get(e.name) for e in exps],
-                                   max_nfev=_START_ITERATIONS, ftol=_FTOL, nthread=opts.nthread, uncertainties=False,
+                                   max_nfev=_START_ITERATIONS, ftol=FTOL, nthread=opts.nthread, uncertainties=False,
                                    weights=opts.weights)  # fmt: skip
         run.took(pre)
         run.current = pre.spec
@@ -862,9 +789,9 @@ def _stage(run: _Staging, title: str, group: str, exps: list[Experiment], coords
         if taken:
             _say("identify:   the polish starts from the given model (lower cost than the stages' end)", opts.quiet)
     params = coords(read_identifiable(run.current), run.current)
-    result, where = _fit_with_bar(title, opts.quiet, run.current, exps, params, estimate_initial=True,
+    result, where = fit_with_bar(title, opts.quiet, run.current, exps, params, estimate_initial=True,
                                   estimate_initial_angles=True, initial=[run.known.get(e.name) for e in exps],
-                                  max_nfev=opts.iterations(group), ftol=_FTOL, nthread=opts.nthread,
+                                  max_nfev=opts.iterations(group), ftol=FTOL, nthread=opts.nthread,
                                   uncertainties=opts.stage_intervals or title == opts.last,
                                   fresh_jacobian=opts.fresh_intervals, weights=opts.weights)  # fmt: skip
     run.took(result)
@@ -928,7 +855,7 @@ def _fit_tables(run: _Staging, experiments: Sequence[Experiment], *, nthread: in
         _say(f"identify: initial states of {len(todo)} runs for the fit tables", quiet)
         try:
             ev = fit(run.current, todo, [], estimate_initial=True, estimate_initial_angles=True,
-                     initial=[run.known.get(e.name) for e in todo], max_nfev=10, ftol=_FTOL, nthread=nthread)  # fmt: skip
+                     initial=[run.known.get(e.name) for e in todo], max_nfev=10, ftol=FTOL, nthread=nthread)  # fmt: skip
         except KeyboardInterrupt:
             run.interrupted = True
         else:
@@ -940,395 +867,3 @@ def _fit_tables(run: _Staging, experiments: Sequence[Experiment], *, nthread: in
             return []
     return [fit_table(_TITLES[g], exps, [preds[e.name] for e in exps])
             for g in ("swing", "step", "free") if (exps := [e for e in scored if _group(e) == g])]  # fmt: skip
-
-
-# -- any hinge chain: one MAP fit of its physical parameters -----------------------------------------
-
-
-@dataclass(frozen=True)
-class RigIdentifyResult:
-    """:func:`identify_rig`'s result: the fitted spec, its parameters (with their priors and bounds),
-    the one MAP fit (as the only stage), the noise sd per joint that weighted it, the fit tables."""
-
-    spec: mujoco.MjSpec
-    parameters: tuple[FitParameter, ...]
-    stages: tuple[StageResult, ...]
-    noise: dict[str, float]
-    tables: tuple[FitTable, ...]
-    interrupted: bool
-    seconds: float
-    steps: int
-    physics_seconds: float = 0.0
-    effects: tuple[tuple[str, str, float], ...] = ()
-    interrupted_at: str = ""
-
-    @property
-    def fit(self) -> FitResult:
-        return self.stages[-1].fit
-
-    def effect_interval(self, effect: str, joint: str) -> tuple[float, float] | None:
-        return _interval_of(self, f"{effect}@{joint}")  # type: ignore[arg-type]
-
-
-_RIG_TITLE = "MAP fit of the rig's physical parameters: every open-loop train run, whole"
-
-
-def _fit_runs(experiments: Sequence[Experiment], split: str) -> list[Experiment]:
-    """The open-loop runs of a split, every kind (``other`` included): a closed-loop record replayed
-    open loop leaves its stabilized equilibrium at the first error (it is for ``rotpend arx``)."""
-    return [e for e in experiments if e.split == split and e.kind != "closed_loop"]
-
-
-def _rig_tables(spec: mujoco.MjSpec, experiments: Sequence[Experiment], known: dict, preds: dict,
-                nthread: int) -> tuple[list[FitTable], int, float]:  # fmt: skip
-    """NRMSE tables per kind over the open-loop runs, each run from its estimated initial state (the
-    train runs' from the fit, the test runs' estimated on the fitted model)."""
-    scored = [e for e in experiments if e.kind != "closed_loop"]
-    todo = [e for e in scored if e.name not in preds]
-    steps, physics = 0, 0.0
-    if todo:
-        ev = fit(spec, todo, [], estimate_initial=True, estimate_initial_angles=True,
-                 initial=[known.get(e.name) for e in todo], max_nfev=10, ftol=_FTOL, nthread=nthread)  # fmt: skip
-        steps, physics = ev.steps, ev.physics_seconds
-        preds = {**preds, **{e.name: y for e, y in zip(todo, ev.predictions, strict=True)}}
-    tables = []
-    for kind in dict.fromkeys(e.kind for e in scored):
-        exps = [e for e in scored if e.kind == kind]
-        tables.append(fit_table(f"runs of kind {kind}", exps, [preds[e.name] for e in exps]))
-    return tables, steps, physics
-
-
-@on_one_blas_thread
-def identify_rig(
-    spec: mujoco.MjSpec,
-    experiments: Sequence[Experiment],
-    *,
-    priors: PriorWidths | None = DEFAULT_PRIORS,
-    reference: mujoco.MjSpec | None = None,
-    max_nfev: int = _MAX_NFEV,
-    nthread: int = 2,
-    quiet: bool = False,
-    tables: bool = True,
-    fresh_intervals: bool = True,
-) -> RigIdentifyResult:
-    """Identification of a model that is not in the rotpend form: one MAP fit, on every open-loop
-    train run whole (kind ``other`` included, each run's initial angles and velocities estimated),
-    of the chain's physical parameters (identification.rig_parameters: masses, centre-of-mass
-    offsets, axis inertias, hinge damping, filtered motors' gain and lag; a torque source has none)
-    under Gaussian priors centred on ``reference``'s values (default ``spec``'s own: the published
-    ones), plus the size of every effect in the model. The data residuals are divided by each
-    joint's noise sd (identification.diagnosis.noise.noise_floor) so that data and priors weigh as a
-    posterior does. The rotpend's stages need its held-joint experiments and combinations; here
-    the priors fix what the data leave open (the (m, c, I) split of a link) and say so
-    (:func:`identification.rig_parameters.not_separable`)."""
-    from identification.diagnosis.noise import noise_floor
-
-    t_start = time.perf_counter()
-    train = _fit_runs(experiments, "train")
-    if not train:
-        raise DatasetError("dataset: no open-loop train experiments to identify from (closed-loop records are not used)")
-    noise = noise_floor(train)
-    params = rig_fit_parameters(spec, priors=priors, reference=reference) + effect_coordinates(spec, "polish")
-    _say(f"identify: {spec.modelname or 'the model'} is not in the rotpend form: one MAP fit of "
-         f"{len(params)} physical parameters on {len(train)} whole runs", quiet)  # fmt: skip
-    t0 = time.perf_counter()
-    result, where = _fit_with_bar(_RIG_TITLE, quiet, spec, train, params, estimate_initial=True,
-                                  estimate_initial_angles=True, weights={j: 1.0 / s for j, s in noise.items()},
-                                  max_nfev=max_nfev, ftol=_FTOL, nthread=nthread,
-                                  fresh_jacobian=fresh_intervals)  # fmt: skip
-    stage = StageResult(_RIG_TITLE, tuple(e.name for e in train), result, None, time.perf_counter() - t0)
-    steps, physics, fit_tables = result.steps, result.physics_seconds, []
-    interrupted = result.interrupted
-    if tables and not interrupted:
-        known = {e.name: dict(i) for e, i in zip(train, result.initial, strict=True)}
-        preds = {e.name: y for e, y in zip(train, result.predictions, strict=True)}
-        try:
-            fit_tables, more, seconds = _rig_tables(result.spec, experiments, known, preds, nthread)
-        except KeyboardInterrupt:
-            interrupted, where = True, "the fit tables, after the fit: the model is complete, the tables are not"
-        else:
-            steps, physics = steps + more, physics + seconds
-    return RigIdentifyResult(
-        spec=result.spec, parameters=tuple(params), stages=(stage,), noise=noise, tables=tuple(fit_tables),
-        interrupted=interrupted, seconds=time.perf_counter() - t_start, steps=steps, physics_seconds=physics,
-        effects=tuple((n, j, float(v)) for n, j, v in effects_present(result.spec)), interrupted_at=where,
-    )  # fmt: skip
-
-
-def rig_result_dict(result: RigIdentifyResult) -> dict[str, object]:
-    """Everything :func:`format_rig_result` prints, as JSON-able data."""
-    f = result.fit
-    rows = posterior_rows(f, result.parameters)
-    for row in rows:
-        row["interval95"] = [_finite(v) for v in row["interval95"]]  # type: ignore[union-attr]
-    return {
-        "title": result.stages[-1].title,
-        "experiments": list(result.stages[-1].experiments),
-        "parameters": rows,
-        "names": list(f.names),
-        "posterior_correlation": [[_finite(v) for v in row] for row in np.asarray(f.correlation).tolist()],
-        "not_separable": [[a, b, r] for a, b, r in not_separable(f)],
-        "not_separable_threshold": NOT_SEPARABLE,
-        "not_identifiable": ["(m, c, I) within a link: the data fix combinations of them; the prior decides the split"],
-        "noise_sd_rad": result.noise,
-        "cost": f.cost,
-        "sigma": f.sigma,
-        "iterations": f.njev,
-        "message": f.message,
-        "tables": [t.as_dict() for t in result.tables],
-        "interrupted": result.interrupted,
-        "interrupted_at": result.interrupted_at or None,
-        "seconds": result.seconds,
-        "simulated_steps": result.steps,
-    }
-
-
-def format_rig_result(result: RigIdentifyResult) -> str:
-    f = result.fit
-    s = result.stages[-1]
-    diverged = f", {f.diverged} trial simulations diverged (rejected)" if f.diverged else ""
-    lines = [
-        f"{s.title}: {len(s.experiments)} runs, {f.njev} iterations, {s.seconds:.1f} s, "
-        f"residual sigma {f.sigma:.3g} noise sd ({f.message}){diverged}",
-        "  data weighted by the noise sd per joint: " + ", ".join(f"{j} {v:.3g} rad" for j, v in result.noise.items()),
-        "  (m, c, I) within a link are not separable from angle data: the prior decides their split",
-    ]
-    lines += format_posterior(f, result.parameters)
-    lines += [t.format() for t in result.tables]
-    lines.append(f"identify: {result.seconds:.1f} s, {result.steps} simulated steps"
-                 + (f" (interrupted in {result.interrupted_at})" if result.interrupted else ""))  # fmt: skip
-    return "\n".join(lines)
-
-
-def rig_xml(result: RigIdentifyResult, source: str) -> str:
-    """The fitted MJCF (exact numbers), headed by a comment naming the fit and its parameters."""
-    from twin.parameters import to_xml
-
-    head = [f"Identified by rotpend identify from {source} (MAP fit under priors from the model's own values)."]
-    for row in posterior_rows(result.fit, result.parameters):
-        lo, hi = row["interval95"]  # type: ignore[misc]
-        head.append(f"{row['name']} = {row['value']:.6g} {row['unit']}, 95% [{lo:.6g}, {hi:.6g}]"
-                    + (f", at its {row['at_bound']} bound" if row["at_bound"] else ""))  # fmt: skip
-    comment = "<!--\n  " + "\n  ".join(h.replace("--", "- -") for h in head) + "\n-->\n"
-    return comment + to_xml(result.spec)
-
-
-# -- output -----------------------------------------------------------------------------------------
-
-_PHYS_UNITS = {"l1": "m", "l2": "m", "m1": "kg", "m2": "kg", "c1": "m", "c2": "m", "I1": "kg m^2",
-               "I2": "kg m^2", "b1": "N m s/rad", "b2": "N m s/rad", "km": "N m", "tau_e": "s", "g": "m/s^2"}  # fmt: skip
-
-
-def _interval_of(result: IdentifyResult, name: str) -> tuple[float, float] | None:
-    for stage in reversed(result.stages):
-        if name in stage.fit.intervals:
-            lo, hi = stage.fit.intervals[name]
-            if math.isfinite(lo):
-                return lo, hi
-    return None
-
-
-def annotated_xml(result: IdentifyResult, source: str) -> str:
-    """The fitted MJCF with comments (MjSpec.to_xml drops them): values, units, intervals, origin."""
-    xml = result.spec.to_xml()
-    ph, idp = result.physical, result.identifiable
-    head = [f"Identified by rotpend identify from {source}."]
-    if result.interrupted:
-        head.append(f"INTERRUPTED (Ctrl-C) in {result.interrupted_at}.")
-        if result.interrupted_at.startswith("stage"):
-            head.append("This is the best model reached so far, not a finished identification: the stages after it "
-                        "did not run and its intervals were not computed.")  # fmt: skip
-    head += [f"Combinations (95% interval; {result.reference} held at the model's value: the data fix all "
-            "nine only up to one common scale):"]  # fmt: skip
-    for n, v in idp.as_dict().items():
-        ci = _interval_of(result, n)
-        extra = f"  [{ci[0]:.5g}, {ci[1]:.5g}]" if ci else ("  (reference)" if n == result.reference else "")
-        head.append(f"  {n} = {v:.6g} {UNITS[n]}{extra}")
-    head.append(f"Split with prior masses m1 = {ph.m1:.4g} kg, m2 = {ph.m2:.4g} kg (not identifiable); "
-                f"l2 = {ph.l2:.4g} m does not enter the dynamics.")  # fmt: skip
-    block = "<!--\n" + "\n".join("  " + line.replace("--", "- -") for line in head) + "\n-->\n"
-    notes = {
-        r'<body name="link1"': f"link 1: m1 = {ph.m1:.6g} kg (prior), c1 = {ph.c1:.6g} m, I1 = {ph.I1:.6g} kg m^2, "
-        f"identified by rotpend identify from {source}",
-        r'<body name="link2"': f"link 2: l1 = {ph.l1:.6g} m, m2 = {ph.m2:.6g} kg (prior), c2 = {ph.c2:.6g} m, "
-        f"I2 = {ph.I2:.6g} kg m^2, identified by rotpend identify from {source}",
-        r'<joint name="theta1"': f"b1 = {ph.b1:.6g} N m s/rad, identified by rotpend identify from {source}",
-        r'<joint name="theta2"': f"b2 = {ph.b2:.6g} N m s/rad, identified by rotpend identify from {source}",
-        r'<general name="motor"': f"km = {ph.km:.6g} N m per unit command, tau_e = {ph.tau_e:.6g} s, "
-        f"identified by rotpend identify from {source}",
-    }
-    lines = xml.splitlines(keepends=True)
-    out = []
-    for line in lines:
-        for pattern, text in notes.items():
-            if pattern in line:
-                indent = re.match(r"\s*", line).group(0)  # type: ignore[union-attr]
-                out.append(f"{indent}<!-- {text.replace('--', '- -')} -->\n")
-        out.append(line)
-        if line.lstrip().startswith("<mujoco"):
-            out.append(block)
-    return "".join(out)
-
-
-def _finite(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
-
-
-def result_dict(result: IdentifyResult) -> dict[str, object]:
-    """Everything printed, as JSON-able data."""
-    stages = []
-    for s in result.stages:
-        f = s.fit
-        stages.append(
-            {
-                "title": s.title,
-                "experiments": list(s.experiments),
-                "values": dict(f.values),
-                "start": dict(f.start),
-                "stderr": {k: _finite(v) for k, v in f.stderr.items()},
-                "interval95": {k: [_finite(a), _finite(b)] for k, (a, b) in f.intervals.items()},
-                "strong_correlations": [[a, b, r] for a, b, r in f.strong_correlations()],
-                "cost": f.cost,
-                "sigma_rad": f.sigma,
-                "nfev": f.nfev,
-                "iterations": f.njev,
-                "steps": f.steps,
-                "seconds": s.seconds,
-                "interrupted": f.interrupted,
-                "at_bound": dict(s.at_bound),
-            }
-        )
-    return {
-        "identifiable": result.identifiable.as_dict(),
-        "units": UNITS,
-        "reference": result.reference,
-        "physical": result.physical.as_dict(),
-        "not_identifiable": [
-            "l2 does not enter the dynamics",
-            "(m, c, I) within each link: split with the prior's masses",
-            f"one common scale of P1, P2, P3, g1, g2, b1, b2, km: {result.reference} held at the model's value",
-        ],
-        "stages": stages,
-        "skipped": [{"stage": title, "why": why} for title, why in result.skipped],
-        "at_bound": result.at_bound(),
-        "effects": [
-            {
-                "effect": n,
-                "joint": j,
-                "value": v,
-                "unit": EFFECTS[n].unit,
-                "interval95": [_finite(x) for x in (result.effect_interval(n, j) or (math.nan, math.nan))],
-            }
-            for n, j, v in result.effects
-        ],
-        "tables": [t.as_dict() for t in result.tables],
-        "interrupted": result.interrupted,
-        "interrupted_at": result.interrupted_at or None,
-        "seconds": result.seconds,
-        "simulated_steps": result.steps,
-    }
-
-
-def format_result(result: IdentifyResult) -> str:
-    lines = [f"{title}: skipped, {why}" for title, why in result.skipped]
-    for s in result.stages:
-        f = s.fit
-        lines.append(f"{s.title}: {len(s.experiments)} runs, {f.njev} iterations, {s.seconds:.1f} s, "
-                     f"residual sigma {f.sigma:.3g} rad"
-                     + (f", {f.diverged} trial simulations diverged (rejected)" if f.diverged else ""))  # fmt: skip
-        for n in f.names:
-            lines.append(f"  {n:8s} {f.values[n]:12.6g}   {_interval_text(f, n)}   start {f.start[n]:.6g}"
-                         + _bound_mark(s.at_bound.get(n)))  # fmt: skip
-        for a, b, r in f.strong_correlations():
-            lines.append(f"  strongly correlated: {a} ~ {b}  rho = {r:+.4f}")
-    lines.append("Identified combinations:")
-    ends = result.at_bound()
-    for n, v in result.identifiable.as_dict().items():
-        tag = "  (reference, held: one common scale is not identifiable)" if n == result.reference else ""
-        tag += _bound_mark(ends.get(n))
-        lines.append(f"  {n:6s} = {v:.6g} {UNITS[n]}{tag}")
-    if result.effects:
-        lines.append("Effects in the model (fitted sizes):")
-        for n, j, v in result.effects:
-            ci = result.effect_interval(n, j)
-            lines.append(f"  {n}@{j} = {v:.6g} {EFFECTS[n].unit}" + (f"   95% [{ci[0]:.6g}, {ci[1]:.6g}]" if ci else ""))
-    ph = result.physical
-    lines.append("Physical split (prior masses; l2 does not enter): " + ", ".join(
-        f"{k}={v:.5g} {_PHYS_UNITS[k]}" for k, v in ph.as_dict().items() if k != "g"))  # fmt: skip
-    for t in result.tables:
-        lines.append(t.format())
-    lines.append(f"identify: {result.seconds:.1f} s, {result.steps} simulated steps"
-                 + (f" (interrupted in {result.interrupted_at})" if result.interrupted else ""))  # fmt: skip
-    return "\n".join(lines)
-
-
-def _bound_mark(side: str | None) -> str:
-    return f"   [at {side} bound]" if side else ""
-
-
-def _interval_text(f: FitResult, name: str) -> str:
-    lo, hi = f.intervals[name]
-    if math.isfinite(lo) and math.isfinite(hi):
-        return f"95% [{lo:.6g}, {hi:.6g}]"
-    return "95% not computed (fit interrupted)" if f.interrupted else "95% not computed for this stage"
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("data", type=Path, help="dataset folder (dataset.toml + runs)")
-    parser.add_argument("--model", type=Path, default=None, help="MJCF to tune (default: the shipped twin)")
-    parser.add_argument("--out", type=Path, required=True, help="fitted MJCF to write")
-    parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
-    parser.add_argument("--start", default="model", help=f"start values: {', '.join(STARTS)} (default model)")
-    parser.add_argument("--reference", default="km", help="combination held at the model's value (default km)")
-    parser.add_argument("--no-polish", action="store_true", help="skip the joint polish of all combinations")
-    parser.add_argument("--max-iterations", type=int, default=_MAX_NFEV, help="per stage (default %(default)s)")
-    parser.add_argument("--quiet", action="store_true", help="no progress on stderr (results and errors only)")
-
-
-def _load(path: Path, spec: mujoco.MjSpec) -> list[Experiment]:
-    from identification.dataset import load_dataset
-
-    return list(load_dataset(path, model_spec=spec).experiments)
-
-
-def shipped_rig(spec: mujoco.MjSpec) -> bool:
-    """Whether ``spec`` describes the shipped rig, whose values (the shipped model's, the seed's
-    tables) can start a fit of it: it has every body, joint and actuator of the shipped model by
-    name (effects may add their own, as backlash adds a rotor hinge)."""
-    from twin.model import load_spec
-
-    def rig(s: mujoco.MjSpec) -> set[tuple[str, str]]:
-        return {(kind, x.name) for kind, xs in (("body", s.bodies), ("joint", s.joints), ("actuator", s.actuators))
-                for x in xs}  # fmt: skip
-
-    return rig(load_spec()) <= rig(spec)
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.max_iterations < 1:
-        raise OptionError(f"--max-iterations {args.max_iterations}: must be >= 1")
-    if args.start not in STARTS:
-        raise OptionError(f"--start {args.start!r}: not one of {', '.join(STARTS)}")
-    if args.out.suffix.lower() != ".xml":
-        raise OptionError(f"--out {args.out}: the fitted model must be an .xml file")
-    spec = load_spec(args.model)
-    if args.start in START_TABLES and not shipped_rig(spec):
-        raise OptionError(f"--start {args.start}: the shipped rig's values do not apply to {args.model}")
-    experiments = _load(args.data, spec)
-    if not in_rotpend_form(spec):
-        if args.start != "model":
-            raise OptionError(f"--start {args.start}: the seed's tables are the rotpend's; this model starts from its own values")
-        result = identify_rig(spec, experiments, max_nfev=args.max_iterations, quiet=args.quiet)
-        atomic_write(args.out, rig_xml(result, str(args.data)))
-        print(json.dumps(rig_result_dict(result), indent=2) if args.json else format_rig_result(result))
-    else:
-        result = identify(spec, experiments, start=start_parameters(args.start, spec), reference=args.reference,
-                          polish=not args.no_polish, max_nfev=args.max_iterations, quiet=args.quiet)  # fmt: skip
-        atomic_write(args.out, annotated_xml(result, str(args.data)))
-        if args.json:
-            print(json.dumps(result_dict(result), indent=2))
-        else:
-            print(format_result(result))
-    print(f"identify: wrote {args.out}" + (" (best model so far: interrupted)" if result.interrupted else ""),
-          file=sys.stderr)  # fmt: skip
-    return 130 if result.interrupted else 0

@@ -13,15 +13,9 @@ import json
 import numpy as np
 import pytest
 
-from identification.staged import (
-    _first_seconds,
-    _split_coordinates,
-    effect_coordinates,
-    exercised,
-    format_result,
-    identify,
-    result_dict,
-)
+from identification.identify_output import format_result, result_dict
+from identification.stage_fit import effect_coordinates, exercised
+from identification.staged import _first_seconds, _split_coordinates, identify
 from tests.test_identify import synthetic_experiments, truth_spec
 from twin.effects import add_effect, effect_value
 from twin.model import load_spec

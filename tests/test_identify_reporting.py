@@ -12,7 +12,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from identification import staged
+from identification import cmd_identify, identify_output, staged
 from identification.dataset import write_dataset
 from identification.experiments import Experiment, compile_for, predict
 from twin.cli import main
@@ -54,9 +54,9 @@ def test_a_parameter_that_runs_to_its_bound_is_marked():
     assert len(result.stages) == 1
     assert result.stages[0].at_bound == {"b2/P2": "upper"}
     assert result.at_bound() == {"b2/P2": "upper"}
-    marked = [line for line in staged.format_result(result).splitlines() if "[at upper bound]" in line]
+    marked = [line for line in identify_output.format_result(result).splitlines() if "[at upper bound]" in line]
     assert len(marked) == 1 and marked[0].split()[0] == "b2/P2"
-    doc = staged.result_dict(result)
+    doc = identify_output.result_dict(result)
     assert doc["at_bound"] == {"b2/P2": "upper"} and doc["stages"][0]["at_bound"] == {"b2/P2": "upper"}
     json.dumps(doc)
 
@@ -65,7 +65,7 @@ def test_a_fit_inside_its_bounds_marks_nothing():
     data = _swings(load_spec())
     result = staged.identify(load_spec(), data, initialize=False, groups=("swing",), tables=False,
                              max_nfev=4, quiet=True, mirror=False)  # fmt: skip
-    assert result.at_bound() == {} and "bound]" not in staged.format_result(result)
+    assert result.at_bound() == {} and "bound]" not in identify_output.format_result(result)
 
 
 def test_stages_without_runs_of_their_kinds_say_so_once(tmp_path, capsys):
@@ -113,7 +113,7 @@ def _acrobot_dataset(folder: Path) -> Path:
 
 def test_identify_reads_the_dataset_against_its_model(tmp_path):
     data = _acrobot_dataset(tmp_path / "data")
-    experiments = staged._load(data, load_spec(ACROBOT))
+    experiments = cmd_identify._load(data, load_spec(ACROBOT))
     assert [e.outputs for e in experiments] == [("q_shoulder", "q_elbow")] * 3
 
 

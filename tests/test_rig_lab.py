@@ -235,7 +235,7 @@ def test_improve_names_the_torque_rigs_frictions_and_rotor_inertia_under_its_pub
     while the test NRMSE from rest fell)."""
     from identification.diagnosis.improve import improve
     from identification.diagnosis.select import Reason
-    from identification.staged import identify_rig
+    from identification.rig_identify import identify_rig
 
     published = load_spec(PENDULUM)
     exps = list(load_dataset(jittered, model_spec=published).experiments)

@@ -12,13 +12,14 @@ import pytest
 
 from identification.experiments import Experiment, compile_for, predict
 from identification.fitting import fit
+from identification.rig_identify import RigIdentifyResult
 from identification.rig_parameters import (
     DEFAULT_PRIORS,
     actuator_kind,
     in_rotpend_form,
     rig_fit_parameters,
 )
-from identification.staged import RigIdentifyResult, identify
+from identification.staged import identify
 from twin.cli import main
 from twin.model import load_spec
 

@@ -24,7 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "control": ("twin.cmd_control", "run LQR / PID / cascaded PID in a 5 ms loop against the twin"),
     "replay": ("twin.replay", "re-simulate an MCAP log open or closed loop and compare"),
     "lab": ("identification.lab", "write a virtual-lab dataset from a plant with hidden effects"),
-    "identify": ("identification.staged", "staged white-box identification of the MJCF from a dataset"),
+    "identify": ("identification.cmd_identify", "staged white-box identification of the MJCF from a dataset"),
     "arx": ("identification.arx", "black-box ARX model of the closed-loop record"),
     "compare": ("identification.compare", "simulate a dataset on a model: NRMSE / fit%% tables and plots"),
     "diagnose": ("identification.diagnose", "find where the model fails and which effect is missing"),
