@@ -7,7 +7,7 @@ import math
 import re
 
 from identification.fitting import UNITS, FitResult
-from identification.stage_fit import finite, interval_of
+from identification.stage_fit import finite, interval_of, run_fields
 from identification.staged import IdentifyResult
 from twin.effects import EFFECTS
 
@@ -104,11 +104,7 @@ def result_dict(result: IdentifyResult) -> dict[str, object]:
             }
             for n, j, v in result.effects
         ],
-        "tables": [t.as_dict() for t in result.tables],
-        "interrupted": result.interrupted,
-        "interrupted_at": result.interrupted_at or None,
-        "seconds": result.seconds,
-        "simulated_steps": result.steps,
+        **run_fields(result),
     }
 
 

@@ -34,6 +34,7 @@ from identification.stage_fit import (
     finite,
     fit_with_bar,
     interval_of,
+    run_fields,
 )
 from identification.tables import FitTable, fit_table
 from twin.effects import effects_present
@@ -172,11 +173,7 @@ def rig_result_dict(result: RigIdentifyResult) -> dict[str, object]:
         "sigma": f.sigma,
         "iterations": f.njev,
         "message": f.message,
-        "tables": [t.as_dict() for t in result.tables],
-        "interrupted": result.interrupted,
-        "interrupted_at": result.interrupted_at or None,
-        "seconds": result.seconds,
-        "simulated_steps": result.steps,
+        **run_fields(result),
     }
 
 

@@ -10,10 +10,12 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import mujoco
 
 from identification.fitting import FitParameter, FitResult, fit
+from identification.tables import FitTable
 from twin.effects import EFFECTS, effects_present
 from twin.parameters import IdentifiableParameters
 from twin.progress import Progress
@@ -47,6 +49,28 @@ def interval_of(stages: Sequence[StageResult], name: str) -> tuple[float, float]
 def finite(x: float) -> float | None:
     """``x``, or None (JSON null) when it is not finite."""
     return float(x) if math.isfinite(x) else None
+
+
+class Finished(Protocol):
+    """What every identification result (staged or a rig's MAP fit) reports about its run."""
+
+    tables: Sequence[FitTable]
+    interrupted: bool
+    interrupted_at: str
+    seconds: float
+    steps: int
+
+
+def run_fields(result: Finished) -> dict[str, object]:
+    """The JSON fields every identification result shares: its fit tables, whether Ctrl-C stopped
+    it and where, its wall time (s) and its simulated steps."""
+    return {
+        "tables": [t.as_dict() for t in result.tables],
+        "interrupted": result.interrupted,
+        "interrupted_at": result.interrupted_at or None,
+        "seconds": result.seconds,
+        "simulated_steps": result.steps,
+    }
 
 
 def ended_on_bound(parameters: Sequence[FitParameter], result: FitResult) -> dict[str, str]:
