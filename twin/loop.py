@@ -299,6 +299,40 @@ def run_loop(
     SimulationError (with ``.result``) if the simulation diverges, unless ``check_divergence`` is
     False (a caller that scores trial models and treats a diverging one as a poor fit).
     """
+    x0 = _checked_start(twin, x0, duration)
+    disturbances = tuple(d.on(twin) if isinstance(d, TorqueImpulse) else d for d in disturbances)
+    data = mujoco.MjData(twin.model)
+    twin.set_state(data, x0)
+    start_angles = np.asarray(sensor_initial if sensor_initial is not None else x0[2:4], dtype=float)
+    sensors = _Sensors(twin, sensor, np.random.default_rng(seed), start_angles)
+    controller.reset()
+    times = (np.arange(round(duration / h) + 1) * h).tolist()
+    ticks = _Ticks(times, *_schedules(disturbances, times, twin))
+    if logger is not None:
+        logger.start(  # type: ignore[attr-defined]
+            twin=twin, controller=controller, initial_state=twin.initial_state_vector(data),
+            run={"x0": x0.tolist(), "duration": duration, "h": h, "sensor": sensors.settings(), "seed": seed,
+                 "disturbances": [d.describe() for d in disturbances], "sensor_initial": start_angles.tolist()},
+        )  # fmt: skip
+    error: ControllerError | SimulationError | None = None
+    try:
+        error = _ticks_run(twin, controller, data, _sensor_reader(twin, sensors), ticks, logger=logger, h=h,
+                           check_divergence=check_divergence)  # fmt: skip
+    finally:
+        if logger is not None:
+            ticks.write(logger, len(ticks.xs))
+            status = "ok" if error is None and len(ticks.xs) == len(times) else f"stopped: {error}"
+            logger.close(status=status)  # type: ignore[attr-defined]
+    result = _result(np.asarray(times), ticks.xs, ticks.ys, ticks.us, ticks.taus,
+                     ticks.est if hasattr(controller, "estimate") else None, ticks.inner)  # fmt: skip
+    if error is not None:
+        error.result = result  # type: ignore[attr-defined]
+        raise error
+    return result
+
+
+def _checked_start(twin: Twin, x0: np.ndarray, duration: float) -> np.ndarray:
+    """``x0`` as 5 floats, after the checks of a run's duration, rig and initial state."""
     if not (math.isfinite(duration) and duration > 0):
         raise ParameterError(f"duration = {show(duration)}: must be > 0 s")
     x0 = np.asarray(x0, dtype=float)
@@ -307,120 +341,113 @@ def run_loop(
                              f"{len(twin.joints)} ({', '.join(twin.joints)})")
     if x0.shape != (5,) or not np.all(np.isfinite(x0)):
         raise ParameterError(f"initial state must be 5 finite numbers, got {show(x0)}")
-    disturbances = tuple(d.on(twin) if isinstance(d, TorqueImpulse) else d for d in disturbances)
-    n_sub = substeps(twin, h)
-    n_ticks = round(duration / h) + 1
-    model = twin.model
-    data = mujoco.MjData(model)
-    twin.set_state(data, x0)
-    rng = np.random.default_rng(seed)
-    start_angles = np.asarray(sensor_initial if sensor_initial is not None else x0[2:4], dtype=float)
-    sensors = _Sensors(twin, sensor, rng, start_angles)
-    controller.reset()
-    aid = twin.actuator_id
-    has_estimate = hasattr(controller, "estimate")
-    read_state = _state_reader(twin, data)
-    read_sensors = sensors.read
-    joints, motor = twin.joints, twin.motor or ""
-    command_fx, reading_fx = has_io_effects(model, actuator=motor, joints=joints)
-    if reading_fx:
-        raw_read = sensors.read
+    return x0
 
-        def read_sensors(q1: float, q2: float) -> tuple[float, float, float, float]:
-            y1, y2, v1, v2 = raw_read(q1, q2)
-            return (float(reading_effects(model, joints[0], y1)), float(reading_effects(model, joints[1], y2)),
-                    v1, v2)
-    step = controller.step
-    internals_of = controller.internals
-    t = np.arange(n_ticks) * h
-    times = t.tolist()
-    offsets, taus, forces = _schedules(disturbances, times, twin)
-    ctrl, qfrc = data.ctrl, data.qfrc_applied
-    mj_step = mujoco.mj_step
-    xs: list[tuple[float, ...]] = []
-    ys: list[tuple[float, float, float, float]] = []
-    us: list[tuple[float, float]] = []
-    est: list[list[float] | None] = []
-    inner: list[dict[str, float]] = []
 
-    if logger is not None:
-        logger.start(  # type: ignore[attr-defined]
-            twin=twin,
-            controller=controller,
-            initial_state=twin.initial_state_vector(data),
-            run={
-                "x0": x0.tolist(), "duration": duration, "h": h, "sensor": sensors.settings(), "seed": seed,
-                "disturbances": [d.describe() for d in disturbances],
-                "sensor_initial": start_angles.tolist(),
-            },
-        )
-    # the logger writes every `batch` ticks from the lists above: nothing per tick
-    batch = int(logger.batch) if logger is not None else n_ticks + 1  # type: ignore[attr-defined]
-    written = 0
+def _sensor_reader(twin: Twin, sensors: _Sensors) -> Callable[[float, float], tuple[float, float, float, float]]:
+    """(q1, q2) -> (y1, y2, v1, v2): ``sensors.read``, then the model's reading effects (a sensor
+    offset or dead zone in the MJCF) on the angles when it has any."""
+    model, joints = twin.model, twin.joints
+    if not has_io_effects(model, actuator=twin.motor or "", joints=joints)[1]:
+        return sensors.read
+    raw_read = sensors.read
 
-    def write(stop: int) -> None:
-        logger.write(t=times, x=xs, y=ys, u=us, tau=taus, estimate=est, internals=inner,  # type: ignore[union-attr]
-                     start=written, stop=stop)
+    def read(q1: float, q2: float) -> tuple[float, float, float, float]:
+        y1, y2, v1, v2 = raw_read(q1, q2)
+        return float(reading_effects(model, joints[0], y1)), float(reading_effects(model, joints[1], y2)), v1, v2
 
-    error: ControllerError | SimulationError | None = None
-    forced = False
-    last = n_ticks - 1
+    return read
+
+
+@dataclass
+class _Ticks:
+    """The run's per-tick schedules (times s, input offsets, disturbance torques N m, applied
+    forces) and what the ticks so far recorded: true state, readings, commands, estimates and
+    controller internals. The logger is handed them every ``batch`` ticks: nothing per tick."""
+
+    times: list[float]
+    offsets: list[float]
+    taus: list[float]
+    forces: list[tuple[tuple[int, float], ...] | None]
+    xs: list[tuple[float, ...]] = field(default_factory=list)
+    ys: list[tuple[float, float, float, float]] = field(default_factory=list)
+    us: list[tuple[float, float]] = field(default_factory=list)
+    est: list[list[float] | None] = field(default_factory=list)
+    inner: list[dict[str, float]] = field(default_factory=list)
+    written: int = 0
+
+    def write(self, logger: object, stop: int) -> None:
+        logger.write(t=self.times, x=self.xs, y=self.ys, u=self.us, tau=self.taus, estimate=self.est,  # type: ignore[attr-defined]
+                     internals=self.inner, start=self.written, stop=stop)  # fmt: skip
+        self.written = stop
+
+
+def _command(controller: Controller, tk: float, y1: float, y2: float) -> float:
+    """The controller's command at ``tk``; ControllerError if it raises or is not finite."""
+    try:
+        command = float(controller.step(tk, np.array((y1, y2))))
+    except Exception as err:  # a user plug-in may raise anything: stop the run, keep the log
+        raise ControllerError(f"controller {controller.name!r} raised at t = {tk:.3f} s: "
+                              f"{type(err).__name__}: {err}") from err  # fmt: skip
+    if not math.isfinite(command):
+        raise ControllerError(f"controller {controller.name!r} returned u = {command} at t = {tk:.3f} s")
+    return command
+
+
+def _ticks_run(twin: Twin, controller: Controller, data: mujoco.MjData,
+               read_sensors: Callable[[float, float], tuple[float, float, float, float]], ticks: _Ticks, *,
+               logger: object | None, h: float, check_divergence: bool) -> ControllerError | SimulationError | None:  # fmt: skip
+    """Every tick of the run (module doc), recorded in ``ticks`` and handed to ``logger`` in
+    batches; the error that stopped it, or None (a divergence before a controller's error wins).
+    The loop binds what it calls per tick to locals."""
+    model, times, offsets, forces = twin.model, ticks.times, ticks.offsets, ticks.forces
+    motor = twin.motor or ""
+    command_fx = has_io_effects(model, actuator=motor, joints=twin.joints)[0]
+    n_sub, aid, read_state = substeps(twin, h), twin.actuator_id, _state_reader(twin, data)
+    has_estimate, internals_of = hasattr(controller, "estimate"), controller.internals
+    ctrl, qfrc, mj_step = data.ctrl, data.qfrc_applied, mujoco.mj_step
+    xs, ys, us, est, inner = ticks.xs, ticks.ys, ticks.us, ticks.est, ticks.inner
+    batch = int(logger.batch) if logger is not None else len(times) + 1  # type: ignore[attr-defined]
+    forced, last = False, len(times) - 1
     # after tick k's steps data.time is t_k + h; MuJoCo's reset after a divergence sets it back to 0,
     # so it then lags by at least one timestep (a reset in the very first step is caught at the end)
     lag = h - 0.5 * model.opt.timestep if check_divergence else -math.inf
-    try:
-        for k in range(n_ticks):
-            tk = times[k]
-            x = read_state()
-            y1, y2, v1, v2 = read_sensors(x[2], x[3])
-            try:
-                command = float(step(tk, np.array((y1, y2))))
-            except Exception as err:  # a user plug-in may raise anything: stop the run, keep the log
-                error = ControllerError(f"controller {controller.name!r} raised at t = {tk:.3f} s: "
-                                        f"{type(err).__name__}: {err}")
-                break
-            if not math.isfinite(command):
-                error = ControllerError(f"controller {controller.name!r} returned u = {command} at t = {tk:.3f} s")
-                break
-            u = 1.0 if command > 1.0 else (-1.0 if command < -1.0 else command)
-            applied = u + offsets[k]
-            force = forces[k]
-            if force is not None:
-                for dof, torque in force:
-                    qfrc[dof] = torque
-                forced = True
-            elif forced:
-                qfrc[:] = 0.0
-                forced = False
-            ctrl[aid] = float(command_effects(model, motor, applied)) if command_fx else applied
-            values = dict(internals_of())  # a copy: a plug-in may hand out one dict it keeps changing
-            e = controller.estimate if has_estimate else None  # type: ignore[attr-defined]
-            e = e.tolist() if e is not None else None
-            xs.append(x)
-            ys.append((y1, y2, v1, v2))
-            us.append((u, applied))
-            est.append(e)
-            inner.append(values)
-            if k + 1 - written == batch:
-                write(k + 1)
-                written = k + 1
-            if k < last:
-                mj_step(model, data, n_sub)
-                if data.time < tk + lag:
-                    error = divergence_error(twin, tk + h - data.time)  # the start of the step that was reset
-                    break
-        if check_divergence and not isinstance(error, SimulationError) and diverged(data):
-            error = divergence_error(twin, _first_nonfinite(times, xs))
-    finally:
-        if logger is not None:
-            done = len(xs)
-            write(done)
-            logger.close(status="ok" if error is None and done == n_ticks else f"stopped: {error}")  # type: ignore[attr-defined]
-    result = _result(t, xs, ys, us, taus, est if has_estimate else None, inner)
-    if error is not None:
-        error.result = result  # type: ignore[attr-defined]
-        raise error
-    return result
+    error: ControllerError | None = None
+    for k, tk in enumerate(times):
+        x = read_state()
+        y1, y2, v1, v2 = read_sensors(x[2], x[3])
+        try:
+            command = _command(controller, tk, y1, y2)
+        except ControllerError as err:
+            error = err
+            break
+        u = 1.0 if command > 1.0 else (-1.0 if command < -1.0 else command)
+        applied = u + offsets[k]
+        force = forces[k]
+        if force is not None:
+            for dof, torque in force:
+                qfrc[dof] = torque
+            forced = True
+        elif forced:
+            qfrc[:] = 0.0
+            forced = False
+        ctrl[aid] = float(command_effects(model, motor, applied)) if command_fx else applied
+        values = dict(internals_of())  # a copy: a plug-in may hand out one dict it keeps changing
+        e = controller.estimate if has_estimate else None  # type: ignore[attr-defined]
+        xs.append(x)
+        ys.append((y1, y2, v1, v2))
+        us.append((u, applied))
+        est.append(e.tolist() if e is not None else None)
+        inner.append(values)
+        if k + 1 - ticks.written == batch:
+            ticks.write(logger, k + 1)
+        if k < last:
+            mj_step(model, data, n_sub)
+            if data.time < tk + lag:
+                return divergence_error(twin, tk + h - data.time)  # the start of the step that was reset
+    if check_divergence and diverged(data):  # a controller that failed on a diverged state: the divergence
+        return divergence_error(twin, _first_nonfinite(times, xs))
+    return error
 
 
 def _first_nonfinite(times: Sequence[float], xs: Sequence[tuple[float, ...]]) -> float:
