@@ -314,9 +314,11 @@ def run_loop(
             run={"x0": x0.tolist(), "duration": duration, "h": h, "sensor": sensors.settings(), "seed": seed,
                  "disturbances": [d.describe() for d in disturbances], "sensor_initial": start_angles.tolist()},
         )  # fmt: skip
+    command_fx, reading_fx = has_io_effects(twin.model, actuator=twin.motor or "", joints=twin.joints)
+    read_sensors = _with_reading_effects(twin, sensors.read) if reading_fx else sensors.read
     error: ControllerError | SimulationError | None = None
     try:
-        error = _ticks_run(twin, controller, data, _sensor_reader(twin, sensors), ticks, logger=logger, h=h,
+        error = _ticks_run(twin, controller, data, read_sensors, ticks, logger=logger, h=h, command_fx=command_fx,
                            check_divergence=check_divergence)  # fmt: skip
     finally:
         if logger is not None:
@@ -344,13 +346,11 @@ def _checked_start(twin: Twin, x0: np.ndarray, duration: float) -> np.ndarray:
     return x0
 
 
-def _sensor_reader(twin: Twin, sensors: _Sensors) -> Callable[[float, float], tuple[float, float, float, float]]:
-    """(q1, q2) -> (y1, y2, v1, v2): ``sensors.read``, then the model's reading effects (a sensor
-    offset or dead zone in the MJCF) on the angles when it has any."""
+def _with_reading_effects(twin: Twin, raw_read: Callable[[float, float], tuple[float, float, float, float]],
+                          ) -> Callable[[float, float], tuple[float, float, float, float]]:  # fmt: skip
+    """(q1, q2) -> (y1, y2, v1, v2): ``raw_read``, then the model's reading effects (a sensor
+    offset or dead zone in the MJCF) on the angles."""
     model, joints = twin.model, twin.joints
-    if not has_io_effects(model, actuator=twin.motor or "", joints=joints)[1]:
-        return sensors.read
-    raw_read = sensors.read
 
     def read(q1: float, q2: float) -> tuple[float, float, float, float]:
         y1, y2, v1, v2 = raw_read(q1, q2)
@@ -396,13 +396,14 @@ def _command(controller: Controller, tk: float, y1: float, y2: float) -> float:
 
 def _ticks_run(twin: Twin, controller: Controller, data: mujoco.MjData,
                read_sensors: Callable[[float, float], tuple[float, float, float, float]], ticks: _Ticks, *,
-               logger: object | None, h: float, check_divergence: bool) -> ControllerError | SimulationError | None:  # fmt: skip
+               logger: object | None, h: float, command_fx: bool, check_divergence: bool,
+               ) -> ControllerError | SimulationError | None:  # fmt: skip
     """Every tick of the run (module doc), recorded in ``ticks`` and handed to ``logger`` in
     batches; the error that stopped it, or None (a divergence before a controller's error wins).
-    The loop binds what it calls per tick to locals."""
+    ``command_fx``: whether the model has input effects on the motor command. The loop binds what
+    it calls per tick to locals."""
     model, times, offsets, forces = twin.model, ticks.times, ticks.offsets, ticks.forces
     motor = twin.motor or ""
-    command_fx = has_io_effects(model, actuator=motor, joints=twin.joints)[0]
     n_sub, aid, read_state = substeps(twin, h), twin.actuator_id, _state_reader(twin, data)
     has_estimate, internals_of = hasattr(controller, "estimate"), controller.internals
     ctrl, qfrc, mj_step = data.ctrl, data.qfrc_applied, mujoco.mj_step
