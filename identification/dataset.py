@@ -551,6 +551,23 @@ def _load_experiment(
     h: float | None,
     ranges: Mapping[str, tuple[float, float]],
 ) -> list[Experiment]:
+    file, data, first = _read_file(folder, entry)
+    cmap: _ColumnMap = entry["_columns"]  # type: ignore[assignment]
+    t = data[cmap.time]
+    _check_time(t, path=file, first=first, h=h)
+    u = np.column_stack([data[c] for c, _ in cmap.inputs]) if cmap.inputs else np.zeros((len(t), 0))
+    for j, (column, actuator) in enumerate(cmap.inputs):
+        if actuator in ranges:
+            _check_input(u[:, j], column, actuator, ranges[actuator], path=file, first=first)
+    y = np.empty((len(t), len(cmap.outputs)))
+    for k, (column, joint) in enumerate(cmap.outputs):
+        y[:, k] = _output_angles(data, column, joint, entry, meta, folder=folder, file=file, first=first)
+    return _pieces(entry, file, t, u, y, h=h, first=first)
+
+
+def _read_file(folder: Path, entry: Mapping[str, object]) -> tuple[Path, Mapping[str, np.ndarray], int | None]:
+    """The entry's file, its columns by name and the line of its first data row (None for a
+    binary file), checked for the columns the entry needs, all of one length."""
     file = folder / str(entry["file"])
     manifest = folder / MANIFEST
     if not file.is_file():
@@ -569,7 +586,6 @@ def _load_experiment(
     data, first = reader(file)
     cmap: _ColumnMap = entry["_columns"]  # type: ignore[assignment]
     fixed: dict[str, float] = entry["_fixed"]  # type: ignore[assignment]
-    initial: dict[str, float] = entry["_initial"]  # type: ignore[assignment]
     needed = (
         [cmap.time] + [c for c, _ in cmap.inputs] + [c for c, joint in cmap.outputs if joint not in fixed]
     )
@@ -580,45 +596,50 @@ def _load_experiment(
             path=file,
             line=1 if first is not None else None,
         )
-    t = data[cmap.time]
     lengths = {c: len(data[c]) for c in needed}
     if len(set(lengths.values())) != 1:
         raise DatasetError(f"columns differ in length: {lengths}", path=file)
-    _check_time(t, path=file, first=first, h=h)
-    u = np.column_stack([data[c] for c, _ in cmap.inputs]) if cmap.inputs else np.zeros((len(t), 0))
-    for j, (column, actuator) in enumerate(cmap.inputs):
-        if actuator in ranges:
-            lo, hi = ranges[actuator]
-            bad = np.flatnonzero((u[:, j] < lo - 1e-12) | (u[:, j] > hi + 1e-12))
-            if bad.size:
-                raise DatasetError(
-                    f"column {column!r} = {u[bad[0], j]!r} is outside the ctrlrange [{lo}, {hi}] of {actuator!r}",
-                    path=file,
-                    line=_row_line(first, int(bad[0])),
-                )
-    y = np.empty((len(t), len(cmap.outputs)))
-    for k, (column, joint) in enumerate(cmap.outputs):
-        if joint in fixed and column not in data:
-            y[:, k] = fixed[joint]
-            continue
-        values = data[column]
-        if cmap.voltages:
-            from twin.sensors import angles_from_voltage
+    return file, data, first
 
-            gamma0, gamma1, vmax = _calibration(meta, joint, path=manifest)
-            bad = np.flatnonzero((values < 0) | (values > vmax))
-            if bad.size:
-                raise DatasetError(
-                    f"column {column!r} = {values[bad[0]]!r} V is outside [0, {vmax}] V",
-                    path=file,
-                    line=_row_line(first, int(bad[0])),
-                )
-            start = initial.get(joint, fixed.get(joint, (values[0] - gamma0) / gamma1))
-            values = angles_from_voltage(values, gamma0, gamma1, vmax=vmax, initial=start)
-        else:
-            _check_degrees(values, column=column, kind=str(entry["kind"]), path=file)
-        y[:, k] = values
-    return _pieces(entry, file, t, u, y, h=h, first=first)
+
+def _check_input(u: np.ndarray, column: str, actuator: str, ctrlrange: tuple[float, float], *, path: Path,
+                 first: int | None) -> None:  # fmt: skip
+    """An input column inside its actuator's ctrlrange (to rounding), else the row outside it."""
+    lo, hi = ctrlrange
+    bad = np.flatnonzero((u < lo - 1e-12) | (u > hi + 1e-12))
+    if bad.size:
+        raise DatasetError(
+            f"column {column!r} = {u[bad[0]]!r} is outside the ctrlrange [{lo}, {hi}] of {actuator!r}",
+            path=path,
+            line=_row_line(first, int(bad[0])),
+        )
+
+
+def _output_angles(data: Mapping[str, np.ndarray], column: str, joint: str, entry: Mapping[str, object],
+                   meta: Mapping[str, object], *, folder: Path, file: Path, first: int | None) -> np.ndarray:  # fmt: skip
+    """One output column as angles (rad): a held joint's fixed angle when the file has no column
+    for it, degrees checked, voltages unwrapped through the manifest's calibration."""
+    cmap: _ColumnMap = entry["_columns"]  # type: ignore[assignment]
+    fixed: dict[str, float] = entry["_fixed"]  # type: ignore[assignment]
+    initial: dict[str, float] = entry["_initial"]  # type: ignore[assignment]
+    if joint in fixed and column not in data:
+        return np.full(len(data[cmap.time]), fixed[joint])
+    values = data[column]
+    if not cmap.voltages:
+        _check_degrees(values, column=column, kind=str(entry["kind"]), path=file)
+        return values
+    from twin.sensors import angles_from_voltage
+
+    gamma0, gamma1, vmax = _calibration(meta, joint, path=folder / MANIFEST)
+    bad = np.flatnonzero((values < 0) | (values > vmax))
+    if bad.size:
+        raise DatasetError(
+            f"column {column!r} = {values[bad[0]]!r} V is outside [0, {vmax}] V",
+            path=file,
+            line=_row_line(first, int(bad[0])),
+        )
+    start = initial.get(joint, fixed.get(joint, (values[0] - gamma0) / gamma1))
+    return angles_from_voltage(values, gamma0, gamma1, vmax=vmax, initial=start)
 
 
 def _pieces(

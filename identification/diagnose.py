@@ -391,54 +391,19 @@ def search_lines(found: Search) -> list[str]:
     return lines
 
 
-def as_dict(d: Diagnosis) -> dict[str, object]:
-    def num(x: float) -> float | None:
-        return float(x) if x is not None and math.isfinite(x) else None
+def _num(x: float | None) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None
 
+
+def as_dict(d: Diagnosis) -> dict[str, object]:
+    """The diagnosis as JSON-ready values (NaN as None): the verdict, the test NRMSE, where the
+    error sits, the residual tests, the search's decision when one ran and the sparse terms."""
     out: dict[str, object] = {
         "verdict": d.verdict,
         "test_nrmse": d.test_nrmse.as_dict() if d.test_nrmse is not None else None,
         "missing": None,
         "comparison": d.comparison.as_dict(),
-        "where": {
-            "cells": [
-                {
-                    "experiment": c.experiment,
-                    "split": c.split,
-                    "signal": c.signal,
-                    "rms_rad": num(c.rms),
-                    "worst_window_s": list(c.worst_window),
-                    "worst_rms_rad": num(c.worst_rms),
-                }
-                for c in d.breakdown.cells
-            ],
-            "by_kind_rms_rad": {k: num(v) for k, v in d.breakdown.by_kind.items()},
-            "reversals": {j: {"ratio": num(w.ratio), "events": w.events} for j, w in d.reversals},
-            "sensor_bands": {j: {"ratio": num(w.ratio)} for j, w in d.bands},
-            "flat_bands": [{"joint": j, "lo": b.lo, "hi": b.hi, "crossings": b.crossings} for j, b in d.flat],
-            "binned": [
-                {
-                    "variable": b.variable,
-                    "edges": b.edges.tolist(),
-                    "rms": [num(x) for x in b.rms],
-                    "concentration": num(b.concentration),
-                }
-                for b in d.binned
-            ],
-            "decay": [
-                {
-                    "run": label,
-                    "measured": m.law,
-                    "model": s.law,
-                    "measured_terms": m.terms,
-                    "exponent": num(m.exponent),
-                }
-                for label, m, s in d.decay
-            ],
-            "delay": None
-            if d.delay is None
-            else {"lag": d.delay.lag, "seconds": d.delay.seconds, "peak": d.delay.peak, "band": d.delay.band},
-        },
+        "where": _where_dict(d),
         "tests": [
             {
                 "run": label,
@@ -461,13 +426,46 @@ def as_dict(d: Diagnosis) -> dict[str, object]:
     return out
 
 
+def _where_dict(d: Diagnosis) -> dict[str, object]:
+    """Where the error sits: per cell, per experiment kind, at reversals, in sensor bands, binned
+    by state, in the decay laws and the input-output delay."""
+    return {
+        "cells": [
+            {
+                "experiment": c.experiment,
+                "split": c.split,
+                "signal": c.signal,
+                "rms_rad": _num(c.rms),
+                "worst_window_s": list(c.worst_window),
+                "worst_rms_rad": _num(c.worst_rms),
+            }
+            for c in d.breakdown.cells
+        ],
+        "by_kind_rms_rad": {k: _num(v) for k, v in d.breakdown.by_kind.items()},
+        "reversals": {j: {"ratio": _num(w.ratio), "events": w.events} for j, w in d.reversals},
+        "sensor_bands": {j: {"ratio": _num(w.ratio)} for j, w in d.bands},
+        "flat_bands": [{"joint": j, "lo": b.lo, "hi": b.hi, "crossings": b.crossings} for j, b in d.flat],
+        "binned": [
+            {"variable": b.variable, "edges": b.edges.tolist(), "rms": [_num(x) for x in b.rms],
+             "concentration": _num(b.concentration)}
+            for b in d.binned
+        ],
+        "decay": [
+            {"run": label, "measured": m.law, "model": s.law, "measured_terms": m.terms,
+             "exponent": _num(m.exponent)}
+            for label, m, s in d.decay
+        ],
+        "delay": None
+        if d.delay is None
+        else {"lag": d.delay.lag, "seconds": d.delay.seconds, "peak": d.delay.peak, "band": d.delay.band},
+    }
+
+
 def search_dict(found: Search) -> dict[str, object]:
     """The search's decision, screens and refits as JSON-ready values."""
     from identification.diagnosis.select import decision_dict, statistic_of
 
-    def num(x: float) -> float | None:
-        return float(x) if x is not None and math.isfinite(x) else None
-
+    num = _num
     dec = found.decision
     return {
         "decision": decision_dict(dec),

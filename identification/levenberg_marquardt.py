@@ -114,39 +114,20 @@ def lm_steps(
             d = np.diag(A).copy()
             d = np.maximum(d, 1e-12 * max(float(d.max()), 1e-300))
             converged = float(np.max(np.abs(g) / np.sqrt(d))) <= 1e-12 * math.sqrt(max(2 * cost, 1e-300))
-            accepted = False
+            step = None
             if not converged:
-                for _reject in range(MAX_REJECTS if exact else MAX_REJECTS_UPDATED):
-                    try:
-                        dz = np.linalg.solve(A + lam * np.diag(d), -g)
-                    except np.linalg.LinAlgError:
-                        lam *= nu
-                        nu *= 2
-                        continue
-                    x_new = np.clip(x + dz * scale, lower, upper)
-                    dz = (x_new - x) / scale
-                    predicted = -float(g @ dz + 0.5 * dz @ A @ dz)
-                    # accepted iff rho > RHO_MIN: a trial found to cost more than this bound is rejected
-                    bound = (cost - RHO_MIN * predicted) * (1.0 + 1e-9)
-                    r_new = (yield Trial(x_new, bound)) if predicted > 0 else None
-                    cost_new = 0.5 * float(r_new @ r_new) if r_new is not None else math.inf
-                    rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
-                    if rho > RHO_MIN and cost_new < cost:
-                        lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                        nu = 2.0
-                        accepted = True
-                        break
-                    lam *= nu
-                    nu *= 2.0
-            if accepted or exact:
+                tries = MAX_REJECTS if exact else MAX_REJECTS_UPDATED
+                step, lam, nu = yield from _damped_trials(x, cost, A, g, d, lam, nu, tries, lower, upper, scale)
+            if step is not None or exact:
                 break
             # the updated J failed: the true one decides, from the damping the iteration began with
             J, exact, since = (yield Jacobian(x, r)) * scale, True, 0
             lam, nu = lam0, 2.0
         if converged:
             return x, J / scale, "converged: gradient"
-        if not accepted:
+        if step is None:
             return x, J / scale, "converged: no step lowers the cost"
+        x_new, dz, r_new, cost_new = step
         if on_iteration is not None:
             on_iteration(iteration, cost_new)
         small_f = cost - cost_new <= ftol * cost_new
@@ -159,3 +140,31 @@ def lm_steps(
             J = None  # a small step on an updated J is no sign of convergence: the true J decides
         x, r, cost = x_new, r_new, cost_new
     return x, None, "maximum number of iterations reached"
+
+
+def _damped_trials(x: np.ndarray, cost: float, A: np.ndarray, g: np.ndarray, d: np.ndarray, lam: float, nu: float,
+                   tries: int, lower: np.ndarray, upper: np.ndarray, scale: np.ndarray):  # fmt: skip
+    """Up to ``tries`` damped steps (A + lam diag(d)) dz = -g from ``x`` (scaled variables), each
+    projected onto the bounds and tried; the damping grows by Nielsen's rule after each rejection.
+    Returns ((x_new, dz, r_new, cost_new) of the first accepted trial or None, lam, nu)."""
+    for _reject in range(tries):
+        try:
+            dz = np.linalg.solve(A + lam * np.diag(d), -g)
+        except np.linalg.LinAlgError:
+            lam *= nu
+            nu *= 2
+            continue
+        x_new = np.clip(x + dz * scale, lower, upper)
+        dz = (x_new - x) / scale
+        predicted = -float(g @ dz + 0.5 * dz @ A @ dz)
+        # accepted iff rho > RHO_MIN: a trial found to cost more than this bound is rejected
+        bound = (cost - RHO_MIN * predicted) * (1.0 + 1e-9)
+        r_new = (yield Trial(x_new, bound)) if predicted > 0 else None
+        cost_new = 0.5 * float(r_new @ r_new) if r_new is not None else math.inf
+        rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
+        if rho > RHO_MIN and cost_new < cost:
+            lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            return (x_new, dz, r_new, cost_new), lam, 2.0
+        lam *= nu
+        nu *= 2.0
+    return None, lam, nu

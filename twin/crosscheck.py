@@ -37,6 +37,7 @@ import copy
 import json
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -463,62 +464,75 @@ def crosscheck(
         return _not_rotpend_form(source, twin, str(err))
     effects = unmodelled_effects(twin.model)
     skip = f"skipped: the model has {'; '.join(effects)}, which the analytic model lacks" if effects else ""
-    checks: list[Check] = []
-
     if progress:
         print("crosscheck: instantaneous dynamics ...", file=sys.stderr)
-    if effects:
-        checks.append(Check("instantaneous (ddtheta1, ddtheta2, dT) max rel error", None, INSTANT_TOL, None, skip))
-    else:
-        inst = instantaneous_errors(twin, p, n=n_random)
-        for key, value in inst.items():
-            checks.append(Check(f"instantaneous {key} max rel error ({n_random} states)", value, INSTANT_TOL,
-                                value <= INSTANT_TOL))
-
+    checks = _instant_checks(twin, p, n_random=n_random, skip=skip)
     if progress:
         print("crosscheck: linearization ...", file=sys.stderr)
     rows = [equilibrium_row(None if effects else twin, p, name) for name in EQUILIBRIA]
-    if effects:
-        checks.append(Check("linearization vs MuJoCo", None, FD_TOL, None, skip))
-    else:
-        fd = validate_step_jacobians(twin)
-        checks.append(Check("step differencing vs mjd_transitionFD (implicitfast copy)", fd, FD_TOL, fd <= FD_TOL))
-        rk4 = twin.model.opt.integrator == int(mujoco.mjtIntegrator.mjINT_RK4)
-        not_rk4 = f"skipped: the tolerance is RK4's, the model integrates with {_integrator(twin.model)}"
-        for row in rows:
-            if rk4:
-                checks.append(Check(f"{row.name}: modal multipliers vs e^(lh), per mode <= |R(lh)-e^(lh)| + FD",
-                                    row.modal_deviation, row.modal_tolerance, row.modal_passed,
-                                    _fast_mode_note(row, twin.model.opt.timestep)))
-                checks.append(Check(f"{row.name}: MuJoCo map vs analytic RK4 map R(hA)", row.rk4_map_error,
-                                    FD_TOL, row.rk4_map_error <= FD_TOL))
-            else:
-                checks.append(Check(f"{row.name}: linearization vs analytic", None, FD_TOL, None, not_rk4))
-            agree = (
-                row.stable_mujoco == row.stable_analytic
-                and row.ctrb_rank == row.ctrb_rank_mujoco
-                and row.obsv_rank == row.obsv_rank_mujoco
-            )
-            checks.append(Check(f"{row.name}: stability and ranks agree", 0.0 if agree else 1.0, 0.0, agree))
-
-    traj: list[dict] = []
-    conv: list[dict] = []
+    checks += _linear_checks(twin, rows, skip=skip)
     count, count_note = _adc_count(spec)
     traj_tol = TRAJ_FRACTION_OF_COUNT * count
+    traj: list[dict] = []
+    conv: list[dict] = []
     if effects:
         checks.append(Check("trajectories vs analytic", None, traj_tol, None, skip))
     elif trajectories:
         traj, conv = trajectory_errors(spec, twin, p, duration=duration, progress=progress)
-        for r in traj:
-            checks.append(Check(f"trajectory {r['run']} max angle error (rad)", r["max_angle_error_rad"], traj_tol,
-                                r["max_angle_error_rad"] <= traj_tol, count_note))
-        orders = [c["observed_order"] for c in conv if c["observed_order"] is not None]
-        if twin.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
-            worst = min(orders)
-            checks.append(Check("chirp convergence: min observed order (RK4)", worst, ORDER_MIN, worst >= ORDER_MIN))
+        checks += _trajectory_checks(twin, traj, conv, tol=traj_tol, note=count_note)
     return Report(model=source, timestep=float(twin.model.opt.timestep), integrator=_integrator(twin.model),
                   unmodelled=effects, checks=tuple(checks), equilibria=tuple(rows),
                   trajectories=tuple(traj), convergence=tuple(conv))
+
+def _instant_checks(twin: Twin, p: IdentifiableParameters, *, n_random: int, skip: str) -> list[Check]:
+    """Part 1: MuJoCo's accelerations and power against the analytic model's at random states
+    (one skipped check when ``skip`` says why)."""
+    if skip:
+        return [Check("instantaneous (ddtheta1, ddtheta2, dT) max rel error", None, INSTANT_TOL, None, skip)]
+    inst = instantaneous_errors(twin, p, n=n_random)
+    return [Check(f"instantaneous {key} max rel error ({n_random} states)", value, INSTANT_TOL, value <= INSTANT_TOL)
+            for key, value in inst.items()]  # fmt: skip
+
+
+def _linear_checks(twin: Twin, rows: Sequence[EquilibriumRow], *, skip: str) -> list[Check]:
+    """Part 2: the step differencing against mjd_transitionFD, and per equilibrium the modal
+    multipliers, the RK4 map, stability and ranks against the analytic linearization."""
+    if skip:
+        return [Check("linearization vs MuJoCo", None, FD_TOL, None, skip)]
+    fd = validate_step_jacobians(twin)
+    checks = [Check("step differencing vs mjd_transitionFD (implicitfast copy)", fd, FD_TOL, fd <= FD_TOL)]
+    rk4 = twin.model.opt.integrator == int(mujoco.mjtIntegrator.mjINT_RK4)
+    not_rk4 = f"skipped: the tolerance is RK4's, the model integrates with {_integrator(twin.model)}"
+    for row in rows:
+        if rk4:
+            checks.append(Check(f"{row.name}: modal multipliers vs e^(lh), per mode <= |R(lh)-e^(lh)| + FD",
+                                row.modal_deviation, row.modal_tolerance, row.modal_passed,
+                                _fast_mode_note(row, twin.model.opt.timestep)))
+            checks.append(Check(f"{row.name}: MuJoCo map vs analytic RK4 map R(hA)", row.rk4_map_error,
+                                FD_TOL, row.rk4_map_error <= FD_TOL))
+        else:
+            checks.append(Check(f"{row.name}: linearization vs analytic", None, FD_TOL, None, not_rk4))
+        agree = (
+            row.stable_mujoco == row.stable_analytic
+            and row.ctrb_rank == row.ctrb_rank_mujoco
+            and row.obsv_rank == row.obsv_rank_mujoco
+        )
+        checks.append(Check(f"{row.name}: stability and ranks agree", 0.0 if agree else 1.0, 0.0, agree))
+    return checks
+
+
+def _trajectory_checks(twin: Twin, traj: Sequence[dict], conv: Sequence[dict], *, tol: float,
+                       note: str) -> list[Check]:  # fmt: skip
+    """Part 3: each trajectory's largest angle error, and (RK4) the chirp's smallest observed
+    convergence order."""
+    checks = [Check(f"trajectory {r['run']} max angle error (rad)", r["max_angle_error_rad"], tol,
+                    r["max_angle_error_rad"] <= tol, note) for r in traj]  # fmt: skip
+    orders = [c["observed_order"] for c in conv if c["observed_order"] is not None]
+    if twin.model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
+        worst = min(orders)
+        checks.append(Check("chirp convergence: min observed order (RK4)", worst, ORDER_MIN, worst >= ORDER_MIN))
+    return checks
+
 
 
 def _not_rotpend_form(source: str, twin: Twin, reason: str) -> Report:

@@ -991,54 +991,19 @@ def read_log(path: str | os.PathLike[str], *, require: tuple[str, ...] = REQUIRE
     path = Path(path)
     if not path.is_file():
         raise LogError(f"{path}: log file not found")
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    messages: list[Message] = []
-    metadata: dict[str, dict[str, str]] = {}
-    attachments: dict[str, bytes] = {}
-    recovered = False
     problems: list[str] = []
     with path.open("rb") as fh:
         if fh.read(8) != b"\x89MCAP0\r\n":
             raise LogError(f"{path}: not an MCAP file (bad magic)")
         fh.seek(0)
         try:
-            reader = make_reader(fh)
-            summary = reader.get_summary()
-            if summary is None:
-                raise McapError("no summary")
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                if schema is not None:
-                    schemas[schema.id] = schema
-                channels[channel.id] = channel
-                messages.append(message)
-            for schema_id, schema in summary.schemas.items():
-                schemas.setdefault(schema_id, schema)
-            for channel_id, channel in summary.channels.items():
-                channels.setdefault(channel_id, channel)
-            for meta in reader.iter_metadata():
-                metadata[meta.name] = dict(meta.metadata)
-            for att in reader.iter_attachments():
-                attachments[att.name] = bytes(att.data)
+            records = _indexed_records(fh)
         except Exception as err:  # any failure of the indexed reader: fall back to a linear scan
-            recovered = True
             problems.append(f"indexed read failed ({type(err).__name__}: {str(err).strip()[:80]})")
-            schemas, channels, messages, metadata, attachments = {}, {}, [], {}, {}
             fh.seek(0)
-            try:
-                for record in StreamReader(fh, skip_magic=False).records:
-                    if isinstance(record, Schema):
-                        schemas[record.id] = record
-                    elif isinstance(record, Channel):
-                        channels[record.id] = record
-                    elif isinstance(record, Message):
-                        messages.append(record)
-                    elif isinstance(record, Metadata):
-                        metadata[record.name] = dict(record.metadata)
-                    elif isinstance(record, Attachment):
-                        attachments[record.name] = bytes(record.data)
-            except Exception as err2:  # the damaged tail: keep everything read before it
-                problems.append(f"stopped at a damaged record ({type(err2).__name__})")
+            records = _scanned_records(fh, problems)
+    recovered = bool(problems)
+    schemas, channels, messages, metadata, attachments = records
     messages.sort(key=lambda m: (m.log_time, m.channel_id))
     topics = _decode(path, schemas, channels, messages)
     if recovered:
@@ -1058,6 +1023,57 @@ def read_log(path: str | os.PathLike[str], *, require: tuple[str, ...] = REQUIRE
             topics[topic] = {k: v[:n] for k, v in topics[topic].items()}
     return LogData(path=path, topics=topics, metadata=metadata, attachments=attachments,
                    recovered=recovered, problems=tuple(problems))
+
+
+_Records = tuple[dict[int, "Schema"], dict[int, "Channel"], list["Message"], dict[str, dict[str, str]], dict[str, bytes]]
+"""An MCAP file's schemas and channels by id, its messages, metadata by name and attachments by name."""
+
+
+def _indexed_records(fh) -> _Records:
+    """Every record of an MCAP file through its summary and index; raises on any damage."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    messages: list[Message] = []
+    reader = make_reader(fh)
+    summary = reader.get_summary()
+    if summary is None:
+        raise McapError("no summary")
+    for schema, channel, message in reader.iter_messages(log_time_order=False):
+        if schema is not None:
+            schemas[schema.id] = schema
+        channels[channel.id] = channel
+        messages.append(message)
+    for schema_id, schema in summary.schemas.items():
+        schemas.setdefault(schema_id, schema)
+    for channel_id, channel in summary.channels.items():
+        channels.setdefault(channel_id, channel)
+    metadata = {meta.name: dict(meta.metadata) for meta in reader.iter_metadata()}
+    attachments = {att.name: bytes(att.data) for att in reader.iter_attachments()}
+    return schemas, channels, messages, metadata, attachments
+
+
+def _scanned_records(fh, problems: list[str]) -> _Records:
+    """Every record of an MCAP file read front to back, up to a damaged one (noted in ``problems``)."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    messages: list[Message] = []
+    metadata: dict[str, dict[str, str]] = {}
+    attachments: dict[str, bytes] = {}
+    try:
+        for record in StreamReader(fh, skip_magic=False).records:
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                messages.append(record)
+            elif isinstance(record, Metadata):
+                metadata[record.name] = dict(record.metadata)
+            elif isinstance(record, Attachment):
+                attachments[record.name] = bytes(record.data)
+    except Exception as err:  # the damaged tail: keep everything read before it
+        problems.append(f"stopped at a damaged record ({type(err).__name__})")
+    return schemas, channels, messages, metadata, attachments
 
 
 def read_dataset_arrays(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
