@@ -23,6 +23,7 @@ import math
 import time
 import tomllib
 from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -116,66 +117,58 @@ def run_demo(
     hidden = dict(HIDDEN if hidden is None else hidden)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    seconds: dict[str, float] = {}
-    t0 = time.perf_counter()
-    bar = Progress("demo", total=6, quiet=quiet, unit="step")
-
-    def step(msg: str, status: str) -> None:
-        _say(msg, since=t0, quiet=quiet)
-        bar.update(0, status=status)
-
+    steps = _Steps(quiet)
     data = out / "data"
-    step(f"[1/6] virtual lab: hiding {', '.join(f'{k}={v:g}' for k, v in hidden.items())} -> {data}", "lab")
-    make_lab_dataset(data, effects=hidden, seed=seed)
-    experiments = list(load_dataset(data, model_spec=load_spec()).experiments)
-    seconds["lab"] = time.perf_counter() - t0
-    bar.update()
-
-    t = time.perf_counter()
-    step("[2/6] staged identification of the nominal model", "identify")
-    # only the fitted model is used: no fit tables, intervals from the last stage only (the same fit)
-    ident = identify(load_spec(), experiments, quiet=True, tables=False, stage_intervals=False)
-    fitted = save_model(ident.spec, out / "fitted.xml")
-    seconds["identify"] = time.perf_counter() - t
-    bar.update()
-
-    t = time.perf_counter()
-    step("[3/6] compare the identified model with the data", "compare")
-    spec = load_spec(fitted)
-    first = compare(spec, experiments, model_name="identified", initial="rest")
-    seconds["compare"] = time.perf_counter() - t
-    bar.update()
-
-    t = time.perf_counter()
-    step("[4/6] improve: diagnose, add the missing effect, refit, again", "improve")
-    steps, comparisons, sections, spec, model_path, first_x0 = _improve_phase(
-        spec, experiments, first, out, fitted, rounds=rounds, workers=workers, max_nfev=max_nfev, quiet=quiet)
-    bar.update()
-    seconds["diagnose"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    step("[5/6] LQR and PID on the final twin, MCAP logs, replay", "control")
-    final = model_path
-    control, traces, replay = _control_phase(spec, final, out)
-    seconds["control"] = time.perf_counter() - t
-    bar.update()
-
-    step("[6/6] report", "report")
-    truth = _truth(data)
-    found = _found_section(steps, first, first_x0, fitted.name, hidden, truth_paths(data)[0].name)
-    report = write_report(out / "report.html",
-                          title="rotpend demo: see where the model fails, find the missing effect, watch the error fall",
-                          sections=[found, *sections, _control_section(control, traces, replay, final.name)],
-                          subtitle=f"seed {seed}; dataset {data}; truth {truth.get('truth', {}).get('model', '')}")  # fmt: skip
-    seconds["total"] = time.perf_counter() - t0
-    bar.update()
-    bar.close()
-    result = DemoResult(out=out, dataset=data, fitted=fitted, final=final, report=report, steps=tuple(steps),
+    with steps.step("lab", f"[1/6] virtual lab: hiding {', '.join(f'{k}={v:g}' for k, v in hidden.items())} -> {data}"):
+        make_lab_dataset(data, effects=hidden, seed=seed)
+        experiments = list(load_dataset(data, model_spec=load_spec()).experiments)
+    with steps.step("identify", "[2/6] staged identification of the nominal model"):
+        # only the fitted model is used: no fit tables, intervals from the last stage only (the same fit)
+        ident = identify(load_spec(), experiments, quiet=True, tables=False, stage_intervals=False)
+        fitted = save_model(ident.spec, out / "fitted.xml")
+    with steps.step("compare", "[3/6] compare the identified model with the data"):
+        spec = load_spec(fitted)
+        first = compare(spec, experiments, model_name="identified", initial="rest")
+    with steps.step("diagnose", "[4/6] improve: diagnose, add the missing effect, refit, again"):
+        rounds_done, comparisons, sections, spec, final, first_x0 = _improve_phase(
+            spec, experiments, first, out, fitted, rounds=rounds, workers=workers, max_nfev=max_nfev, quiet=quiet)
+    with steps.step("control", "[5/6] LQR and PID on the final twin, MCAP logs, replay"):
+        control, traces, replay = _control_phase(spec, final, out)
+    with steps.step("total", "[6/6] report", since_start=True):
+        truth = _truth(data)
+        found = _found_section(rounds_done, first, first_x0, fitted.name, hidden, truth_paths(data)[0].name)
+        report = write_report(out / "report.html",
+                              title="rotpend demo: see where the model fails, find the missing effect, watch the error fall",
+                              sections=[found, *sections, _control_section(control, traces, replay, final.name)],
+                              subtitle=f"seed {seed}; dataset {data}; truth {truth.get('truth', {}).get('model', '')}")  # fmt: skip
+    steps.bar.close()
+    result = DemoResult(out=out, dataset=data, fitted=fitted, final=final, report=report, steps=tuple(rounds_done),
                         table=_nrmse_table(first, comparisons), hidden=hidden, control=control, replay=replay,
-                        seconds=seconds, found=tuple((n, j, float(v)) for n, j, v in effects_present(spec)),
+                        seconds=steps.seconds, found=tuple((n, j, float(v)) for n, j, v in effects_present(spec)),
                         relative=_relative_sizes(spec, truth))  # fmt: skip
     atomic_write(out / RESULTS, results_json(result))
     return result
+
+
+class _Steps:
+    """The demo's six numbered steps: each announced (with the time since the first), counted on
+    one progress bar and timed into ``seconds`` by its key."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet, self.t0 = quiet, time.perf_counter()
+        self.seconds: dict[str, float] = {}
+        self.bar = Progress("demo", total=6, quiet=quiet, unit="step")
+
+    @contextmanager
+    def step(self, key: str, message: str, *, since_start: bool = False):
+        """Announce ``message``, run the block, record its seconds under ``key`` (or the seconds
+        since the first step, ``since_start``)."""
+        _say(message, since=self.t0, quiet=self.quiet)
+        self.bar.update(0, status=key)
+        t = self.t0 if since_start else time.perf_counter()
+        yield
+        self.seconds[key] = time.perf_counter() - t
+        self.bar.update()
 
 
 def _improve_phase(spec, experiments: Sequence[Experiment], first, out: Path, fitted: Path, *, rounds: int,
