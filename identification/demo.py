@@ -82,6 +82,8 @@ class DemoResult:
     # (effect, joint, combination, found size / combination, hidden size / true combination): the
     # scale-free comparison of torque-like sizes (twin.effects.size_scale)
     relative: tuple[tuple[str, str, str, float, float], ...] = ()
+    # the improve step's wall seconds by phase, summed over its rounds (identification.diagnosis.improve)
+    phases: dict[str, float] = field(default_factory=dict)
 
 
 def _say(msg: str, *, since: float | None = None, quiet: bool = False) -> None:
@@ -130,7 +132,7 @@ def run_demo(
         spec = load_spec(fitted)
         first = compare(spec, experiments, model_name="identified", initial="rest")
     with steps.step("diagnose", "[4/6] improve: diagnose, add the missing effect, refit, again"):
-        rounds_done, comparisons, sections, spec, final, first_x0 = _improve_phase(
+        rounds_done, comparisons, sections, spec, final, first_x0, phases = _improve_phase(
             spec, experiments, first, out, fitted, rounds=rounds, workers=workers, max_nfev=max_nfev, quiet=quiet)
     with steps.step("control", "[5/6] LQR and PID on the final twin, MCAP logs, replay"):
         control, traces, replay = _control_phase(spec, final, out)
@@ -145,7 +147,7 @@ def run_demo(
     result = DemoResult(out=out, dataset=data, fitted=fitted, final=final, report=report, steps=tuple(rounds_done),
                         table=_nrmse_table(first, comparisons), hidden=hidden, control=control, replay=replay,
                         seconds=steps.seconds, found=tuple((n, j, float(v)) for n, j, v in effects_present(spec)),
-                        relative=_relative_sizes(spec, truth))  # fmt: skip
+                        relative=_relative_sizes(spec, truth), phases=phases)  # fmt: skip
     atomic_write(out / RESULTS, results_json(result))
     return result
 
@@ -176,7 +178,8 @@ def _improve_phase(spec, experiments: Sequence[Experiment], first, out: Path, fi
     """``improve`` on the identified model ``spec`` (file ``fitted``), the shipped model as the
     reference, then each round's model compared with the data. Returns the rounds' steps, the
     comparisons (the identified model's ``first`` and each round's), the report's sections, the
-    final spec and its file, and the identified model's mean held-out NRMSE from fitted states."""
+    final spec and its file, the identified model's mean held-out NRMSE from fitted states and
+    improve's wall seconds by phase."""
     from identification import plots
     from identification.compare import comparison_section
     from identification.diagnosis.executor import LocalExecutor
@@ -194,7 +197,7 @@ def _improve_phase(spec, experiments: Sequence[Experiment], first, out: Path, fi
         models = [to_xml(load_spec(fitted)), *(r.joint.xml for r in result.rounds if r.joint is not None)]
         first_x0, *held = (h.nrmse for h in ex.map(held_out_of, [(xml, experiments) for xml in models]))
     steps, comparisons, spec, model_path = _rounds(result, experiments, first, out, sections, fitted, held)
-    return steps, comparisons, sections, spec, model_path, first_x0
+    return steps, comparisons, sections, spec, model_path, first_x0, result.phases
 
 
 def _truth(data: Path) -> dict:
@@ -491,6 +494,7 @@ def results_json(r: DemoResult) -> str:
         "control": r.control,
         "replay": r.replay,
         "seconds": r.seconds,
+        "diagnose_phase_seconds": r.phases,
     }
     return json.dumps(doc, indent=2)
 

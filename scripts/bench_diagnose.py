@@ -78,7 +78,15 @@ def measure_diagnose(*, quick: bool = False) -> list[dict[str, str]]:
     return [{"figure": f"diagnose on the demo's data from the true plant without its effects ({r['runs']} runs, "
                        f"{len(found.screens)} candidates screened, {len(found.refits)} refitted, {WORKERS} workers)",
              "command": "python scripts/bench_diagnose.py --skip-demo" + (" --quick" if quick else ""),
-             "value": f"{r['wall']:.1f} s wall", "target": "<= 45 s" if not quick else ""}]
+             "value": f"{r['wall']:.1f} s wall", "target": "<= 45 s" if not quick else ""},
+            {"figure": "diagnose: its search by phase (wall seconds; identification.diagnosis.search.Search.phases)",
+             "command": "python scripts/bench_diagnose.py --skip-demo" + (" --quick" if quick else ""),
+             "value": by_phase(found.phases), "target": ""}]
+
+
+def by_phase(phases: dict[str, float]) -> str:
+    """Phase seconds as one line: "name 12 s, ..."."""
+    return ", ".join(f"{name} {s:.0f} s" for name, s in phases.items())
 
 
 def measure_demo(*, quick: bool = False) -> list[dict[str, str]]:
@@ -95,6 +103,9 @@ def measure_demo(*, quick: bool = False) -> list[dict[str, str]]:
                            "the mean of just before and just after): comparable across the machine's speed drift",
                  "command": command, "value": f"{r['wall'] * r['raw'] / 1e6:.0f} M steps ({r['raw'] / 1e3:.0f}k steps/s)",
                  "target": ""})
+    rows.append({"figure": "demo: the improve step by phase, summed over its rounds (wall seconds; "
+                           "identification.diagnosis.improve.Improvement.phases)",
+                 "command": command, "value": by_phase(res.phases), "target": ""})
     if steps:
         rows.append({"figure": "demo: mean test NRMSE, identified model -> final model", "command": command,
                      "value": f"{steps[0].before:.4f} -> {steps[-1].after:.4f}", "target": ""})
@@ -115,7 +126,7 @@ def main() -> int:
     print(f"dataset: {r['runs']} runs, {r['samples']} samples ({r['samples'] * 0.005:.0f} s of data)")
     found = r["diagnosis"].search
     print(f"diagnose ({len(found.screens)} candidates screened, {len(found.refits)} refitted, {WORKERS} workers): "
-          f"{r['wall']:.1f} s wall, of which the search {found.seconds:.1f} s")
+          f"{r['wall']:.1f} s wall, of which the search {found.seconds:.1f} s ({by_phase(found.phases)})")
     print(f"  verdict: {r['diagnosis'].verdict}")
     if args.skip_demo:
         return 0
@@ -123,6 +134,7 @@ def main() -> int:
     res = d["result"]
     print(f"demo: {d['wall']:.1f} s wall (" + ", ".join(f"{k} {v:.0f} s" for k, v in res.seconds.items()) + ")"
           + f"; x raw rollout {d['raw'] / 1e3:.0f}k steps/s = {d['wall'] * d['raw'] / 1e6:.0f} M steps")
+    print(f"  improve by phase: {by_phase(res.phases)}")
     print(d["summary"])
     return 0
 

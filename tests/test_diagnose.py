@@ -700,6 +700,11 @@ def test_improve_writes_each_round_and_ctrl_c_keeps_the_finished_ones(tmp_path):
     size = dict(((n, j), v) for n, j, v in result.effects)[("dry_friction", "theta2")]
     assert size == pytest.approx(effect_value(truth, "dry_friction", joint="theta2"), rel=0.15)
     assert effect_value(load_spec(first.model), "dry_friction", joint="theta2") == pytest.approx(size)
+    # the round's time split by phase: the search's phases within its wall time, then the joint refit
+    phases = first.seconds
+    assert {"score test", "candidate refits", "test windows", "joint refit"} <= set(phases), phases
+    assert sum(first.search.phases.values()) <= first.search.seconds
+    assert result.phases == phases
 
 
 def test_improve_keeps_the_refitted_parameters_when_they_were_off(tmp_path):

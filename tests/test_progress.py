@@ -18,7 +18,7 @@ from identification.dataset import write_dataset
 from identification.experiments import Experiment, compile_for, predict
 from twin.cli import main
 from twin.model import load_spec
-from twin.progress import Progress, say
+from twin.progress import Progress, Stopwatch, say, summed
 
 H = 0.005
 COUNT = 2 * math.pi / 4096  # rad per encoder count
@@ -160,3 +160,17 @@ def test_diagnose_refits_show_a_bar_on_a_terminal_and_lines_otherwise(tmp_path, 
     else:
         assert not ESCAPES.search(err)
         assert "%|" not in err
+
+
+def test_a_stopwatch_sums_a_phase_run_twice_and_keeps_one_that_raised():
+    clock = Stopwatch()
+    with clock.phase("a"):
+        pass
+    with pytest.raises(KeyboardInterrupt), clock.phase("b"):
+        raise KeyboardInterrupt
+    first = clock.seconds["a"]
+    with clock.phase("a"):
+        pass
+    assert list(clock.seconds) == ["a", "b"]
+    assert clock.seconds["a"] >= first >= 0.0 and clock.seconds["b"] >= 0.0
+    assert summed([{"x": 1.0, "y": 2.0}, {"y": 3.0, "z": 4.0}]) == {"x": 1.0, "y": 5.0, "z": 4.0}

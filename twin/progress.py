@@ -20,6 +20,8 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from typing import TextIO
 
 STATUS_EVERY = 30.0  # s between two status lines in a log
@@ -112,3 +114,29 @@ class Progress:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class Stopwatch:
+    """Wall seconds of a long task's named phases (``seconds``: name -> seconds, in the order the
+    phases first ran; a phase run again adds to its name)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def phase(self, name: str) -> Iterator[None]:
+        """Time the block under ``name`` (also when it raises: Ctrl-C keeps what ran)."""
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t
+
+
+def summed(phases: Iterable[Mapping[str, float]]) -> dict[str, float]:
+    """Several tasks' phase seconds summed by name (names in the order first seen)."""
+    out: dict[str, float] = {}
+    for p in phases:
+        for name, s in p.items():
+            out[name] = out.get(name, 0.0) + s
+    return out

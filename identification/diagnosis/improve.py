@@ -54,7 +54,7 @@ from identification.experiments import Experiment
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
 from twin.effects import EFFECTS, add_effect
 from twin.parameters import save_model, to_xml
-from twin.progress import say
+from twin.progress import Stopwatch, say, summed
 from twin.reproducible import on_one_blas_thread
 from twin.shapes import copy_shapes
 
@@ -64,8 +64,9 @@ class Round:
     """One round: its ``search``, the joint refit after an accepted effect (or the refit of the
     model's own structure that a ``parameters_off`` decision keeps; None otherwise), the effects
     the backward step removed, the general effects it replaced by the simpler ones they contain
-    (general, simpler, place), the model written (None when nothing was written) and the accepted
-    effect's shape step (identification.diagnosis.shape_step)."""
+    (general, simpler, place), the model written (None when nothing was written), the accepted
+    effect's shape step (identification.diagnosis.shape_step) and the wall seconds of the steps
+    after the search (``phases``: name -> seconds)."""
 
     index: int
     search: Search = field(repr=False)
@@ -74,6 +75,13 @@ class Round:
     model: Path | None = None
     shapes: tuple[ShapeFit, ...] = ()
     simplified: tuple[tuple[str, str, str], ...] = ()
+    phases: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def seconds(self) -> dict[str, float]:
+        """The round's wall seconds by phase: its search's (identification.diagnosis.search.Search.phases),
+        then the steps after an accepted effect."""
+        return {**self.search.phases, **self.phases}
 
     @property
     def kept(self) -> tuple[str, str] | None:
@@ -100,6 +108,11 @@ class Improvement:
     final: Path | None
     interrupted: bool = False
     seconds: float = 0.0
+
+    @property
+    def phases(self) -> dict[str, float]:
+        """Wall seconds by phase summed over the rounds (:attr:`Round.seconds`)."""
+        return summed(r.seconds for r in self.rounds)
 
     @property
     def effects(self) -> tuple[tuple[str, str, float], ...]:
@@ -243,24 +256,30 @@ def improve(
                 if on_round:
                     on_round(rounds[-1])
                 break
-            ahead = diagnosis_data(accepted.spec, experiments)  # the runs chaotic on the new structure
+            clock = Stopwatch()
+            with clock.phase("windows"):
+                ahead = diagnosis_data(accepted.spec, experiments)  # the runs chaotic on the new structure
             same = _names(ahead) == _names(data)
             data = ahead
-            joint = joint_refit(accepted, data, reference=reference, priors=priors, max_nfev=max_nfev, executor=executor,
-                                stated_priors=stated, same_windows=same)  # fmt: skip
-            joint, removed = backward(joint, (accepted.added.effect, accepted.added.joint), data,  # type: ignore[union-attr]
-                                      reference=reference, priors=priors, max_nfev=max_nfev, executor=executor,
-                                      stated_priors=stated)  # fmt: skip
-            joint, simpler = simplified(joint, data, reference=reference, priors=priors, max_nfev=max_nfev,
-                                        executor=executor, stated_priors=stated)  # fmt: skip
+            with clock.phase("joint refit"):
+                joint = joint_refit(accepted, data, reference=reference, priors=priors, max_nfev=max_nfev,
+                                    executor=executor, stated_priors=stated, same_windows=same)  # fmt: skip
+            with clock.phase("backward step"):
+                joint, removed = backward(joint, (accepted.added.effect, accepted.added.joint), data,  # type: ignore[union-attr]
+                                          reference=reference, priors=priors, max_nfev=max_nfev, executor=executor,
+                                          stated_priors=stated)  # fmt: skip
+                joint, simpler = simplified(joint, data, reference=reference, priors=priors, max_nfev=max_nfev,
+                                            executor=executor, stated_priors=stated)  # fmt: skip
             kept = kept_effect((accepted.added.effect, accepted.added.joint), simpler)  # type: ignore[union-attr]
             shaped: tuple[ShapeFit, ...] = ()
             if shapes:
-                joint, shaped = shape_step(joint, kept, data, reference=reference, priors=priors, max_nfev=max_nfev,
-                                           executor=executor, stated_priors=stated)  # fmt: skip
+                with clock.phase("shape step"):
+                    joint, shaped = shape_step(joint, kept, data, reference=reference, priors=priors,
+                                               max_nfev=max_nfev, executor=executor, stated_priors=stated)  # fmt: skip
             final = save_model(joint.spec, out / f"model_{k}_{kept[0]}.xml")  # before anything Ctrl-C could stop
-            joint = tested(joint, data)  # the one refit of these steps looked at on the held-out runs
-            rounds.append(Round(k, s, joint, removed, final, shaped, simpler))
+            with clock.phase("joint refit test windows"):
+                joint = tested(joint, data)  # the one refit of these steps looked at on the held-out runs
+            rounds.append(Round(k, s, joint, removed, final, shaped, simpler, phases=clock.seconds))
             if on_round:
                 on_round(rounds[-1])
             model, null = joint.spec, joint

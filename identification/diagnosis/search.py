@@ -67,7 +67,7 @@ from twin.effects import EFFECTS
 from twin.errors import DatasetError
 from twin.mjwarnings import collected_warnings
 from twin.parameters import to_xml
-from twin.progress import Progress, say
+from twin.progress import Progress, Stopwatch, say
 from twin.reproducible import on_one_blas_thread
 
 REFIT_TOP = 3
@@ -82,7 +82,8 @@ class Search:
     structure, module doc step 4), every candidate's screen (best first), the
     refits (best statistic first; only the accepted one scored on the test windows, module doc
     step 5), the model under test's test-window scores
-    (``current``), the noise floor (rad per joint) and the wall time."""
+    (``current``), the noise floor (rad per joint), the wall time and its split by phase
+    (``phases``: name -> seconds, twin.progress.Stopwatch)."""
 
     decision: Decision
     null: Refit = field(repr=False)
@@ -91,6 +92,7 @@ class Search:
     current: Scores = field(repr=False)
     floor: dict[str, float]
     seconds: float = 0.0
+    phases: dict[str, float] = field(default_factory=dict)
 
     @property
     def accepted(self) -> Refit | None:
@@ -186,28 +188,35 @@ def search(
     cut = sum(1 for e in data.train + data.test if "@" in e.name)
     say(f"diagnose: {len(data.train)} train and {len(data.test)} test runs ({cut} windows of chaotic runs), "
         f"{len(cands)} candidates", quiet=quiet)  # fmt: skip
-    current = current_scores(spec, data, null=null)
+    clock = Stopwatch()
+    with clock.phase("model under test"):
+        current = current_scores(spec, data, null=null)
     ests = estimators(spec, stated_priors=stated)
     ref_xml = to_xml(reference)
     if null is None:
         say("refitting the model's own structure (the null) ...", quiet=quiet)
         tasks = [RefitTask(to_xml(spec), data, ref_xml, priors, max_nfev, e, stated, keep_jacobian=True,
                            from_model=False, start=f"model under test, {e.value}") for e in ests]  # fmt: skip
-        null = best_of(run_refits(executor, tasks))
-    screens = _screens(null, cands, data, executor, quiet)
+        with clock.phase("null refit"):
+            null = best_of(run_refits(executor, tasks))
+    with clock.phase("score test"):
+        screens = _screens(null, cands, data, executor, quiet)
     again = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, initial=null.initial, from_model=False,
                        start=f"the null, refitted as the candidates, {e.value}") for e in ests]  # fmt: skip
     tasks = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, added=sc.candidate,
                        size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)), initial=null.initial,
                        also_without=True, from_model=False)
              for sc in to_refit(screens) for e in ests]  # fmt: skip
-    null, refits = _refits(null, again + tasks, len(ests), executor, quiet)
-    refits = _polished(null, refits, again, executor, quiet)
-    null, refits = _tested(null, refits, data, quiet)
+    with clock.phase("candidate refits"):
+        null, refits = _refits(null, again + tasks, len(ests), executor, quiet)
+    with clock.phase("polish"):
+        refits = _polished(null, refits, again, executor, quiet)
+    with clock.phase("test windows"):
+        null, refits = _tested(null, refits, data, quiet)
     # the same prior terms on both sides: a staged refit (rotpend form) has none
     decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors) if null.prior_z else 0.0)
     return Search(decision=decision, null=null, screens=tuple(screens), refits=tuple(refits), current=current,
-                  floor=dict(data.floor), seconds=time.perf_counter() - t0)  # fmt: skip
+                  floor=dict(data.floor), seconds=time.perf_counter() - t0, phases=clock.seconds)  # fmt: skip
 
 
 def _screens(null: Refit, cands: Sequence[Candidate], data: Data, executor: Executor, quiet: bool) -> list[Screen]:
