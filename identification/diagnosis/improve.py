@@ -4,10 +4,7 @@ Each round is a diagnosis (identification.diagnosis.search). When it names a mis
 
 1. joint refit: every parameter and every effect found so far, from two starts (the accepted
    candidate's refit, and the reference model's values with each effect's size searched within a
-   factor 2 of its refitted one); the lower MAP cost is kept. The first start continues the
-   accepted refit from its end, as a diagnosis alone polishes it (identification.diagnosis.search,
-   step 5), so the round's search leaves that polish out: the sizes improve reports are the joint
-   refit's. A greedy addition from a biased fit leaves the earlier effects and the
+   factor 2 of its refitted one); the lower MAP cost is kept. A greedy addition from a biased fit leaves the earlier effects and the
    parameters where the missing one had pushed them; refitting them all together undoes that.
 2. backward step: every earlier effect is tested again by the same likelihood-ratio test, now that
    the later ones are in, and dropped if the model without it is as good; and every effect that
@@ -251,8 +248,7 @@ def improve(
             if data is None:
                 data = diagnosis_data(model, experiments)  # which runs are chaotic depends on the model
             s = search(model, experiments, reference=reference, priors=priors, effects=effects, executor=executor,
-                       null=null, data=data, max_nfev=max_nfev, stated_priors=stated, polish=False,
-                       quiet=quiet)  # fmt: skip
+                       null=null, data=data, max_nfev=max_nfev, stated_priors=stated, quiet=quiet)  # fmt: skip
             accepted = s.accepted
             if accepted is None or k > max_effects:
                 rounds.append(_last_round(k, s, out))
