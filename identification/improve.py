@@ -77,7 +77,7 @@ def round_dict(r: Round, line: RoundLine) -> dict[str, object]:
         "test_nrmse_before": num(line.before),
         "test_nrmse_after": num(line.after),
         "seconds": r.search.seconds,
-        "phase_seconds": r.seconds,
+        "phase_seconds": r.phase_seconds,
     }  # fmt: skip
 
 

@@ -701,7 +701,7 @@ def test_improve_writes_each_round_and_ctrl_c_keeps_the_finished_ones(tmp_path):
     assert size == pytest.approx(effect_value(truth, "dry_friction", joint="theta2"), rel=0.15)
     assert effect_value(load_spec(first.model), "dry_friction", joint="theta2") == pytest.approx(size)
     # the round's time split by phase: the search's phases within its wall time, then the joint refit
-    phases = first.seconds
+    phases = first.phase_seconds
     assert {"score test", "candidate refits", "test windows", "joint refit"} <= set(phases), phases
     assert sum(first.search.phases.values()) <= first.search.seconds
     assert result.phases == phases

@@ -168,9 +168,9 @@ def test_a_stopwatch_sums_a_phase_run_twice_and_keeps_one_that_raised():
         pass
     with pytest.raises(KeyboardInterrupt), clock.phase("b"):
         raise KeyboardInterrupt
-    first = clock.seconds["a"]
+    first = clock.phases["a"]
     with clock.phase("a"):
         pass
-    assert list(clock.seconds) == ["a", "b"]
-    assert clock.seconds["a"] >= first >= 0.0 and clock.seconds["b"] >= 0.0
+    assert list(clock.phases) == ["a", "b"]
+    assert clock.phases["a"] >= first >= 0.0 and clock.phases["b"] >= 0.0
     assert summed([{"x": 1.0, "y": 2.0}, {"y": 3.0, "z": 4.0}]) == {"x": 1.0, "y": 5.0, "z": 4.0}

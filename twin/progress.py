@@ -117,11 +117,11 @@ class Progress:
 
 
 class Stopwatch:
-    """Wall seconds of a long task's named phases (``seconds``: name -> seconds, in the order the
+    """Wall seconds of a long task's named phases (``phases``: name -> seconds, in the order the
     phases first ran; a phase run again adds to its name)."""
 
     def __init__(self) -> None:
-        self.seconds: dict[str, float] = {}
+        self.phases: dict[str, float] = {}
 
     @contextmanager
     def phase(self, name: str) -> Iterator[None]:
@@ -130,7 +130,7 @@ class Stopwatch:
         try:
             yield
         finally:
-            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t
+            self.phases[name] = self.phases.get(name, 0.0) + time.perf_counter() - t
 
 
 def summed(phases: Iterable[Mapping[str, float]]) -> dict[str, float]:

@@ -78,7 +78,7 @@ class Round:
     phases: dict[str, float] = field(default_factory=dict)
 
     @property
-    def seconds(self) -> dict[str, float]:
+    def phase_seconds(self) -> dict[str, float]:
         """The round's wall seconds by phase: its search's (identification.diagnosis.search.Search.phases),
         then the steps after an accepted effect."""
         return {**self.search.phases, **self.phases}
@@ -111,8 +111,8 @@ class Improvement:
 
     @property
     def phases(self) -> dict[str, float]:
-        """Wall seconds by phase summed over the rounds (:attr:`Round.seconds`)."""
-        return summed(r.seconds for r in self.rounds)
+        """Wall seconds by phase summed over the rounds (:attr:`Round.phase_seconds`)."""
+        return summed(r.phase_seconds for r in self.rounds)
 
     @property
     def effects(self) -> tuple[tuple[str, str, float], ...]:
@@ -279,7 +279,7 @@ def improve(
             final = save_model(joint.spec, out / f"model_{k}_{kept[0]}.xml")  # before anything Ctrl-C could stop
             with clock.phase("joint refit test windows"):
                 joint = tested(joint, data)  # the one refit of these steps looked at on the held-out runs
-            rounds.append(Round(k, s, joint, removed, final, shaped, simpler, phases=clock.seconds))
+            rounds.append(Round(k, s, joint, removed, final, shaped, simpler, phases=clock.phases))
             if on_round:
                 on_round(rounds[-1])
             model, null = joint.spec, joint

@@ -216,7 +216,7 @@ def search(
     # the same prior terms on both sides: a staged refit (rotpend form) has none
     decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors) if null.prior_z else 0.0)
     return Search(decision=decision, null=null, screens=tuple(screens), refits=tuple(refits), current=current,
-                  floor=dict(data.floor), seconds=time.perf_counter() - t0, phases=clock.seconds)  # fmt: skip
+                  floor=dict(data.floor), seconds=time.perf_counter() - t0, phases=clock.phases)  # fmt: skip
 
 
 def _screens(null: Refit, cands: Sequence[Candidate], data: Data, executor: Executor, quiet: bool) -> list[Screen]:
