@@ -131,12 +131,12 @@ def run_demo(
     with steps.step("compare", "[3/6] compare the identified model with the data"):
         spec = load_spec(fitted)
         first = compare(spec, experiments, model_name="identified", initial="rest")
-    with steps.step("diagnose", "[4/6] improve: diagnose, add the missing effect, refit, again"):
+    with steps.step("diagnose", "[4/6] improve: diagnose, add the missing effect, refit, again", status="improve"):
         rounds_done, comparisons, sections, spec, final, first_x0, phases = _improve_phase(
             spec, experiments, first, out, fitted, rounds=rounds, workers=workers, max_nfev=max_nfev, quiet=quiet)
     with steps.step("control", "[5/6] LQR and PID on the final twin, MCAP logs, replay"):
         control, traces, replay = _control_phase(spec, final, out)
-    with steps.step("total", "[6/6] report", since_start=True):
+    with steps.step("total", "[6/6] report", status="report", since_start=True):
         truth = _truth(data)
         found = _found_section(rounds_done, first, first_x0, fitted.name, hidden, truth_paths(data)[0].name)
         report = write_report(out / "report.html",
@@ -162,11 +162,11 @@ class _Steps:
         self.bar = Progress("demo", total=6, quiet=quiet, unit="step")
 
     @contextmanager
-    def step(self, key: str, message: str, *, since_start: bool = False):
-        """Announce ``message``, run the block, record its seconds under ``key`` (or the seconds
-        since the first step, ``since_start``)."""
+    def step(self, key: str, message: str, *, status: str | None = None, since_start: bool = False):
+        """Announce ``message`` (the bar's status ``status``, default ``key``), run the block, record
+        its seconds under ``key`` (or the seconds since the first step, ``since_start``)."""
         _say(message, since=self.t0, quiet=self.quiet)
-        self.bar.update(0, status=key)
+        self.bar.update(0, status=status or key)
         t = self.t0 if since_start else time.perf_counter()
         yield
         self.seconds[key] = time.perf_counter() - t
