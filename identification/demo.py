@@ -266,9 +266,9 @@ def _rounds(result, experiments, first, out: Path, sections: list, fitted: Path,
     steps, comparisons, current, spec, path = [], [first], first, load_spec(fitted), fitted
     held_out = iter(held)
     for r in result.rounds:
-        sections.append(search_section(r.search, out, prefix=f"round{r.index}",
+        d = r.decision
+        sections.append(search_section(r.search, out, prefix=f"round{r.index}", decision=d,
                                        heading=f"Round {r.index}: which physical effect is missing"))  # fmt: skip
-        d = r.search.decision
         if r.joint is None:
             steps.append(Step(None, "", 0.0, current.mean_nrmse("test"), current.mean_nrmse("test"), describe(d), None,
                               current.mean_nrmse("train")))  # fmt: skip

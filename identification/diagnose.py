@@ -30,6 +30,7 @@ import numpy as np
 from identification import residuals as res
 from identification.compare import Comparison, HeldOutNRMSE, compare, held_out_line, held_out_nrmse, open_loop
 from identification.diagnosis.search import Search
+from identification.diagnosis.select import Decision
 from identification.diagnosis.text import describe, implausible_note
 from identification.experiments import Experiment
 from twin.effects import EFFECTS
@@ -543,8 +544,9 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
 
 
 def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose",
-                   heading: str = "Which physical effect is missing"):  # fmt: skip
-    """The report section of a search: the decision, the refits and a card for the accepted effect."""
+                   heading: str = "Which physical effect is missing", decision: Decision | None = None):  # fmt: skip
+    """The report section of a search: the decision (``decision``, default the search's: an improve
+    round's reports the joint refit's size), the refits and a card for the accepted effect."""
     from identification import plots
     from identification.diagnosis.select import statistic_of
     from identification.report import MSE_NOISE, Card, Section, Table, effect_place
@@ -553,11 +555,11 @@ def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose",
     rows += [[r.label, f"{r.value:.4g} {r.added.unit}", f"{statistic_of(r, found.null):.1f}",  # type: ignore[union-attr]
               f"{r.test_mse:.2f}" if r.test is not None else "-"]
              for r in found.refits]  # fmt: skip
+    decision = decision if decision is not None else found.decision
     cards = []
-    accepted = found.accepted
-    if accepted is not None:
-        card = EFFECTS[accepted.added.effect]  # type: ignore[union-attr]
-        cards.append(Card(title=f"{effect_place(card.name, accepted.added.joint)}: {accepted.value:.4g} {card.unit}",  # type: ignore[union-attr]
+    if decision.missing:
+        card = EFFECTS[decision.effect]  # type: ignore[index]
+        cards.append(Card(title=f"{effect_place(card.name, decision.joint)}: {decision.size:.4g} {card.unit}",
                           entries=[("Effect", card.title), ("Physics", card.physics),
                                    ("Signature in data", card.signature), ("In the MJCF", card.mjcf)],
                           highlight=True))  # fmt: skip
@@ -575,7 +577,7 @@ def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose",
             "sample's squared residual over the noise variance, averaged) is filled for the null and the accepted "
             "refit, the two the decision reads on the test runs; the decision reads the median over signals of each "
             "one's mean, which one run the model misses does not dominate."]  # fmt: skip
-    return Section(heading=heading, verdict=describe(found.decision), text=text,
+    return Section(heading=heading, verdict=describe(decision), text=text,
                    tables=[Table(["candidate", "size", "LR", MSE_NOISE], rows)], cards=cards, images=images)  # fmt: skip
 
 

@@ -48,8 +48,8 @@ def round_lines(result: Improvement, spec: mujoco.MjSpec, experiments) -> list[R
     out = []
     for r in result.rounds:
         after = held_out_nrmse(r.joint.spec, experiments).nrmse if r.joint is not None else math.nan
-        note = " ".join(n for n in (implausible_note(r.search.decision), shape_note(r.shapes)) if n)
-        out.append(RoundLine(r.index, describe(r.search.decision) + (f" {note}" if note else ""),
+        note = " ".join(n for n in (implausible_note(r.decision), shape_note(r.shapes)) if n)
+        out.append(RoundLine(r.index, describe(r.decision) + (f" {note}" if note else ""),
                              str(r.model) if r.model else "", before, after,
                              tuple(f"{n}@{j}" for n, j in r.removed),
                              tuple((f"{g}@{j}", f"{n}@{j}") for g, n, j in r.simplified)))  # fmt: skip
@@ -58,7 +58,7 @@ def round_lines(result: Improvement, spec: mujoco.MjSpec, experiments) -> list[R
 
 
 def round_dict(r: Round, line: RoundLine) -> dict[str, object]:
-    d = r.search.decision
+    d = r.decision
     num = lambda x: float(x) if math.isfinite(x) else None  # noqa: E731
     return {
         "round": r.index,

@@ -559,10 +559,10 @@ def test_hidden_effects_are_found_by_improve(tmp_path, hidden):
     exps, truth, model = _lab(tmp_path, effects, seed=31, joints=joints)
     result = improve(model, exps, out=tmp_path / "rounds", max_effects=len(hidden), quiet=True)
     found = {(n, j): v for n, j, v in result.effects}
-    assert set(found) == {(k, j) for k, (j, _) in hidden.items()}, [r.search.decision for r in result.rounds]
+    assert set(found) == {(k, j) for k, (j, _) in hidden.items()}, [r.decision for r in result.rounds]
     for (name, joint), v in found.items():
         assert v == pytest.approx(effect_value(truth, name, joint=joint), rel=0.15), (name, v)
-    last = result.rounds[-1].search.decision
+    last = result.rounds[-1].decision
     assert last.reason in (Reason.AT_NOISE_FLOOR, Reason.PARAMETERS_OFF) and last.mse <= last.floor_band, last
 
 
@@ -584,12 +584,12 @@ def test_a_light_rotor_behind_a_backlash_is_fitted_at_the_timestep_it_needs(tmp_
     result = improve(model, list(load_dataset(out).experiments), out=tmp_path / "rounds", max_effects=1, quiet=True,
                      shapes=True)  # fmt: skip
     first = result.rounds[0]
-    assert (first.search.decision.effect, first.search.decision.joint) == ("backlash", "theta1"), first.search.decision
+    assert (first.decision.effect, first.decision.joint) == ("backlash", "theta1"), first.decision
     assert dict(((n, j), v) for n, j, v in result.effects)[("backlash", "theta1")] == pytest.approx(0.03, rel=0.15)
     fit = first.shapes[0]
     assert fit.kept and fit.timestep <= 0.0025 / 2 * (1 + 1e-9), fit  # 0.0045 needs h / 2, 0.003 h / 3
     assert shape_value(first.joint.spec, shape_of("backlash", "rotor"), joint="theta1") == pytest.approx(rotor, rel=0.15)
-    assert result.rounds[-1].search.decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].search.decision
+    assert result.rounds[-1].decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].decision
 
 
 @pytest.mark.slow
@@ -607,13 +607,13 @@ def test_a_stribeck_velocity_not_the_librarys_is_fitted_by_the_shape_step(tmp_pa
     result = improve(model, list(load_dataset(out).experiments), out=tmp_path / "rounds", max_effects=1, quiet=True,
                      shapes=True)  # fmt: skip
     first = result.rounds[0]
-    assert (first.search.decision.effect, first.search.decision.joint) == ("static_friction", "theta2"), first.search.decision
-    assert first.search.decision.size == pytest.approx(1.5e-3, rel=0.15)
+    assert (first.decision.effect, first.decision.joint) == ("static_friction", "theta2"), first.decision
+    assert first.decision.size == pytest.approx(1.5e-3, rel=0.15)
     fits = {f.label: f for f in first.shapes}
     assert fits["static_friction.stribeck@theta2"].kept
     assert fits["static_friction.stribeck@theta2"].value == pytest.approx(0.4, rel=0.15)
     assert not fits["static_friction.deflection@theta2"].kept, fits
-    assert result.rounds[-1].search.decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].search.decision
+    assert result.rounds[-1].decision.reason is Reason.AT_NOISE_FLOOR, result.rounds[-1].decision
 
 
 _ROUNDS_SCRIPT = """
@@ -630,8 +630,8 @@ def main():
     with LocalExecutor(workers) as ex:
         result = improve(load_spec(model), exps, out=out, reference=load_spec(), stated_priors=False, executor=ex,
                          quiet=True)
-    print(json.dumps([[r.search.decision.reason.value, r.search.decision.effect, r.search.decision.joint,
-                       r.search.decision.size, r.search.decision.interval] for r in result.rounds]))
+    print(json.dumps([[r.decision.reason.value, r.decision.effect, r.decision.joint,
+                       r.decision.size, r.decision.interval] for r in result.rounds]))
 
 if __name__ == "__main__":
     main()
@@ -694,12 +694,14 @@ def test_improve_writes_each_round_and_ctrl_c_keeps_the_finished_ones(tmp_path):
                      max_effects=2, max_nfev=5, quiet=True, on_round=stop)  # fmt: skip
     assert result.interrupted and len(result.rounds) == 1 and seen == list(result.rounds)
     (first,) = result.rounds
-    assert first.search.decision.missing and first.search.decision.effect == "dry_friction"
+    assert first.decision.missing and first.decision.effect == "dry_friction"
     assert first.model is not None and first.model.is_file() and result.final == first.model
     assert first.model.name == "model_1_dry_friction.xml"
     size = dict(((n, j), v) for n, j, v in result.effects)[("dry_friction", "theta2")]
     assert size == pytest.approx(effect_value(truth, "dry_friction", joint="theta2"), rel=0.15)
     assert effect_value(load_spec(first.model), "dry_friction", joint="theta2") == pytest.approx(size)
+    lo, hi = first.decision.interval  # the joint refit's, every effect's standard error from its Jacobian
+    assert first.decision.size == size and lo < size < hi and first.joint.effect_stderr.keys() == {"dry_friction@theta2"}
     # the round's time split by phase: the search's phases within its wall time, then the joint refit
     phases = first.phase_seconds
     assert {"score test", "candidate refits", "test windows", "joint refit"} <= set(phases), phases
@@ -775,7 +777,7 @@ def test_a_delay_the_identification_absorbs_is_named_under_the_published_priors(
     assert len(exps) == 29
     fitted = identify(load_spec(), exps, quiet=True, tables=False).spec
     result = improve(fitted, exps, out=tmp_path / "rounds", reference=load_spec(), max_effects=1, quiet=True)
-    first = result.rounds[0].search.decision
+    first = result.rounds[0].decision
     assert (first.reason, first.effect, first.joint) == (Reason.EFFECT_MISSING, "delay", "motor"), first
     assert first.size == pytest.approx(delay, rel=0.15)
     assert "inertia@link1" in dict(first.implausible), first.implausible
@@ -884,6 +886,30 @@ def test_a_round_keeps_the_simpler_effect_the_backward_step_put_in_place_of_the_
     assert round_of(missing, (("static_friction", "dry_friction", "theta1"),)).kept == ("static_friction", "theta2")
     off = Decision(Reason.PARAMETERS_OFF, 30.0, 25.0, 5.0, 1.4)
     assert round_of(off).kept is None
+
+
+def test_a_round_reports_the_size_and_interval_of_the_joint_refit_it_wrote():
+    """Round.decision: the test's reason and statistic, the accepted effect's size, 95 % interval
+    and held-out residual those of the joint refit (the model written, which continues the
+    candidate's budget-stopped refit); the search's own when the backward step replaced the
+    accepted effect by a simpler one (the joint refit has no size of it)."""
+    from dataclasses import replace
+
+    from identification.diagnosis.improve import Round
+    from identification.diagnosis.search import Search
+
+    decision = Decision(Reason.EFFECT_MISSING, 40.0, 9.0, 5.0, 1.4, effect="backlash", joint="theta1", size=0.0277,
+                        interval=(0.0276, 0.0278), after_mse=1.3, after_band=1.1)  # fmt: skip
+    search = Search(decision=decision, null=_refit(None, None, train=1.0), screens=(), refits=(),
+                    current=_scores(1.0), floor={})  # fmt: skip
+    joint = replace(_refit(None, None, train=1.0, test=1.0), effects=(("backlash", "theta1", 0.0303),),
+                    effect_stderr={"backlash@theta1": 1e-3})  # fmt: skip
+    d = Round(1, search, joint=joint).decision
+    assert (d.reason, d.effect, d.joint, d.statistic) == (Reason.EFFECT_MISSING, "backlash", "theta1", 40.0)
+    assert d.size == 0.0303 and d.interval == pytest.approx((0.0303 - 1.96e-3, 0.0303 + 1.96e-3), rel=1e-3)
+    assert d.after_mse == pytest.approx(1.0) and not d.above_floor_after
+    simpler = Round(1, search, joint=joint, simplified=(("backlash", "dry_friction", "theta1"),))
+    assert simpler.decision == decision
 
 
 @pytest.mark.parametrize("estimator", ["staged", "map"])

@@ -4,7 +4,10 @@ Each round is a diagnosis (identification.diagnosis.search). When it names a mis
 
 1. joint refit: every parameter and every effect found so far, from two starts (the accepted
    candidate's refit, and the reference model's values with each effect's size searched within a
-   factor 2 of its refitted one); the lower MAP cost is kept. A greedy addition from a biased fit leaves the earlier effects and the
+   factor 2 of its refitted one); the lower MAP cost is kept. The first start continues the
+   accepted refit from its end, as a diagnosis alone polishes it (identification.diagnosis.search,
+   step 5), so the round's search leaves that polish out: the sizes improve reports are the joint
+   refit's. A greedy addition from a biased fit leaves the earlier effects and the
    parameters where the missing one had pushed them; refitting them all together undoes that.
 2. backward step: every earlier effect is tested again by the same likelihood-ratio test, now that
    the later ones are in, and dropped if the model without it is as good; and every effect that
@@ -30,7 +33,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import mujoco
@@ -48,7 +51,7 @@ from identification.diagnosis.refit import (
     tested,
 )
 from identification.diagnosis.search import Search, diagnosis_data, search
-from identification.diagnosis.select import Reason, critical, lr_statistic
+from identification.diagnosis.select import Decision, Reason, critical, floor_band, lr_statistic
 from identification.diagnosis.shape_step import ShapeFit, shape_step
 from identification.experiments import Experiment
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
@@ -82,6 +85,19 @@ class Round:
         """The round's wall seconds by phase: its search's (identification.diagnosis.search.Search.phases),
         then the steps after an accepted effect."""
         return {**self.search.phases, **self.phases}
+
+    @property
+    def decision(self) -> Decision:
+        """The search's decision, its effect's size, interval and held-out residual those of the
+        joint refit (the model written) when the round kept the accepted effect: the test decides
+        on the candidate's refit, which stops on its iteration budget; the joint refit continues it
+        (module doc, step 1). As the search's otherwise."""
+        d = self.search.decision
+        if self.joint is None or not d.missing or self.kept != (d.effect, d.joint) or self.joint.test is None:
+            return d
+        size = dict(((n, j), v) for n, j, v in self.joint.effects)[self.kept]
+        return replace(d, size=size, interval=self.joint.effect_interval(*self.kept),
+                       after_mse=self.joint.test.median_mse, after_band=floor_band(self.joint.test))  # fmt: skip
 
     @property
     def kept(self) -> tuple[str, str] | None:
@@ -248,7 +264,8 @@ def improve(
             if data is None:
                 data = diagnosis_data(model, experiments)  # which runs are chaotic depends on the model
             s = search(model, experiments, reference=reference, priors=priors, effects=effects, executor=executor,
-                       null=null, data=data, max_nfev=max_nfev, stated_priors=stated, quiet=quiet)  # fmt: skip
+                       null=null, data=data, max_nfev=max_nfev, stated_priors=stated, polish=False,
+                       quiet=quiet)  # fmt: skip
             accepted = s.accepted
             if accepted is None or k > max_effects:
                 rounds.append(_last_round(k, s, out))

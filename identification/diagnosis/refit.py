@@ -58,7 +58,9 @@ class Refit:
     test (None unless asked for). ``shapes``: every effect shape in the fitted model (label
     "effect.name@joint", value; twin.shapes) and ``timestep`` its integrator's step (s).
     ``without``: this refit's model with its added effect removed, a fit of the model's own
-    structure (:func:`without_added`; None unless the task asked for it).
+    structure (:func:`without_added`; None unless the task asked for it). ``effect_stderr``: the
+    standard error of every effect's size by label "effect@place" (only of those the fit's last
+    Jacobian covered: every effect of a refit with ``keep_jacobian``).
     """
 
     added: Candidate | None
@@ -80,6 +82,7 @@ class Refit:
     shapes: tuple[tuple[str, float], ...] = ()
     timestep: float = math.nan
     without: Refit | None = field(default=None, repr=False)
+    effect_stderr: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.cost) or self.cost < 0:
@@ -105,6 +108,13 @@ class Refit:
     def interval(self, z: float = 1.959963984540054) -> tuple[float, float]:
         """The added effect's (low, high) interval at ``z`` standard errors (NaN without one)."""
         return (self.value - z * self.stderr, self.value + z * self.stderr)
+
+    def effect_interval(self, effect: str, place: str, z: float = 1.959963984540054) -> tuple[float, float]:
+        """The (low, high) interval at ``z`` standard errors of the size of ``effect`` on ``place``
+        in this refit's model (NaN when the fit gave it no standard error)."""
+        value = dict(((n, j), v) for n, j, v in self.effects).get((effect, place), math.nan)
+        se = self.effect_stderr.get(f"{effect}@{place}", math.nan)
+        return (value - z * se, value + z * se)
 
 
 def tested(refit: Refit, data: Data, *, nthread: int = 2) -> Refit:
@@ -576,7 +586,8 @@ def without_added(result: Refit, data: Data, *, reference: mujoco.MjSpec, priors
     with collected_warnings():
         states = states_fitted(spec, data, initial, nthread=nthread)
     train = score(data.train, states.predictions, data.floor)
-    out = replace(result, added=None, value=math.nan, stderr=math.nan, train=train, test=None, cost=train.chi2,
+    out = replace(result, added=None, value=math.nan, stderr=math.nan, effect_stderr={}, train=train, test=None,
+                  cost=train.chi2,
                   prior_z={}, xml=to_xml(spec), initial=tuple(states.initial), jacobian=None, residual=None,
                   effects=tuple((n, j, float(v)) for n, j, v in effects_present(spec)),
                   start=f"{result.start}, without {result.added.label}")  # type: ignore[union-attr]  # fmt: skip
@@ -631,11 +642,12 @@ def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, ad
     key = added.label if added is not None else None
     rig = {p.name for p in params if p.name.split("@")[0] not in EFFECTS}
     train = score(data.train, result.predictions, data.floor)
+    effects = tuple((n, j, float(v)) for n, j, v in effects_present(fitted))
     return Refit(
         added=added,
         value=float(result.values.get(key, math.nan)) if key else math.nan,
         stderr=float(result.stderr.get(key, math.nan)) if key else math.nan,
-        effects=tuple((n, j, float(v)) for n, j, v in effects_present(fitted)),
+        effects=effects,
         parameters={n: float(v) for n, v in result.values.items() if n in rig},
         prior_z=dict(result.prior_z),
         ratio={p.name: float(result.values[p.name]) / p.value for p in params if p.name in rig and p.value > 0},
@@ -649,4 +661,5 @@ def _scored(result: FitResult, params: Sequence[FitParameter], data: Data, *, ad
         residual=result.residual,
         shapes=tuple((shape.label(joint), float(v)) for shape, joint, v in shapes_present(fitted)),
         timestep=float(fitted.option.timestep),
+        effect_stderr={f"{n}@{j}": float(result.stderr[f"{n}@{j}"]) for n, j, _ in effects if f"{n}@{j}" in result.stderr},
     )

@@ -171,6 +171,7 @@ def search(
     max_nfev: int = 8,
     start_sizes: Mapping[str, float] | None = None,
     stated_priors: bool | None = None,
+    polish: bool = True,
     quiet: bool = False,
 ) -> Search:
     """One diagnosis round on ``spec`` (module doc). ``reference``: the model whose values the
@@ -178,7 +179,9 @@ def search(
     data (the previous round's joint refit); ``candidates`` or ``effects`` restrict the search;
     ``start_sizes`` gives a refit's start size by candidate label instead of the screen's;
     ``stated_priors`` (default: whether ``reference`` is given) selects the estimators
-    (identification.diagnosis.refit.estimators)."""
+    (identification.diagnosis.refit.estimators); ``polish=False`` leaves out the accepted refit's
+    refit from its own end (module doc, step 5) for a caller that refits it from there anyway
+    (identification.diagnosis.improve's joint refit)."""
     t0 = time.perf_counter()
     stated = reference is not None if stated_priors is None else stated_priors
     reference = reference if reference is not None else spec
@@ -209,8 +212,9 @@ def search(
              for sc in to_refit(screens) for e in ests]  # fmt: skip
     with clock.phase("candidate refits"):
         null, refits = _refits(null, again + tasks, len(ests), executor, quiet)
-    with clock.phase("polish"):
-        refits = _polished(null, refits, again, executor, quiet)
+    if polish:
+        with clock.phase("polish"):
+            refits = _polished(null, refits, again, executor, quiet)
     with clock.phase("test windows"):
         null, refits = _tested(null, refits, data, quiet)
     # the same prior terms on both sides: a staged refit (rotpend form) has none
