@@ -317,7 +317,23 @@ def summary_lines(d: Diagnosis) -> list[str]:
     lines = [f"verdict: {d.verdict}", ""]
     if d.test_nrmse is not None:
         lines[1:1] = [f"model under test: {held_out_line(d.test_nrmse)}"]
-    lines.append("where it fails (RMS residual, rad):")
+    lines += _where_lines(d) + _evidence_lines(d)
+    lines.append("")
+    lines += _residual_test_lines(d)
+    if d.search is not None:
+        lines += search_lines(d.search)
+    for sp in d.sparse:
+        terms = ", ".join(f"{t.coefficient:+.3g} {t.name}" for t in sp.terms)
+        lines.append("")
+        lines.append(
+            f"sparse regression of the {sp.joint} acceleration residual: {terms} (explains {100 * sp.explained:.0f}%)"
+        )
+    return lines
+
+
+def _where_lines(d: Diagnosis) -> list[str]:
+    """Where the residual is largest: by experiment and signal, then by kind of run."""
+    lines = ["where it fails (RMS residual, rad):"]
     for c in d.breakdown.cells[:6]:
         lines.append(
             f"  {c.experiment:<20} {c.split:<5} {c.signal:<7} {c.rms:.4f}  worst 1 s window "
@@ -325,6 +341,13 @@ def summary_lines(d: Diagnosis) -> list[str]:
         )
     for kind, v in sorted(d.breakdown.by_kind.items(), key=lambda kv: -kv[1]):
         lines.append(f"  by kind {kind:<11} {v:.4f}")
+    return lines
+
+
+def _evidence_lines(d: Diagnosis) -> list[str]:
+    """What the residual correlates with: velocity reversals, the sensors' bands and dead zones,
+    the state and command bins, the free swings' decay laws, the input's cross-correlation."""
+    lines = []
     for joint, w in d.reversals:
         lines.append(
             f"  {joint}: residual near velocity reversals {w.ratio:.2f}x elsewhere ({w.events} reversals)"
@@ -352,8 +375,11 @@ def summary_lines(d: Diagnosis) -> list[str]:
             f"  input cross-correlation peak at lag {d.delay.lag} ({1000 * d.delay.seconds:.0f} ms), "
             f"{abs(d.delay.peak) / d.delay.band:.1f}x the 99% band"
         )
-    lines.append("")
-    lines.append("residual tests (driven runs; 99% band, lags +-25):")
+    return lines
+
+
+def _residual_test_lines(d: Diagnosis) -> list[str]:
+    lines = ["residual tests (driven runs; 99% band, lags +-25):"]
     for label, t, mem in d.tests:
         extra = (
             f", model error model falsifies {100 * mem.falsified_fraction:.0f}% of 0-100 Hz" if mem else ""
@@ -361,14 +387,6 @@ def summary_lines(d: Diagnosis) -> list[str]:
         lines.append(
             f"  {label:<24} autocorr outside {100 * t.auto_outside:3.0f}%  cross outside {100 * t.cross_outside:3.0f}%"
             f" (peak lag {t.cross_peak_lag}){extra}"
-        )
-    if d.search is not None:
-        lines += search_lines(d.search)
-    for sp in d.sparse:
-        terms = ", ".join(f"{t.coefficient:+.3g} {t.name}" for t in sp.terms)
-        lines.append("")
-        lines.append(
-            f"sparse regression of the {sp.joint} acceleration residual: {terms} (explains {100 * sp.explained:.0f}%)"
         )
     return lines
 
@@ -487,10 +505,44 @@ def search_dict(found: Search) -> dict[str, object]:
 
 def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
     """Report sections (with plots written to ``out_dir``) for a diagnosis."""
-    from identification import plots
     from identification.report import Section, Table
 
     sections = []
+    images = _evidence_images(d, out_dir, prefix)
+    where_rows = [
+        [
+            c.experiment,
+            c.split,
+            c.signal,
+            f"{c.rms:.4f}",
+            f"{c.worst_window[0]:.1f}-{c.worst_window[1]:.1f}",
+            f"{c.worst_rms:.4f}",
+        ]
+        for c in d.breakdown.cells[:12]
+    ]
+    sections.append(
+        Section(
+            heading="Where the model fails",
+            text=[line.strip() for line in _evidence_lines(d)],
+            tables=[
+                Table(
+                    ["experiment", "split", "signal", "RMS (rad)", "worst window (s)", "worst RMS"],
+                    where_rows,
+                    caption="largest residuals first",
+                )
+            ],
+            images=images,
+        )
+    )
+    if d.search is not None:
+        sections.append(search_section(d.search, out_dir, prefix=prefix))
+    return sections
+
+
+def _evidence_images(d: Diagnosis, out_dir: Path, prefix: str) -> list[tuple[Path, str]]:
+    """The evidence's plots (binned residual, decay envelopes, residual tests) with their captions."""
+    from identification import plots
+
     images = []
     if d.binned:
         images.append(
@@ -513,34 +565,7 @@ def report_sections(d: Diagnosis, out_dir: Path, *, prefix: str = "diagnose"):
                 "residual tests: autocorrelation, input cross-correlation (99% band shaded), model error model",
             )
         )
-    where_rows = [
-        [
-            c.experiment,
-            c.split,
-            c.signal,
-            f"{c.rms:.4f}",
-            f"{c.worst_window[0]:.1f}-{c.worst_window[1]:.1f}",
-            f"{c.worst_rms:.4f}",
-        ]
-        for c in d.breakdown.cells[:12]
-    ]
-    sections.append(
-        Section(
-            heading="Where the model fails",
-            text=summary_lines(d)[2 : summary_lines(d).index("")] if "" in summary_lines(d)[2:] else [],
-            tables=[
-                Table(
-                    ["experiment", "split", "signal", "RMS (rad)", "worst window (s)", "worst RMS"],
-                    where_rows,
-                    caption="largest residuals first",
-                )
-            ],
-            images=images,
-        )
-    )
-    if d.search is not None:
-        sections.append(search_section(d.search, out_dir, prefix=prefix))
-    return sections
+    return images
 
 
 def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose",

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from identification.dataset import load_dataset
-from identification.diagnose import as_dict, diagnose, sparse_discrepancy, summary_lines
+from identification.diagnose import as_dict, diagnose, report_sections, sparse_discrepancy, summary_lines
 from identification.diagnosis.candidate import Candidate, candidates_for
 from identification.diagnosis.executor import Executor
 from identification.diagnosis.noise import Scores, noise_floor, score
@@ -479,6 +479,8 @@ def test_diagnose_reports_evidence_without_candidates(tmp_path):
     text = "\n".join(summary_lines(d))
     assert "flat readings" in text
     assert as_dict(d)["verdict"] == "candidates not evaluated"
+    (where,) = report_sections(d, tmp_path)  # the report says what the text says about the dead zone
+    assert any(line.startswith("theta2: flat readings") for line in where.text), where.text
 
 
 # -- the full matrix (slow) ----------------------------------------------------------------------
