@@ -235,22 +235,7 @@ def run(args: argparse.Namespace) -> int:
     save_model(added.spec, out)
     mujoco.MjModel.from_xml_path(str(out))  # the written file loads in plain mujoco
     if args.report:
-        from identification.compare import comparison_section
-        from identification.plots import plot_before_after
-        from identification.report import Section, write_report
-
-        rep = Path(args.report)
-        rep.mkdir(parents=True, exist_ok=True)
-        images = plot_before_after(added.before, added.after, rep)
-        page = write_report(
-            rep / "add_effect.html",
-            title=f"rotpend add-effect {args.name}",
-            sections=[
-                Section(heading="Before and after", text=[_headline(added)], images=images),
-                comparison_section(added.after, heading="After: model with the effect"),
-            ],
-        )
-        print(f"report: {page}", file=sys.stderr)
+        print(f"report: {_write_report(Path(args.report), added)}", file=sys.stderr)
     if args.json:
         print(json.dumps(added.as_dict(), indent=2))
     else:
@@ -261,6 +246,24 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {out}")
         print("note: rotpend crosscheck compares with the analytic model, which lacks this effect")
     return EXIT_ROSE if added.outcome is Outcome.ROSE else 0
+
+
+def _write_report(folder: Path, added: AddedEffect) -> Path:
+    """The before/after page of ``added`` in ``folder`` (created), its plots beside it."""
+    from identification.compare import comparison_section
+    from identification.plots import plot_before_after
+    from identification.report import Section, write_report
+
+    folder.mkdir(parents=True, exist_ok=True)
+    images = plot_before_after(added.before, added.after, folder)
+    return write_report(
+        folder / "add_effect.html",
+        title=f"rotpend add-effect {added.effect}",
+        sections=[
+            Section(heading="Before and after", text=[_headline(added)], images=images),
+            comparison_section(added.after, heading="After: model with the effect"),
+        ],
+    )
 
 
 def _headline(added: AddedEffect) -> str:

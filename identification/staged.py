@@ -610,18 +610,8 @@ def identify(
     opts = _StageOptions(max_nfev=max_nfev, polish_nfev=polish_nfev, nthread=nthread, quiet=quiet, weights=weights,
                          stage_intervals=stage_intervals, fresh_intervals=fresh_intervals,
                          polished=any(row[1] == "polish" for row in plan), last=plan[-1][0] if plan else "")  # fmt: skip
-    for title, group, exps, base in plan:
-        if not exps:
-            run.skipped.append((title, f"no {_KINDS[group]}"))
-            continue
-        coords = functools.partial(_stage_coordinates, base=base, group=group, shapes=tuple(shapes))
-        _stage(run, title, group, exps, coords, opts, polish_start=polish_start)
-        if run.interrupted:
-            break
-        if mirror and title.startswith("stage 4") and reference not in ("P1", "tau_e"):
-            _mirror_rounds(run, title, exps, coords, prior, opts)
-            if run.interrupted:
-                break
+    _run_plan(run, plan, opts, shapes=tuple(shapes), polish_start=polish_start,
+              mirror=mirror and reference not in ("P1", "tau_e"), prior=prior)  # fmt: skip
     fit_tables = _fit_tables(run, experiments, nthread=nthread, quiet=quiet) if tables and not run.interrupted else ()
     ident = read_identifiable(run.current)
     return IdentifyResult(
@@ -639,6 +629,24 @@ def identify(
         interrupted_at=run.interrupted_at,
         skipped=tuple(run.skipped),
     )
+
+
+def _run_plan(run: _Staging, plan, opts: _StageOptions, *, shapes: tuple[str, ...], polish_start, mirror: bool,
+              prior: PhysicalParameters) -> None:  # fmt: skip
+    """Each stage of ``plan`` in turn on ``run`` (a stage without runs is recorded as skipped), the
+    lag mirror's rounds after stage 4 when ``mirror``; Ctrl-C (``run.interrupted``) ends the plan."""
+    for title, group, exps, base in plan:
+        if not exps:
+            run.skipped.append((title, f"no {_KINDS[group]}"))
+            continue
+        coords = functools.partial(_stage_coordinates, base=base, group=group, shapes=shapes)
+        _stage(run, title, group, exps, coords, opts, polish_start=polish_start)
+        if run.interrupted:
+            return
+        if mirror and title.startswith("stage 4"):
+            _mirror_rounds(run, title, exps, coords, prior, opts)
+            if run.interrupted:
+                return
 
 
 @dataclass

@@ -96,9 +96,11 @@ def test_a_wrong_effect_at_a_wrong_size_says_the_error_rose(lab, capsys):
     headline = out.splitlines()[0]
     assert "rose" in headline and "the effect does not explain the error" in headline
     assert "lower" not in headline and "fell" not in headline
-    doc = _json(capsys, [*argv, "--json"], code=ae.EXIT_ROSE)
+    doc = _json(capsys, [*argv, "--json", "--report", str(lab / "rep")], code=ae.EXIT_ROSE)
     assert doc["outcome"] == "rose"
     assert doc["test_nrmse"]["after"]["nrmse"] > doc["test_nrmse"]["before"]["nrmse"]
+    page = (lab / "rep" / "add_effect.html").read_text()
+    assert headline in page.replace("&gt;", ">") and list((lab / "rep").glob("*.png"))  # the page says what the CLI says
 
 
 def test_outcome_values():
