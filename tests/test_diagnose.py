@@ -937,3 +937,24 @@ def test_a_refit_is_scored_at_the_states_best_for_its_parameters(tmp_path, estim
     at_states = data_residual(data.train, simulate_experiments(r.spec, data.train, initial=r.initial), data.floor)
     assert r.residual is not None and r.jacobian is not None and r.jacobian.shape[0] == len(r.residual)
     assert np.allclose(r.residual[: len(at_states)], at_states, rtol=0, atol=1e-9 * np.abs(at_states).max())
+
+
+def test_a_rounds_report_section_shows_the_joint_refits_size_and_says_the_table_is_the_candidates(tmp_path):
+    """search_section with an improve round's decision: the verdict and the effect's card carry the
+    joint refit's size, the refits' table the candidate's, and the text says which is which; a
+    plain diagnosis (no decision given) shows its own and says nothing of a joint refit."""
+    from identification.diagnose import search_section
+    from identification.diagnosis.search import Search
+
+    accepted = _refit("backlash", "theta1", train=1.0, value=0.0277, typical=(5e-3, 0.1))
+    own = Decision(Reason.EFFECT_MISSING, 40.0, 9.0, 5.0, 1.4, effect="backlash", joint="theta1", size=0.0277,
+                   interval=(0.0276, 0.0278))  # fmt: skip
+    found = Search(decision=own, null=_refit(None, None, train=2.0), screens=(), refits=(accepted,),
+                   current=_scores(2.0), floor={"theta1": 1e-3})  # fmt: skip
+    joint = replace(own, size=0.0303, interval=(0.0302, 0.0305))
+    section = search_section(found, tmp_path, decision=joint)
+    assert "size 0.0303 rad" in section.verdict and section.cards[0].title.endswith("0.0303 rad")
+    assert section.tables[0].rows[1][1] == "0.0277 rad"
+    assert any("joint refit" in t for t in section.text)
+    plain = search_section(found, tmp_path)
+    assert "size 0.0277 rad" in plain.verdict and not any("joint refit" in t for t in plain.text)
