@@ -587,8 +587,7 @@ def without_added(result: Refit, data: Data, *, reference: mujoco.MjSpec, priors
         states = states_fitted(spec, data, initial, nthread=nthread)
     train = score(data.train, states.predictions, data.floor)
     out = replace(result, added=None, value=math.nan, stderr=math.nan, effect_stderr={}, train=train, test=None,
-                  cost=train.chi2,
-                  prior_z={}, xml=to_xml(spec), initial=tuple(states.initial), jacobian=None, residual=None,
+                  cost=train.chi2, prior_z={}, xml=to_xml(spec), initial=tuple(states.initial), jacobian=None, residual=None,
                   effects=tuple((n, j, float(v)) for n, j, v in effects_present(spec)),
                   start=f"{result.start}, without {result.added.label}")  # type: ignore[union-attr]  # fmt: skip
     return with_prior_terms(out, reference=reference, priors=priors) if result.prior_z else out
