@@ -17,6 +17,7 @@ from mujoco import rollout
 from identification.compare import estimated_predictions
 from identification.dataset import load_dataset
 from identification.diagnosis import shooting_windows
+from identification.diagnosis.windows import cut_runs, diagnosis_windows, undriven_runs
 from identification.experiments import Experiment, addresses, compile_for, predict, schedule, step_controls
 from identification.fitting import fit
 from identification.lab import DOWN_DOWN, make_lab_dataset, truth_paths
@@ -126,7 +127,7 @@ def test_a_window_with_its_history_continues_the_whole_run_with_delay_deadband_a
     _check_continuation(spec, run, 8)
 
 
-def test_windows_cover_every_sample_once_in_order_and_single_pendulum_runs_stay_whole():
+def test_windows_cover_every_sample_once_in_order_and_closed_loop_records_stay_whole():
     t = signals.time_grid(4.0)  # 801 samples, 5 ms
     driven = _driven(t, signals.sine(t, amplitude=0.1, frequency=1.0), "sine_01", "sine")
     swing = Experiment("swing_01", "free_swing", t, np.zeros((len(t), 1)), np.tile([-math.pi, 0.8], (len(t), 1)),
@@ -134,9 +135,10 @@ def test_windows_cover_every_sample_once_in_order_and_single_pendulum_runs_stay_
     short = _driven(t[:121], signals.sine(t[:121], amplitude=0.1), "short", "sine")  # 0.6 s < 1.5 windows
     closed = replace(driven, name="closed_loop_01", kind="closed_loop", controller={"name": "lqr"})
     out = shooting_windows([swing, driven, short, closed])
-    assert len(out) == 1 + 8 + 1 + 1
-    assert out[0] is swing and out[-2] is short and out[-1] is closed
-    windows = out[1:9]
+    assert len(out) == 8 + 8 + 1 + 1
+    assert out[-2] is short and out[-1] is closed
+    assert [w.name for w in out[:8]] == [f"swing_01@{0.5 * k:.2f}s" for k in range(8)]
+    windows = out[8:16]
     assert [w.name for w in windows] == [f"sine_01@{0.5 * k:.2f}s" for k in range(8)]
     assert np.array_equal(np.concatenate([w.t for w in windows]), driven.t)
     assert np.array_equal(np.concatenate([w.u for w in windows]), driven.u)
@@ -156,6 +158,23 @@ def test_windows_cover_every_sample_once_in_order_and_single_pendulum_runs_stay_
     assert whole is driven
     with pytest.raises(OptionError):
         shooting_windows([driven], seconds=0.0)
+
+
+def test_diagnosis_cuts_the_undriven_runs_and_the_chaotic_ones_but_not_the_regular_driven_ones():
+    """A free swing (link 1 held: no actuator left) loses no state in windows and is cut, also on a
+    model with a backlash on the held joint; a gentle sine from rest (lambda ~0) stays whole."""
+    t = signals.time_grid(4.0)
+    driven = _driven(t, signals.sine(t, amplitude=0.1, frequency=1.0), "sine_01", "sine")
+    swing = Experiment("swing_01", "free_swing", t, np.zeros((len(t), 1)), np.tile([-math.pi, 0.8], (len(t), 1)),
+                       fixed={"theta1": -math.pi})  # fmt: skip
+    spec = load_spec()
+    assert [e.name for e in undriven_runs(spec, [swing, driven])] == ["swing_01"]
+    assert [e.name for e in cut_runs(spec, [swing, driven])] == ["swing_01"]
+    names = [w.name for w in diagnosis_windows(spec, [swing, driven])]
+    assert names == [f"swing_01@{0.5 * k:.2f}s" for k in range(8)] + ["sine_01"]
+    played = spec.copy()
+    add_effect(played, "backlash", 0.03, joint="theta1")
+    assert [e.name for e in undriven_runs(played, [swing, driven])] == ["swing_01"]
 
 
 def test_a_batch_of_runs_of_different_lengths_simulates_each_alone_without_padding():

@@ -14,9 +14,19 @@ A window is an :class:`identification.experiments.Experiment`: a slice of a run 
 the whole run has them (:func:`identification.experiments.prime_actuators`); the joints' angles
 and velocities are what the fit estimates. Not restored: the play of a backlash (its hinge starts
 centred and at rest; the fit moves the joint's angle and velocity, not how they split between the
-rotor and the play). So a run is cut only where its scores need it: :func:`chaotic_runs` tells,
-on the model under test, which runs amplify an error of their start exponentially (more than
-e-fold over the run at their largest Lyapunov exponent); the others (every run of the virtual lab, whose links never pass over the top) are scored
+rotor and the play). So a run is cut only where its scores need it (:func:`cut_runs`): the runs on
+which the model under test amplifies an error of their start exponentially (:func:`chaotic_runs`,
+more than e-fold over the run at their largest Lyapunov exponent), and the undriven ones
+(:func:`undriven_runs`, a free swing), whose windows lose no state. An undriven pendulum is not
+chaotic, but its period grows with its amplitude without bound toward the top, so a model that
+dissipates energy at a slightly wrong rate drifts in phase at a growing rate, and once it is half a
+period out the residual falls again as it swings back: the whole run's cost has a minimum at each
+phase slip, and its deepest one for a wrong model can be no swing at all. Measured on the virtual
+lab with a quadratic drag of 2e-5 N m s^2/rad^2 on theta2 hidden: from the same start, the model
+without it is 0.5 rad off the truth after 0.5 s of a swing from 2.35 rad and 3.5 rad (antiphase)
+after 1.5 s; the null refit on whole swings took link 2's damping to 69x and scored every candidate
+near 0, on 0.5 s windows it took that damping to 1.8x and the drag's refit reached the noise floor at
+2.003e-5. The driven runs of the virtual lab, whose links never pass over the top, are scored
 whole, where the play and every other state evolve as they do on the rig.
 """
 
@@ -40,7 +50,8 @@ WINDOW_SECONDS = 0.5
 sensor noise (~1.4 mrad: the MJCF's sensor chain, scripts/lyapunov.py) grows at most a
 few-fold over a window where the double pendulum is chaotic, long enough (100 samples at 5 ms,
 most of one ~0.6 s swing of link 2) that a window's readings fix its own start angles and
-velocities.
+velocities. On an undriven run the same length keeps the phase error of a model whose period is
+off by up to a quarter (0.6 s / (4 x 0.5 s) = 0.3) within a quarter period over a window.
 
 Measured by ``scripts/lyapunov.py``: the largest Lyapunov exponent lambda of the shipped twin, the
 growth rate of a 1e-6 rad separation of two starts fitted while it is below 1e-3 rad. On the
@@ -58,21 +69,21 @@ _ON_BOUNDARY = 1e-6  # sample periods: a sample this close to a window boundary 
 def shooting_windows(experiments: Sequence[Experiment], *, seconds: float = WINDOW_SECONDS) -> list[Experiment]:
     """The runs cut into consecutive windows of about ``seconds`` (s), in order.
 
-    A run with two or more free joints that replays its commands is cut at the first sample at or
-    after each multiple of ``seconds`` from its start; a remainder shorter than half a window joins
-    the last one, so a run shorter than 1.5 windows stays whole. Each window after a run's first
-    carries the run's commands before it as its ``history`` (after the run's own history, if
-    any), is named ``f"{run}@{t0:.2f}s"`` (t0 its first sample time, s) and keeps the run's kind,
-    split, inputs, outputs and held joints; its ``source`` names the file and the window. Irregular
-    runs are cut at their sample times and keep their nominal period. A run with one free joint
-    (a single pendulum, whose errors grow linearly) and a closed-loop record that re-runs its
-    controller (whose internal state a window could not restore) stay whole.
+    A run that replays its commands is cut at the first sample at or after each multiple of
+    ``seconds`` from its start; a remainder shorter than half a window joins the last one, so a run
+    shorter than 1.5 windows stays whole. Each window after a run's first carries the run's
+    commands before it as its ``history`` (after the run's own history, if any), is named
+    ``f"{run}@{t0:.2f}s"`` (t0 its first sample time, s) and keeps the run's kind, split, inputs,
+    outputs and held joints; its ``source`` names the file and the window. Irregular runs are cut
+    at their sample times and keep their nominal period. A closed-loop record that re-runs its
+    controller (whose internal state a window could not restore) stays whole. Which runs to cut
+    is the caller's choice (:func:`cut_runs`).
     """
     if isinstance(seconds, bool) or not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
         raise OptionError(f"shooting windows: seconds = {seconds!r} must be a positive number")
     out: list[Experiment] = []
     for exp in experiments:
-        out.extend(_cut(exp, float(seconds)) if len(exp.free_outputs) >= 2 and replays(exp) else [exp])
+        out.extend(_cut(exp, float(seconds)) if replays(exp) else [exp])
     return out
 
 
@@ -136,9 +147,27 @@ def chaotic_runs(spec: mujoco.MjSpec, experiments: Sequence[Experiment]) -> list
     return [e for e in experiments if lyapunov_exponent(spec, e) * (e.t[-1] - e.t[0]) > 1.0]
 
 
+def undriven_runs(spec: mujoco.MjSpec, experiments: Sequence[Experiment]) -> list[Experiment]:
+    """The runs of ``experiments`` that no actuator of ``spec`` drives (every actuator goes with the
+    held joints: a free swing) and whose free joints carry no backlash: a window of such a run
+    loses no state (module doc)."""
+    from identification.fitting import backlash_joints
+
+    played = backlash_joints(spec)
+    return [e for e in experiments
+            if replays(e) and compile_for(spec, e).nu == 0 and not played.intersection(e.free_outputs)]  # fmt: skip
+
+
+def cut_runs(spec: mujoco.MjSpec, experiments: Sequence[Experiment]) -> list[Experiment]:
+    """The runs of ``experiments`` that multiple shooting cuts (module doc): chaotic on ``spec``
+    (:func:`chaotic_runs`) or undriven (:func:`undriven_runs`), in their order."""
+    names = {e.name for e in chaotic_runs(spec, experiments)} | {e.name for e in undriven_runs(spec, experiments)}
+    return [e for e in experiments if e.name in names]
+
+
 def diagnosis_windows(spec: mujoco.MjSpec, experiments: Sequence[Experiment], *, seconds: float = WINDOW_SECONDS) -> list[Experiment]:
-    """``experiments`` with the chaotic runs on ``spec`` (:func:`chaotic_runs`) cut into windows."""
-    cut = {e.name for e in chaotic_runs(spec, experiments)}
+    """``experiments`` with the runs :func:`cut_runs` names on ``spec`` cut into windows."""
+    cut = {e.name for e in cut_runs(spec, experiments)}
     out: list[Experiment] = []
     for exp in experiments:
         out.extend(shooting_windows([exp], seconds=seconds) if exp.name in cut else [exp])
