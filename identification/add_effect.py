@@ -129,6 +129,33 @@ def _num(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+def _place(spec: mujoco.MjSpec, name: str, joint: str | None) -> str:
+    """Where effect ``name`` goes on ``spec``: ``joint`` or the effect's default place, checked to
+    be one of its places and free of it."""
+    if name not in EFFECTS:
+        raise ModelError(f"unknown effect {name!r}: known are {', '.join(EFFECTS)}")
+    card = EFFECTS[name]
+    where = joint or card.default_on(spec)
+    if where not in card.joints_on(spec):
+        raise ModelError(f"effect {name} cannot go on {where!r}: on this model it goes on {', '.join(card.joints_on(spec))}")
+    if effect_value(spec, name, joint=where) != 0:
+        raise ModelError(
+            f"effect {name} on {where} is already in the model (size {effect_value(spec, name, joint=where)})"
+        )
+    return where
+
+
+def _check_inputs(experiments: Sequence[Experiment], *, refit: bool, value: float | None) -> None:
+    """The options and runs :func:`add_and_refit` needs: a value without a refit, open-loop train
+    and test runs."""
+    if not refit and value is None:
+        raise OptionError("add-effect: --no-refit needs --value")
+    if not [e for e in open_loop(experiments) if e.split == "test"]:
+        raise DatasetError("add-effect: the dataset has no open-loop test runs to score the effect on (dataset split)")
+    if not [e for e in open_loop(experiments) if e.split == "train"]:
+        raise DatasetError("add-effect: the dataset has no open-loop train runs to refit on")
+
+
 def add_and_refit(
     spec: mujoco.MjSpec,
     experiments: Sequence[Experiment],
@@ -150,23 +177,9 @@ def add_and_refit(
     (``initial="estimate"``). Before and after are scored alike, every run from initial states
     fitted to it, the test NRMSE by identification.compare.held_out_from.
     """
-    if name not in EFFECTS:
-        raise ModelError(f"unknown effect {name!r}: known are {', '.join(EFFECTS)}")
-    card = EFFECTS[name]
-    where = joint or card.default_on(spec)
-    if where not in card.joints_on(spec):
-        raise ModelError(f"effect {name} cannot go on {where!r}: on this model it goes on {', '.join(card.joints_on(spec))}")
-    if effect_value(spec, name, joint=where) != 0:
-        raise ModelError(
-            f"effect {name} on {where} is already in the model (size {effect_value(spec, name, joint=where)})"
-        )
+    where = _place(spec, name, joint)
     experiments = tuple(experiments)
-    if not refit and value is None:
-        raise OptionError("add-effect: --no-refit needs --value")
-    if not [e for e in open_loop(experiments) if e.split == "test"]:
-        raise DatasetError("add-effect: the dataset has no open-loop test runs to score the effect on (dataset split)")
-    if not [e for e in open_loop(experiments) if e.split == "train"]:
-        raise DatasetError("add-effect: the dataset has no open-loop train runs to refit on")
+    _check_inputs(experiments, refit=refit, value=value)
     if before is None:
         before = compare(spec, experiments, model_name="before", initial="estimate", nthread=nthread)
     if not refit:

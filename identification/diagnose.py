@@ -10,8 +10,8 @@
   model;
 - the search for the missing effect (identification.diagnosis.search: score test, refits, one
   likelihood-ratio test) and its decision;
-- optionally a SINDy-style sparse regression of the link-2 acceleration residual of the free
-  swings on a library of terms (:func:`sparse_discrepancy`).
+- optionally a SINDy-style sparse regression of the acceleration residual of each freely swinging
+  joint on a library of terms (:func:`sparse_discrepancy`).
 """
 
 from __future__ import annotations
@@ -112,22 +112,14 @@ def _pooled(experiments: Sequence[Experiment], predictions: Sequence[np.ndarray]
     return np.concatenate(ys), np.concatenate(es), np.concatenate(vs), np.concatenate(us)
 
 
-def sparse_discrepancy(
-    experiments: Sequence[Experiment],
-    predictions: Sequence[np.ndarray],
-    *,
-    joint: str = "theta2",
-    threshold: float = 0.05,
-    smooth: int = 5,
-) -> SparseDiscrepancy | None:
-    """SINDy-style sparse regression of the acceleration residual of ``joint`` in the free swings.
+_SPARSE_TERMS = ("v", "sign(v)", "v|v|", "v^3", "sin(theta)", "cos(theta)", "1")
 
-    Accelerations are second differences of the (moving-average smoothed, ``smooth`` samples)
-    measured and simulated angles; the residual a_meas - a_model is regressed on the library
-    [v, sign(v), v|v|, v^3, sin(theta), cos(theta), 1] of the measured motion by sequentially
-    thresholded least squares: terms whose standardized contribution is below ``threshold`` of
-    the largest are dropped and the rest refitted (Brunton et al. 2016; Kaheman et al. 2019).
-    """
+
+def _acceleration_residuals(experiments: Sequence[Experiment], predictions: Sequence[np.ndarray], *, joint: str,
+                            smooth: int) -> tuple[np.ndarray, np.ndarray] | None:  # fmt: skip
+    """(X (n, 7), b (n,)): the library of :data:`_SPARSE_TERMS` on the measured motion of ``joint``
+    in the free swings and the acceleration residual a_meas - a_model (rad/s^2) at every sample
+    (:func:`sparse_discrepancy`); None without a free swing of ``joint``."""
     rows, target = [], []
     kernel = np.ones(smooth) / smooth
     for exp, pred in zip(experiments, predictions, strict=True):
@@ -147,14 +139,15 @@ def sparse_discrepancy(
         target.append(a[sl])
     if not rows:
         return None
-    names = ("v", "sign(v)", "v|v|", "v^3", "sin(theta)", "cos(theta)", "1")
-    X = np.vstack(rows)
-    b = np.concatenate(target)
-    norms = np.linalg.norm(X, axis=0)
-    norms[norms == 0] = 1.0
-    Xs = X / norms
-    active = np.ones(X.shape[1], dtype=bool)
-    coef = np.zeros(X.shape[1])
+    return np.vstack(rows), np.concatenate(target)
+
+
+def _thresholded_least_squares(Xs: np.ndarray, b: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """(coefficients, active mask) of sequentially thresholded least squares on the standardized
+    library ``Xs``: terms below ``threshold`` of the largest coefficient dropped and the rest
+    refitted until the active set settles (at most ten passes)."""
+    active = np.ones(Xs.shape[1], dtype=bool)
+    coef = np.zeros(Xs.shape[1])
     for _ in range(10):
         sol, *_ = np.linalg.lstsq(Xs[:, active], b, rcond=None)
         coef[:] = 0.0
@@ -163,11 +156,38 @@ def sparse_discrepancy(
         if np.array_equal(big, active):
             break
         active = big
+    return coef, active
+
+
+def sparse_discrepancy(
+    experiments: Sequence[Experiment],
+    predictions: Sequence[np.ndarray],
+    *,
+    joint: str = "theta2",
+    threshold: float = 0.05,
+    smooth: int = 5,
+) -> SparseDiscrepancy | None:
+    """SINDy-style sparse regression of the acceleration residual of ``joint`` in the free swings.
+
+    Accelerations are second differences of the (moving-average smoothed, ``smooth`` samples)
+    measured and simulated angles; the residual a_meas - a_model is regressed on the library
+    [v, sign(v), v|v|, v^3, sin(theta), cos(theta), 1] of the measured motion by sequentially
+    thresholded least squares: terms whose standardized contribution is below ``threshold`` of
+    the largest are dropped and the rest refitted (Brunton et al. 2016; Kaheman et al. 2019).
+    """
+    found = _acceleration_residuals(experiments, predictions, joint=joint, smooth=smooth)
+    if found is None:
+        return None
+    X, b = found
+    norms = np.linalg.norm(X, axis=0)
+    norms[norms == 0] = 1.0
+    Xs = X / norms
+    coef, active = _thresholded_least_squares(Xs, b, threshold)
     fitted = Xs @ coef
     total = float(np.sum((b - b.mean()) ** 2))
     explained = 1.0 - float(np.sum((b - fitted) ** 2)) / total if total > 0 else 0.0
     terms = tuple(
-        SparseTerm(n, float(c / s)) for n, c, s, a in zip(names, coef, norms, active, strict=True) if a
+        SparseTerm(n, float(c / s)) for n, c, s, a in zip(_SPARSE_TERMS, coef, norms, active, strict=True) if a
     )
     return SparseDiscrepancy(joint=joint, terms=terms, explained=explained)
 
@@ -192,13 +212,7 @@ def diagnose(
     comp = compare(spec, experiments, model_name=model_name, initial="rest")
     preds = comp.predictions
     breakdown = res.error_breakdown(experiments, preds, window=1.0)
-    binned, reversals, bands, flat = [], [], [], []
-    for joint in sorted({j for e in experiments for j in e.free_outputs}):
-        b, r, w, f = _joint_evidence(spec, experiments, preds, joint)
-        binned += b
-        reversals += r
-        bands += w
-        flat += f
+    binned, reversals, bands, flat = _every_joints_evidence(spec, experiments, preds)
     decay = _decay_envelopes(experiments, preds)
     tests, delay = _input_tests(experiments, preds)
     held = None
@@ -210,10 +224,6 @@ def diagnose(
 
         found = search(spec, experiments, reference=reference, effects=effects, executor=executor,
                        max_nfev=max_nfev, quiet=not progress)  # fmt: skip
-    sp = ()
-    if sparse:
-        regression = sparse_discrepancy(experiments, preds)
-        sp = (regression,) if regression is not None else ()
     return Diagnosis(
         comparison=comp,
         breakdown=breakdown,
@@ -225,9 +235,28 @@ def diagnose(
         tests=tuple(tests),
         delay=delay,
         search=found,
-        sparse=sp,
+        sparse=_sparse_per_joint(experiments, preds) if sparse else (),
         test_nrmse=held,
     )
+
+
+def _every_joints_evidence(spec: mujoco.MjSpec, experiments: Sequence[Experiment], preds: Sequence[np.ndarray]):
+    """:func:`_joint_evidence` of every joint a run reads, its four lists joined."""
+    binned, reversals, bands, flat = [], [], [], []
+    for joint in sorted({j for e in experiments for j in e.free_outputs}):
+        b, r, w, f = _joint_evidence(spec, experiments, preds, joint)
+        binned += b
+        reversals += r
+        bands += w
+        flat += f
+    return binned, reversals, bands, flat
+
+
+def _sparse_per_joint(experiments: Sequence[Experiment], preds: Sequence[np.ndarray]) -> tuple[SparseDiscrepancy, ...]:
+    """:func:`sparse_discrepancy` of every joint that swings freely in some run."""
+    joints = sorted({j for e in experiments if e.kind == "free_swing" for j in e.free_outputs})
+    found = (sparse_discrepancy(experiments, preds, joint=j) for j in joints)
+    return tuple(r for r in found if r is not None)
 
 
 def _joint_evidence(spec: mujoco.MjSpec, experiments: Sequence[Experiment], preds: Sequence[np.ndarray], joint: str):

@@ -82,7 +82,7 @@ MEASURES: dict[str, str] = {
     TEST_X0_FITTED: "mean NRMSE over the signals of the test runs, " + _X0_FITTED + ".",
     TRAIN_X0_FITTED: "mean NRMSE over the signals of the train runs, " + _X0_FITTED + ".",
     MSE_NOISE: "the mean squared residual of the test runs in units of the sensor noise variance (every "
-    "sample of every test signal, " + _X0_FITTED + "; a chaotic run cut into multiple-shooting windows, each "
+    "sample of every test signal, " + _X0_FITTED + "; a chaotic or undriven run cut into multiple-shooting windows, each "
     "from its own fitted state; 1 = at the noise floor).",
 }
 """Every model-error label the pages use, with what it measures."""

@@ -19,8 +19,8 @@ Each round is a diagnosis (identification.diagnosis.search). When it names a mis
    needs one (identification.diagnosis.shape_step).
 3. the refitted model is written to ``out/model_<k>_<effect>.xml`` and is the next round's model
    under test, its joint refit the next round's null. The joint refit, the backward step and the
-   next round run on the windows of the runs chaotic on the accepted refit (which runs are chaotic
-   depends on the structure: a backlash makes more of them so; the joint refit has that structure
+   next round run on the windows of the runs chaotic on the accepted refit and of the undriven ones
+   (which runs are chaotic depends on the structure: a backlash makes more of them so; the joint refit has that structure
    and differs from the accepted refit by a refit's step, which can tip a run near the line).
 
 The rounds end at a decision other than ``effect_missing`` or after ``max_effects`` effects. A last

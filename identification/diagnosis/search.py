@@ -105,8 +105,9 @@ class Search:
 
 
 def diagnosis_data(spec: mujoco.MjSpec, experiments: Sequence[Experiment]) -> Data:
-    """The open-loop train and test runs, those chaotic on ``spec`` cut into multiple-shooting
-    windows (identification.diagnosis.windows.diagnosis_windows), and the noise floor of every run."""
+    """The open-loop train and test runs, those chaotic on ``spec`` and the undriven ones cut into
+    multiple-shooting windows (identification.diagnosis.windows.diagnosis_windows), and the noise
+    floor of every run."""
     runs = open_loop(experiments)
     train = [e for e in runs if e.split == "train"]
     test = [e for e in runs if e.split == "test"]
@@ -189,7 +190,7 @@ def search(
     executor = executor if executor is not None else LocalExecutor(1)
     cands = list(candidates) if candidates is not None else candidates_for(spec, effects=effects)
     cut = sum(1 for e in data.train + data.test if "@" in e.name)
-    say(f"diagnose: {len(data.train)} train and {len(data.test)} test runs ({cut} windows of chaotic runs), "
+    say(f"diagnose: {len(data.train)} train and {len(data.test)} test runs ({cut} multiple-shooting windows), "
         f"{len(cands)} candidates", quiet=quiet)  # fmt: skip
     clock = Stopwatch()
     with clock.phase("model under test"):
