@@ -229,11 +229,12 @@ def plot_decay(envelopes: Sequence[tuple[str, object]], path: str | Path) -> Pat
 
 def plot_ranking(labels: Sequence[str], values: Sequence[float], baseline: float, path: str | Path, *,
                  xlabel: str = "test NRMSE, x0 fitted (each open-loop test run from an initial state fitted to it)",
-                 baseline_label: str = "current model") -> Path:  # fmt: skip
-    """Horizontal bars of one value per candidate (``xlabel``), ``baseline`` as a dashed line."""
+                 baseline_label: str = "current model", highlight: str | None = None) -> Path:  # fmt: skip
+    """Horizontal bars of one value per candidate (``xlabel``), ``baseline`` as a dashed line, the
+    bar of the label ``highlight`` (the accepted candidate, if any) in green."""
     fig, ax = plt.subplots(figsize=(6.5, 0.35 * len(labels) + 1.2))
     y = np.arange(len(labels))
-    ax.barh(y, values, color=["C2" if i == 0 else "C0" for i in range(len(labels))])
+    ax.barh(y, values, color=["C2" if label == highlight else "C0" for label in labels])
     ax.axvline(baseline, color="k", ls="--", lw=1, label=baseline_label)
     ax.set_yticks(y, labels, fontsize=8)
     ax.invert_yaxis()
