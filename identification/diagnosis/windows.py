@@ -51,7 +51,7 @@ sensor noise (~1.4 mrad: the MJCF's sensor chain, scripts/lyapunov.py) grows at 
 few-fold over a window where the double pendulum is chaotic, long enough (100 samples at 5 ms,
 most of one ~0.6 s swing of link 2) that a window's readings fix its own start angles and
 velocities. On an undriven run the same length keeps the phase error of a model whose period is
-off by up to a quarter (0.6 s / (4 x 0.5 s) = 0.3) within a quarter period over a window.
+off by up to 30 % (0.6 s / (4 x 0.5 s)) within a quarter period over a window.
 
 Measured by ``scripts/lyapunov.py``: the largest Lyapunov exponent lambda of the shipped twin, the
 growth rate of a 1e-6 rad separation of two starts fitted while it is below 1e-3 rad. On the
