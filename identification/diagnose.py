@@ -240,11 +240,6 @@ def diagnose(
     )
 
 
-def _accepted_label(decision) -> str | None:
-    """The candidate label (effect@place) of the effect ``decision`` accepts, None if none."""
-    return f"{decision.effect}@{decision.joint}" if decision.missing else None
-
-
 def _every_joints_evidence(spec: mujoco.MjSpec, experiments: Sequence[Experiment], preds: Sequence[np.ndarray]):
     """:func:`_joint_evidence` of every joint a run reads, its four lists joined."""
     binned, reversals, bands, flat = [], [], [], []
@@ -627,7 +622,7 @@ def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose",
         img = plots.plot_ranking([sc.candidate.label for sc in found.screens], [sc.statistic for sc in found.screens],
                                  found.decision.threshold, out_dir / f"{prefix}_ranking.png",
                                  xlabel="score statistic at the null refit (chi2(1), effective samples)",
-                                 baseline_label="acceptance level", highlight=_accepted_label(found.decision))  # fmt: skip
+                                 baseline_label="acceptance level", highlight=found.accepted.label if found.accepted else None)  # fmt: skip
         images.append((img, "score test of every candidate (green: the effect the refits' test accepted); the dashed "
                             "line is that test's acceptance level"))  # fmt: skip
     text = ["Every candidate effect was score-tested at the null refit (the model's own parameters refitted under "
