@@ -23,10 +23,6 @@ Each round is a diagnosis (identification.diagnosis.search). When it names a mis
    (which runs are chaotic depends on the structure: a backlash makes more of them so; the joint refit has that structure
    and differs from the accepted refit by a refit's step, which can tip a run near the line).
 
-A round that went on under the default priors (its null without them moved a combination beyond
-identification.diagnosis.select.MOVED; identification.diagnosis.search, step 2) keeps every later
-fit under them: its joint refit and backward step and the later rounds run both estimators.
-
 The rounds end at a decision other than ``effect_missing`` or after ``max_effects`` effects. A last
 round that decides ``parameters_off`` (its refit of the model's own structure beats the model under
 test on the held-out runs) writes that refit, ``out/model_<k>_parameters.xml``, as the final model.
