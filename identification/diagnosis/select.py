@@ -44,12 +44,11 @@ the smallest size that changes the rig's motion visibly, twin.effects.Effect.typ
 
 MOVED = 2.0
 """A combination of a fit without priors that moved more than this factor (either way) from the
-model the priors would centre on is flagged. A rig's inertias, gravity torques and motor constants
-come from measurements, CAD or a datasheet, good to 10-30 % (the default prior widths,
-identification.rig_parameters): a factor 2 lies beyond 3 of those standard deviations, so a fit
-that needs it has taken up a missing effect, and the round goes on under the default priors
-(identification.diagnosis.search). A hinge's damping is flagged alike, though its prior is itself
-a factor-2 guess: the fit under the priors then leaves it as free as the data ask."""
+model the priors would centre on is flagged: a rig's inertias, gravity torques, damping and motor
+constants come from measurements, CAD or a datasheet, good to 10-30 % (the default prior widths,
+identification.rig_parameters), and a factor 2 lies beyond 7 of those standard deviations. A fit
+that needs such a move has taken up a missing effect, so the round goes on under the default
+priors (identification.diagnosis.search)."""
 
 
 class Reason(Enum):
@@ -68,10 +67,9 @@ class Decision:
     interval (None/NaN unless an effect is missing); ``statistic`` the LR of the deciding test and
     ``threshold`` its critical value; ``implausible`` the parameters of the null refit beyond the
     prior level (name, z), ``moved`` the combinations of the round's fit without priors that moved
-    beyond :data:`MOVED` from the priors' centre (name, fitted / centre), and ``under_priors``
-    whether the round then went on under the default priors (identification.diagnosis.search);
-    ``mse`` the null refit's test mean squared residual in noise variances (the median over its
-    signals) and ``floor_band`` the largest that noise reaches at the test level;
+    beyond :data:`MOVED` from the priors' centre (name, fitted / centre: the round then went on
+    under the default priors, identification.diagnosis.search, and ``under_priors`` says so); ``mse`` the null refit's test mean squared residual in noise
+    variances (the median over its signals) and ``floor_band`` the largest that noise reaches at the test level;
     ``after_mse`` and ``after_band`` the same two of the accepted effect's refit (NaN unless an
     effect is missing): an effect can be the right one and still leave an error above the floor
     (its shape not the library's, or a second effect missing), and the next round looks again."""
