@@ -412,33 +412,6 @@ def test_a_parameter_beyond_its_prior_is_implausible_when_no_effect_explains_it(
     assert d.missing and d.implausible == (("inertia@link1", 4.5),)
 
 
-def test_a_fit_without_priors_that_moved_a_combination_far_sends_the_round_under_the_priors():
-    """A staged null (no prior z-scores) whose combinations moved beyond MOVED from the priors'
-    centre is flagged; with no effect to explain it that is the decision, and a round that went on
-    under the priors (its null now MAP-scored) says so in its decision and its note."""
-    from dataclasses import replace
-
-    from identification.diagnosis.search import moved_combinations
-    from identification.diagnosis.select import MOVED, moved_beyond
-    from identification.diagnosis.text import implausible_note
-    from twin.parameters import read_identifiable
-
-    centre = read_identifiable(load_spec()).as_dict()
-    fitted = {**centre, "P1": 5.6 * centre["P1"], "g1": 0.28 * centre["g1"], "b1": 1.9 * centre["b1"]}
-    assert [n for n, _ in moved_beyond(fitted, centre)] == ["P1", "g1"]  # b1 1.9x is within the factor 2
-    staged = replace(_refit(None, "", train=1.3, test=1.3), prior_z={}, parameters=fitted)
-    moved = moved_combinations(staged, load_spec())
-    assert dict(moved) == pytest.approx({"P1": 5.6, "g1": 0.28})
-    assert moved_combinations(replace(staged, prior_z={"mass@link1": 0.1}), load_spec()) == ()
-    d = decide(staged, [], _scores(1.3), moved=moved)
-    assert d.reason is Reason.PARAMETERS_IMPLAUSIBLE and d.threshold == MOVED and not d.under_priors
-    under = decide(_refit(None, "", train=1.3, test=1.3), [_refit("backlash", "theta1", train=1.0, value=0.03,
-                                                                   typical=(5e-3, 0.1))], _scores(1.3), moved=moved)  # fmt: skip
-    assert under.missing and under.under_priors and under.moved == moved
-    assert "P1 to 5.6x" in implausible_note(under) and "default priors" in implausible_note(under)
-    assert implausible_note(decide(_refit(None, "", train=1.3, test=1.3), [], _scores(1.3))) == ""
-
-
 def test_parameters_off_when_the_refit_alone_explains_the_held_out_error():
     null = _refit(None, "", train=1.0, test=1.0)
     d = decide(null, [], _scores(3.0))

@@ -266,7 +266,6 @@ def improve(
             s = search(model, experiments, reference=reference, priors=priors, effects=effects, executor=executor,
                        null=null, data=data, max_nfev=max_nfev, stated_priors=stated, polish=False,
                        quiet=quiet)  # fmt: skip
-            stated = stated or s.under_priors  # once a round went on under the priors, every later fit does
             accepted = s.accepted
             if accepted is None or k > max_effects:
                 rounds.append(_last_round(k, s, out))

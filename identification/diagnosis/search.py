@@ -5,12 +5,7 @@
 2. Refit the model's own structure: every parameter and every effect's size on the train runs
    (the null; identification.diagnosis.refit: the staged identification for a model in the
    rotpend form, a MAP fit under priors for any other rig, both for the rotpend form when the
-   priors are stated, the lower MAP cost kept). A staged null without stated priors that moves a
-   combination beyond identification.diagnosis.select.MOVED from the priors' centre has taken up
-   a missing effect (with a backlash, a dry friction and a delay hidden, P1 5.6x, b2 8x, g1 0.28x):
-   the round goes on under the default priors centred on the reference, as under stated ones
-   (both estimators, the lower MAP cost kept), where the missing effect, not the moved
-   combinations, is what explains the data.
+   priors are stated, the lower MAP cost kept).
 3. Score-test every candidate effect of the library at the null fit (identification.diagnosis.screen).
 4. Refit the :data:`REFIT_TOP` best-scoring candidates, each with every parameter, and the null's
    own structure by the same refit ("parameters only"). A staged refit's stages start from the
@@ -54,7 +49,6 @@ from identification.diagnosis.executor import Executor, LocalExecutor
 from identification.diagnosis.noise import Scores, noise_floor, score
 from identification.diagnosis.refit import (
     Data,
-    Estimator,
     Refit,
     RefitTask,
     best_of,
@@ -63,17 +57,9 @@ from identification.diagnosis.refit import (
     fit_parameters,
     run_refits,
     tested,
-    with_prior_terms,
 )
 from identification.diagnosis.screen import Screen, screen
-from identification.diagnosis.select import (
-    Decision,
-    accepted_of,
-    critical,
-    decide,
-    moved_beyond,
-    statistic_of,
-)
+from identification.diagnosis.select import Decision, accepted_of, critical, decide, statistic_of
 from identification.diagnosis.windows import diagnosis_windows
 from identification.experiments import Experiment
 from identification.rig_parameters import DEFAULT_PRIORS, PriorWidths
@@ -107,12 +93,6 @@ class Search:
     floor: dict[str, float]
     seconds: float = 0.0
     phases: dict[str, float] = field(default_factory=dict)
-
-    @property
-    def under_priors(self) -> bool:
-        """Whether the round went on under the default priors because its null without them moved a
-        combination beyond identification.diagnosis.select.MOVED (module doc, step 2)."""
-        return self.decision.under_priors
 
     @property
     def accepted(self) -> Refit | None:
@@ -223,14 +203,6 @@ def search(
                            from_model=False, start=f"model under test, {e.value}") for e in ests]  # fmt: skip
         with clock.phase("null refit"):
             null = best_of(run_refits(executor, tasks))
-    moved = moved_combinations(null, reference)
-    if moved and not stated:
-        say("  the null moved " + ", ".join(f"{n} {q:.3g}x" for n, q in moved) + " from the priors' centre: the round "
-            "goes on under the priors", quiet=quiet)  # fmt: skip
-        stated, ests = True, estimators(spec, stated_priors=True)
-        with clock.phase("null refit under the priors"):
-            null = _under_priors(null, spec, data, reference=reference, priors=priors, max_nfev=max_nfev,
-                                 executor=executor)  # fmt: skip
     with clock.phase("score test"):
         screens = _screens(null, cands, data, executor, quiet)
     again = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, initial=null.initial, from_model=False,
@@ -247,34 +219,9 @@ def search(
     with clock.phase("test windows"):
         null, refits = _tested(null, refits, data, quiet)
     # the same prior terms on both sides: a staged refit (rotpend form) has none
-    decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors) if null.prior_z else 0.0,
-                      moved=moved)  # fmt: skip
+    decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors) if null.prior_z else 0.0)
     return Search(decision=decision, null=null, screens=tuple(screens), refits=tuple(refits), current=current,
                   floor=dict(data.floor), seconds=time.perf_counter() - t0, phases=clock.phases)  # fmt: skip
-
-
-def moved_combinations(null: Refit, reference: mujoco.MjSpec) -> tuple[tuple[str, float], ...]:
-    """The identifiable combinations of a null fitted without priors (a staged refit: its
-    ``parameters`` are the combinations, any backlash gap closed) that moved beyond
-    identification.diagnosis.select.MOVED from ``reference``'s (name, fitted / reference); () for a
-    null under priors, whose z-scores judge it."""
-    from identification.rig_parameters import in_rotpend_form
-    from identification.staged import gap_closed
-    from twin.parameters import read_identifiable
-
-    if null.prior_z or not in_rotpend_form(reference):
-        return ()
-    return moved_beyond(null.parameters, read_identifiable(gap_closed(reference)).as_dict())
-
-
-def _under_priors(null: Refit, spec: mujoco.MjSpec, data: Data, *, reference: mujoco.MjSpec,
-                  priors: PriorWidths | None, max_nfev: int, executor: Executor) -> Refit:  # fmt: skip
-    """The null as under stated priors (module doc, step 2): the lower MAP cost of the staged
-    ``null`` scored with the priors' terms and the MAP fit of ``spec``."""
-    task = RefitTask(to_xml(spec), data, to_xml(reference), priors, max_nfev, Estimator.MAP, True, keep_jacobian=True,
-                     from_model=False, start="model under test, map (under the priors)")  # fmt: skip
-    staged = with_prior_terms(null, reference=reference, priors=priors)
-    return best_of([staged, *run_refits(executor, [task])])
 
 
 def _screens(null: Refit, cands: Sequence[Candidate], data: Data, executor: Executor, quiet: bool) -> list[Screen]:

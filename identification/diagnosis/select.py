@@ -21,7 +21,7 @@ residual at the noise floor, or an error the library does not explain.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 
@@ -42,15 +42,6 @@ refit gains comes from the parameters it moved, not from the effect (the range's
 the smallest size that changes the rig's motion visibly, twin.effects.Effect.typical_range)."""
 
 
-MOVED = 2.0
-"""A combination of a fit without priors that moved more than this factor (either way) from the
-model the priors would centre on is flagged: a rig's inertias, gravity torques, damping and motor
-constants come from measurements, CAD or a datasheet, good to 10-30 % (the default prior widths,
-identification.rig_parameters), and a factor 2 lies beyond 7 of those standard deviations. A fit
-that needs such a move has taken up a missing effect, so the round goes on under the default
-priors (identification.diagnosis.search)."""
-
-
 class Reason(Enum):
     """Why a diagnosis round ended the way it did."""
 
@@ -66,9 +57,8 @@ class Decision:
     """The decision of one round: ``reason``; the accepted effect, its place, size and 95 %
     interval (None/NaN unless an effect is missing); ``statistic`` the LR of the deciding test and
     ``threshold`` its critical value; ``implausible`` the parameters of the null refit beyond the
-    prior level (name, z), ``moved`` the combinations of the round's fit without priors that moved
-    beyond :data:`MOVED` from the priors' centre (name, fitted / centre: the round then went on
-    under the default priors, identification.diagnosis.search, and ``under_priors`` says so); ``mse`` the null refit's test mean squared residual in noise
+    prior level (name, z), ``moved`` those without a prior that moved beyond the flagging ratio
+    from their start (name, fitted / start); ``mse`` the null refit's test mean squared residual in noise
     variances (the median over its signals) and ``floor_band`` the largest that noise reaches at the test level;
     ``after_mse`` and ``after_band`` the same two of the accepted effect's refit (NaN unless an
     effect is missing): an effect can be the right one and still leave an error above the floor
@@ -87,7 +77,6 @@ class Decision:
     moved: tuple[tuple[str, float], ...] = ()
     after_mse: float = math.nan
     after_band: float = math.nan
-    under_priors: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.reason, Reason):
@@ -114,7 +103,7 @@ def decision_dict(d: Decision) -> dict[str, object]:
             "interval": [num(v) for v in d.interval], "statistic": num(d.statistic), "threshold": num(d.threshold),
             "test_mse_over_noise": num(d.mse), "floor_band": num(d.floor_band), "implausible": dict(d.implausible),
             "moved": dict(d.moved), "after_test_mse_over_noise": num(d.after_mse), "after_floor_band": num(d.after_band),
-            "above_floor_after": d.above_floor_after, "under_priors": d.under_priors}  # fmt: skip
+            "above_floor_after": d.above_floor_after}  # fmt: skip
 
 
 def lr_statistic(null: Scores, null_prior: float, other: Scores, other_prior: float) -> float:
@@ -170,11 +159,11 @@ def implausible_parameters(refit: Refit) -> tuple[tuple[str, float], ...]:
     return tuple(sorted((n, z) for n, z in refit.prior_z.items() if abs(z) > z_limit()))
 
 
-def moved_beyond(fitted: Mapping[str, float], centre: Mapping[str, float]) -> tuple[tuple[str, float], ...]:
-    """(name, fitted / centre) of the positive values of ``centre`` whose ``fitted`` value moved
-    more than :data:`MOVED` times either way."""
-    ratios = ((n, fitted[n] / v) for n, v in centre.items() if v > 0 and n in fitted)
-    return tuple(sorted((n, q) for n, q in ratios if not 1 / MOVED <= q <= MOVED))
+def moved_parameters(refit: Refit, ratio: float) -> tuple[tuple[str, float], ...]:
+    """(name, fitted / start) of the refit's parameters without a prior that moved more than
+    ``ratio`` times (either way) from the model they started from."""
+    return tuple(sorted((n, q) for n, q in refit.ratio.items()
+                        if n not in refit.prior_z and not 1 / ratio <= q <= ratio))  # fmt: skip
 
 
 def _tried(null: Refit, refits: Sequence[Refit]) -> list[Refit]:
@@ -193,20 +182,18 @@ def accepted_of(null: Refit, refits: Sequence[Refit]) -> Refit | None:
 
 
 def decide(null: Refit, refits: Sequence[Refit], current: Scores, *, current_prior: float = 0.0,
-           moved: Sequence[tuple[str, float]] = ()) -> Decision:  # fmt: skip
+           moved: float | None = 2.0) -> Decision:  # fmt: skip
     """The round's decision (module doc). ``current``: the model under test's test-window scores
     and ``current_prior`` its parameters' sum of squared prior z-scores (the parameters-off test
-    compares it with the null refit on the held-out windows); ``moved``: the combinations the
-    round's fit without priors moved beyond :data:`MOVED` (:func:`moved_beyond`), which decide
-    ``parameters_implausible`` when ``null`` has no priors to judge it by. ``null`` and the refit
-    :func:`accepted_of` names must be scored on the test windows
-    (identification.diagnosis.refit.tested); the others need not be."""
+    compares it with the null refit on the held-out windows); ``moved``: the ratio that flags a
+    parameter of a fit without priors. ``null`` and the refit :func:`accepted_of` names must be
+    scored on the test windows (identification.diagnosis.refit.tested); the others need not be."""
     if null.test is None:
         raise ValueError("decide: the null refit has no test-window scores (identification.diagnosis.refit.tested)")
     band = floor_band(null.test)
     flags = implausible_parameters(null)
     common = {"mse": null.test.median_mse, "floor_band": band, "implausible": flags,
-              "moved": tuple(moved), "under_priors": bool(moved) and bool(null.prior_z)}  # fmt: skip
+              "moved": moved_parameters(null, moved) if moved is not None and not null.prior_z else ()}  # fmt: skip
     best = accepted_of(null, refits)
     if best is not None:
         if best.test is None:
@@ -218,8 +205,8 @@ def decide(null: Refit, refits: Sequence[Refit], current: Scores, *, current_pri
     best_lr = statistic_of(tried[0], null) if tried else 0.0
     if flags:
         return Decision(Reason.PARAMETERS_IMPLAUSIBLE, max(abs(z) for _, z in flags), z_limit(), **common)  # type: ignore[arg-type]
-    if common["moved"] and not null.prior_z:
-        return Decision(Reason.PARAMETERS_IMPLAUSIBLE, max(max(q, 1 / q) for _, q in common["moved"]), MOVED,  # type: ignore[arg-type]
+    if common["moved"]:
+        return Decision(Reason.PARAMETERS_IMPLAUSIBLE, max(max(q, 1 / q) for _, q in common["moved"]), moved,  # type: ignore[arg-type]
                         **common)  # type: ignore[arg-type]
     k = len(null.parameters)
     off = lr_statistic(current, current_prior, null.test, null.prior_cost)

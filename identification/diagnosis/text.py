@@ -34,17 +34,10 @@ def describe(d: Decision) -> str:
 
 
 def implausible_note(d: Decision) -> str:
-    """A note on parameters beyond their priors, and on a round that went on under the priors
-    because its fit without them moved combinations far ('' if neither)."""
-    notes = []
-    if d.under_priors:
-        notes.append("Fitted without priors, the model's own structure moved "
-                     + ", ".join(f"{n} to {q:.3g}x" for n, q in d.moved)
-                     + " of the priors' centre: the round went on under the default priors.")  # fmt: skip
-    if d.implausible and d.reason is not Reason.PARAMETERS_IMPLAUSIBLE:
-        notes.append("Without the effect the data pull " + ", ".join(f"{n} to {z:+.1f} sd" for n, z in d.implausible)
-                     + " from the priors.")  # fmt: skip
-    return " ".join(notes)
+    """A note on parameters beyond their priors when an effect was still found ('' if none)."""
+    if not d.implausible or d.reason is Reason.PARAMETERS_IMPLAUSIBLE:
+        return ""
+    return "Without the effect the data pull " + ", ".join(f"{n} to {z:+.1f} sd" for n, z in d.implausible) + " from the priors."
 
 
 def shape_note(fits) -> str:
