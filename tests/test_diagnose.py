@@ -961,3 +961,7 @@ def test_a_rounds_report_section_shows_the_joint_refits_size_and_says_the_table_
     assert any("joint refit" in t for t in section.text)
     plain = search_section(found, tmp_path)
     assert "size 0.0277 rad" in plain.verdict and not any("joint refit" in t for t in plain.text)
+    assert not any("from the priors" in t for t in plain.text)
+    # a null that needed a parameter beyond its prior: the section says so, as the CLI's verdict does
+    pulled = replace(found, decision=replace(own, implausible=(("inertia@link1", 8.4),)))
+    assert any("inertia@link1 to +8.4 sd from the priors" in t for t in search_section(pulled, tmp_path).text)
