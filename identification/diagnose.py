@@ -632,8 +632,9 @@ def search_section(found: Search, out_dir: Path, *, prefix: str = "diagnose",
             "sample's squared residual over the noise variance, averaged) is filled for the null and the accepted "
             "refit, the two the decision reads on the test runs; the decision reads the median over signals of each "
             "one's mean, which one run the model misses does not dominate."]  # fmt: skip
-    if implausible_note(decision):
-        text.append(implausible_note(decision))
+    note = implausible_note(decision)
+    if note:
+        text.append(note)
     if decision is not found.decision:
         text.append("The table's sizes are the candidates' refits, each stopped on its iteration budget; the size "
                     "above is that of the joint refit of every parameter and effect, the model this round writes.")  # fmt: skip
