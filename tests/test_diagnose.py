@@ -20,7 +20,7 @@ from identification.diagnose import as_dict, diagnose, report_sections, sparse_d
 from identification.diagnosis.candidate import Candidate, candidates_for
 from identification.diagnosis.executor import Executor
 from identification.diagnosis.noise import Scores, noise_floor, score
-from identification.diagnosis.refit import Refit
+from identification.diagnosis.refit import Refit, best_of
 from identification.diagnosis.search import search
 from identification.diagnosis.select import (
     ALPHA,
@@ -295,7 +295,8 @@ def test_a_candidate_is_credited_only_with_what_it_adds_to_a_refit_of_the_same_b
     null = _refit(None, "", train=1.10)
     again = _refit(None, "", train=1.0990)  # LR 18.2 over the null: iterations, no effect
     friction = _refit("dry_friction", "theta2", train=1.0988)  # LR 21.8 over the null, 3.6 over again
-    test_null, refits = _refits(null, ["null again", "friction"], 1, Canned(), quiet=True)
+    fits, refits = _refits(null, [null], [], ["null again", "friction"], 1, Canned(), quiet=True)
+    test_null = best_of(fits)
     assert test_null is again and refits == [friction]
     assert decide(null, refits, _scores(1.10)).missing  # against the null it started from it would pass
     assert not decide(test_null, refits, _scores(1.10)).missing
@@ -321,7 +322,8 @@ def test_a_candidates_refit_without_its_effect_can_be_the_tests_null():
     moved = _refit(None, "", train=1.0500)  # the armature refit's parameters, the armature removed
     armature = replace(_refit("armature", "theta1", train=1.0499, value=1e-9), without=moved)
     friction = _refit("dry_friction", "theta2", train=1.0490)  # LR 930 over the null, 19 over `moved`
-    test_null, refits = _refits(null, ["again", "armature", "friction"], 1, Canned(), quiet=True)
+    fits, refits = _refits(null, [null], [], ["again", "armature", "friction"], 1, Canned(), quiet=True)
+    test_null = best_of(fits)
     assert test_null is moved
     assert decide(test_null, refits, _scores(1.05)).missing
     assert 18 < decide(test_null, refits, _scores(1.05)).statistic < 20

@@ -512,23 +512,49 @@ def _staged_result(res, data: Data, *, nthread: int, keep_jacobian: bool, shapes
     """The fit to score a staged identification by: its last stage when that fitted every train
     run, else the runs' states fitted on its model; with ``keep_jacobian`` the Jacobian of every
     combination but the reference km, every effect and every state at its end point."""
-    from identification.fitting import IDENTIFIABLE, identifiable_parameters
-    from twin.parameters import read_identifiable, read_parameters
-
     last = res.stages[-1].fit if res.stages else None
     whole = res.stages and res.stages[-1].experiments == tuple(e.name for e in data.train)
     if whole:
         last = profiled(last, data, nthread=nthread)
     if not keep_jacobian and whole:
         return last
-    ident = read_identifiable(res.spec)
-    params = list(identifiable_parameters([n for n in IDENTIFIABLE if n != "km" and getattr(ident, n) > 0], ident,
-                                          prior=read_parameters(res.spec)))  # fmt: skip
-    params += [effect_parameter(n, j, v, typical=EFFECTS[n].typical_range(j, res.spec)) for n, j, v in effects_present(res.spec)]
-    params += [shape_parameter(res.spec, label) for label in shapes]
+    params = staged_parameters(res.spec, shapes=shapes)
     return fit(res.spec, data.train, params if keep_jacobian else [], estimate_initial=True,
                estimate_initial_angles=True, initial=last.initial if whole else None, weights=data.weights,
                max_nfev=0 if whole else 5, nthread=nthread, keep_jacobian=keep_jacobian)  # fmt: skip
+
+
+def staged_parameters(spec: mujoco.MjSpec, *, shapes: Sequence[str] = ()) -> list[FitParameter]:
+    """What a staged refit's polish fits, at ``spec``'s values: every positive combination but
+    the reference km (identification.staged), every effect's size and the effect shapes ``shapes``."""
+    from identification.fitting import IDENTIFIABLE, identifiable_parameters
+    from twin.parameters import read_identifiable, read_parameters
+
+    ident = read_identifiable(spec)
+    params = list(identifiable_parameters([n for n in IDENTIFIABLE if n != "km" and getattr(ident, n) > 0], ident,
+                                          prior=read_parameters(spec)))  # fmt: skip
+    params += [effect_parameter(n, j, v, typical=EFFECTS[n].typical_range(j, spec)) for n, j, v in effects_present(spec)]
+    return params + [shape_parameter(spec, label) for label in shapes]
+
+
+def with_jacobian(refit: Refit, data: Data, *, reference: mujoco.MjSpec, priors: PriorWidths | None,
+                  nthread: int = 2) -> Refit:  # fmt: skip
+    """``refit`` with the Jacobian and residual of its fit at its end point (its values and
+    windows' states held), as a score test at it needs (identification.diagnosis.screen): of what
+    a staged refit fits (:func:`staged_parameters`) for a model in the rotpend form scored
+    without prior terms, else of the MAP fit's parameters (:func:`fit_parameters`, priors centred
+    on ``reference``) with their prior rows. As it is if it has them."""
+    from identification.rig_parameters import in_rotpend_form
+
+    if refit.jacobian is not None and refit.residual is not None:
+        return refit
+    spec = refit.spec
+    staged = in_rotpend_form(spec) and not refit.prior_z
+    params = staged_parameters(spec) if staged else fit_parameters(spec, reference=reference, priors=priors)
+    with collected_warnings():
+        res = fit(spec, data.train, params, estimate_initial=True, estimate_initial_angles=True,
+                  initial=refit.initial, weights=data.weights, max_nfev=0, nthread=nthread, keep_jacobian=True)  # fmt: skip
+    return replace(refit, jacobian=res.jacobian, residual=res.residual)
 
 
 def states_fitted(spec: mujoco.MjSpec, data: Data, initial: Sequence[Mapping[str, tuple[float, ...]]], *,

@@ -57,6 +57,7 @@ from identification.diagnosis.refit import (
     fit_parameters,
     run_refits,
     tested,
+    with_jacobian,
 )
 from identification.diagnosis.screen import Screen, screen
 from identification.diagnosis.select import Decision, accepted_of, critical, decide, statistic_of
@@ -203,16 +204,30 @@ def search(
                            from_model=False, start=f"model under test, {e.value}") for e in ests]  # fmt: skip
         with clock.phase("null refit"):
             null = best_of(run_refits(executor, tasks))
-    with clock.phase("score test"):
-        screens = _screens(null, cands, data, executor, quiet)
     again = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, initial=null.initial, from_model=False,
                        start=f"the null, refitted as the candidates, {e.value}") for e in ests]  # fmt: skip
-    tasks = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, added=sc.candidate,
-                       size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)), initial=null.initial,
-                       also_without=True, from_model=False)
-             for sc in to_refit(screens) for e in ests]  # fmt: skip
-    with clock.phase("candidate refits"):
-        null, refits = _refits(null, again + tasks, len(ests), executor, quiet)
+    screened, fits, refits = null, [null], []
+    while True:
+        with clock.phase("score test"):
+            screens = _screens(screened, cands, data, executor, quiet)
+        done = {r.label for r in refits}
+        new = [sc for sc in to_refit(screens) if sc.candidate.label not in done]
+        if not new:
+            break
+        tasks = [RefitTask(screened.xml, data, ref_xml, priors, max_nfev, e, stated, added=sc.candidate,
+                           size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)),
+                           initial=screened.initial, also_without=True, from_model=False)
+                 for sc in new for e in ests]  # fmt: skip
+        again = [replace(t, xml=screened.xml, initial=screened.initial) for t in again]
+        with clock.phase("candidate refits"):
+            fits, refits = _refits(screened, fits, refits, again + tasks, len(ests), executor, quiet)
+        if statistic_of(best_of(fits), screened) <= critical(1):
+            break
+        say("  the screen was not at the null's optimum: screening again at the best fit of its structure", quiet=quiet)
+        with clock.phase("score test"):
+            screened = with_jacobian(best_of(fits), data, reference=reference, priors=priors)
+    null = best_of(fits)
+    refits = sorted(refits, key=lambda r: (-statistic_of(r, null), r.label))
     if polish:
         with clock.phase("polish"):
             refits = _polished(null, refits, again, executor, quiet)
@@ -234,24 +249,25 @@ def _screens(null: Refit, cands: Sequence[Candidate], data: Data, executor: Exec
     return out
 
 
-def _refits(null: Refit, tasks: Sequence[RefitTask], per: int, executor: Executor,
-            quiet: bool) -> tuple[Refit, list[Refit]]:  # fmt: skip
-    """The test's null and the candidates' refits, best statistic first: ``tasks`` are ``per``
-    consecutive tasks per refit (one per estimator, the lower MAP cost kept), the first ``per`` of
-    them the null's structure refitted from ``null``; the test's null is the best of ``null``,
-    that refit and each candidate's refit without its effect (module doc, step 4)."""
+def _refits(screened: Refit, fits: Sequence[Refit], refits: Sequence[Refit], tasks: Sequence[RefitTask], per: int,
+            executor: Executor, quiet: bool) -> tuple[list[Refit], list[Refit]]:  # fmt: skip
+    """``fits`` of the null's structure and the candidates' ``refits`` with ``tasks``' added:
+    ``per`` consecutive tasks per refit (one per estimator, the lower MAP cost kept), the first
+    ``per`` of them the null's structure refitted from ``screened``; each candidate's refit
+    without its effect is a fit of the null's structure too (module doc, step 4)."""
     with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
         done = run_refits(executor, tasks, on_done=lambda _i, _r: bar.update())
     again, *out = best_per(done, per)
-    say(f"  refit {again.label:<28} {'':>18} LR {statistic_of(again, null):10.1f}  train MSE/noise "
+    say(f"  refit {again.label:<28} {'':>18} LR {statistic_of(again, screened):10.1f}  train MSE/noise "
         f"{again.train.mse:.2f}  ({again.seconds:.0f} s, {again.start})", quiet=quiet)  # fmt: skip
-    null = best_of([null, again, *(r.without for r in out if r.without is not None)])
-    if any(null is r.without for r in out):
-        say(f"  the test's null: {null.start} (train MSE/noise {null.train.mse:.2f})", quiet=quiet)
+    fits = [*fits, again, *(r.without for r in out if r.without is not None)]
+    null = best_of(fits)
+    if null is not screened:
+        say(f"  the best fit of the null's structure: {null.start} (train MSE/noise {null.train.mse:.2f})", quiet=quiet)
     for r in out:
         say(f"  refit {r.label:<28} size {r.value:.4g} {r.added.unit}  LR {statistic_of(r, null):10.1f}  "  # type: ignore[union-attr]
             f"train MSE/noise {r.train.mse:.2f}  ({r.seconds:.0f} s, {r.start})", quiet=quiet)
-    return null, sorted(out, key=lambda r: (-statistic_of(r, null), r.label))
+    return fits, [*refits, *out]
 
 
 def _polished(null: Refit, refits: Sequence[Refit], like: Sequence[RefitTask], executor: Executor,
