@@ -926,8 +926,9 @@ def test_a_refit_is_scored_at_the_states_best_for_its_parameters(tmp_path, estim
     parameters held, gains less than LR 1 (an LR of 9 decides), and its residual is the one at the
     states it reports (the screen projects it on the refit's Jacobian)."""
     from identification.compare import simulate_experiments
-    from identification.diagnosis.refit import Data, Estimator, refit
+    from identification.diagnosis.refit import Data, Estimator, refit, with_jacobian
     from identification.diagnosis.screen import data_residual
+    from identification.rig_parameters import DEFAULT_PRIORS
     from identification.fitting import fit
 
     exps, _truth, model = _lab(tmp_path, {"dry_friction": 5e-4}, seed=2)
@@ -942,6 +943,11 @@ def test_a_refit_is_scored_at_the_states_best_for_its_parameters(tmp_path, estim
     at_states = data_residual(data.train, simulate_experiments(r.spec, data.train, initial=r.initial), data.floor)
     assert r.residual is not None and r.jacobian is not None and r.jacobian.shape[0] == len(r.residual)
     assert np.allclose(r.residual[: len(at_states)], at_states, rtol=0, atol=1e-9 * np.abs(at_states).max())
+    # a score test at any fit of the null's structure needs that Jacobian: made again from the refit alone
+    again = with_jacobian(replace(r, jacobian=None, residual=None), data, reference=load_spec(), priors=DEFAULT_PRIORS)
+    assert again.jacobian.shape == r.jacobian.shape
+    assert np.allclose(again.residual, r.residual, rtol=0, atol=1e-9 * np.abs(r.residual).max())
+    assert np.allclose(again.jacobian, r.jacobian, rtol=0, atol=1e-6 * np.abs(r.jacobian).max())
 
 
 def test_a_rounds_report_section_shows_the_joint_refits_size_and_says_the_table_is_the_candidates(tmp_path):
