@@ -19,7 +19,15 @@
    9). Each candidate's refit with its effect removed, its windows' states re-fitted, is a fit of
    the null's structure by the same budget as well (identification.diagnosis.refit.without_added).
    The test's null is the best of these fits of the null's structure, so an effect is credited
-   only with what it adds to a refit of the same budget.
+   only with what it adds to a refit of the same budget. The score test is the Lagrange-multiplier
+   test at the null's optimum: when that best fit beats the screened null by the test's level, the
+   screen was made off it, so every candidate is screened again there, and the ones its screen
+   picks that were not refitted yet are refitted from it (with the null's structure again), until a
+   screen picks none new. On a backlash of 0.03 rad (seed 11 of the slow matrix) the null takes it
+   up (P1 2.4x, train MSE over 1600 noise variances) and the backlash scores 0 there, the best of
+   the first refits a static friction's (LR 31); screened again at the best fit of the null's
+   structure (a candidate's refit without its effect, 524), the backlash scores first (279) and is
+   named at 0.0301 rad.
 5. Decide by one likelihood-ratio test (identification.diagnosis.select). It reads the train
    windows; the test windows' scores (an x0 fit per window, a fifth of a refit's time) are made
    for the two refits it reports on them, the test's null and the accepted refit. The accepted
