@@ -928,8 +928,8 @@ def test_a_refit_is_scored_at_the_states_best_for_its_parameters(tmp_path, estim
     from identification.compare import simulate_experiments
     from identification.diagnosis.refit import Data, Estimator, refit, with_jacobian
     from identification.diagnosis.screen import data_residual
-    from identification.rig_parameters import DEFAULT_PRIORS
     from identification.fitting import fit
+    from identification.rig_parameters import DEFAULT_PRIORS
 
     exps, _truth, model = _lab(tmp_path, {"dry_friction": 5e-4}, seed=2)
     runs = [e for e in exps if e.kind in ("free_swing", "step", "chirp")]
