@@ -214,26 +214,8 @@ def search(
             null = best_of(run_refits(executor, tasks))
     again = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, initial=null.initial, from_model=False,
                        start=f"the null, refitted as the candidates, {e.value}") for e in ests]  # fmt: skip
-    screened, fits, refits = null, [null], []
-    while True:
-        with clock.phase("score test"):
-            screens = _screens(screened, cands, data, executor, quiet)
-        done = {r.label for r in refits}
-        new = [sc for sc in to_refit(screens) if sc.candidate.label not in done]
-        if not new:
-            break
-        tasks = [RefitTask(screened.xml, data, ref_xml, priors, max_nfev, e, stated, added=sc.candidate,
-                           size=(start_sizes or {}).get(sc.candidate.label, start_size(sc)),
-                           initial=screened.initial, also_without=True, from_model=False)
-                 for sc in new for e in ests]  # fmt: skip
-        again = [replace(t, xml=screened.xml, initial=screened.initial) for t in again]
-        with clock.phase("candidate refits"):
-            fits, refits = _refits(screened, fits, refits, again + tasks, len(ests), executor, quiet)
-        if statistic_of(best_of(fits), screened) <= critical(1):
-            break
-        say("  the screen was not at the null's optimum: screening again at the best fit of its structure", quiet=quiet)
-        with clock.phase("score test"):
-            screened = with_jacobian(best_of(fits), data, reference=reference, priors=priors)
+    screens, fits, refits, again = _screened_refits(null, cands, data, executor, clock, again, reference=reference,
+                                                    priors=priors, start_sizes=start_sizes or {}, quiet=quiet)  # fmt: skip
     null = best_of(fits)
     refits = sorted(refits, key=lambda r: (-statistic_of(r, null), r.label))
     if polish:
@@ -245,6 +227,35 @@ def search(
     decision = decide(null, refits, current, current_prior=prior_cost(spec, reference, priors) if null.prior_z else 0.0)
     return Search(decision=decision, null=null, screens=tuple(screens), refits=tuple(refits), current=current,
                   floor=dict(data.floor), seconds=time.perf_counter() - t0, phases=clock.phases)  # fmt: skip
+
+
+def _screened_refits(null: Refit, cands: Sequence[Candidate], data: Data, executor: Executor, clock: Stopwatch,
+                     again: Sequence[RefitTask], *, reference: mujoco.MjSpec, priors: PriorWidths | None,
+                     start_sizes: Mapping[str, float], quiet: bool,
+                     ) -> tuple[list[Screen], list[Refit], list[Refit], list[RefitTask]]:  # fmt: skip
+    """Module doc, steps 3 and 4: the last screen, every fit of the null's structure, the
+    candidates' refits and the last tasks that refitted the null's structure. ``again``: those
+    tasks from ``null`` (one per estimator); a candidate's task is one of them with the candidate
+    added. Screened again at the best fit of the null's structure while it beats the screened
+    null by the test's level and the screen there picks a candidate not refitted yet."""
+    screened, fits, refits, again = null, [null], [], list(again)
+    while True:
+        with clock.phase("score test"):
+            screens = _screens(screened, cands, data, executor, quiet)
+        done = {r.label for r in refits}
+        new = [sc for sc in to_refit(screens) if sc.candidate.label not in done]
+        if not new:
+            return screens, fits, refits, again
+        again = [replace(t, xml=screened.xml, initial=screened.initial) for t in again]
+        tasks = [replace(t, added=sc.candidate, size=start_sizes.get(sc.candidate.label, start_size(sc)),
+                         also_without=True, start="") for sc in new for t in again]  # fmt: skip
+        with clock.phase("candidate refits"):
+            fits, refits = _refits(screened, fits, refits, again + tasks, len(again), executor, quiet)
+        if statistic_of(best_of(fits), screened) <= critical(1):
+            return screens, fits, refits, again
+        say("  the screen was not at the null's optimum: screening again at the best fit of its structure", quiet=quiet)
+        with clock.phase("score test"):
+            screened = with_jacobian(best_of(fits), data, reference=reference, priors=priors)
 
 
 def _screens(null: Refit, cands: Sequence[Candidate], data: Data, executor: Executor, quiet: bool) -> list[Screen]:
