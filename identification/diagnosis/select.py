@@ -42,6 +42,15 @@ refit gains comes from the parameters it moved, not from the effect (the range's
 the smallest size that changes the rig's motion visibly, twin.effects.Effect.typical_range)."""
 
 
+MOVED = 2.0
+"""A parameter of a fit without priors that moved more than this factor (either way) from the
+model it started from is flagged (:attr:`Decision.moved`). A rig's inertias, gravity torques and
+motor constants come from measurements, CAD or a datasheet, good to 10-30 % (the default prior
+widths, identification.rig_parameters): a factor 2 lies beyond 3 of those standard deviations, so
+a fit that needs it has likely taken up a missing effect: a round that accepts no effect with such
+a null decides ``parameters_implausible``."""
+
+
 class Reason(Enum):
     """Why a diagnosis round ended the way it did."""
 
@@ -182,11 +191,11 @@ def accepted_of(null: Refit, refits: Sequence[Refit]) -> Refit | None:
 
 
 def decide(null: Refit, refits: Sequence[Refit], current: Scores, *, current_prior: float = 0.0,
-           moved: float | None = 2.0) -> Decision:  # fmt: skip
+           moved: float | None = MOVED) -> Decision:  # fmt: skip
     """The round's decision (module doc). ``current``: the model under test's test-window scores
     and ``current_prior`` its parameters' sum of squared prior z-scores (the parameters-off test
     compares it with the null refit on the held-out windows); ``moved``: the ratio that flags a
-    parameter of a fit without priors. ``null`` and the refit :func:`accepted_of` names must be
+    parameter of a fit without priors (:data:`MOVED`; None: none flagged). ``null`` and the refit :func:`accepted_of` names must be
     scored on the test windows (identification.diagnosis.refit.tested); the others need not be."""
     if null.test is None:
         raise ValueError("decide: the null refit has no test-window scores (identification.diagnosis.refit.tested)")
