@@ -195,8 +195,9 @@ def decide(null: Refit, refits: Sequence[Refit], current: Scores, *, current_pri
     """The round's decision (module doc). ``current``: the model under test's test-window scores
     and ``current_prior`` its parameters' sum of squared prior z-scores (the parameters-off test
     compares it with the null refit on the held-out windows); ``moved``: the ratio that flags a
-    parameter of a fit without priors (:data:`MOVED`; None: none flagged). ``null`` and the refit :func:`accepted_of` names must be
-    scored on the test windows (identification.diagnosis.refit.tested); the others need not be."""
+    parameter of a fit without priors (:data:`MOVED`; None: none flagged). ``null`` and the refit
+    :func:`accepted_of` names must be scored on the test windows
+    (identification.diagnosis.refit.tested); the others need not be."""
     if null.test is None:
         raise ValueError("decide: the null refit has no test-window scores (identification.diagnosis.refit.tested)")
     band = floor_band(null.test)
