@@ -295,11 +295,41 @@ def test_a_candidate_is_credited_only_with_what_it_adds_to_a_refit_of_the_same_b
     null = _refit(None, "", train=1.10)
     again = _refit(None, "", train=1.0990)  # LR 18.2 over the null: iterations, no effect
     friction = _refit("dry_friction", "theta2", train=1.0988)  # LR 21.8 over the null, 3.6 over again
-    fits, refits = _refits(null, [null], [], ["null again", "friction"], 1, Canned(), quiet=True)
+    fits, refits = _refits(null, [null], [], ["null again"], ["friction"], 1, Canned(), quiet=True)
     test_null = best_of(fits)
     assert test_null is again and refits == [friction]
     assert decide(null, refits, _scores(1.10)).missing  # against the null it started from it would pass
     assert not decide(test_null, refits, _scores(1.10)).missing
+
+
+def test_the_null_is_polished_from_the_best_fit_of_its_structure_before_a_second_screen():
+    """A second screen is made at the null's optimum: the null's structure refitted from the best
+    fit of it (its own combinations, the stages started there, its windows' states), with no
+    candidate added, one task per estimator and the lower MAP cost kept."""
+    from identification.diagnosis.refit import Estimator, RefitTask
+    from identification.diagnosis.search import _polished_null
+
+    seen = []
+
+    class Canned(Executor):
+        workers = 2
+
+        def map(self, fn, tasks, on_done=None):
+            seen.extend(tasks)
+            return [worse, better]
+
+        def close(self):
+            pass
+
+    best = replace(_refit(None, "", train=1.05), xml="<mujoco model='best'/>", initial=({"theta1": (0.1, 0.0)},))
+    worse, better = _refit(None, "", train=1.06), _refit(None, "", train=1.04)
+    like = [RefitTask("<mujoco/>", None, "<mujoco/>", None, 8, e, added=Candidate("backlash", "theta1", (5e-3, 0.1)),
+                      size=0.01, also_without=True, from_model=False) for e in (Estimator.STAGED, Estimator.MAP)]  # fmt: skip
+    assert _polished_null(best, like, Canned(), quiet=True) is better
+    assert len(seen) == 2 and {t.estimator for t in seen} == {Estimator.STAGED, Estimator.MAP}
+    for t in seen:
+        assert (t.xml, t.initial, t.from_model) == (best.xml, best.initial, True)
+        assert t.added is None and t.size is None and not t.also_without
 
 
 def test_a_candidates_refit_without_its_effect_can_be_the_tests_null():
@@ -322,7 +352,7 @@ def test_a_candidates_refit_without_its_effect_can_be_the_tests_null():
     moved = _refit(None, "", train=1.0500)  # the armature refit's parameters, the armature removed
     armature = replace(_refit("armature", "theta1", train=1.0499, value=1e-9), without=moved)
     friction = _refit("dry_friction", "theta2", train=1.0490)  # LR 930 over the null, 19 over `moved`
-    fits, refits = _refits(null, [null], [], ["again", "armature", "friction"], 1, Canned(), quiet=True)
+    fits, refits = _refits(null, [null], [], ["again"], ["armature", "friction"], 1, Canned(), quiet=True)
     test_null = best_of(fits)
     assert test_null is moved
     assert decide(test_null, refits, _scores(1.05)).missing

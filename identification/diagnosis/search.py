@@ -240,6 +240,7 @@ def _screened_refits(null: Refit, cands: Sequence[Candidate], data: Data, execut
     added. Screened again at the best fit of the null's structure while it beats the screened
     null by the test's level and the screen there picks a candidate not refitted yet."""
     screened, fits, refits, again = null, [null], [], list(again)
+    nulls = again  # the null's structure refitted beside the first screen's candidates
     while True:
         with clock.phase("score test"):
             screens = _screens(screened, cands, data, executor, quiet)
@@ -251,12 +252,29 @@ def _screened_refits(null: Refit, cands: Sequence[Candidate], data: Data, execut
         tasks = [replace(t, added=sc.candidate, size=start_sizes.get(sc.candidate.label, start_size(sc)),
                          also_without=True, start="") for sc in new for t in again]  # fmt: skip
         with clock.phase("candidate refits"):
-            fits, refits = _refits(screened, fits, refits, again + tasks, len(again), executor, quiet)
+            fits, refits = _refits(screened, fits, refits, nulls, tasks, len(again), executor, quiet)
         if statistic_of(best_of(fits), screened) <= critical(1):
             return screens, fits, refits, again
-        say("  the screen was not at the null's optimum: screening again at the best fit of its structure", quiet=quiet)
+        say("  the screen was not at the null's optimum: screening again at the best fit of its structure, "
+            "polished", quiet=quiet)  # fmt: skip
+        with clock.phase("null polish"):
+            fits = [*fits, _polished_null(best_of(fits), again, executor, quiet)]
+        nulls = []
         with clock.phase("score test"):
             screened = with_jacobian(best_of(fits), data, reference=reference, priors=priors)
+
+
+def _polished_null(best: Refit, like: Sequence[RefitTask], executor: Executor, quiet: bool) -> Refit:
+    """The null's structure refitted from ``best`` (its combinations, effect sizes and windows'
+    states; the tasks ``like``, one per estimator, started there), the lower MAP cost kept: the
+    score test's point is the null's optimum, and ``best`` may be a candidate's refit with its
+    effect removed, whose other values the effect shaped."""
+    tasks = [replace(t, xml=best.xml, initial=best.initial, added=None, size=None, also_without=False,
+                     from_model=True, start=f"{best.start}, polished, {t.estimator.value}") for t in like]  # fmt: skip
+    out = best_of(run_refits(executor, tasks))
+    say(f"  polish of the null's structure: train MSE/noise {best.train.mse:.2f} -> {out.train.mse:.2f} "
+        f"({out.seconds:.0f} s)", quiet=quiet)  # fmt: skip
+    return out
 
 
 def _screens(null: Refit, cands: Sequence[Candidate], data: Data, executor: Executor, quiet: bool) -> list[Screen]:
@@ -269,18 +287,19 @@ def _screens(null: Refit, cands: Sequence[Candidate], data: Data, executor: Exec
     return out
 
 
-def _refits(screened: Refit, fits: Sequence[Refit], refits: Sequence[Refit], tasks: Sequence[RefitTask], per: int,
-            executor: Executor, quiet: bool) -> tuple[list[Refit], list[Refit]]:  # fmt: skip
+def _refits(screened: Refit, fits: Sequence[Refit], refits: Sequence[Refit], nulls: Sequence[RefitTask],
+            tasks: Sequence[RefitTask], per: int, executor: Executor, quiet: bool) -> tuple[list[Refit], list[Refit]]:  # fmt: skip
     """``fits`` of the null's structure and the candidates' ``refits`` with ``tasks``' added:
-    ``per`` consecutive tasks per refit (one per estimator, the lower MAP cost kept), the first
-    ``per`` of them the null's structure refitted from ``screened``; each candidate's refit
-    without its effect is a fit of the null's structure too (module doc, step 4)."""
-    with Progress("refits", total=len(tasks), quiet=quiet, unit="refit") as bar:
-        done = run_refits(executor, tasks, on_done=lambda _i, _r: bar.update())
-    again, *out = best_per(done, per)
-    say(f"  refit {again.label:<28} {'':>18} LR {statistic_of(again, screened):10.1f}  train MSE/noise "
-        f"{again.train.mse:.2f}  ({again.seconds:.0f} s, {again.start})", quiet=quiet)  # fmt: skip
-    fits = [*fits, again, *(r.without for r in out if r.without is not None)]
+    ``per`` consecutive tasks per refit (one per estimator, the lower MAP cost kept), ``nulls``
+    (none, or ``per`` of them) the null's structure refitted from ``screened``; each candidate's
+    refit without its effect is a fit of the null's structure too (module doc, step 4)."""
+    with Progress("refits", total=len(nulls) + len(tasks), quiet=quiet, unit="refit") as bar:
+        done = run_refits(executor, [*nulls, *tasks], on_done=lambda _i, _r: bar.update())
+    again, out = (best_per(done[:per], per) if nulls else []), best_per(done[len(nulls):], per)
+    for r in again:
+        say(f"  refit {r.label:<28} {'':>18} LR {statistic_of(r, screened):10.1f}  train MSE/noise "
+            f"{r.train.mse:.2f}  ({r.seconds:.0f} s, {r.start})", quiet=quiet)  # fmt: skip
+    fits = [*fits, *again, *(r.without for r in out if r.without is not None)]
     null = best_of(fits)
     if null is not screened:
         say(f"  the best fit of the null's structure: {null.start} (train MSE/noise {null.train.mse:.2f})", quiet=quiet)
