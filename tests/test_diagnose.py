@@ -302,36 +302,6 @@ def test_a_candidate_is_credited_only_with_what_it_adds_to_a_refit_of_the_same_b
     assert not decide(test_null, refits, _scores(1.10)).missing
 
 
-def test_the_null_is_polished_from_the_best_fit_of_its_structure_before_a_second_screen():
-    """A second screen is made at the null's optimum: the null's structure refitted from the best
-    fit of it (its own combinations, the stages started there, its windows' states), with no
-    candidate added, one task per estimator and the lower MAP cost kept."""
-    from identification.diagnosis.refit import Estimator, RefitTask
-    from identification.diagnosis.search import _polished_null
-
-    seen = []
-
-    class Canned(Executor):
-        workers = 2
-
-        def map(self, fn, tasks, on_done=None):
-            seen.extend(tasks)
-            return [worse, better]
-
-        def close(self):
-            pass
-
-    best = replace(_refit(None, "", train=1.05), xml="<mujoco model='best'/>", initial=({"theta1": (0.1, 0.0)},))
-    worse, better = _refit(None, "", train=1.06), _refit(None, "", train=1.04)
-    like = [RefitTask("<mujoco/>", None, "<mujoco/>", None, 8, e, added=Candidate("backlash", "theta1", (5e-3, 0.1)),
-                      size=0.01, also_without=True, from_model=False) for e in (Estimator.STAGED, Estimator.MAP)]  # fmt: skip
-    assert _polished_null(best, like, Canned(), quiet=True) is better
-    assert len(seen) == 2 and {t.estimator for t in seen} == {Estimator.STAGED, Estimator.MAP}
-    for t in seen:
-        assert (t.xml, t.initial, t.from_model) == (best.xml, best.initial, True)
-        assert t.added is None and t.size is None and not t.also_without
-
-
 def test_a_candidates_refit_without_its_effect_can_be_the_tests_null():
     """A candidate's refit whose effect does nothing (its size negligible, its gain the parameters
     it moved) is, without the effect, a fit of the null's structure better than the null and its
@@ -378,6 +348,29 @@ def test_without_added_removes_the_effect_and_refits_the_states(tmp_path):
     assert w.train.chi2 > 2.0 * r.train.chi2
     again = score(data.train, simulate_experiments(w.spec, data.train, initial=w.initial), data.floor)
     assert again.chi2 == pytest.approx(w.train.chi2, rel=1e-9)
+
+
+def test_a_candidates_refit_without_its_effect_is_polished_to_a_better_fit_of_the_nulls_structure(tmp_path):
+    """polished: a dry friction's refit without the friction is a point of the null's structure
+    that the friction shaped (link 2's damping fitted beside it); least squares from there, the
+    structure held, lowers its cost (the score test's point is the null's optimum), moves no
+    effect into the model and reports the residual of the states it gives."""
+    from identification.compare import simulate_experiments
+    from identification.diagnosis.refit import Data, Estimator, polished, refit, without_added
+    from identification.diagnosis.screen import data_residual
+
+    exps, _truth, model = _lab(tmp_path, {"dry_friction": 5e-4}, seed=2)
+    runs = [e for e in exps if e.kind == "free_swing"]
+    data = Data(tuple(e for e in runs if e.split == "train"), tuple(e for e in runs if e.split == "test"),
+                noise_floor(exps))  # fmt: skip
+    r = refit(model, data, reference=load_spec(), added=Candidate.on(model, "dry_friction", "theta2"), size=5e-4,
+              max_nfev=3, held_out=False, estimator=Estimator.MAP)  # fmt: skip
+    w = without_added(r, data, reference=load_spec(), priors=None)
+    p = polished(w, data, reference=load_spec(), priors=None, max_nfev=3)
+    assert p.cost < 0.9 * w.cost and p.added is None and effects_present(p.spec) == []
+    at_states = data_residual(data.train, simulate_experiments(p.spec, data.train, initial=p.initial), data.floor)
+    assert p.residual is not None and np.allclose(p.residual[: len(at_states)], at_states, rtol=0,
+                                                  atol=1e-9 * np.abs(at_states).max())  # fmt: skip
 
 
 def test_a_candidates_windows_start_from_the_better_of_the_nulls_states_and_their_readings(tmp_path):
@@ -956,7 +949,7 @@ def test_a_refit_is_scored_at_the_states_best_for_its_parameters(tmp_path, estim
     parameters held, gains less than LR 1 (an LR of 9 decides), and its residual is the one at the
     states it reports (the screen projects it on the refit's Jacobian)."""
     from identification.compare import simulate_experiments
-    from identification.diagnosis.refit import Data, Estimator, refit, with_jacobian
+    from identification.diagnosis.refit import Data, Estimator, polished, refit
     from identification.diagnosis.screen import data_residual
     from identification.fitting import fit
     from identification.rig_parameters import DEFAULT_PRIORS
@@ -973,11 +966,13 @@ def test_a_refit_is_scored_at_the_states_best_for_its_parameters(tmp_path, estim
     at_states = data_residual(data.train, simulate_experiments(r.spec, data.train, initial=r.initial), data.floor)
     assert r.residual is not None and r.jacobian is not None and r.jacobian.shape[0] == len(r.residual)
     assert np.allclose(r.residual[: len(at_states)], at_states, rtol=0, atol=1e-9 * np.abs(at_states).max())
-    # a score test at any fit of the null's structure needs that Jacobian: made again from the refit alone
-    again = with_jacobian(replace(r, jacobian=None, residual=None), data, reference=load_spec(), priors=DEFAULT_PRIORS)
-    assert again.jacobian.shape == r.jacobian.shape
-    assert np.allclose(again.residual, r.residual, rtol=0, atol=1e-9 * np.abs(r.residual).max())
-    assert np.allclose(again.jacobian, r.jacobian, rtol=0, atol=1e-6 * np.abs(r.jacobian).max())
+    # a score test at a polished fit of the null's structure reads the same Jacobian, made from the refit alone
+    again = polished(replace(r, jacobian=None, residual=None), data, reference=load_spec(), priors=DEFAULT_PRIORS,
+                     max_nfev=2)  # fmt: skip
+    assert again.cost <= r.cost and again.jacobian.shape == r.jacobian.shape
+    at_states = data_residual(data.train, simulate_experiments(again.spec, data.train, initial=again.initial),
+                              data.floor)  # fmt: skip
+    assert np.allclose(again.residual[: len(at_states)], at_states, rtol=0, atol=1e-9 * np.abs(at_states).max())
 
 
 def test_a_rounds_report_section_shows_the_joint_refits_size_and_says_the_table_is_the_candidates(tmp_path):

@@ -537,24 +537,29 @@ def staged_parameters(spec: mujoco.MjSpec, *, shapes: Sequence[str] = ()) -> lis
     return params + [shape_parameter(spec, label) for label in shapes]
 
 
-def with_jacobian(refit: Refit, data: Data, *, reference: mujoco.MjSpec, priors: PriorWidths | None,
-                  nthread: int = 2) -> Refit:  # fmt: skip
-    """``refit`` with the Jacobian and residual of its fit at its end point (its values and
-    windows' states held), as a score test at it needs (identification.diagnosis.screen): of what
-    a staged refit fits (:func:`staged_parameters`) for a model in the rotpend form scored
-    without prior terms, else of the MAP fit's parameters (:func:`fit_parameters`, priors centred
-    on ``reference``) with their prior rows. As it is if it has them."""
+def polished(refit: Refit, data: Data, *, reference: mujoco.MjSpec, priors: PriorWidths | None, max_nfev: int = 8,
+             nthread: int = 2) -> Refit:  # fmt: skip
+    """``refit``'s own structure fitted on ``data``'s train windows by least squares from its end
+    point (its values, effect sizes and windows' states): of what a staged refit fits
+    (:func:`staged_parameters`) for a model in the rotpend form scored without prior terms, else
+    of the MAP fit's parameters (:func:`fit_parameters`, priors centred on ``reference``) with their
+    prior rows, at the states best for them (:func:`profiled`) and with the Jacobian there; ``ratio`` from the
+    model ``refit`` started from. Its cost is never above ``refit``'s: the Levenberg-Marquardt
+    steps only lower it. Unlike a refit from ``refit``'s model, no stage starts elsewhere: what
+    it reaches is the stationary point of that structure nearest ``refit``."""
     from identification.rig_parameters import in_rotpend_form
 
-    if refit.jacobian is not None and refit.residual is not None:
-        return refit
+    t0 = time.perf_counter()
     spec = refit.spec
     staged = in_rotpend_form(spec) and not refit.prior_z
     params = staged_parameters(spec) if staged else fit_parameters(spec, reference=reference, priors=priors)
     with collected_warnings():
-        res = fit(spec, data.train, params, estimate_initial=True, estimate_initial_angles=True,
-                  initial=refit.initial, weights=data.weights, max_nfev=0, nthread=nthread, keep_jacobian=True)  # fmt: skip
-    return replace(refit, jacobian=res.jacobian, residual=res.residual)
+        result = fit(spec, data.train, params, estimate_initial=True, estimate_initial_angles=True,
+                     initial=refit.initial, weights=data.weights, max_nfev=max_nfev, nthread=nthread,
+                     uncertainties=False)  # fmt: skip
+        result = _at_profile(result, params, data, nthread=nthread, keep_jacobian=True)
+    out = _scored(result, params, data, added=None, seconds=time.perf_counter() - t0, start=f"{refit.start}, polished")
+    return replace(out, ratio={n: q * refit.ratio.get(n, 1.0) for n, q in out.ratio.items()})
 
 
 def states_fitted(spec: mujoco.MjSpec, data: Data, initial: Sequence[Mapping[str, tuple[float, ...]]], *,

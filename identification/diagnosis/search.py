@@ -64,9 +64,9 @@ from identification.diagnosis.refit import (
     best_per,
     estimators,
     fit_parameters,
+    polished,
     run_refits,
     tested,
-    with_jacobian,
 )
 from identification.diagnosis.screen import Screen, screen
 from identification.diagnosis.select import Decision, accepted_of, critical, decide, statistic_of
@@ -216,7 +216,8 @@ def search(
     again = [RefitTask(null.xml, data, ref_xml, priors, max_nfev, e, stated, initial=null.initial, from_model=False,
                        start=f"the null, refitted as the candidates, {e.value}") for e in ests]  # fmt: skip
     screens, fits, refits, again = _screened_refits(null, cands, data, executor, clock, again, reference=reference,
-                                                    priors=priors, start_sizes=start_sizes or {}, quiet=quiet)  # fmt: skip
+                                                    priors=priors, max_nfev=max_nfev, start_sizes=start_sizes or {},
+                                                    quiet=quiet)  # fmt: skip
     null = best_of(fits)
     refits = sorted(refits, key=lambda r: (-statistic_of(r, null), r.label))
     if polish:
@@ -232,7 +233,7 @@ def search(
 
 def _screened_refits(null: Refit, cands: Sequence[Candidate], data: Data, executor: Executor, clock: Stopwatch,
                      again: Sequence[RefitTask], *, reference: mujoco.MjSpec, priors: PriorWidths | None,
-                     start_sizes: Mapping[str, float], quiet: bool,
+                     max_nfev: int, start_sizes: Mapping[str, float], quiet: bool,
                      ) -> tuple[list[Screen], list[Refit], list[Refit], list[RefitTask]]:  # fmt: skip
     """Module doc, steps 3 and 4: the last screen, every fit of the null's structure, the
     candidates' refits and the last tasks that refitted the null's structure. ``again``: those
@@ -258,20 +259,17 @@ def _screened_refits(null: Refit, cands: Sequence[Candidate], data: Data, execut
         say("  the screen was not at the null's optimum: screening again at the best fit of its structure, "
             "polished", quiet=quiet)  # fmt: skip
         with clock.phase("null polish"):
-            fits = [*fits, _polished_null(best_of(fits), again, executor, quiet)]
-        nulls = []
-        with clock.phase("score test"):
-            screened = with_jacobian(best_of(fits), data, reference=reference, priors=priors)
+            screened = _polished_null(best_of(fits), data, reference=reference, priors=priors, max_nfev=max_nfev,
+                                      quiet=quiet)  # fmt: skip
+        fits, nulls = [*fits, screened], []
 
 
-def _polished_null(best: Refit, like: Sequence[RefitTask], executor: Executor, quiet: bool) -> Refit:
-    """The null's structure refitted from ``best`` (its combinations, effect sizes and windows'
-    states; the tasks ``like``, one per estimator, started there), the lower MAP cost kept: the
-    score test's point is the null's optimum, and ``best`` may be a candidate's refit with its
-    effect removed, whose other values the effect shaped."""
-    tasks = [replace(t, xml=best.xml, initial=best.initial, added=None, size=None, also_without=False,
-                     from_model=True, start=f"{best.start}, polished, {t.estimator.value}") for t in like]  # fmt: skip
-    out = best_of(run_refits(executor, tasks))
+def _polished_null(best: Refit, data: Data, *, reference: mujoco.MjSpec, priors: PriorWidths | None, max_nfev: int,
+                   quiet: bool) -> Refit:  # fmt: skip
+    """``best`` (the best fit of the null's structure) polished to the nearest stationary point of
+    that structure (identification.diagnosis.refit.polished), where the score test is made: ``best``
+    may be a candidate's refit with its effect removed, whose other values the effect shaped."""
+    out = polished(best, data, reference=reference, priors=priors, max_nfev=max_nfev)
     say(f"  polish of the null's structure: train MSE/noise {best.train.mse:.2f} -> {out.train.mse:.2f} "
         f"({out.seconds:.0f} s)", quiet=quiet)  # fmt: skip
     return out
