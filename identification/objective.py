@@ -245,15 +245,18 @@ def _initial_guess(exp: Experiment, col: int) -> tuple[float, float]:
     return float(y[0]), float((y[-1] - y[0]) / max(t[-1], 1e-12))
 
 
-def started_velocity(v: float) -> float:
-    """An initial velocity (rad/s) as a fit starts from it: inside 0.9 of its bound, where the
-    solver can still move it both ways."""
-    return float(np.clip(v, -0.9 * _VELOCITY_BOUND, 0.9 * _VELOCITY_BOUND))
+def started_velocity(v: float, *, guessed: bool = True) -> float:
+    """An initial velocity (rad/s) as a fit starts from it: a guess from the first readings inside
+    0.9 of its bound, where the solver can still move it both ways; a given one (a fit's end) where
+    it is, inside the bound, so that a fit restarted from another's states starts at that fit's
+    cost (the projected steps move a velocity on its bound inward)."""
+    limit = (0.9 if guessed else 1.0) * _VELOCITY_BOUND
+    return float(np.clip(v, -limit, limit))
 
 
 def started_state(state: tuple[float, ...]) -> tuple[float, ...]:
-    """An initial state (angle, velocity[, play]) as a fit starts from it (:func:`started_velocity`)."""
-    return with_state(state, "velocity", started_velocity(state[1])) if len(state) > 1 else state
+    """A given initial state (angle, velocity[, play]) as a fit starts from it (:func:`started_velocity`)."""
+    return with_state(state, "velocity", started_velocity(state[1], guessed=False)) if len(state) > 1 else state
 
 
 def init_vars(
@@ -278,7 +281,7 @@ def init_vars(
             if angle:
                 out.append(InitVar(i, k, "angle", a0, a_data - _ANGLE_BOUND, a_data + _ANGLE_BOUND, _ANGLE_SCALE))
             if velocity:
-                v0 = started_velocity(v0)
+                v0 = started_velocity(v0, guessed=given is None)
                 out.append(InitVar(i, k, "velocity", v0, -_VELOCITY_BOUND, _VELOCITY_BOUND, _VELOCITY_SCALE))
             if angle and name in play:
                 p0 = float(given[2]) if given is not None and len(given) > 2 else 0.0

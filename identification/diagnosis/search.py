@@ -21,10 +21,13 @@
    The test's null is the best of these fits of the null's structure, so an effect is credited
    only with what it adds to a refit of the same budget. The score test is the Lagrange-multiplier
    test at the null's optimum: when that best fit beats the screened null by the test's level, the
-   screen was made off it, so every candidate is screened again there, and the ones its screen
-   picks that were not refitted yet are refitted with it as their start (the windows' states and
-   the polish's second start; the stages start from the reference's combinations, as in every
-   refit), the null's structure again with them, until a screen picks none new. On a backlash of 0.03 rad (seed 11 of the slow matrix) the null takes it
+   screen was made off it. That fit may be a candidate's refit with its effect removed, whose other
+   values the effect shaped, so it is polished first: least squares from it with the null's
+   structure held (identification.diagnosis.refit.polished, the search's budget of iterations),
+   toward the optimum of that structure nearest it. Every candidate is screened again there, and the ones its screen picks
+   that were not refitted yet are refitted with it as their start (the windows' states and the
+   polish's second start; the stages start from the reference's combinations, as in every
+   refit), until a screen picks none new. On a backlash of 0.03 rad (seed 11 of the slow matrix) the null takes it
    up (P1 2.4x, train MSE over 1600 noise variances) and the backlash scores 0 there, the best of
    the first refits a static friction's (LR 31); screened again at the best fit of the null's
    structure (a candidate's refit without its effect, 524), the backlash scores first (279) and is
