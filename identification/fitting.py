@@ -296,6 +296,7 @@ def fit(
     fresh_jacobian: bool = True,
     keep_jacobian: bool = False,
     scan_plays: bool = False,
+    resumed: bool = False,
 ) -> FitResult:
     """Least-squares fit of ``parameters`` (and initial states) to the experiments' measured angles.
 
@@ -309,7 +310,9 @@ def fit(
     experiment {joint: (angle rad, velocity rad/s[, play])} to start from (e.g. a previous
     ``FitResult.initial``); without it the start is the first reading, the slope of the first
     samples and the play centred, or with ``scan_plays`` the play at the best of a grid across the
-    gap (identification.objective.PLAY_GRID: the cost is multimodal in it). The motor's filter
+    gap (identification.objective.PLAY_GRID: the cost is multimodal in it). A given velocity
+    starts inside 0.9 of its bound, where the solver can move it both ways, or with ``resumed`` (a
+    fit resumed from another's end) where it is, so the fit starts at that fit's cost. The motor's filter
     state starts at 0, or
     where the run's ``history`` leaves it (a window of a longer run; the delay buffer too).
 
@@ -353,7 +356,8 @@ def fit(
     start_init = list(initial) if initial is not None else [None] * len(experiments)
     if len(start_init) != len(experiments):
         raise ValueError(f"fit: initial has {len(start_init)} entries for {len(experiments)} experiments")
-    ivars = init_vars(experiments, estimate_initial, estimate_initial_angles, start_init, play=backlash_joints(spec))
+    ivars = init_vars(experiments, estimate_initial, estimate_initial_angles, start_init, play=backlash_joints(spec),
+                      resumed=resumed)  # fmt: skip
     problem = Objective(spec, experiments, parameters, ivars, start_init, weights, nthread)
     if scan_plays:
         problem.start_plays()

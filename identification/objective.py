@@ -245,18 +245,18 @@ def _initial_guess(exp: Experiment, col: int) -> tuple[float, float]:
     return float(y[0]), float((y[-1] - y[0]) / max(t[-1], 1e-12))
 
 
-def started_velocity(v: float, *, guessed: bool = True) -> float:
-    """An initial velocity (rad/s) as a fit starts from it: a guess from the first readings inside
-    0.9 of its bound, where the solver can still move it both ways; a given one (a fit's end) where
-    it is, inside the bound, so that a fit restarted from another's states starts at that fit's
+def started_velocity(v: float, *, resumed: bool = False) -> float:
+    """An initial velocity (rad/s) as a fit starts from it: inside 0.9 of its bound, where the
+    solver can still move it both ways; ``resumed`` (a fit's end that a fit resumes from, see
+    identification.fitting.fit) where it is, inside the bound, so the fit starts at that fit's
     cost (the projected steps move a velocity on its bound inward)."""
-    limit = (0.9 if guessed else 1.0) * _VELOCITY_BOUND
+    limit = (1.0 if resumed else 0.9) * _VELOCITY_BOUND
     return float(np.clip(v, -limit, limit))
 
 
 def started_state(state: tuple[float, ...]) -> tuple[float, ...]:
-    """A given initial state (angle, velocity[, play]) as a fit starts from it (:func:`started_velocity`)."""
-    return with_state(state, "velocity", started_velocity(state[1], guessed=False)) if len(state) > 1 else state
+    """An initial state (angle, velocity[, play]) as a fit starts from it (:func:`started_velocity`)."""
+    return with_state(state, "velocity", started_velocity(state[1])) if len(state) > 1 else state
 
 
 def init_vars(
@@ -265,12 +265,14 @@ def init_vars(
     angle: bool,
     start: Sequence[Mapping[str, tuple[float, ...]] | None],
     play: frozenset[str] = frozenset(),
+    resumed: bool = False,
 ) -> list[InitVar]:
     """The initial-state variables: per experiment and free output its velocity (``velocity``),
     its angle (``angle``) and, with ``angle``, for an output in ``play`` (a joint with a backlash)
     where the link sits in the gap (identification.experiments.set_output_state); each from
     ``start`` when given, else from the first readings (the play centred; Objective.start_plays
-    then scans it across the gap)."""
+    then scans it across the gap); a velocity inside 0.9 of its bound, a given one of a ``resumed``
+    fit inside the bound (:func:`started_velocity`)."""
     out = []
     for i, exp in enumerate(experiments):
         for k, name in enumerate(exp.free_outputs):
@@ -281,7 +283,7 @@ def init_vars(
             if angle:
                 out.append(InitVar(i, k, "angle", a0, a_data - _ANGLE_BOUND, a_data + _ANGLE_BOUND, _ANGLE_SCALE))
             if velocity:
-                v0 = started_velocity(v0, guessed=given is None)
+                v0 = started_velocity(v0, resumed=resumed and given is not None)
                 out.append(InitVar(i, k, "velocity", v0, -_VELOCITY_BOUND, _VELOCITY_BOUND, _VELOCITY_SCALE))
             if angle and name in play:
                 p0 = float(given[2]) if given is not None and len(given) > 2 else 0.0

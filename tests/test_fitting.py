@@ -202,21 +202,21 @@ def test_a_fit_of_initial_states_only_fits_each_run_as_if_alone():
 
 
 
-def test_a_fit_started_from_given_states_starts_at_their_cost():
-    """A fit restarted from another fit's states starts where they are, a velocity near its bound
-    too (a guess from the readings is started inside 0.9 of the bound): with no iteration its
-    predictions are the simulation from those states, so a refit of a fitted model never starts
-    above it."""
+def test_a_resumed_fit_starts_at_the_cost_of_the_states_it_resumes_from():
+    """A fit resumed from another's states (``resumed``) starts where they are, a velocity near its
+    bound too: with no iteration its predictions are the simulation from those states, so a polish
+    of a fit never starts above it. Otherwise a start is moved inside 0.9 of the bound."""
     from identification.objective import _VELOCITY_BOUND
     from twin.model import load_spec
 
     spec = load_spec()
     experiments = _swings(spec, [(math.pi / 3, 0.8)], seed=5)
     given = [{"theta2": (math.pi / 3, 0.97 * _VELOCITY_BOUND)}]
-    at = fit(spec, experiments, [], estimate_initial=True, estimate_initial_angles=True, initial=given, max_nfev=0,
-             uncertainties=False)  # fmt: skip
+    kw = dict(estimate_initial=True, estimate_initial_angles=True, initial=given, max_nfev=0, uncertainties=False)
+    at = fit(spec, experiments, [], resumed=True, **kw)
     assert at.initial[0]["theta2"] == given[0]["theta2"]
     assert np.array_equal(at.predictions[0], predict(compile_for(spec, experiments[0]), experiments, initial=given)[0])
+    assert fit(spec, experiments, [], **kw).initial[0]["theta2"][1] == pytest.approx(0.9 * _VELOCITY_BOUND)
 
 
 def test_a_fit_of_initial_states_only_reports_progress_per_step_of_its_slowest_run():

@@ -556,8 +556,8 @@ def polished(refit: Refit, data: Data, *, reference: mujoco.MjSpec, priors: Prio
     with collected_warnings():
         result = fit(spec, data.train, params, estimate_initial=True, estimate_initial_angles=True,
                      initial=refit.initial, weights=data.weights, max_nfev=max_nfev, nthread=nthread,
-                     uncertainties=False)  # fmt: skip
-        result = _at_profile(result, params, data, nthread=nthread, keep_jacobian=True)
+                     uncertainties=False, resumed=True)  # fmt: skip
+        result = _at_profile(result, params, data, nthread=nthread, keep_jacobian=True, resumed=True)
     out = _scored(result, params, data, added=None, seconds=time.perf_counter() - t0, start=f"{refit.start}, polished")
     return replace(out, ratio={n: q * refit.ratio.get(n, 1.0) for n, q in out.ratio.items()})
 
@@ -625,15 +625,16 @@ def without_added(result: Refit, data: Data, *, reference: mujoco.MjSpec, priors
 
 
 def _at_profile(result: FitResult, params: Sequence[FitParameter], data: Data, *, nthread: int,
-                keep_jacobian: bool) -> FitResult:  # fmt: skip
+                keep_jacobian: bool, resumed: bool = False) -> FitResult:  # fmt: skip
     """:func:`profiled` ``result`` of a MAP fit of ``params``; with ``keep_jacobian`` its
-    residuals, Jacobian and uncertainties at that point."""
+    residuals, Jacobian and uncertainties at that point (its states as they are with ``resumed``,
+    identification.fitting.fit)."""
     out = profiled(result, data, nthread=nthread)
     if not keep_jacobian:
         return out
     at = [replace(p, value=float(result.values[p.name])) for p in params]
     return fit(out.spec, data.train, at, estimate_initial=True, estimate_initial_angles=True, initial=out.initial,
-               weights=data.weights, max_nfev=0, nthread=nthread, keep_jacobian=True)  # fmt: skip
+               weights=data.weights, max_nfev=0, nthread=nthread, keep_jacobian=True, resumed=resumed)  # fmt: skip
 
 
 def started_states(spec: mujoco.MjSpec, data: Data, *, added: Candidate, size: float,
