@@ -29,9 +29,9 @@
    polish's second start; the stages start from the reference's combinations, as in every
    refit), until a screen picks none new. On a backlash of 0.03 rad (seed 11 of the slow matrix) the null takes it
    up (P1 2.4x, train MSE over 1600 noise variances) and the backlash scores 0 there, the best of
-   the first refits a static friction's (LR 31); screened again at the best fit of the null's
-   structure (a candidate's refit without its effect, 524), the backlash scores first (279) and is
-   named at 0.0301 rad.
+   the first refits a static friction's (LR 30); screened again at the best fit of the null's
+   structure (a candidate's refit without its effect, 524) polished (514), the backlash scores
+   first (322) and is named at 0.0297 rad.
 5. Decide by one likelihood-ratio test (identification.diagnosis.select). It reads the train
    windows; the test windows' scores (an x0 fit per window, a fifth of a refit's time) are made
    for the two refits it reports on them, the test's null and the accepted refit. The accepted
