@@ -544,9 +544,10 @@ def polished(refit: Refit, data: Data, *, reference: mujoco.MjSpec, priors: Prio
     (:func:`staged_parameters`) for a model in the rotpend form scored without prior terms, else
     of the MAP fit's parameters (:func:`fit_parameters`, priors centred on ``reference``) with their
     prior rows, at the states best for them (:func:`profiled`) and with the Jacobian there; ``ratio`` from the
-    model ``refit`` started from. Its cost is never above ``refit``'s: the Levenberg-Marquardt
-    steps only lower it. Unlike a refit from ``refit``'s model, no stage starts elsewhere: what
-    it reaches is the stationary point of that structure nearest ``refit``."""
+    model ``refit`` started from. Its cost is never above ``refit``'s: the fit resumes from its
+    states (identification.fitting.fit ``resumed``) and its steps only lower the cost. Unlike a
+    refit from ``refit``'s model, no stage starts elsewhere: within ``max_nfev`` iterations it moves
+    toward the stationary point of that structure nearest ``refit``."""
     from identification.rig_parameters import in_rotpend_form
 
     t0 = time.perf_counter()

@@ -269,9 +269,9 @@ def _screened_refits(null: Refit, cands: Sequence[Candidate], data: Data, execut
 
 def _polished_null(best: Refit, data: Data, *, reference: mujoco.MjSpec, priors: PriorWidths | None, max_nfev: int,
                    quiet: bool) -> Refit:  # fmt: skip
-    """``best`` (the best fit of the null's structure) polished to the nearest stationary point of
-    that structure (identification.diagnosis.refit.polished), where the score test is made: ``best``
-    may be a candidate's refit with its effect removed, whose other values the effect shaped."""
+    """``best`` (the best fit of the null's structure) polished toward the nearest stationary point
+    of that structure (identification.diagnosis.refit.polished), where the score test is made:
+    ``best`` may be a candidate's refit with its effect removed, whose other values the effect shaped."""
     out = polished(best, data, reference=reference, priors=priors, max_nfev=max_nfev)
     say(f"  polish of the null's structure: train MSE/noise {best.train.mse:.2f} -> {out.train.mse:.2f} "
         f"({out.seconds:.0f} s)", quiet=quiet)  # fmt: skip
